@@ -1,0 +1,1 @@
+//! From logs to insight: margins, tuning, identification, replay.

@@ -1,0 +1,62 @@
+//! `msmctl`: the client of `msmd` and the offline tools (SPEC §4).
+
+use clap::{Parser, Subcommand};
+use msmd::cli;
+
+#[derive(Parser)]
+#[command(
+    name = "msmctl",
+    version,
+    about = "Client and offline tools of the msmd control daemon"
+)]
+struct Cli {
+    #[command(subcommand)]
+    verb: Verb,
+}
+
+#[derive(Subcommand)]
+enum Verb {
+    #[command(flatten)]
+    Daemon(cli::daemon::DaemonVerb),
+    /// Closed loop against the mock rig, as fast as the CPU allows; writes an MCAP.
+    Simulate(cli::simulate::Args),
+    /// Loop margins (MODEL §6) from the config.
+    Margins(cli::margins::Args),
+    /// The seed paper's experiment on the mock rig: step and 1 Hz sine, pi/ff/2dof.
+    Demo(cli::demo::Args),
+    /// Metrics, CSV and plots from MCAP logs; --resim re-runs the controller.
+    Replay(cli::replay::Args),
+    /// Identify the KP hysteresis or the plant's frequency response from a log.
+    Identify(cli::identify::Args),
+    /// PI gains for target phase and gain margins.
+    Tune(cli::tune::Args),
+    /// Drive a running daemon through an identification excitation.
+    Experiment(cli::experiment::Args),
+    /// MCAP log maintenance: recover, info.
+    Log(cli::log::Args),
+    /// Device emulators for tests and users without hardware.
+    Emulate(cli::emulate::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.verb {
+        Verb::Daemon(v) => cli::daemon::run(v),
+        Verb::Simulate(a) => cli::simulate::run(a),
+        Verb::Margins(a) => cli::margins::run(a),
+        Verb::Demo(a) => cli::demo::run(a),
+        Verb::Replay(a) => cli::replay::run(a),
+        Verb::Identify(a) => cli::identify::run(a),
+        Verb::Tune(a) => cli::tune::run(a),
+        Verb::Experiment(a) => cli::experiment::run(a),
+        Verb::Log(a) => cli::log::run(a),
+        Verb::Emulate(a) => cli::emulate::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("msmctl: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

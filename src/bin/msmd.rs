@@ -1,0 +1,6 @@
+//! `msmd`: the control daemon.
+
+fn main() {
+    eprintln!("msmd: not built yet");
+    std::process::exit(1);
+}

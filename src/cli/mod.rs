@@ -1,0 +1,13 @@
+//! `msmctl`'s verbs, one module each; `bin/msmctl.rs` only dispatches.
+
+pub mod daemon;
+pub mod demo;
+pub mod emulate;
+pub mod experiment;
+pub mod identify;
+pub mod log;
+pub mod margins;
+pub mod replay;
+pub mod simulate;
+pub mod tune;
+pub mod units;

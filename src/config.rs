@@ -1,0 +1,654 @@
+//! The TOML configuration of SPEC §2.
+//!
+//! Every key is optional and defaults to the built-in value (which equals
+//! `config/msmd.toml`); unknown keys, wrong types and out-of-range values are
+//! refused with the key's dotted name and the reason.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+use crate::control::Mode;
+
+/// The default config file looked up when `--config` is not given.
+pub const SYSTEM_CONFIG: &str = "/etc/msmd/msmd.toml";
+
+/// Largest current the amplifier may ever be commanded (MODEL §4), A.
+pub const CURRENT_LIMIT_A: f64 = 5.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config: {0}")]
+    Syntax(String),
+    #[error("config key `{key}`: {reason}")]
+    Invalid { key: String, reason: String },
+}
+
+fn invalid(key: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.to_string(),
+        reason: reason.into(),
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    #[serde(rename = "loop")]
+    pub loop_: LoopConfig,
+    pub control: ControlConfig,
+    pub model: ModelConfig,
+    pub daq: DaqConfig,
+    pub socket: SocketConfig,
+    pub log: LogConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoopConfig {
+    /// Control rate, Hz.
+    pub rate_hz: f64,
+    /// SCHED_FIFO priority of the control thread (1..=99).
+    pub priority: i32,
+    /// CPU to pin the control thread to; absent = no pinning.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu: Option<usize>,
+    /// Refuse to start without SCHED_FIFO and mlockall instead of warning.
+    pub require_realtime: bool,
+    /// Capacity of the sample queue from the control thread to the recorder, in samples.
+    pub queue_samples: usize,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 2000.0,
+            priority: 80,
+            cpu: None,
+            require_realtime: false,
+            queue_samples: 65536,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ControlConfig {
+    /// Mode at start: off, current, pi, ff or 2dof.
+    pub mode: Mode,
+    /// Proportional gain, A/m (MODEL §4).
+    pub kp: f64,
+    /// Integral gain, A/(m·s) (MODEL §4).
+    pub ki: f64,
+    /// Corner of the second-order measurement low-pass F(s), Hz.
+    pub filter_hz: f64,
+    /// `true`: e = F·x* − F·x; `false` (the seed): e = x* − F·x.
+    pub filter_reference: bool,
+    /// Integrator gain K of the inversion-free feedforward, 1/s (MODEL §3).
+    pub ff_gain: f64,
+    /// Upper limit of the commanded current, A (at most 5 A).
+    pub current_max: f64,
+    /// Slew limit of the commanded current, A/s; 0 disables it.
+    pub slew_a_per_s: f64,
+    /// Lowest position reference accepted, m.
+    pub position_min: f64,
+    /// Highest position reference accepted, m.
+    pub position_max: f64,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Off,
+            kp: 1.13e4,
+            ki: 3.06e5,
+            filter_hz: 10.0,
+            filter_reference: true,
+            ff_gain: 2000.0,
+            current_max: 5.0,
+            slew_a_per_s: 0.0,
+            position_min: 0.0,
+            position_max: 450e-6,
+        }
+    }
+}
+
+/// The controller's model: its KP hysteresis (MODEL §2) and the plant G(s) (MODEL §1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// DC gain κ used by the feedforward, y*_H = x*/κ, m/A.
+    pub dc_gain: f64,
+    /// Numerator b0 of G(s) = b0·e^(−sT)/(s² + a1·s + a0).
+    pub plant_b0: f64,
+    pub plant_a1: f64,
+    pub plant_a0: f64,
+    /// Plant dead time T, s.
+    pub delay_s: f64,
+    /// Rising zero crossings α_n, A.
+    pub alpha: Vec<f64>,
+    /// Falling zero crossings β_n, A.
+    pub beta: Vec<f64>,
+    /// Slopes γ_n.
+    pub gamma: Vec<f64>,
+    /// Saturations m_n.
+    pub m: Vec<f64>,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            dc_gain: 8.378e-5,
+            plant_b0: 45.57,
+            plant_a1: 737.9,
+            plant_a0: 5.439e5,
+            delay_s: 0.002,
+            alpha: vec![1.8, 2.6, 3.4],
+            beta: vec![0.8, 1.4, 2.0],
+            gamma: vec![1.0, 1.4, 1.07],
+            m: vec![0.72, 0.72, 0.72],
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    Mock,
+    Iio,
+    Serial,
+}
+
+impl Backend {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Backend::Mock => "mock",
+            Backend::Iio => "iio",
+            Backend::Serial => "serial",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaqConfig {
+    pub backend: Backend,
+    pub mock: MockConfig,
+    pub iio: IioConfig,
+    pub serial: SerialConfig,
+}
+
+impl Default for DaqConfig {
+    fn default() -> Self {
+        Self {
+            backend: Backend::Mock,
+            mock: MockConfig::default(),
+            iio: IioConfig::default(),
+            serial: SerialConfig::default(),
+        }
+    }
+}
+
+/// The mock rig of MODEL §5: its own dense KP, gain error, noise and faults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MockConfig {
+    /// Seed of the sensor noise and the fault draws.
+    pub seed: u64,
+    /// Sensor noise standard deviation, m.
+    pub noise_m: f64,
+    /// Relative gain error of the rig against the controller's model (0.06 = +6 %).
+    pub gain_error: f64,
+    /// Operators per controller-model operator in the rig's denser KP.
+    pub operators_per_branch: usize,
+    /// Width of the spread of the rig's thresholds around the model's, A.
+    pub spread_a: f64,
+    /// Probability per sample that a reading fails (a DAQ fault).
+    pub dropout_rate: f64,
+    /// Stuck sensor: from this time on (s) the reading freezes; negative = never.
+    pub stuck_at_s: f64,
+    /// Duration of the stuck sensor, s.
+    pub stuck_for_s: f64,
+    /// Noise burst: start time, s; negative = never.
+    pub burst_at_s: f64,
+    /// Duration of the noise burst, s.
+    pub burst_for_s: f64,
+    /// Noise standard deviation during the burst, m.
+    pub burst_noise_m: f64,
+}
+
+impl Default for MockConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            noise_m: 8e-6,
+            gain_error: 0.06,
+            operators_per_branch: 12,
+            spread_a: 0.5,
+            dropout_rate: 0.0,
+            stuck_at_s: -1.0,
+            stuck_for_s: 0.0,
+            burst_at_s: -1.0,
+            burst_for_s: 0.0,
+            burst_noise_m: 80e-6,
+        }
+    }
+}
+
+/// SPEC §6.1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IioConfig {
+    pub device: PathBuf,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    pub position_channel: String,
+    pub current_channel: String,
+    pub sensor_m_per_mv: f64,
+    pub sensor_offset_m: f64,
+    pub amplifier_a_per_mv: f64,
+}
+
+impl Default for IioConfig {
+    fn default() -> Self {
+        Self {
+            device: PathBuf::from("/sys/bus/iio/devices/iio:device0"),
+            name: None,
+            position_channel: "voltage0".into(),
+            current_channel: "voltage0".into(),
+            sensor_m_per_mv: 1.0e-7,
+            sensor_offset_m: 0.0,
+            amplifier_a_per_mv: 5.0e-4,
+        }
+    }
+}
+
+/// SPEC §6.2.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SerialConfig {
+    pub port: PathBuf,
+    pub baud: u32,
+    /// A sample not received within this time is a timeout, ms.
+    pub timeout_ms: f64,
+    /// Consecutive timeouts after which the loop goes to its safe state.
+    pub safe_after_timeouts: u32,
+    /// Metres per ADC LSB.
+    pub position_scale: f64,
+    /// ADC offset in LSB added before scaling.
+    pub position_offset: f64,
+    /// Amperes per DAC LSB.
+    pub current_scale: f64,
+    /// DAC offset in LSB subtracted after scaling.
+    pub current_offset: f64,
+}
+
+impl Default for SerialConfig {
+    fn default() -> Self {
+        Self {
+            port: PathBuf::from("/dev/ttyACM0"),
+            baud: 2_000_000,
+            timeout_ms: 2.0,
+            safe_after_timeouts: 3,
+            position_scale: 1.0e-8,
+            position_offset: 0.0,
+            current_scale: 5.0 / 65535.0,
+            current_offset: 0.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SocketConfig {
+    pub path: PathBuf,
+    /// File mode of the socket, octal text.
+    pub mode: String,
+    /// Group owning the socket; empty = the daemon's group.
+    pub group: String,
+    /// Members of this group get `status` and `subscribe` only; empty = none.
+    pub readonly_group: String,
+}
+
+impl Default for SocketConfig {
+    fn default() -> Self {
+        Self {
+            path: PathBuf::from("/run/msmd/msmd.sock"),
+            mode: "0660".into(),
+            group: String::new(),
+            readonly_group: String::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LogConfig {
+    pub dir: PathBuf,
+    /// Start a new file when the current one exceeds this size, MiB; 0 disables rotation.
+    pub rotate_mb: f64,
+    /// Samples reach the file at least this often, ms.
+    pub flush_ms: u64,
+    /// Start recording when the daemon starts.
+    pub record_at_start: bool,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            dir: PathBuf::from("/var/lib/msmd"),
+            rotate_mb: 256.0,
+            flush_ms: 1000,
+            record_at_start: true,
+        }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            loop_: LoopConfig::default(),
+            control: ControlConfig::default(),
+            model: ModelConfig::default(),
+            daq: DaqConfig::default(),
+            socket: SocketConfig::default(),
+            log: LogConfig::default(),
+        }
+    }
+}
+
+impl Config {
+    /// Parse and validate TOML text.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let de = toml::Deserializer::new(text);
+        let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            let inner = e.into_inner();
+            let msg = inner.message().to_string();
+            if key == "." || key.is_empty() {
+                ConfigError::Syntax(inner.to_string())
+            } else {
+                ConfigError::Invalid { key, reason: msg }
+            }
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Load from a file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            ConfigError::Syntax(m) => ConfigError::Syntax(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// `--config PATH` if given, else [`SYSTEM_CONFIG`] if it exists, else the defaults.
+    pub fn resolve(path: Option<&Path>) -> Result<(Self, Option<PathBuf>), ConfigError> {
+        match path {
+            Some(p) => Ok((Self::load(p)?, Some(p.to_path_buf()))),
+            None => {
+                let sys = Path::new(SYSTEM_CONFIG);
+                if sys.exists() {
+                    Ok((Self::load(sys)?, Some(sys.to_path_buf())))
+                } else {
+                    Ok((Self::default(), None))
+                }
+            }
+        }
+    }
+
+    /// The effective config as TOML text (stored in every MCAP's metadata).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("config serializes")
+    }
+
+    /// Range checks, each naming its key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let l = &self.loop_;
+        positive("loop.rate_hz", l.rate_hz)?;
+        if l.rate_hz > 100_000.0 {
+            return Err(invalid("loop.rate_hz", "must be at most 100000 Hz"));
+        }
+        if !(1..=99).contains(&l.priority) {
+            return Err(invalid("loop.priority", "must be 1..=99 (SCHED_FIFO)"));
+        }
+        if l.queue_samples < 16 {
+            return Err(invalid("loop.queue_samples", "must be at least 16"));
+        }
+        let c = &self.control;
+        finite_nonneg("control.kp", c.kp)?;
+        finite_nonneg("control.ki", c.ki)?;
+        positive("control.filter_hz", c.filter_hz)?;
+        if c.filter_hz >= l.rate_hz / 2.0 {
+            return Err(invalid(
+                "control.filter_hz",
+                format!("must be below the Nyquist rate {} Hz", l.rate_hz / 2.0),
+            ));
+        }
+        positive("control.ff_gain", c.ff_gain)?;
+        positive("control.current_max", c.current_max)?;
+        if c.current_max > CURRENT_LIMIT_A {
+            return Err(invalid(
+                "control.current_max",
+                format!(
+                    "{} A is above the amplifier limit of {CURRENT_LIMIT_A} A",
+                    c.current_max
+                ),
+            ));
+        }
+        finite_nonneg("control.slew_a_per_s", c.slew_a_per_s)?;
+        finite("control.position_min", c.position_min)?;
+        finite("control.position_max", c.position_max)?;
+        if c.position_max <= c.position_min {
+            return Err(invalid(
+                "control.position_max",
+                "must be greater than control.position_min",
+            ));
+        }
+        let m = &self.model;
+        positive("model.dc_gain", m.dc_gain)?;
+        positive("model.plant_b0", m.plant_b0)?;
+        positive("model.plant_a1", m.plant_a1)?;
+        positive("model.plant_a0", m.plant_a0)?;
+        finite_nonneg("model.delay_s", m.delay_s)?;
+        let n = m.alpha.len();
+        if n == 0 {
+            return Err(invalid("model.alpha", "needs at least one operator"));
+        }
+        for (key, v) in [
+            ("model.beta", &m.beta),
+            ("model.gamma", &m.gamma),
+            ("model.m", &m.m),
+        ] {
+            if v.len() != n {
+                return Err(invalid(
+                    key,
+                    format!("has {} entries but model.alpha has {n}", v.len()),
+                ));
+            }
+        }
+        for i in 0..n {
+            finite(&format!("model.alpha[{i}]"), m.alpha[i])?;
+            finite(&format!("model.beta[{i}]"), m.beta[i])?;
+            finite_nonneg(&format!("model.gamma[{i}]"), m.gamma[i])?;
+            positive(&format!("model.m[{i}]"), m.m[i])?;
+            if m.alpha[i] < m.beta[i] {
+                return Err(invalid(
+                    &format!("model.alpha[{i}]"),
+                    format!("α = {} must be ≥ β = {}", m.alpha[i], m.beta[i]),
+                ));
+            }
+        }
+        let k = &self.daq.mock;
+        finite_nonneg("daq.mock.noise_m", k.noise_m)?;
+        finite("daq.mock.gain_error", k.gain_error)?;
+        if k.gain_error <= -1.0 {
+            return Err(invalid("daq.mock.gain_error", "must be above -1"));
+        }
+        if k.operators_per_branch == 0 || k.operators_per_branch > 10_000 {
+            return Err(invalid(
+                "daq.mock.operators_per_branch",
+                "must be 1..=10000",
+            ));
+        }
+        finite_nonneg("daq.mock.spread_a", k.spread_a)?;
+        finite_nonneg("daq.mock.dropout_rate", k.dropout_rate)?;
+        if k.dropout_rate > 1.0 {
+            return Err(invalid(
+                "daq.mock.dropout_rate",
+                "is a probability in [0, 1]",
+            ));
+        }
+        finite("daq.mock.stuck_at_s", k.stuck_at_s)?;
+        finite_nonneg("daq.mock.stuck_for_s", k.stuck_for_s)?;
+        finite("daq.mock.burst_at_s", k.burst_at_s)?;
+        finite_nonneg("daq.mock.burst_for_s", k.burst_for_s)?;
+        finite_nonneg("daq.mock.burst_noise_m", k.burst_noise_m)?;
+        let i = &self.daq.iio;
+        nonzero_finite("daq.iio.sensor_m_per_mv", i.sensor_m_per_mv)?;
+        finite("daq.iio.sensor_offset_m", i.sensor_offset_m)?;
+        nonzero_finite("daq.iio.amplifier_a_per_mv", i.amplifier_a_per_mv)?;
+        for (key, ch) in [
+            ("daq.iio.position_channel", &i.position_channel),
+            ("daq.iio.current_channel", &i.current_channel),
+        ] {
+            if ch.is_empty() || !ch.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+                return Err(invalid(key, format!("`{ch}` is not an IIO channel name")));
+            }
+        }
+        let s = &self.daq.serial;
+        if s.baud == 0 {
+            return Err(invalid("daq.serial.baud", "must be positive"));
+        }
+        positive("daq.serial.timeout_ms", s.timeout_ms)?;
+        if s.safe_after_timeouts == 0 {
+            return Err(invalid(
+                "daq.serial.safe_after_timeouts",
+                "must be at least 1",
+            ));
+        }
+        nonzero_finite("daq.serial.position_scale", s.position_scale)?;
+        finite("daq.serial.position_offset", s.position_offset)?;
+        positive("daq.serial.current_scale", s.current_scale)?;
+        finite("daq.serial.current_offset", s.current_offset)?;
+        self.socket_mode()?;
+        let g = &self.log;
+        finite_nonneg("log.rotate_mb", g.rotate_mb)?;
+        if g.flush_ms == 0 {
+            return Err(invalid("log.flush_ms", "must be at least 1 ms"));
+        }
+        Ok(())
+    }
+
+    /// `socket.mode` parsed as octal permission bits.
+    pub fn socket_mode(&self) -> Result<u32, ConfigError> {
+        let txt = self.socket.mode.trim_start_matches("0o");
+        match u32::from_str_radix(txt, 8) {
+            Ok(m) if m <= 0o777 => Ok(m),
+            _ => Err(invalid(
+                "socket.mode",
+                format!(
+                    "`{}` is not an octal file mode like \"0660\"",
+                    self.socket.mode
+                ),
+            )),
+        }
+    }
+
+    /// Control period Ts, s.
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.loop_.rate_hz
+    }
+}
+
+fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v} is not a finite number")))
+    }
+}
+
+fn finite_nonneg(key: &str, v: f64) -> Result<(), ConfigError> {
+    finite(key, v)?;
+    if v < 0.0 {
+        return Err(invalid(key, format!("{v} must not be negative")));
+    }
+    Ok(())
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    finite(key, v)?;
+    if v <= 0.0 {
+        return Err(invalid(key, format!("{v} must be positive")));
+    }
+    Ok(())
+}
+
+fn nonzero_finite(key: &str, v: f64) -> Result<(), ConfigError> {
+    finite(key, v)?;
+    if v == 0.0 {
+        return Err(invalid(key, "must not be zero"));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> String {
+        Config::from_toml(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn shipped_file_equals_defaults() {
+        let text = include_str!("../config/msmd.toml");
+        assert_eq!(Config::from_toml(text).unwrap(), Config::default());
+    }
+
+    #[test]
+    fn empty_file_is_defaults() {
+        assert_eq!(Config::from_toml("").unwrap(), Config::default());
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let c = Config::default();
+        assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c);
+    }
+
+    #[test]
+    fn bad_configs_name_the_key() {
+        let e = err("[control]\nkpp = 1.0\n");
+        assert!(e.contains("kpp"), "{e}");
+        let e = err("[control]\nkp = nan\n");
+        assert!(e.contains("control.kp") && e.contains("finite"), "{e}");
+        let e = err("[control]\ncurrent_max = 6.0\n");
+        assert!(
+            e.contains("control.current_max") && e.contains("5 A"),
+            "{e}"
+        );
+        let e = err("[loop]\nrate_hz = 0\n");
+        assert!(e.contains("loop.rate_hz"), "{e}");
+        let e = err("[loop]\nrate_hz = \"fast\"\n");
+        assert!(e.contains("loop.rate_hz"), "{e}");
+        let e = err("[model]\nalpha = [1.0]\n");
+        assert!(e.contains("model.beta"), "{e}");
+        let e = err("[daq]\nbackend = \"usb\"\n");
+        assert!(e.contains("daq.backend"), "{e}");
+        let e = err("[socket]\nmode = \"rw\"\n");
+        assert!(e.contains("socket.mode"), "{e}");
+        let e = err("[bogus]\nx = 1\n");
+        assert!(e.contains("bogus"), "{e}");
+    }
+}

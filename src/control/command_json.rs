@@ -1,0 +1,225 @@
+//! Commands in their socket form (SPEC §3): `{"cmd": "step", "value": 2e-4}`. One
+//! parser for the socket, the event log and the replay.
+
+use super::controller::CommandError;
+use super::{Command, Mode, Reference};
+use serde_json::{json, Map, Value};
+
+impl Command {
+    /// The request object that produces this command.
+    pub fn to_request(&self) -> Value {
+        match *self {
+            Command::Mode(m) => json!({"cmd": "mode", "mode": m.as_str()}),
+            Command::Stop => json!({"cmd": "stop"}),
+            Command::Gains { kp, ki } => json!({"cmd": "gains", "kp": kp, "ki": ki}),
+            Command::Reference(r) => {
+                let mut v = serde_json::to_value(r).expect("reference serializes");
+                let obj = v.as_object_mut().expect("tagged enum is an object");
+                let kind = obj.remove("kind").expect("tag present");
+                let mut out = Map::new();
+                out.insert("cmd".into(), kind);
+                out.extend(std::mem::take(obj));
+                Value::Object(out)
+            }
+        }
+    }
+
+    /// Parse a request object whose `cmd` names a control command. Returns `None`
+    /// when `cmd` is not one (status, record, subscribe are the server's own).
+    /// `extra` lists keys allowed besides the command's own (e.g. `id`).
+    pub fn from_request(
+        obj: &Map<String, Value>,
+        extra: &[&str],
+    ) -> Option<Result<Command, CommandError>> {
+        let cmd = obj.get("cmd")?.as_str()?;
+        let fields: &[&str] = match cmd {
+            "mode" => &["mode"],
+            "stop" | "hold" => &[],
+            "gains" => &["kp", "ki"],
+            "step" => &["value"],
+            "ramp" => &["value", "rate"],
+            "sine" | "triangle" => &["offset", "amplitude", "frequency", "cycles"],
+            "chirp" => &["offset", "amplitude", "f0", "f1", "duration"],
+            _ => return None,
+        };
+        Some(parse(cmd, obj, fields, extra))
+    }
+}
+
+fn parse(
+    cmd: &str,
+    obj: &Map<String, Value>,
+    fields: &[&str],
+    extra: &[&str],
+) -> Result<Command, CommandError> {
+    for key in obj.keys() {
+        if key != "cmd" && !fields.contains(&key.as_str()) && !extra.contains(&key.as_str()) {
+            return Err(CommandError::Invalid(format!(
+                "`{cmd}` takes no argument `{key}`"
+            )));
+        }
+    }
+    let num = |key: &str| -> Result<f64, CommandError> {
+        match obj.get(key) {
+            None => Err(CommandError::Invalid(format!("`{cmd}` needs `{key}`"))),
+            Some(Value::Number(n)) => {
+                let v = n.as_f64().unwrap_or(f64::NAN);
+                if v.is_finite() {
+                    Ok(v)
+                } else {
+                    Err(CommandError::Invalid(format!(
+                        "`{key}` must be a finite number"
+                    )))
+                }
+            }
+            Some(Value::String(s)) => Err(CommandError::Invalid(format!(
+                "`{key}` must be a number in SI units, got the string {s:?}"
+            ))),
+            Some(other) => Err(CommandError::Invalid(format!(
+                "`{key}` must be a number, got {}",
+                type_name(other)
+            ))),
+        }
+    };
+    let opt = |key: &str| -> Result<Option<f64>, CommandError> {
+        match obj.get(key) {
+            None | Some(Value::Null) => Ok(None),
+            Some(_) => num(key).map(Some),
+        }
+    };
+    Ok(match cmd {
+        "mode" => match obj.get("mode") {
+            Some(Value::String(s)) => Command::Mode(s.parse().map_err(CommandError::Invalid)?),
+            Some(other) => {
+                return Err(CommandError::Invalid(format!(
+                    "`mode` must be a string (off, current, pi, ff, 2dof), got {}",
+                    type_name(other)
+                )))
+            }
+            None => return Err(CommandError::Invalid("`mode` needs `mode`".into())),
+        },
+        "stop" => Command::Stop,
+        "hold" => Command::Reference(Reference::Hold),
+        "gains" => Command::Gains {
+            kp: num("kp")?,
+            ki: num("ki")?,
+        },
+        "step" => Command::Reference(Reference::Step {
+            value: num("value")?,
+        }),
+        "ramp" => Command::Reference(Reference::Ramp {
+            value: num("value")?,
+            rate: num("rate")?,
+        }),
+        "sine" => Command::Reference(Reference::Sine {
+            offset: num("offset")?,
+            amplitude: num("amplitude")?,
+            frequency: num("frequency")?,
+            cycles: opt("cycles")?,
+        }),
+        "triangle" => Command::Reference(Reference::Triangle {
+            offset: num("offset")?,
+            amplitude: num("amplitude")?,
+            frequency: num("frequency")?,
+            cycles: opt("cycles")?,
+        }),
+        "chirp" => Command::Reference(Reference::Chirp {
+            offset: num("offset")?,
+            amplitude: num("amplitude")?,
+            f0: num("f0")?,
+            f1: num("f1")?,
+            duration: num("duration")?,
+        }),
+        _ => unreachable!("filtered by from_request"),
+    })
+}
+
+fn type_name(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "an array",
+        Value::Object(_) => "an object",
+    }
+}
+
+impl Mode {
+    /// For messages and the event log.
+    pub fn to_json(self) -> Value {
+        Value::String(self.as_str().into())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn round_trip(c: Command) {
+        let v = c.to_request();
+        let back = Command::from_request(v.as_object().unwrap(), &[])
+            .unwrap()
+            .unwrap();
+        assert_eq!(back, c, "{v}");
+    }
+
+    #[test]
+    fn every_command_round_trips() {
+        round_trip(Command::Mode(Mode::TwoDof));
+        round_trip(Command::Stop);
+        round_trip(Command::Gains { kp: 1.0, ki: 2.0 });
+        round_trip(Command::Reference(Reference::Hold));
+        round_trip(Command::Reference(Reference::Step { value: 2e-4 }));
+        round_trip(Command::Reference(Reference::Ramp {
+            value: 2e-4,
+            rate: 1e-3,
+        }));
+        round_trip(Command::Reference(Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 1.0,
+            cycles: Some(3.0),
+        }));
+        round_trip(Command::Reference(Reference::Triangle {
+            offset: 2.5,
+            amplitude: 2.5,
+            frequency: 0.1,
+            cycles: None,
+        }));
+        round_trip(Command::Reference(Reference::Chirp {
+            offset: 2e-4,
+            amplitude: 1e-5,
+            f0: 1.0,
+            f1: 300.0,
+            duration: 10.0,
+        }));
+    }
+
+    #[test]
+    fn wrong_types_and_unknown_arguments_are_refused() {
+        let parse = |s: &str| {
+            let v: Value = serde_json::from_str(s).unwrap();
+            Command::from_request(v.as_object().unwrap(), &["id"])
+        };
+        assert!(parse(r#"{"cmd":"status"}"#).is_none());
+        assert!(matches!(
+            parse(r#"{"cmd":"step","value":"200um"}"#),
+            Some(Err(_))
+        ));
+        assert!(matches!(parse(r#"{"cmd":"step"}"#), Some(Err(_))));
+        assert!(matches!(
+            parse(r#"{"cmd":"step","value":1,"speed":2}"#),
+            Some(Err(_))
+        ));
+        assert!(matches!(
+            parse(r#"{"cmd":"mode","mode":"fast"}"#),
+            Some(Err(_))
+        ));
+        assert!(matches!(parse(r#"{"cmd":"mode","mode":2}"#), Some(Err(_))));
+        assert!(matches!(
+            parse(r#"{"cmd":"step","value":1e-4,"id":7}"#),
+            Some(Ok(_))
+        ));
+    }
+}

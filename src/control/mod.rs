@@ -1,0 +1,108 @@
+//! The controller core: measurement filter, PI, inversion-free feedforward, modes and
+//! references, combined in [`Controller::step`] — the one code path the daemon, the
+//! simulator, the replay and the tests all call. Pure and allocation-free per cycle.
+
+pub mod command_json;
+pub mod controller;
+pub mod feedforward;
+pub mod filter;
+pub mod pi;
+pub mod reference;
+
+pub use controller::{validate, CommandError, Controller, Limits, Output};
+pub use feedforward::Feedforward;
+pub use filter::LowPass;
+pub use pi::Pi;
+pub use reference::{Reference, ReferenceError, ReferenceGenerator};
+
+use serde::{Deserialize, Serialize};
+
+/// Operating modes (SPEC §1). The numeric values are the MCAP's `MODE_*` constants.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Mode {
+    /// 0 A.
+    #[serde(rename = "off")]
+    Off = 0,
+    /// Open loop: the reference is a current, A.
+    #[serde(rename = "current")]
+    Current = 1,
+    /// PI feedback on the filtered position.
+    #[serde(rename = "pi")]
+    Pi = 2,
+    /// Inversion-free feedforward alone.
+    #[serde(rename = "ff")]
+    Ff = 3,
+    /// PI + feedforward.
+    #[serde(rename = "2dof")]
+    TwoDof = 4,
+}
+
+impl Mode {
+    pub const ALL: [Mode; 5] = [Mode::Off, Mode::Current, Mode::Pi, Mode::Ff, Mode::TwoDof];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Off => "off",
+            Mode::Current => "current",
+            Mode::Pi => "pi",
+            Mode::Ff => "ff",
+            Mode::TwoDof => "2dof",
+        }
+    }
+
+    pub fn from_u8(v: u8) -> Option<Mode> {
+        Mode::ALL.get(v as usize).copied()
+    }
+
+    /// Position modes take references in metres; `current` in amperes.
+    pub fn is_position(self) -> bool {
+        matches!(self, Mode::Pi | Mode::Ff | Mode::TwoDof)
+    }
+
+    pub fn uses_pi(self) -> bool {
+        matches!(self, Mode::Pi | Mode::TwoDof)
+    }
+
+    pub fn uses_ff(self) -> bool {
+        matches!(self, Mode::Ff | Mode::TwoDof)
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Mode::ALL
+            .iter()
+            .copied()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| format!("unknown mode `{s}` (off, current, pi, ff, 2dof)"))
+    }
+}
+
+/// What reaches the control thread, applied at a cycle boundary. Built only from
+/// validated input: see [`Controller::check`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    Mode(Mode),
+    Reference(Reference),
+    Gains {
+        kp: f64,
+        ki: f64,
+    },
+    /// Safe: mode off, 0 A.
+    Stop,
+}
+
+/// Per-sample flags of the MCAP `flags` field (SPEC §5).
+pub mod flags {
+    pub const SATURATED: u8 = 1 << 0;
+    pub const OVERRUN: u8 = 1 << 1;
+    pub const DAQ_FAULT: u8 = 1 << 2;
+    pub const SAFE_STATE: u8 = 1 << 3;
+}

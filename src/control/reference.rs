@@ -1,0 +1,477 @@
+//! Reference generators (MODEL §7): step, ramp, sine, triangle, chirp and hold.
+//! Time is `(seq − seq_set)·Ts` from the cycle the reference was set; periodic
+//! references start at phase 0; a finite one holds its last value when it ends.
+
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// A reference as commanded (SPEC §3), SI units: m in position modes, A in `current`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum Reference {
+    Step {
+        value: f64,
+    },
+    /// From the present reference to `value` at `rate` (per second).
+    Ramp {
+        value: f64,
+        rate: f64,
+    },
+    Sine {
+        offset: f64,
+        amplitude: f64,
+        frequency: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        cycles: Option<f64>,
+    },
+    Triangle {
+        offset: f64,
+        amplitude: f64,
+        frequency: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        cycles: Option<f64>,
+    },
+    /// Linear sweep f0 → f1 over `duration`.
+    Chirp {
+        offset: f64,
+        amplitude: f64,
+        f0: f64,
+        f1: f64,
+        duration: f64,
+    },
+    /// Keep the present reference.
+    Hold,
+}
+
+/// Why a reference was refused; maps onto the socket's error codes.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReferenceError {
+    #[error("{0}")]
+    Invalid(String),
+    #[error("{0}")]
+    OutOfRange(String),
+}
+
+fn check_finite(name: &str, v: f64) -> Result<(), ReferenceError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ReferenceError::Invalid(format!(
+            "{name} must be a finite number, got {v}"
+        )))
+    }
+}
+
+fn check_positive(name: &str, v: f64) -> Result<(), ReferenceError> {
+    check_finite(name, v)?;
+    if v > 0.0 {
+        Ok(())
+    } else {
+        Err(ReferenceError::OutOfRange(format!(
+            "{name} must be positive, got {v}"
+        )))
+    }
+}
+
+impl Reference {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Reference::Step { .. } => "step",
+            Reference::Ramp { .. } => "ramp",
+            Reference::Sine { .. } => "sine",
+            Reference::Triangle { .. } => "triangle",
+            Reference::Chirp { .. } => "chirp",
+            Reference::Hold => "hold",
+        }
+    }
+
+    /// The lowest and highest value the reference takes, or `None` for `hold`.
+    pub fn span(&self) -> Option<(f64, f64)> {
+        match *self {
+            Reference::Step { value } | Reference::Ramp { value, .. } => Some((value, value)),
+            Reference::Sine {
+                offset, amplitude, ..
+            }
+            | Reference::Triangle {
+                offset, amplitude, ..
+            }
+            | Reference::Chirp {
+                offset, amplitude, ..
+            } => Some((offset - amplitude.abs(), offset + amplitude.abs())),
+            Reference::Hold => None,
+        }
+    }
+
+    /// Finite numbers, positive rates and frequencies, and the whole span inside
+    /// `[lo, hi]` (`unit` names the unit in messages). `rate_hz` bounds frequencies
+    /// below Nyquist.
+    pub fn validate(
+        &self,
+        lo: f64,
+        hi: f64,
+        unit: &str,
+        rate_hz: f64,
+    ) -> Result<(), ReferenceError> {
+        let nyquist = rate_hz / 2.0;
+        let below_nyquist = |name: &str, f: f64| {
+            check_positive(name, f)?;
+            if f >= nyquist {
+                return Err(ReferenceError::OutOfRange(format!(
+                    "{name} = {f} Hz must be below the Nyquist rate {nyquist} Hz"
+                )));
+            }
+            Ok(())
+        };
+        match *self {
+            Reference::Step { value } => check_finite("value", value)?,
+            Reference::Ramp { value, rate } => {
+                check_finite("value", value)?;
+                check_positive("rate", rate)?;
+            }
+            Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            }
+            | Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => {
+                check_finite("offset", offset)?;
+                check_finite("amplitude", amplitude)?;
+                below_nyquist("frequency", frequency)?;
+                if let Some(c) = cycles {
+                    check_positive("cycles", c)?;
+                }
+            }
+            Reference::Chirp {
+                offset,
+                amplitude,
+                f0,
+                f1,
+                duration,
+            } => {
+                check_finite("offset", offset)?;
+                check_finite("amplitude", amplitude)?;
+                below_nyquist("f0", f0)?;
+                below_nyquist("f1", f1)?;
+                check_positive("duration", duration)?;
+            }
+            Reference::Hold => {}
+        }
+        if let Some((a, b)) = self.span() {
+            if a < lo - 1e-15 || b > hi + 1e-15 {
+                return Err(ReferenceError::OutOfRange(format!(
+                    "{} reference spans {a:e} .. {b:e} {unit}, outside the limits {lo:e} .. {hi:e} {unit}",
+                    self.kind()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Value at time `t` since the reference was set, starting from `start` (the
+    /// reference in force when it was set; used by ramp and hold).
+    #[inline]
+    pub fn value_at(&self, t: f64, start: f64) -> f64 {
+        match *self {
+            Reference::Step { value } => value,
+            Reference::Ramp { value, rate } => {
+                let travel = rate * t;
+                if value >= start {
+                    (start + travel).min(value)
+                } else {
+                    (start - travel).max(value)
+                }
+            }
+            Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => {
+                let t = bounded(t, cycles.map(|c| c / frequency));
+                offset + amplitude * (2.0 * PI * frequency * t).sin()
+            }
+            Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => {
+                let t = bounded(t, cycles.map(|c| c / frequency));
+                offset + amplitude * triangle_wave(frequency * t)
+            }
+            Reference::Chirp {
+                offset,
+                amplitude,
+                f0,
+                f1,
+                duration,
+            } => {
+                let t = t.min(duration);
+                let phase = 2.0 * PI * (f0 * t + (f1 - f0) * t * t / (2.0 * duration));
+                offset + amplitude * phase.sin()
+            }
+            Reference::Hold => start,
+        }
+    }
+
+    /// Time after which the value no longer changes, if finite.
+    pub fn duration(&self, start: f64) -> Option<f64> {
+        match *self {
+            Reference::Step { .. } | Reference::Hold => Some(0.0),
+            Reference::Ramp { value, rate } => Some((value - start).abs() / rate),
+            Reference::Sine {
+                frequency, cycles, ..
+            }
+            | Reference::Triangle {
+                frequency, cycles, ..
+            } => cycles.map(|c| c / frequency),
+            Reference::Chirp { duration, .. } => Some(duration),
+        }
+    }
+
+    /// A one-line description for `status` and the log.
+    pub fn describe(&self) -> String {
+        match *self {
+            Reference::Step { value } => format!("step value={value:e}"),
+            Reference::Ramp { value, rate } => format!("ramp value={value:e} rate={rate:e}"),
+            Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => format!(
+                "sine offset={offset:e} amplitude={amplitude:e} frequency={frequency}{}",
+                cycles.map(|c| format!(" cycles={c}")).unwrap_or_default()
+            ),
+            Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => format!(
+                "triangle offset={offset:e} amplitude={amplitude:e} frequency={frequency}{}",
+                cycles.map(|c| format!(" cycles={c}")).unwrap_or_default()
+            ),
+            Reference::Chirp {
+                offset,
+                amplitude,
+                f0,
+                f1,
+                duration,
+            } => format!(
+                "chirp offset={offset:e} amplitude={amplitude:e} f0={f0} f1={f1} duration={duration}"
+            ),
+            Reference::Hold => "hold".to_string(),
+        }
+    }
+}
+
+fn bounded(t: f64, end: Option<f64>) -> f64 {
+    match end {
+        Some(e) => t.min(e),
+        None => t,
+    }
+}
+
+/// Unit triangle wave of phase `x` (cycles): 0 at 0, +1 at ¼, −1 at ¾.
+#[inline]
+pub fn triangle_wave(x: f64) -> f64 {
+    let f = x - x.floor();
+    if f < 0.25 {
+        4.0 * f
+    } else if f < 0.75 {
+        2.0 - 4.0 * f
+    } else {
+        4.0 * f - 4.0
+    }
+}
+
+/// The reference in force and when it was set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceGenerator {
+    active: Reference,
+    set_at: u64,
+    start: f64,
+    last: f64,
+    ts: f64,
+}
+
+impl ReferenceGenerator {
+    pub fn new(ts: f64, initial: f64) -> Self {
+        Self {
+            active: Reference::Hold,
+            set_at: 0,
+            start: initial,
+            last: initial,
+            ts,
+        }
+    }
+
+    pub fn active(&self) -> &Reference {
+        &self.active
+    }
+
+    /// The last value produced.
+    pub fn last(&self) -> f64 {
+        self.last
+    }
+
+    /// Start `r` at cycle `seq` from the present value.
+    pub fn set(&mut self, r: Reference, seq: u64) {
+        self.active = r;
+        self.set_at = seq;
+        self.start = self.last;
+    }
+
+    /// Replace the present value by a constant (bumpless mode changes).
+    pub fn hold_at(&mut self, value: f64, seq: u64) {
+        self.active = Reference::Hold;
+        self.set_at = seq;
+        self.start = value;
+        self.last = value;
+    }
+
+    /// Value at cycle `seq`.
+    #[inline]
+    pub fn value(&mut self, seq: u64) -> f64 {
+        let t = seq.saturating_sub(self.set_at) as f64 * self.ts;
+        self.last = self.active.value_at(t, self.start);
+        self.last
+    }
+
+    /// Whether a finite reference has ended by cycle `seq`.
+    pub fn finished(&self, seq: u64) -> bool {
+        let t = seq.saturating_sub(self.set_at) as f64 * self.ts;
+        self.active.duration(self.start).is_some_and(|d| t >= d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn periodic_references_start_at_phase_zero_and_hold_at_the_end() {
+        let s = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 1.0,
+            cycles: Some(2.0),
+        };
+        assert_eq!(s.value_at(0.0, 0.0), 2e-4);
+        assert!((s.value_at(0.25, 0.0) - 3e-4).abs() < 1e-15);
+        assert!((s.value_at(5.0, 0.0) - 2e-4).abs() < 1e-15);
+        let t = Reference::Triangle {
+            offset: 2.5,
+            amplitude: 2.5,
+            frequency: 0.1,
+            cycles: None,
+        };
+        assert_eq!(t.value_at(0.0, 0.0), 2.5);
+        assert!((t.value_at(2.5, 0.0) - 5.0).abs() < 1e-12);
+        assert!((t.value_at(7.5, 0.0) - 0.0).abs() < 1e-12);
+        assert!((t.value_at(5.0, 0.0) - 2.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn ramp_and_chirp() {
+        let r = Reference::Ramp {
+            value: 1e-4,
+            rate: 1e-3,
+        };
+        assert!((r.value_at(0.05, 2e-4) - 1.5e-4).abs() < 1e-15);
+        assert_eq!(r.value_at(1.0, 2e-4), 1e-4);
+        assert!((r.duration(2e-4).unwrap() - 0.1).abs() < 1e-12);
+        let c = Reference::Chirp {
+            offset: 0.0,
+            amplitude: 1.0,
+            f0: 1.0,
+            f1: 11.0,
+            duration: 2.0,
+        };
+        // Instantaneous frequency f0 + (f1 − f0) t / D: 6 Hz at t = 1 s.
+        let dt = 1e-6;
+        let phase = |t: f64| 1.0 * t + 10.0 * t * t / 4.0;
+        assert!(((phase(1.0 + dt) - phase(1.0)) / dt - 6.0).abs() < 1e-4);
+        assert_eq!(c.value_at(3.0, 0.0), c.value_at(2.0, 0.0));
+    }
+
+    #[test]
+    fn validation_refuses_bad_values_and_spans() {
+        let ok = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1.5e-4,
+            frequency: 1.0,
+            cycles: None,
+        };
+        assert!(ok.validate(0.0, 4.5e-4, "m", 2000.0).is_ok());
+        let wide = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 3e-4,
+            frequency: 1.0,
+            cycles: None,
+        };
+        assert!(matches!(
+            wide.validate(0.0, 4.5e-4, "m", 2000.0),
+            Err(ReferenceError::OutOfRange(_))
+        ));
+        let nan = Reference::Step { value: f64::NAN };
+        assert!(matches!(
+            nan.validate(0.0, 1.0, "m", 2000.0),
+            Err(ReferenceError::Invalid(_))
+        ));
+        let fast = Reference::Sine {
+            offset: 0.5,
+            amplitude: 0.1,
+            frequency: 1500.0,
+            cycles: None,
+        };
+        assert!(fast.validate(0.0, 1.0, "m", 2000.0).is_err());
+        let zero_rate = Reference::Ramp {
+            value: 0.5,
+            rate: 0.0,
+        };
+        assert!(zero_rate.validate(0.0, 1.0, "m", 2000.0).is_err());
+    }
+
+    #[test]
+    fn generator_times_from_the_cycle_it_was_set() {
+        let mut g = ReferenceGenerator::new(0.001, 0.0);
+        g.set(
+            Reference::Ramp {
+                value: 1.0,
+                rate: 10.0,
+            },
+            100,
+        );
+        assert_eq!(g.value(100), 0.0);
+        assert!((g.value(150) - 0.5).abs() < 1e-12);
+        assert!(!g.finished(150));
+        assert!(g.finished(200));
+        assert_eq!(g.value(200), 1.0);
+        g.set(Reference::Hold, 200);
+        assert!((g.value(300) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn json_form() {
+        let r: Reference =
+            serde_json::from_str(r#"{"kind":"sine","offset":1,"amplitude":0.5,"frequency":2}"#)
+                .unwrap();
+        assert_eq!(
+            r,
+            Reference::Sine {
+                offset: 1.0,
+                amplitude: 0.5,
+                frequency: 2.0,
+                cycles: None
+            }
+        );
+    }
+}

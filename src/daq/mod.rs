@@ -1,0 +1,92 @@
+//! DAQ driver trait (SPEC §6) and its backends. Small and orthogonal: open in
+//! [`Daq::start`], one [`Daq::read`] and one [`Daq::write`] per cycle, a safe state,
+//! a stop. No method called per cycle may allocate, log or lock.
+
+pub mod mock;
+
+use std::fmt;
+
+/// Who paces the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clocking {
+    /// The loop's absolute-time sleep (mock, iio).
+    Host,
+    /// [`Daq::read`] blocks until the device's next sample (serial).
+    Device,
+}
+
+/// A per-cycle failure. `Copy` and message-free so the control thread can handle it
+/// without allocating; [`fmt::Display`] names it for the tokio side.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DaqFault {
+    /// No reading this cycle (mock dropout, a sample lost).
+    Dropout,
+    /// The device did not deliver within its timeout.
+    Timeout,
+    /// A value read did not parse (IIO garbage).
+    Parse,
+    /// An I/O error with its errno.
+    Io(i32),
+    /// The device is gone (port closed, file vanished).
+    Disconnected,
+}
+
+impl fmt::Display for DaqFault {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DaqFault::Dropout => f.write_str("no reading (dropout)"),
+            DaqFault::Timeout => f.write_str("timeout"),
+            DaqFault::Parse => f.write_str("unparsable value"),
+            DaqFault::Io(e) => write!(f, "I/O error: {}", std::io::Error::from_raw_os_error(*e)),
+            DaqFault::Disconnected => f.write_str("device disconnected"),
+        }
+    }
+}
+
+/// Start-up failures (open, handshake, calibration): refused with a message.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct DaqError(pub String);
+
+/// Counters a backend keeps; shown by `status` under `daq.faults`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct DaqCounters {
+    /// Failed reads or writes of any kind.
+    pub faults: u64,
+    pub timeouts: u64,
+    pub parse_errors: u64,
+    pub crc_errors: u64,
+    pub seq_gaps: u64,
+    pub late: u64,
+    pub watchdog: u64,
+    pub over_range: u64,
+    pub reconnects: u64,
+}
+
+pub trait Daq: Send {
+    /// Backend name as in `daq.backend`.
+    fn name(&self) -> &'static str;
+
+    fn clocking(&self) -> Clocking;
+
+    /// Consecutive failed cycles after which the loop goes to its safe state.
+    fn safe_after_faults(&self) -> u32;
+
+    /// Open, handshake, calibrate; called once before the first cycle.
+    fn start(&mut self) -> Result<(), DaqError>;
+
+    /// The position for this cycle, m. Device-clocked backends block until the
+    /// next sample or their timeout.
+    fn read(&mut self) -> Result<f64, DaqFault>;
+
+    /// Command the current for this cycle, A.
+    fn write(&mut self, current: f64) -> Result<(), DaqFault>;
+
+    /// Put the output at 0 A (after faults and on exit); best effort, never panics.
+    fn safe(&mut self);
+
+    /// Leave the device stopped at 0 A; called once at exit.
+    fn stop(&mut self);
+
+    fn counters(&self) -> DaqCounters;
+}

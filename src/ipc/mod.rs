@@ -1,0 +1,1 @@
+//! The control socket (SPEC §3): JSON lines over a Unix stream socket.

@@ -1,0 +1,11 @@
+//! Models of the actuator: the KP hysteresis H, the plant G, and the mock rig.
+
+pub mod kp;
+pub mod lti;
+pub mod mock_rig;
+pub mod plant;
+pub mod rng;
+
+pub use kp::{KpHysteresis, KpOperator};
+pub use mock_rig::MockRig;
+pub use plant::{Plant, PlantModel};

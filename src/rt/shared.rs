@@ -1,0 +1,195 @@
+//! State the control thread publishes for the tokio side (status, watchdog), all
+//! atomics: the control thread never locks. Plus the command path into the loop.
+
+use super::stats::Histogram;
+use crate::control::{Command, Mode};
+use crate::daq::DaqCounters;
+use crate::sample::Sample;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, AtomicU8, Ordering::*};
+use std::sync::{Mutex, OnceLock};
+
+/// What the real-time setup achieved (SPEC §3 `status.realtime`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct RealtimeInfo {
+    pub fifo: bool,
+    pub priority: i32,
+    pub mlocked: bool,
+    /// Pinned CPU, if any.
+    pub cpu: Option<usize>,
+    pub dma_latency_held: bool,
+}
+
+/// The latest sample, behind a seqlock (single writer: the control thread).
+#[derive(Default)]
+pub struct SampleCell {
+    version: AtomicU64,
+    words: [AtomicU64; 14],
+}
+
+impl SampleCell {
+    #[inline]
+    pub fn store(&self, s: &Sample) {
+        let v = self.version.load(Relaxed);
+        self.version.store(v.wrapping_add(1), Relaxed);
+        std::sync::atomic::fence(Release);
+        let w = [
+            s.seq,
+            s.t.to_bits(),
+            s.mode as u64,
+            s.reference.to_bits() as u64,
+            s.position.to_bits() as u64,
+            s.position_filtered.to_bits() as u64,
+            s.error.to_bits() as u64,
+            s.u_ff.to_bits() as u64,
+            s.u_pi.to_bits() as u64,
+            s.current.to_bits() as u64,
+            s.flags as u64,
+            s.wake_latency_us.to_bits() as u64,
+            s.cycle_time_us.to_bits() as u64,
+            s.log_time_ns,
+        ];
+        for (a, b) in self.words.iter().zip(w) {
+            a.store(b, Relaxed);
+        }
+        self.version.store(v.wrapping_add(2), Release);
+    }
+
+    pub fn load(&self) -> Sample {
+        loop {
+            let v0 = self.version.load(Acquire);
+            if v0 % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let w: [u64; 14] = std::array::from_fn(|i| self.words[i].load(Relaxed));
+            std::sync::atomic::fence(Acquire);
+            if self.version.load(Relaxed) == v0 {
+                let f = |i: usize| f32::from_bits(w[i] as u32);
+                return Sample {
+                    seq: w[0],
+                    t: f64::from_bits(w[1]),
+                    mode: w[2] as u8,
+                    reference: f(3),
+                    position: f(4),
+                    position_filtered: f(5),
+                    error: f(6),
+                    u_ff: f(7),
+                    u_pi: f(8),
+                    current: f(9),
+                    flags: w[10] as u8,
+                    wake_latency_us: f(11),
+                    cycle_time_us: f(12),
+                    log_time_ns: w[13],
+                };
+            }
+        }
+    }
+}
+
+/// DAQ counters as atomics.
+#[derive(Default)]
+pub struct DaqCells {
+    cells: [AtomicU64; 9],
+}
+
+impl DaqCells {
+    pub fn store(&self, c: &DaqCounters) {
+        let v = [
+            c.faults,
+            c.timeouts,
+            c.parse_errors,
+            c.crc_errors,
+            c.seq_gaps,
+            c.late,
+            c.watchdog,
+            c.over_range,
+            c.reconnects,
+        ];
+        for (a, b) in self.cells.iter().zip(v) {
+            a.store(b, Relaxed);
+        }
+    }
+
+    pub fn load(&self) -> DaqCounters {
+        let v: Vec<u64> = self.cells.iter().map(|a| a.load(Relaxed)).collect();
+        DaqCounters {
+            faults: v[0],
+            timeouts: v[1],
+            parse_errors: v[2],
+            crc_errors: v[3],
+            seq_gaps: v[4],
+            late: v[5],
+            watchdog: v[6],
+            over_range: v[7],
+            reconnects: v[8],
+        }
+    }
+}
+
+/// Everything the control thread publishes.
+pub struct LoopShared {
+    pub rate_hz: f64,
+    pub backend: &'static str,
+    /// Cycles completed; also the heartbeat the systemd watchdog checks.
+    pub cycles: AtomicU64,
+    pub overruns: AtomicU64,
+    pub missed_periods: AtomicU64,
+    /// Samples lost because the recorder queue was full.
+    pub samples_lost: AtomicU64,
+    pub mode: AtomicU8,
+    pub safe_state: AtomicBool,
+    /// Consecutive DAQ faults right now.
+    pub daq_consecutive_faults: AtomicU32,
+    pub running: AtomicBool,
+    pub last: SampleCell,
+    pub wake_latency: Histogram,
+    pub cycle_time: Histogram,
+    pub daq: DaqCells,
+    pub realtime: OnceLock<RealtimeInfo>,
+}
+
+impl LoopShared {
+    pub fn new(rate_hz: f64, backend: &'static str, mode: Mode) -> Self {
+        Self {
+            rate_hz,
+            backend,
+            cycles: AtomicU64::new(0),
+            overruns: AtomicU64::new(0),
+            missed_periods: AtomicU64::new(0),
+            samples_lost: AtomicU64::new(0),
+            mode: AtomicU8::new(mode as u8),
+            safe_state: AtomicBool::new(false),
+            daq_consecutive_faults: AtomicU32::new(0),
+            running: AtomicBool::new(false),
+            last: SampleCell::default(),
+            wake_latency: Histogram::new(),
+            cycle_time: Histogram::new(),
+            daq: DaqCells::default(),
+            realtime: OnceLock::new(),
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        Mode::from_u8(self.mode.load(Relaxed)).unwrap_or(Mode::Off)
+    }
+}
+
+/// The tokio side's end of the command queue into the loop. Only non-real-time
+/// threads lock it; the control thread owns the consumer.
+pub struct CommandSender {
+    producer: Mutex<rtrb::Producer<Command>>,
+}
+
+impl CommandSender {
+    pub fn new(producer: rtrb::Producer<Command>) -> Self {
+        Self {
+            producer: Mutex::new(producer),
+        }
+    }
+
+    /// Queue a validated command; `Err` when the queue is full (answer `busy`).
+    pub fn send(&self, cmd: Command) -> Result<(), Command> {
+        let mut p = self.producer.lock().unwrap_or_else(|e| e.into_inner());
+        p.push(cmd).map_err(|rtrb::PushError::Full(c)| c)
+    }
+}
