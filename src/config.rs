@@ -35,7 +35,7 @@ fn invalid(key: &str, reason: impl Into<String>) -> ConfigError {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
     #[serde(rename = "loop")]
@@ -344,19 +344,6 @@ impl Default for LogConfig {
             rotate_mb: 256.0,
             flush_ms: 1000,
             record_at_start: true,
-        }
-    }
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Self {
-            loop_: LoopConfig::default(),
-            control: ControlConfig::default(),
-            model: ModelConfig::default(),
-            daq: DaqConfig::default(),
-            socket: SocketConfig::default(),
-            log: LogConfig::default(),
         }
     }
 }

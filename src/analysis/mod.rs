@@ -1,1 +1,2 @@
 //! From logs to insight: margins, tuning, identification, replay.
+pub mod metrics;

@@ -1,5 +1,10 @@
-//! The real-time side: the control thread, its timing statistics, the state it
-//! publishes.
+//! The real-time side: the control thread, its setup and clock, its timing
+//! statistics, the state it publishes.
 
+pub mod clock;
+pub mod control_loop;
+pub mod setup;
 pub mod shared;
 pub mod stats;
+
+pub use control_loop::{ControlLoop, CycleTiming, RtSettings};

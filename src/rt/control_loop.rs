@@ -1,0 +1,360 @@
+//! The control thread: each cycle reads the DAQ, runs [`Controller::step`], writes
+//! the DAQ and pushes the sample onto a wait-free queue. It never allocates, locks,
+//! logs or waits on anything but the period (host-clocked) or the device's sample
+//! (device-clocked). Overruns keep the absolute schedule: missed periods are
+//! counted, not replayed.
+
+use super::clock::{monotonic_ns, sleep_until, wall_ns};
+use super::setup::{self, SetupReport};
+use super::shared::LoopShared;
+use crate::control::{flags, Command, Controller, Mode};
+use crate::daq::{Clocking, Daq};
+use crate::sample::{LoopEvent, SafeReason, Sample};
+use std::sync::atomic::{AtomicBool, Ordering::*};
+use std::sync::Arc;
+
+/// Commands applied per cycle at most (the rest wait for the next cycle).
+const COMMANDS_PER_CYCLE: usize = 8;
+
+/// Overrun events are reported at most this often, cycles = rate_hz (once a second).
+const OVERRUN_REPORT_SECONDS: u64 = 1;
+
+/// Everything the control thread owns, allocated before the first cycle.
+pub struct ControlLoop {
+    pub controller: Controller,
+    pub daq: Box<dyn Daq>,
+    pub commands: rtrb::Consumer<Command>,
+    pub samples: rtrb::Producer<Sample>,
+    pub events: rtrb::Producer<LoopEvent>,
+    pub shared: Arc<LoopShared>,
+    period_ns: u64,
+    rate_hz: f64,
+    safe_after: u32,
+    consecutive_faults: u32,
+    last_position: f64,
+    safe_state: bool,
+    overruns_unreported: u64,
+    missed_unreported: u64,
+    last_overrun_report: u64,
+    /// Simulation: log times are `epoch + seq·Ts` and cycle times 0, so the samples
+    /// depend on nothing but the config, the seed and the commands.
+    virtual_epoch_ns: Option<u64>,
+}
+
+/// Real-time settings of the thread (from `[loop]`).
+#[derive(Debug, Clone, Copy)]
+pub struct RtSettings {
+    pub priority: i32,
+    pub cpu: Option<usize>,
+    pub require_realtime: bool,
+    pub mlocked: bool,
+    pub dma_latency_held: bool,
+}
+
+/// What a cycle's timing was, ns.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CycleTiming {
+    pub wake_latency_ns: u64,
+    pub cycle_ns: u64,
+    pub overrun: bool,
+}
+
+impl ControlLoop {
+    pub fn new(
+        controller: Controller,
+        daq: Box<dyn Daq>,
+        commands: rtrb::Consumer<Command>,
+        samples: rtrb::Producer<Sample>,
+        events: rtrb::Producer<LoopEvent>,
+        shared: Arc<LoopShared>,
+        rate_hz: f64,
+    ) -> Self {
+        let safe_after = daq.safe_after_faults().max(1);
+        Self {
+            controller,
+            daq,
+            commands,
+            samples,
+            events,
+            shared,
+            period_ns: (1e9 / rate_hz).round() as u64,
+            rate_hz,
+            safe_after,
+            consecutive_faults: 0,
+            last_position: 0.0,
+            safe_state: false,
+            overruns_unreported: 0,
+            missed_unreported: 0,
+            last_overrun_report: 0,
+            virtual_epoch_ns: None,
+        }
+    }
+
+    /// Run on virtual time (the simulator): see the field's doc.
+    pub fn with_virtual_time(mut self, epoch_ns: u64) -> Self {
+        self.virtual_epoch_ns = Some(epoch_ns);
+        self
+    }
+
+    fn event(&mut self, e: LoopEvent) {
+        // A full event queue loses the event, never blocks the loop.
+        let _ = self.events.push(e);
+    }
+
+    /// Commands waiting in the queue, applied at this cycle boundary.
+    fn apply_commands(&mut self) {
+        for _ in 0..COMMANDS_PER_CYCLE {
+            let Ok(cmd) = self.commands.pop() else { break };
+            let seq = self.controller.seq();
+            if self.controller.apply(cmd) {
+                if let Command::Mode(m) = cmd {
+                    if m != Mode::Off {
+                        self.safe_state = false;
+                    }
+                }
+                if let Command::Stop = cmd {
+                    self.event(LoopEvent::SafeState {
+                        seq,
+                        reason: SafeReason::Stop,
+                    });
+                }
+                self.event(LoopEvent::Applied { seq, command: cmd });
+            } else {
+                self.event(LoopEvent::Dropped { seq, command: cmd });
+            }
+        }
+    }
+
+    /// One cycle after the wake-up: commands, read, step, write, publish.
+    #[inline]
+    pub fn cycle(&mut self, timing: CycleTiming, wake_ns: u64) -> Sample {
+        self.apply_commands();
+        let seq = self.controller.seq();
+        let mut f = 0u8;
+        match self.daq.read() {
+            Ok(x) => {
+                if self.consecutive_faults > 0 {
+                    let faults = self.consecutive_faults;
+                    self.event(LoopEvent::DaqRecovered { seq, faults });
+                }
+                self.consecutive_faults = 0;
+                // The controller sees what the log stores, so a replay is bit-exact.
+                self.last_position = x as f32 as f64;
+            }
+            Err(_) => {
+                self.consecutive_faults += 1;
+                f |= flags::DAQ_FAULT;
+                if self.consecutive_faults == 1 {
+                    self.event(LoopEvent::DaqFault {
+                        seq,
+                        consecutive: 1,
+                    });
+                }
+                if self.consecutive_faults == self.safe_after && !self.safe_state {
+                    self.controller.apply(Command::Stop);
+                    self.safe_state = true;
+                    let n = self.consecutive_faults;
+                    self.event(LoopEvent::SafeState {
+                        seq,
+                        reason: SafeReason::DaqFaults(n),
+                    });
+                }
+            }
+        }
+        let out = self.controller.step(self.last_position);
+        if self.daq.write(out.current).is_err() {
+            f |= flags::DAQ_FAULT;
+        }
+        if out.saturated {
+            f |= flags::SATURATED;
+        }
+        if timing.overrun {
+            f |= flags::OVERRUN;
+        }
+        if self.safe_state {
+            f |= flags::SAFE_STATE;
+        }
+        let (cycle_ns, log_time_ns) = match self.virtual_epoch_ns {
+            Some(epoch) => (0, epoch + seq * self.period_ns),
+            None => (
+                monotonic_ns().saturating_sub(wake_ns).max(timing.cycle_ns),
+                wall_ns(),
+            ),
+        };
+        let sample = Sample {
+            seq,
+            t: seq as f64 / self.rate_hz,
+            mode: self.controller.mode() as u8,
+            reference: out.reference as f32,
+            position: out.position as f32,
+            position_filtered: out.position_filtered as f32,
+            error: out.error as f32,
+            u_ff: out.u_ff as f32,
+            u_pi: out.u_pi as f32,
+            current: out.current as f32,
+            flags: f,
+            wake_latency_us: timing.wake_latency_ns as f32 / 1e3,
+            cycle_time_us: cycle_ns as f32 / 1e3,
+            log_time_ns,
+        };
+        self.publish(&sample, timing.wake_latency_ns, cycle_ns);
+        sample
+    }
+
+    fn publish(&mut self, s: &Sample, wake_latency_ns: u64, cycle_ns: u64) {
+        if self.samples.push(*s).is_err() {
+            self.shared.samples_lost.fetch_add(1, Relaxed);
+            let lost = self.shared.samples_lost.load(Relaxed);
+            if lost.is_power_of_two() {
+                self.event(LoopEvent::SamplesLost {
+                    seq: s.seq,
+                    samples: lost,
+                });
+            }
+        }
+        let sh = &self.shared;
+        sh.last.store(s);
+        sh.mode.store(s.mode, Relaxed);
+        sh.safe_state.store(self.safe_state, Relaxed);
+        sh.daq_consecutive_faults
+            .store(self.consecutive_faults, Relaxed);
+        sh.wake_latency.record(wake_latency_ns);
+        sh.cycle_time.record(cycle_ns);
+        sh.daq.store(&self.daq.counters());
+        sh.cycles.store(s.seq + 1, Release);
+    }
+
+    /// Count an overrun and report it, rate-limited.
+    fn overrun(&mut self, missed: u64, seq: u64) {
+        self.shared.overruns.fetch_add(1, Relaxed);
+        self.shared.missed_periods.fetch_add(missed, Relaxed);
+        self.overruns_unreported += 1;
+        self.missed_unreported += missed;
+        let every = (self.rate_hz as u64 * OVERRUN_REPORT_SECONDS).max(1);
+        if seq >= self.last_overrun_report + every || self.last_overrun_report == 0 {
+            let (overruns, missed_periods) = (self.overruns_unreported, self.missed_unreported);
+            self.event(LoopEvent::Overruns {
+                seq,
+                overruns,
+                missed_periods,
+            });
+            self.overruns_unreported = 0;
+            self.missed_unreported = 0;
+            self.last_overrun_report = seq.max(1);
+        }
+    }
+
+    /// The loop until `stop` is set; then one last cycle in mode off (0 A), the DAQ
+    /// to its safe state and stopped.
+    pub fn run(&mut self, stop: &AtomicBool) {
+        self.begin();
+        let host = self.daq.clocking() == Clocking::Host;
+        let period = self.period_ns;
+        let mut next = monotonic_ns() + period;
+        let mut late = false;
+        while !stop.load(Relaxed) {
+            let timing;
+            let wake;
+            if host {
+                sleep_until(next);
+                wake = monotonic_ns();
+                timing = CycleTiming {
+                    wake_latency_ns: wake.saturating_sub(next),
+                    cycle_ns: 0,
+                    overrun: late,
+                };
+            } else {
+                wake = monotonic_ns();
+                timing = CycleTiming {
+                    wake_latency_ns: 0,
+                    cycle_ns: 0,
+                    overrun: false,
+                };
+            }
+            let s = self.cycle(timing, wake);
+            if host {
+                next += period;
+                let now = monotonic_ns();
+                late = now > next;
+                if late {
+                    // Skip the wake-ups already past; keep the absolute grid.
+                    let missed = (now - next) / period + 1;
+                    next += missed * period;
+                    self.overrun(missed, s.seq);
+                }
+            }
+        }
+        self.shutdown();
+    }
+
+    /// Mark the loop running and log its start (called by [`Self::run`]).
+    pub fn begin(&mut self) {
+        self.shared.running.store(true, Release);
+        self.event(LoopEvent::Started {
+            seq: self.controller.seq(),
+        });
+    }
+
+    /// Mode off, one last cycle commanding 0 A (logged), the DAQ safe and stopped.
+    pub fn shutdown(&mut self) {
+        let seq = self.controller.seq();
+        self.controller.apply(Command::Stop);
+        self.event(LoopEvent::SafeState {
+            seq,
+            reason: SafeReason::Shutdown,
+        });
+        let wake = monotonic_ns();
+        let last = self.cycle(CycleTiming::default(), wake);
+        self.daq.safe();
+        self.daq.stop();
+        self.event(LoopEvent::Stopped { seq: last.seq });
+        self.shared.running.store(false, Release);
+    }
+}
+
+/// Start the control thread: real-time setup, `daq.start()`, then [`ControlLoop::run`].
+/// Returns once the setup succeeded (or failed: `Err` with every reason), so the
+/// caller can report READY only when the loop really runs.
+pub fn spawn(
+    mut lp: ControlLoop,
+    rt: RtSettings,
+    stop: Arc<AtomicBool>,
+) -> Result<(std::thread::JoinHandle<()>, SetupReport), String> {
+    let (tx, rx) = std::sync::mpsc::channel::<Result<SetupReport, String>>();
+    let handle = std::thread::Builder::new()
+        .name("msmd-control".into())
+        .stack_size(setup::PREFAULT_STACK_BYTES * 4)
+        .spawn(move || {
+            let report = setup::setup_thread(rt.priority, rt.cpu, rt.mlocked, rt.dma_latency_held);
+            let mut problems = report.problems.clone();
+            if !rt.mlocked {
+                problems.push("memory is not locked (mlockall failed)".into());
+            }
+            if rt.require_realtime && !problems.is_empty() {
+                let _ = tx.send(Err(format!(
+                    "loop.require_realtime is set and the real-time setup failed: {}",
+                    problems.join("; ")
+                )));
+                return;
+            }
+            if let Err(e) = lp.daq.start() {
+                let _ = tx.send(Err(format!("DAQ {} failed to start: {e}", lp.daq.name())));
+                return;
+            }
+            let _ = lp.shared.realtime.set(report.info);
+            let _ = tx.send(Ok(report));
+            lp.run(&stop);
+        })
+        .map_err(|e| format!("cannot spawn the control thread: {e}"))?;
+    match rx.recv() {
+        Ok(Ok(report)) => Ok((handle, report)),
+        Ok(Err(e)) => {
+            let _ = handle.join();
+            Err(e)
+        }
+        Err(_) => {
+            let _ = handle.join();
+            Err("the control thread died during setup".into())
+        }
+    }
+}

@@ -1,0 +1,94 @@
+//! Real-time setup of the process and the control thread: mlockall, a prefaulted
+//! stack, SCHED_FIFO, CPU pinning, `/dev/cpu_dma_latency` held at 0.
+
+use super::shared::RealtimeInfo;
+use std::fs::File;
+use std::io::Write;
+
+/// Stack the control thread prefaults before its first cycle, bytes.
+pub const PREFAULT_STACK_BYTES: usize = 256 * 1024;
+
+/// What did not work; with `require_realtime` any of these refuses the start.
+#[derive(Debug, Default, Clone)]
+pub struct SetupReport {
+    pub info: RealtimeInfo,
+    pub problems: Vec<String>,
+}
+
+/// Lock all present and future pages of the process (before spawning the loop).
+pub fn lock_memory() -> Result<(), String> {
+    use nix::sys::mman::{mlockall, MlockAllFlags};
+    mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE)
+        .map_err(|e| format!("mlockall failed ({e}): needs CAP_IPC_LOCK or LimitMEMLOCK=infinity"))
+}
+
+/// Keep the CPUs out of deep idle states while the returned file is open.
+pub fn hold_dma_latency() -> Result<File, String> {
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
+    f.write_all(&0i32.to_ne_bytes())
+        .map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
+    Ok(f)
+}
+
+/// Touch the stack so no page fault happens in the loop.
+#[inline(never)]
+pub fn prefault_stack() {
+    let mut buf = [0u8; PREFAULT_STACK_BYTES];
+    for i in (0..buf.len()).step_by(4096) {
+        buf[i] = 1;
+    }
+    std::hint::black_box(&mut buf);
+}
+
+/// Pin the calling thread to `cpu`.
+pub fn pin_to_cpu(cpu: usize) -> Result<(), String> {
+    use nix::sched::{sched_setaffinity, CpuSet};
+    use nix::unistd::Pid;
+    let mut set = CpuSet::new();
+    set.set(cpu).map_err(|e| format!("cpu {cpu}: {e}"))?;
+    sched_setaffinity(Pid::from_raw(0), &set)
+        .map_err(|e| format!("pinning to cpu {cpu} failed: {e}"))
+}
+
+/// SCHED_FIFO at `priority` for the calling thread.
+pub fn set_fifo(priority: i32) -> Result<(), String> {
+    use thread_priority::unix::{
+        set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy,
+        ThreadSchedulePolicy,
+    };
+    use thread_priority::{ThreadPriority, ThreadPriorityValue};
+    let value = ThreadPriorityValue::try_from(priority as u8)
+        .map_err(|e| format!("priority {priority}: {e}"))?;
+    set_thread_priority_and_policy(
+        thread_native_id(),
+        ThreadPriority::Crossplatform(value),
+        ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+    )
+    .map_err(|e| format!("SCHED_FIFO {priority} failed ({e:?}): needs CAP_SYS_NICE or LimitRTPRIO"))
+}
+
+/// The thread-side setup: pinning, SCHED_FIFO, stack. `mlocked` comes from the
+/// process-side [`lock_memory`].
+pub fn setup_thread(priority: i32, cpu: Option<usize>, mlocked: bool, dma: bool) -> SetupReport {
+    let mut r = SetupReport::default();
+    r.info.mlocked = mlocked;
+    r.info.dma_latency_held = dma;
+    if let Some(c) = cpu {
+        match pin_to_cpu(c) {
+            Ok(()) => r.info.cpu = Some(c),
+            Err(e) => r.problems.push(e),
+        }
+    }
+    match set_fifo(priority) {
+        Ok(()) => {
+            r.info.fifo = true;
+            r.info.priority = priority;
+        }
+        Err(e) => r.problems.push(e),
+    }
+    prefault_stack();
+    r
+}

@@ -1,0 +1,247 @@
+//! The offline closed loop: the daemon's own [`ControlLoop::cycle`] with the mock
+//! backend on virtual time, as fast as the CPU allows. Commands enter through the
+//! same queue and take effect at the same cycle boundaries as in the daemon, so a
+//! simulated log and a daemon log are the same kind of file.
+
+use crate::analysis::metrics::{Metrics, SegmentMetrics};
+use crate::cli::units::Segment;
+use crate::config::Config;
+use crate::control::{validate, Command, Controller, Limits, Mode};
+use crate::daq::mock::MockDaq;
+use crate::rt::shared::LoopShared;
+use crate::rt::{ControlLoop, CycleTiming};
+use crate::sample::{LoopEvent, Sample};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Default length of a segment without `for=` whose reference has no end of its own
+/// (or ends at once, like a step), s.
+pub const DEFAULT_SEGMENT_S: f64 = 2.0;
+
+/// Where a run's samples and events go (the MCAP writer, or nothing).
+pub trait Sink {
+    fn sample(&mut self, s: &Sample) -> anyhow::Result<()>;
+    fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> anyhow::Result<()>;
+}
+
+/// Discards everything (metrics only).
+pub struct NullSink;
+
+impl Sink for NullSink {
+    fn sample(&mut self, _: &Sample) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn event(&mut self, _: &LoopEvent, _: u64) -> anyhow::Result<()> {
+        Ok(())
+    }
+}
+
+/// A run: the mode, then the reference segments one after the other.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub mode: Mode,
+    pub segments: Vec<Segment>,
+}
+
+impl Plan {
+    /// Length of segment `i`, s: `for=`, else the reference's own finite duration,
+    /// else [`DEFAULT_SEGMENT_S`].
+    pub fn segment_length(&self, i: usize) -> f64 {
+        let s = &self.segments[i];
+        s.duration
+            .unwrap_or_else(|| match s.reference.duration(0.0) {
+                Some(d) if d > 0.0 => d,
+                _ => DEFAULT_SEGMENT_S,
+            })
+    }
+
+    pub fn total_s(&self) -> f64 {
+        (0..self.segments.len())
+            .map(|i| self.segment_length(i))
+            .sum()
+    }
+
+    /// Every segment checked against the mode and the config's limits.
+    pub fn validate(&self, cfg: &Config) -> anyhow::Result<()> {
+        if self.segments.is_empty() {
+            anyhow::bail!("no --reference given");
+        }
+        let limits = Limits::from_config(cfg);
+        for (i, s) in self.segments.iter().enumerate() {
+            validate(&Command::Reference(s.reference), self.mode, &limits).map_err(|e| {
+                anyhow::anyhow!("reference {} ({}): {e}", i + 1, s.reference.describe())
+            })?;
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    pub metrics: Vec<SegmentMetrics>,
+    pub samples: u64,
+    pub elapsed: Duration,
+    pub simulated_s: f64,
+}
+
+impl Outcome {
+    /// Simulated time over wall time.
+    pub fn speedup(&self) -> f64 {
+        self.simulated_s / self.elapsed.as_secs_f64()
+    }
+}
+
+/// Run `plan` on the mock rig of `cfg` (its `[daq.mock]` seed and faults),
+/// streaming to `sink`; metrics after `settle_s` into each segment.
+pub fn run(
+    cfg: &Config,
+    plan: &Plan,
+    settle_s: f64,
+    sink: &mut dyn Sink,
+) -> anyhow::Result<Outcome> {
+    plan.validate(cfg)?;
+    let rate = cfg.loop_.rate_hz;
+    let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::new(64);
+    let (sample_tx, mut sample_rx) = rtrb::RingBuffer::new(16);
+    let (event_tx, mut event_rx) = rtrb::RingBuffer::new(256);
+    let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
+    let epoch = crate::rt::clock::wall_ns();
+    let mut lp = ControlLoop::new(
+        Controller::new(cfg),
+        Box::new(MockDaq::new(cfg)),
+        cmd_rx,
+        sample_tx,
+        event_tx,
+        shared,
+        rate,
+    )
+    .with_virtual_time(epoch);
+    let mut metrics = Metrics::new(rate, settle_s);
+    let mut drain = |metrics: &mut Metrics,
+                     sample_rx: &mut rtrb::Consumer<Sample>,
+                     event_rx: &mut rtrb::Consumer<LoopEvent>|
+     -> anyhow::Result<u64> {
+        while let Ok(e) = event_rx.pop() {
+            if let LoopEvent::Applied {
+                command: Command::Reference(r),
+                ..
+            } = e
+            {
+                metrics.segment(r);
+            }
+            sink.event(&e, epoch + event_seq(&e) * (1e9 / rate) as u64)?;
+        }
+        let mut n = 0;
+        while let Ok(s) = sample_rx.pop() {
+            metrics.push(&s);
+            sink.sample(&s)?;
+            n += 1;
+        }
+        Ok(n)
+    };
+    let started = Instant::now();
+    let mut samples = 0;
+    lp.begin();
+    cmd_tx
+        .push(Command::Mode(plan.mode))
+        .map_err(|_| anyhow::anyhow!("command queue full"))?;
+    for i in 0..plan.segments.len() {
+        let cycles = (plan.segment_length(i) * rate).round() as u64;
+        cmd_tx
+            .push(Command::Reference(plan.segments[i].reference))
+            .map_err(|_| anyhow::anyhow!("command queue full"))?;
+        for _ in 0..cycles {
+            lp.cycle(CycleTiming::default(), 0);
+            samples += drain(&mut metrics, &mut sample_rx, &mut event_rx)?;
+        }
+    }
+    lp.shutdown();
+    samples += drain(&mut metrics, &mut sample_rx, &mut event_rx)?;
+    Ok(Outcome {
+        metrics: metrics.finish(),
+        samples,
+        elapsed: started.elapsed(),
+        simulated_s: samples as f64 / rate,
+    })
+}
+
+/// The cycle an event belongs to.
+pub fn event_seq(e: &LoopEvent) -> u64 {
+    match *e {
+        LoopEvent::Started { seq }
+        | LoopEvent::Applied { seq, .. }
+        | LoopEvent::Dropped { seq, .. }
+        | LoopEvent::DaqFault { seq, .. }
+        | LoopEvent::DaqRecovered { seq, .. }
+        | LoopEvent::SafeState { seq, .. }
+        | LoopEvent::Overruns { seq, .. }
+        | LoopEvent::SamplesLost { seq, .. }
+        | LoopEvent::Stopped { seq } => seq,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cli::units::parse_reference;
+
+    struct Collect(Vec<Sample>, Vec<LoopEvent>);
+    impl Sink for Collect {
+        fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
+            self.0.push(*s);
+            Ok(())
+        }
+        fn event(&mut self, e: &LoopEvent, _: u64) -> anyhow::Result<()> {
+            self.1.push(*e);
+            Ok(())
+        }
+    }
+
+    fn plan(mode: Mode, refs: &[&str]) -> Plan {
+        Plan {
+            mode,
+            segments: refs.iter().map(|r| parse_reference(r).unwrap()).collect(),
+        }
+    }
+
+    #[test]
+    fn samples_are_gapless_and_end_at_zero_amps() {
+        let cfg = Config::default();
+        let p = plan(
+            Mode::TwoDof,
+            &[
+                "step:value=200um,for=0.5s",
+                "sine:offset=200um,amplitude=100um,frequency=2Hz,for=0.5s",
+            ],
+        );
+        let mut c = Collect(Vec::new(), Vec::new());
+        let out = run(&cfg, &p, 0.1, &mut c).unwrap();
+        assert_eq!(out.samples, 2001);
+        assert!(c.0.iter().enumerate().all(|(i, s)| s.seq == i as u64));
+        assert_eq!(c.0.last().unwrap().current, 0.0);
+        assert_eq!(out.metrics.len(), 2);
+        assert!(matches!(c.1[0], LoopEvent::Started { seq: 0 }));
+        assert!(matches!(c.1.last().unwrap(), LoopEvent::Stopped { .. }));
+    }
+
+    #[test]
+    fn out_of_range_references_are_refused_before_running() {
+        let cfg = Config::default();
+        let e = run(
+            &cfg,
+            &plan(Mode::Pi, &["step:value=2mm"]),
+            0.0,
+            &mut NullSink,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("reference 1"), "{e}");
+        let e = run(
+            &cfg,
+            &plan(Mode::Current, &["step:value=6A"]),
+            0.0,
+            &mut NullSink,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("outside the limits"), "{e}");
+    }
+}
