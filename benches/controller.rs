@@ -1,1 +1,84 @@
-fn main() {}
+//! Per-cycle costs: one `Controller::step` (filter + PI + feedforward) with the
+//! seed's N = 3 model and with N = 1000 operators, and one sample pushed onto the
+//! control thread's queue.
+
+use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
+use msmd::config::Config;
+use msmd::control::{Command, Controller, Mode, Reference};
+use msmd::model::MockRig;
+use msmd::sample::Sample;
+
+fn config_with_operators(n: usize) -> Config {
+    let mut cfg = Config::default();
+    if n != 3 {
+        cfg.model.alpha = (0..n).map(|i| 1.0 + 3.0 * i as f64 / n as f64).collect();
+        cfg.model.beta = cfg.model.alpha.iter().map(|a| a - 0.8).collect();
+        cfg.model.gamma = vec![5.0 / (n as f64 * 1.44); n];
+        cfg.model.m = vec![0.72; n];
+    }
+    cfg.control.mode = Mode::TwoDof;
+    cfg
+}
+
+fn controller_cycle(c: &mut Criterion) {
+    let mut g = c.benchmark_group("controller_cycle");
+    for n in [3usize, 1000] {
+        let cfg = config_with_operators(n);
+        // Measurements of a real closed-loop run, replayed so the feedforward moves
+        // through flanks and play-slots as it does on the rig.
+        let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+        let mut ctl = Controller::new(&cfg);
+        let sine = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1.5e-4,
+            frequency: 1.0,
+            cycles: None,
+        };
+        ctl.apply(Command::Reference(sine));
+        let xs: Vec<f64> = (0..4000)
+            .map(|_| {
+                let x = rig.read().unwrap();
+                rig.apply(ctl.step(x).current);
+                x
+            })
+            .collect();
+        let mut k = 0;
+        g.bench_with_input(BenchmarkId::new("2dof", n), &n, |b, _| {
+            b.iter(|| {
+                k = (k + 1) % xs.len();
+                black_box(ctl.step(black_box(xs[k])))
+            })
+        });
+    }
+    g.finish();
+}
+
+fn queue_push(c: &mut Criterion) {
+    let (mut tx, mut rx) = rtrb::RingBuffer::<Sample>::new(65536);
+    let s = Sample {
+        seq: 1,
+        t: 0.5,
+        position: 1e-4,
+        ..Default::default()
+    };
+    c.bench_function("sample_queue_push", |b| {
+        b.iter_custom(|iters| {
+            let mut total = std::time::Duration::ZERO;
+            let mut left = iters;
+            while left > 0 {
+                let batch = left.min(60_000);
+                let t = std::time::Instant::now();
+                for _ in 0..batch {
+                    let _ = tx.push(black_box(s));
+                }
+                total += t.elapsed();
+                while rx.pop().is_ok() {}
+                left -= batch;
+            }
+            total
+        })
+    });
+}
+
+criterion_group!(benches, controller_cycle, queue_push);
+criterion_main!(benches);

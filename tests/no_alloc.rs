@@ -1,0 +1,119 @@
+//! The control path must not allocate: a counting global allocator around
+//! `ControlLoop::cycle` — commands, DAQ read/write, `Controller::step`, the sample
+//! and event queues (also when full), the published statistics.
+
+use msmd::config::Config;
+use msmd::control::{Command, Controller, Mode, Reference};
+use msmd::daq::mock::MockDaq;
+use msmd::rt::shared::LoopShared;
+use msmd::rt::{ControlLoop, CycleTiming};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+
+struct Counting;
+
+thread_local! {
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+    static COUNT: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if ARMED.with(|a| a.get()) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new: usize) -> *mut u8 {
+        if ARMED.with(|a| a.get()) {
+            COUNT.with(|c| c.set(c.get() + 1));
+        }
+        unsafe { System.realloc(ptr, layout, new) }
+    }
+}
+
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+fn counted<T>(f: impl FnOnce() -> T) -> (T, u64) {
+    COUNT.with(|c| c.set(0));
+    ARMED.with(|a| a.set(true));
+    let r = f();
+    ARMED.with(|a| a.set(false));
+    (r, COUNT.with(|c| c.get()))
+}
+
+#[test]
+fn the_control_cycle_never_allocates() {
+    let mut cfg = Config::default();
+    cfg.daq.mock.dropout_rate = 0.2; // fault paths and safe-state events too
+    for model_ops in [3usize, 1000] {
+        let mut cfg = cfg.clone();
+        if model_ops > 3 {
+            let n = model_ops;
+            cfg.model.alpha = (0..n).map(|i| 1.0 + 3.0 * i as f64 / n as f64).collect();
+            cfg.model.beta = cfg.model.alpha.iter().map(|a| a - 0.8).collect();
+            cfg.model.gamma = vec![5.0 / (n as f64 * 1.44); n];
+            cfg.model.m = vec![0.72; n];
+        }
+        let (mut tx, rx) = rtrb::RingBuffer::new(64);
+        // A tiny sample queue that nobody drains: the full-queue path runs as well.
+        let (stx, _srx) = rtrb::RingBuffer::new(8);
+        let (etx, _erx) = rtrb::RingBuffer::new(8);
+        let shared = Arc::new(LoopShared::new(2000.0, "mock", Mode::Off));
+        let mut lp = ControlLoop::new(
+            Controller::new(&cfg),
+            Box::new(MockDaq::new(&cfg)),
+            rx,
+            stx,
+            etx,
+            shared.clone(),
+            2000.0,
+        );
+        lp.begin();
+        let commands = [
+            Command::Mode(Mode::TwoDof),
+            Command::Reference(Reference::Sine {
+                offset: 2e-4,
+                amplitude: 1e-4,
+                frequency: 1.0,
+                cycles: Some(2.0),
+            }),
+            Command::Gains { kp: 1e4, ki: 2e5 },
+            Command::Mode(Mode::Ff),
+            Command::Reference(Reference::Step { value: 1e-4 }),
+            Command::Mode(Mode::Current),
+            Command::Reference(Reference::Ramp { value: 3.0, rate: 10.0 }),
+            Command::Stop,
+            Command::Reference(Reference::Hold), // dropped: mode off
+            Command::Mode(Mode::Pi),
+        ];
+        let ((), allocations) = counted(|| {
+            for (k, c) in commands.iter().enumerate() {
+                let _ = tx.push(*c);
+                for j in 0..300u64 {
+                    let timing = CycleTiming {
+                        wake_latency_ns: 1000 + j,
+                        cycle_ns: 0,
+                        overrun: j % 97 == 0,
+                    };
+                    lp.cycle(timing, k as u64);
+                }
+            }
+            lp.shutdown();
+        });
+        assert!(shared.samples_lost.load(std::sync::atomic::Ordering::Relaxed) > 0);
+        assert_eq!(allocations, 0, "N = {model_ops}: the control path allocated");
+    }
+}
+
+#[test]
+fn the_counter_sees_allocations() {
+    let (v, n) = counted(|| vec![1u8; 10]);
+    assert_eq!(v.len(), 10);
+    assert!(n >= 1);
+}
