@@ -1,0 +1,339 @@
+//! The wire format of the control socket (SPEC §3): error codes, response objects,
+//! the `{"sample":{...}}` stream line, and the bounded line reader.
+
+use crate::control::{CommandError, Mode};
+use crate::sample::Sample;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Map, Value};
+use tokio::io::{AsyncBufRead, AsyncBufReadExt};
+
+/// Longest request line accepted, bytes without the newline (SPEC §3: at most 64 KiB).
+pub const MAX_LINE: usize = 64 * 1024;
+
+/// The error codes of SPEC §3.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ErrorCode {
+    ParseError,
+    UnknownCommand,
+    InvalidArgument,
+    OutOfRange,
+    NotAllowed,
+    Busy,
+    Internal,
+}
+
+impl ErrorCode {
+    pub const ALL: [ErrorCode; 7] = [
+        ErrorCode::ParseError,
+        ErrorCode::UnknownCommand,
+        ErrorCode::InvalidArgument,
+        ErrorCode::OutOfRange,
+        ErrorCode::NotAllowed,
+        ErrorCode::Busy,
+        ErrorCode::Internal,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ErrorCode::ParseError => "parse_error",
+            ErrorCode::UnknownCommand => "unknown_command",
+            ErrorCode::InvalidArgument => "invalid_argument",
+            ErrorCode::OutOfRange => "out_of_range",
+            ErrorCode::NotAllowed => "not_allowed",
+            ErrorCode::Busy => "busy",
+            ErrorCode::Internal => "internal",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<ErrorCode> {
+        ErrorCode::ALL.iter().copied().find(|c| c.as_str() == s)
+    }
+}
+
+impl std::fmt::Display for ErrorCode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A refused request: its code and a message for the operator.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{code}: {message}")]
+pub struct Refusal {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+impl Refusal {
+    pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
+        Self {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+impl From<CommandError> for Refusal {
+    /// `Invalid` → `invalid_argument`, `OutOfRange` → `out_of_range`,
+    /// `NotAllowed` → `not_allowed` (SPEC §3).
+    fn from(e: CommandError) -> Self {
+        match e {
+            CommandError::Invalid(m) => Refusal::new(ErrorCode::InvalidArgument, m),
+            CommandError::OutOfRange(m) => Refusal::new(ErrorCode::OutOfRange, m),
+            CommandError::NotAllowed(m) => Refusal::new(ErrorCode::NotAllowed, m),
+        }
+    }
+}
+
+/// `{"ok":true, ...fields}` with the request's `id` echoed (SPEC §3).
+pub fn ok_response(id: Option<&Value>, fields: Map<String, Value>) -> Value {
+    let mut out = Map::new();
+    out.insert("ok".into(), Value::Bool(true));
+    if let Some(id) = id {
+        out.insert("id".into(), id.clone());
+    }
+    out.extend(fields);
+    Value::Object(out)
+}
+
+/// `{"ok":false,"error":{"code":C,"message":M}}` with the request's `id` echoed (SPEC §3).
+pub fn error_response(id: Option<&Value>, refusal: &Refusal) -> Value {
+    let mut out = Map::new();
+    out.insert("ok".into(), Value::Bool(false));
+    if let Some(id) = id {
+        out.insert("id".into(), id.clone());
+    }
+    out.insert(
+        "error".into(),
+        json!({"code": refusal.code.as_str(), "message": refusal.message}),
+    );
+    Value::Object(out)
+}
+
+/// One sample as streamed by `subscribe` (SPEC §3): every [`Sample`] field by name,
+/// `mode` as its name. Serialized straight to text so `f32`s print in their
+/// shortest form.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SampleJson {
+    pub seq: u64,
+    pub t: f64,
+    pub mode: Mode,
+    pub reference: f32,
+    pub position: f32,
+    pub position_filtered: f32,
+    pub error: f32,
+    pub u_ff: f32,
+    pub u_pi: f32,
+    pub current: f32,
+    pub flags: u8,
+    pub wake_latency_us: f32,
+    pub cycle_time_us: f32,
+    pub log_time_ns: u64,
+}
+
+impl From<&Sample> for SampleJson {
+    fn from(s: &Sample) -> Self {
+        Self {
+            seq: s.seq,
+            t: s.t,
+            mode: s.mode().unwrap_or(Mode::Off),
+            reference: s.reference,
+            position: s.position,
+            position_filtered: s.position_filtered,
+            error: s.error,
+            u_ff: s.u_ff,
+            u_pi: s.u_pi,
+            current: s.current,
+            flags: s.flags,
+            wake_latency_us: s.wake_latency_us,
+            cycle_time_us: s.cycle_time_us,
+            log_time_ns: s.log_time_ns,
+        }
+    }
+}
+
+impl From<&SampleJson> for Sample {
+    fn from(s: &SampleJson) -> Self {
+        Self {
+            seq: s.seq,
+            t: s.t,
+            mode: s.mode as u8,
+            reference: s.reference,
+            position: s.position,
+            position_filtered: s.position_filtered,
+            error: s.error,
+            u_ff: s.u_ff,
+            u_pi: s.u_pi,
+            current: s.current,
+            flags: s.flags,
+            wake_latency_us: s.wake_latency_us,
+            cycle_time_us: s.cycle_time_us,
+            log_time_ns: s.log_time_ns,
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct SampleLine<'a> {
+    sample: &'a SampleJson,
+}
+
+/// The `{"sample":{...}}` line for `s`, newline included.
+pub fn sample_line(s: &Sample) -> String {
+    let mut text = serde_json::to_string(&SampleLine {
+        sample: &SampleJson::from(s),
+    })
+    .expect("a sample serializes");
+    text.push('\n');
+    text
+}
+
+/// The sample in a `{"sample":{...}}` line, or `None` when the object is not one.
+pub fn parse_sample(v: &Value) -> Option<Result<Sample, String>> {
+    let inner = v.as_object()?.get("sample")?;
+    Some(
+        serde_json::from_value::<SampleJson>(inner.clone())
+            .map(|s| Sample::from(&s))
+            .map_err(|e| format!("malformed sample line: {e}")),
+    )
+}
+
+/// What [`read_line_bounded`] found.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Line {
+    /// A complete line (without its newline) is in the buffer.
+    Complete,
+    /// The peer closed; a final unterminated line, if any, is in the buffer.
+    Eof,
+    /// More than `max` bytes without a newline; the rest of the line is unread.
+    TooLong,
+}
+
+/// Read one `\n`-terminated line into `buf` (cleared first), never buffering more
+/// than `max` bytes of it: the bound that keeps a client's memory finite.
+pub async fn read_line_bounded<R: AsyncBufRead + Unpin>(
+    reader: &mut R,
+    buf: &mut Vec<u8>,
+    max: usize,
+) -> std::io::Result<Line> {
+    buf.clear();
+    loop {
+        let chunk = reader.fill_buf().await?;
+        if chunk.is_empty() {
+            return Ok(Line::Eof);
+        }
+        match chunk.iter().position(|&b| b == b'\n') {
+            Some(i) => {
+                if buf.len() + i > max {
+                    return Ok(Line::TooLong);
+                }
+                buf.extend_from_slice(&chunk[..i]);
+                reader.consume(i + 1);
+                if buf.last() == Some(&b'\r') {
+                    buf.pop();
+                }
+                return Ok(Line::Complete);
+            }
+            None => {
+                let n = chunk.len();
+                if buf.len() + n > max {
+                    return Ok(Line::TooLong);
+                }
+                buf.extend_from_slice(chunk);
+                reader.consume(n);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn codes_round_trip_and_responses_echo_the_id() {
+        for c in ErrorCode::ALL {
+            assert_eq!(ErrorCode::parse(c.as_str()), Some(c));
+        }
+        let id = json!("abc");
+        let r = error_response(Some(&id), &Refusal::new(ErrorCode::Busy, "full"));
+        assert_eq!(
+            r,
+            json!({"ok":false,"id":"abc","error":{"code":"busy","message":"full"}})
+        );
+        let r = ok_response(None, Map::new());
+        assert_eq!(r, json!({"ok":true}));
+    }
+
+    #[test]
+    fn command_errors_map_onto_codes() {
+        let r: Refusal = CommandError::OutOfRange("x".into()).into();
+        assert_eq!(r.code, ErrorCode::OutOfRange);
+        let r: Refusal = CommandError::NotAllowed("x".into()).into();
+        assert_eq!(r.code, ErrorCode::NotAllowed);
+        let r: Refusal = CommandError::Invalid("x".into()).into();
+        assert_eq!(r.code, ErrorCode::InvalidArgument);
+    }
+
+    #[test]
+    fn sample_lines_round_trip_with_the_mode_by_name() {
+        let s = Sample {
+            seq: 42,
+            t: 0.021,
+            mode: Mode::TwoDof as u8,
+            reference: 2e-4,
+            position: 1.9e-4,
+            position_filtered: 1.95e-4,
+            error: 5e-6,
+            u_ff: 2.5,
+            u_pi: 0.1,
+            current: 2.6,
+            flags: 1,
+            wake_latency_us: 12.5,
+            cycle_time_us: 3.25,
+            log_time_ns: 1_700_000_000_000_000_000,
+        };
+        let line = sample_line(&s);
+        assert!(line.ends_with('\n'));
+        let v: Value = serde_json::from_str(&line).unwrap();
+        assert_eq!(v["sample"]["mode"], "2dof");
+        assert_eq!(
+            v["sample"]["reference"].as_f64().unwrap().to_string(),
+            "0.0002"
+        );
+        assert_eq!(parse_sample(&v).unwrap().unwrap(), s);
+        assert!(parse_sample(&json!({"ok":true})).is_none());
+    }
+
+    #[tokio::test]
+    async fn bounded_lines() {
+        let data = b"abc\r\n{\"x\":1}\nxxxxxxxxxxx\nlast".to_vec();
+        let mut r = tokio::io::BufReader::with_capacity(4, &data[..]);
+        let mut buf = Vec::new();
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 10).await.unwrap(),
+            Line::Complete
+        );
+        assert_eq!(buf, b"abc");
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 10).await.unwrap(),
+            Line::Complete
+        );
+        assert_eq!(buf, b"{\"x\":1}");
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 10).await.unwrap(),
+            Line::TooLong
+        );
+        let data = b"0123456789\n".to_vec();
+        let mut r = tokio::io::BufReader::with_capacity(3, &data[..]);
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 10).await.unwrap(),
+            Line::Complete
+        );
+        assert_eq!(buf.len(), 10);
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 10).await.unwrap(),
+            Line::Eof
+        );
+    }
+}
