@@ -280,6 +280,7 @@ async fn connection(ctx: &Arc<ServerContext>, stream: UnixStream) {
     let mut reader = BufReader::new(read);
     let mut buf = Vec::new();
     let mut subscription: Option<AbortOnDrop> = None;
+    let mut too_long = false;
     loop {
         let line = match read_line_bounded(&mut reader, &mut buf, MAX_LINE).await {
             Ok(l) => l,
@@ -292,6 +293,7 @@ async fn connection(ctx: &Arc<ServerContext>, stream: UnixStream) {
                     format!("request line longer than {MAX_LINE} bytes; closing the connection"),
                 );
                 let _ = tx.send(line_of(&error_response(None, &r))).await;
+                too_long = true;
                 break;
             }
             Line::Eof if buf.iter().all(u8::is_ascii_whitespace) => break,
@@ -320,6 +322,23 @@ async fn connection(ctx: &Arc<ServerContext>, stream: UnixStream) {
     drop(subscription);
     drop(tx);
     let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
+    if too_long {
+        // Closing with unread input would reset the connection before the client
+        // read the refusal: discard what is in flight (bounded), then close.
+        let _ = tokio::time::timeout(Duration::from_secs(1), drain(&mut reader, 4 << 20)).await;
+    }
+}
+
+async fn drain<R: tokio::io::AsyncRead + Unpin>(reader: &mut R, max: usize) {
+    use tokio::io::AsyncReadExt;
+    let mut scratch = [0u8; 4096];
+    let mut total = 0;
+    while total < max {
+        match reader.read(&mut scratch).await {
+            Ok(0) | Err(_) => return,
+            Ok(n) => total += n,
+        }
+    }
 }
 
 fn line_of(v: &Value) -> String {

@@ -1,0 +1,629 @@
+//! The control socket of SPEC §3 against the real server with a stand-in control
+//! thread (tests/ipc_support).
+
+mod ipc_support;
+
+use ipc_support::{code, rss_bytes, Conn, Harness, Options};
+use msmd::config::SocketConfig;
+use msmd::control::Mode;
+use msmd::ipc::client::{Client, ClientError};
+use msmd::ipc::server::bind;
+use msmd::ipc::{AccessPolicy, ErrorCode};
+use serde_json::{json, Value};
+use std::io::{Read, Write};
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
+use std::sync::atomic::Ordering::SeqCst;
+use std::time::{Duration, Instant};
+
+/// What a refused request must leave alone.
+fn observable(h: &Harness, c: &mut Conn) -> (Value, Value, Value, u64) {
+    let s = c.status();
+    (
+        s["mode"].clone(),
+        s["reference"].clone(),
+        s["gains"].clone(),
+        h.control.popped.load(SeqCst),
+    )
+}
+
+#[test]
+fn every_refusal_has_its_code_and_changes_nothing() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    c.ok(json!({"cmd": "mode", "mode": "2dof"}));
+    c.ok(json!({"cmd": "step", "value": 2e-4}));
+    let before = observable(&h, &mut c);
+    let cases: &[(&str, &str)] = &[
+        ("{\"cmd\":\"status\"", "parse_error"),
+        ("not json at all", "parse_error"),
+        ("[1,2,3]", "parse_error"),
+        ("\"status\"", "parse_error"),
+        (r#"{"cmd":"step","value":NaN}"#, "parse_error"),
+        (r#"{"cmd":"step","value":Infinity}"#, "parse_error"),
+        (r#"{"cmd":"step","value":1e999}"#, "parse_error"),
+        (r#"{"cmd":"dance"}"#, "unknown_command"),
+        (r#"{"value":1}"#, "invalid_argument"),
+        (r#"{"cmd":7}"#, "invalid_argument"),
+        (r#"{"cmd":"step","value":"200um"}"#, "invalid_argument"),
+        (r#"{"cmd":"step","value":null}"#, "invalid_argument"),
+        (r#"{"cmd":"step"}"#, "invalid_argument"),
+        (
+            r#"{"cmd":"step","value":1e-4,"speed":3}"#,
+            "invalid_argument",
+        ),
+        (r#"{"cmd":"step","value":1.0}"#, "out_of_range"),
+        (r#"{"cmd":"step","value":-1e-4}"#, "out_of_range"),
+        (r#"{"cmd":"ramp","value":1e-4,"rate":-1}"#, "out_of_range"),
+        (
+            r#"{"cmd":"sine","offset":2e-4,"amplitude":3e-4,"frequency":1}"#,
+            "out_of_range",
+        ),
+        (
+            r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":1500}"#,
+            "out_of_range",
+        ),
+        (
+            r#"{"cmd":"triangle","offset":2e-4,"amplitude":1e-4,"frequency":true}"#,
+            "invalid_argument",
+        ),
+        (
+            r#"{"cmd":"chirp","offset":2e-4,"amplitude":1e-5,"f0":1,"f1":300,"duration":0}"#,
+            "out_of_range",
+        ),
+        (r#"{"cmd":"mode","mode":"fast"}"#, "invalid_argument"),
+        (r#"{"cmd":"mode","mode":4}"#, "invalid_argument"),
+        (r#"{"cmd":"gains","kp":-1,"ki":1}"#, "out_of_range"),
+        (r#"{"cmd":"gains","kp":"big","ki":1}"#, "invalid_argument"),
+        (r#"{"cmd":"gains","kp":1e4}"#, "invalid_argument"),
+        (r#"{"cmd":"record","action":"pause"}"#, "invalid_argument"),
+        (r#"{"cmd":"record"}"#, "invalid_argument"),
+        (r#"{"cmd":"subscribe","rate_hz":0}"#, "out_of_range"),
+        (r#"{"cmd":"subscribe","rate_hz":1e6}"#, "out_of_range"),
+        (
+            r#"{"cmd":"subscribe","rate_hz":"fast"}"#,
+            "invalid_argument",
+        ),
+        (r#"{"cmd":"subscribe"}"#, "invalid_argument"),
+        (r#"{"cmd":"status","verbose":true}"#, "invalid_argument"),
+    ];
+    let (rate, ()) = h.rate_during(|| {
+        for _ in 0..5 {
+            for (line, want) in cases {
+                let r = c.raw(line);
+                assert_eq!(code(&r), *want, "{line} → {r}");
+            }
+        }
+    });
+    assert_eq!(
+        observable(&h, &mut c),
+        before,
+        "a refusal changed something"
+    );
+    assert!(
+        rate > 0.9 * h.config.loop_.rate_hz,
+        "the loop slowed to {rate} Hz during the refusals"
+    );
+    // The connection survived all of it.
+    assert_eq!(c.status()["mode"], "2dof");
+    // In mode off a reference is not allowed.
+    c.ok(json!({"cmd": "stop"}));
+    let before = observable(&h, &mut c);
+    let r = c.req(json!({"cmd": "step", "value": 1e-4}));
+    assert_eq!(code(&r), "not_allowed");
+    assert_eq!(observable(&h, &mut c), before);
+}
+
+#[test]
+fn ids_are_echoed_on_success_and_refusal() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    for id in [json!(1), json!("abc"), json!({"n": [1, 2]}), json!(null)] {
+        let r = c.req(json!({"cmd": "status", "id": id}));
+        assert_eq!(r["ok"], true);
+        assert_eq!(r["id"], id);
+        let r = c.req(json!({"cmd": "nope", "id": id}));
+        assert_eq!(code(&r), "unknown_command");
+        assert_eq!(r["id"], id);
+        let r = c.req(json!({"cmd": "step", "value": 1e-4, "id": id}));
+        assert_eq!(code(&r), "not_allowed");
+        assert_eq!(r["id"], id);
+        let r = c.req(json!({"cmd": "mode", "mode": "pi", "id": id}));
+        assert_eq!(r["ok"], true);
+        assert_eq!(r["id"], id);
+        c.ok(json!({"cmd": "mode", "mode": "off"}));
+    }
+    let r = c.req(json!({"cmd": "status"}));
+    assert!(r.get("id").is_none(), "no id asked, none given: {r}");
+}
+
+#[test]
+fn a_mode_change_is_in_force_when_answered() {
+    let h = Harness::start();
+    for round in 0..20 {
+        let mut c = h.conn();
+        let r = c.ok(json!({"cmd": "mode", "mode": "2dof"}));
+        assert_eq!(r["mode"], "2dof");
+        let v = 1e-4 + round as f64 * 5e-6;
+        let r = c.ok(json!({"cmd": "step", "value": v}));
+        let described: f64 = r["reference"]
+            .as_str()
+            .and_then(|d| d.strip_prefix("step value="))
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{r}"));
+        assert!((described - v).abs() < 1e-15, "{r}");
+        assert_eq!(h.shared.mode(), Mode::TwoDof);
+        let r = c.ok(json!({"cmd": "mode", "mode": "current"}));
+        assert_eq!(r["reference"], "hold");
+        c.ok(json!({"cmd": "step", "value": 1.5}));
+        c.ok(json!({"cmd": "stop"}));
+        assert_eq!(h.shared.mode(), Mode::Off);
+        assert_eq!(c.status()["reference"], "off");
+    }
+    // The loop really follows: the reference reaches the samples.
+    let mut c = h.conn();
+    c.ok(json!({"cmd": "mode", "mode": "current"}));
+    c.ok(json!({"cmd": "step", "value": 2.0}));
+    h.wait_cycles(3);
+    assert_eq!(h.shared.last.load().reference, 2.0);
+    c.ok(json!({"cmd": "mode", "mode": "pi"}));
+    c.ok(json!({"cmd": "gains", "kp": 2.0e4, "ki": 1.0e5}));
+    let s = c.status();
+    assert_eq!(s["gains"], json!({"kp": 2.0e4, "ki": 1.0e5}));
+    c.ok(json!({"cmd": "sine", "offset": 2e-4, "amplitude": 1e-4, "frequency": 2.0}));
+    c.ok(json!({"cmd": "hold"}));
+    assert_eq!(c.status()["reference"], "hold");
+}
+
+#[test]
+fn status_has_the_spec_fields() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    h.wait_cycles(50);
+    let s = c.status();
+    for key in [
+        "mode",
+        "reference",
+        "position",
+        "position_filtered",
+        "current",
+    ] {
+        assert!(s.get(key).is_some(), "status lacks {key}: {s}");
+    }
+    let lp = &s["loop"];
+    assert_eq!(lp["rate_hz"], 2000.0);
+    assert!(lp["cycles"].as_u64().unwrap() >= 50);
+    for k in ["overruns", "missed_periods"] {
+        assert!(lp[k].is_u64(), "{k}: {lp}");
+    }
+    for h in ["wake_latency_us", "cycle_time_us"] {
+        for p in ["p50", "p99", "p999", "max"] {
+            assert!(lp[h][p].is_f64(), "loop.{h}.{p}: {lp}");
+        }
+        assert!(lp[h]["max"].as_f64() >= lp[h]["p50"].as_f64());
+    }
+    for k in ["file", "samples", "dropped", "recording", "error"] {
+        assert!(s["log"].get(k).is_some(), "log.{k}: {s}");
+    }
+    assert_eq!(s["daq"]["backend"], "mock");
+    assert!(s["daq"]["faults"]["timeouts"].is_u64());
+    for k in ["fifo", "priority", "mlocked", "cpu"] {
+        assert!(s["realtime"].get(k).is_some(), "realtime.{k}: {s}");
+    }
+}
+
+#[test]
+fn the_safe_state_resets_the_reference() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    c.ok(json!({"cmd": "mode", "mode": "pi"}));
+    c.ok(json!({"cmd": "step", "value": 2e-4}));
+    assert_eq!(c.status()["reference"], "step value=2e-4");
+    h.control.fault.store(true, SeqCst);
+    h.wait_cycles(5);
+    let s = c.status();
+    assert_eq!(s["mode"], "off");
+    assert_eq!(s["reference"], "off");
+    assert_eq!(s["safe_state"], true);
+    assert_eq!(
+        code(&c.req(json!({"cmd": "step", "value": 2e-4}))),
+        "not_allowed"
+    );
+}
+
+#[test]
+fn record_reaches_the_recorder() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    let r = c.ok(json!({"cmd": "record", "action": "start"}));
+    let f = r["file"].as_str().unwrap().to_string();
+    assert!(f.ends_with("run-0.mcap"), "{r}");
+    let s = c.status();
+    assert_eq!(s["log"]["recording"], true);
+    assert_eq!(s["log"]["file"], f.as_str());
+    let r = c.ok(json!({"cmd": "record", "action": "rotate"}));
+    assert!(r["file"].as_str().unwrap().ends_with("run-1.mcap"));
+    let r = c.ok(json!({"cmd": "record", "action": "stop"}));
+    assert_eq!(r["file"], Value::Null);
+    // The recorder's own refusal reaches the client with its message.
+    let r = c.req(json!({"cmd": "record", "action": "rotate"}));
+    assert_eq!(code(&r), "internal");
+    assert!(r["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("nothing to rotate"));
+}
+
+#[test]
+fn fifty_clients_at_once() {
+    let h = Harness::start();
+    h.conn().ok(json!({"cmd": "mode", "mode": "2dof"}));
+    let path = h.path.clone();
+    let (rate, results) = h.rate_during(|| {
+        let threads: Vec<_> = (0..50)
+            .map(|i| {
+                let path = path.clone();
+                std::thread::spawn(move || {
+                    let mut c = Conn::open(&path);
+                    let v = 1e-4 + i as f64 * 1e-6;
+                    for k in 0..5 {
+                        let r = c.req(json!({"cmd": "status", "id": [i, k]}));
+                        assert_eq!(r["id"], json!([i, k]));
+                        let r = c.req(json!({"cmd": "step", "value": v, "id": i}));
+                        assert_eq!(r["ok"], true, "{r}");
+                        assert_eq!(r["id"], i);
+                    }
+                    v
+                })
+            })
+            .collect();
+        threads
+            .into_iter()
+            .map(|t| t.join().unwrap())
+            .collect::<Vec<f64>>()
+    });
+    assert_eq!(results.len(), 50);
+    assert_eq!(h.control.applied.load(SeqCst), 1 + 250);
+    assert!(rate > 0.9 * 2000.0, "the loop ran at {rate} Hz");
+}
+
+#[test]
+fn clients_beyond_the_limit_get_busy_and_are_closed() {
+    let h = Harness::with(|_| {}, |ctx| ctx.max_clients = 3, Options::default());
+    let mut open: Vec<Conn> = (0..3).map(|_| h.conn()).collect();
+    for c in &mut open {
+        c.status();
+    }
+    let mut extra = h.conn();
+    let r = extra.read().expect("a refusal line");
+    assert_eq!(code(&r), "busy");
+    assert!(extra.read().is_none(), "the extra client is closed");
+    drop(open.pop());
+    let t0 = Instant::now();
+    loop {
+        let mut c = h.conn();
+        c.send_raw(r#"{"cmd":"status"}"#);
+        if c.read().unwrap()["ok"] == true {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "the slot never freed"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn a_full_queue_is_busy_and_a_hung_loop_is_internal() {
+    let h = Harness::with(
+        |_| {},
+        |ctx| ctx.apply_timeout = Duration::from_millis(200),
+        Options {
+            queue: 2,
+            ..Default::default()
+        },
+    );
+    h.control.paused.store(true, SeqCst);
+    std::thread::sleep(Duration::from_millis(5));
+    let mut c = h.conn();
+    for _ in 0..2 {
+        let t0 = Instant::now();
+        let r = c.req(json!({"cmd": "gains", "kp": 1.0, "ki": 1.0}));
+        assert_eq!(code(&r), "internal", "{r}");
+        assert!(t0.elapsed() >= Duration::from_millis(200));
+    }
+    let r = c.req(json!({"cmd": "gains", "kp": 1.0, "ki": 1.0}));
+    assert_eq!(code(&r), "busy", "{r}");
+    h.control.paused.store(false, SeqCst);
+    h.wait_cycles(3);
+    assert_eq!(
+        h.control.popped.load(SeqCst),
+        2,
+        "the refused command was queued"
+    );
+}
+
+#[test]
+fn subscribe_decimates_to_the_rate() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    let r = c.ok(json!({"cmd": "subscribe", "rate_hz": 100, "id": 9}));
+    assert_eq!(r["id"], 9);
+    let t0 = Instant::now();
+    let mut seqs = Vec::new();
+    while t0.elapsed() < Duration::from_secs(1) {
+        let v = c.read().unwrap();
+        let s = &v["sample"];
+        assert!(s["mode"].is_string(), "{v}");
+        for k in [
+            "seq",
+            "t",
+            "reference",
+            "position",
+            "position_filtered",
+            "error",
+            "u_ff",
+            "u_pi",
+            "current",
+            "flags",
+            "wake_latency_us",
+            "cycle_time_us",
+            "log_time_ns",
+        ] {
+            assert!(s.get(k).is_some(), "sample lacks {k}: {v}");
+        }
+        seqs.push(s["seq"].as_u64().unwrap());
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    let gaps: Vec<u64> = seqs.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(gaps.iter().all(|&g| g == 20), "gaps {gaps:?}");
+    let rate = seqs.len() as f64 / elapsed;
+    assert!((80.0..=120.0).contains(&rate), "{rate} samples/s");
+    // Requests still work on a subscribed connection.
+    c.send_raw(r#"{"cmd":"status","id":"s"}"#);
+    let t0 = Instant::now();
+    loop {
+        let v = c.read().unwrap();
+        if v.get("sample").is_none() {
+            assert_eq!(v["id"], "s");
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(2));
+    }
+    // The blocking client's iterator sees the same stream.
+    let sub = Client::connect(&h.path).unwrap().subscribe(50.0).unwrap();
+    let got: Vec<_> = sub.take(5).map(|s| s.unwrap().seq).collect();
+    assert!(got.windows(2).all(|w| w[1] - w[0] == 40), "{got:?}");
+}
+
+#[test]
+fn a_subscriber_that_never_reads_blocks_no_one() {
+    let h = Harness::start();
+    let mut stalled = Vec::new();
+    for _ in 0..8 {
+        let mut c = h.conn();
+        c.send_raw(r#"{"cmd":"subscribe","rate_hz":2000}"#);
+        stalled.push(c);
+    }
+    // Let the stalled clients' socket buffers and queues fill.
+    std::thread::sleep(Duration::from_secs(1));
+    let rss0 = rss_bytes();
+    let mut c = h.conn();
+    let mut reader = h.conn();
+    reader.ok(json!({"cmd": "subscribe", "rate_hz": 200}));
+    let (rate, worst) = h.rate_during(|| {
+        let mut worst = Duration::ZERO;
+        let t0 = Instant::now();
+        let mut last_seq = None;
+        while t0.elapsed() < Duration::from_secs(3) {
+            let t = Instant::now();
+            c.status();
+            worst = worst.max(t.elapsed());
+            for _ in 0..10 {
+                let v = reader.read().unwrap();
+                let seq = v["sample"]["seq"].as_u64().unwrap();
+                if let Some(p) = last_seq {
+                    assert_eq!(seq - p, 10, "the reading subscriber lost samples");
+                }
+                last_seq = Some(seq);
+            }
+        }
+        worst
+    });
+    let grown = rss_bytes().saturating_sub(rss0);
+    assert!(rate > 0.9 * 2000.0, "the loop ran at {rate} Hz");
+    assert!(
+        worst < Duration::from_millis(250),
+        "a status took {worst:?}"
+    );
+    assert!(grown < 8 << 20, "memory grew by {grown} bytes in 3 s");
+    // The stalled ones are still connected and get fresh samples once they read.
+    let c0 = h.shared.cycles.load(SeqCst);
+    let s = &mut stalled[0];
+    let mut buf = vec![0u8; 1 << 20];
+    let t0 = Instant::now();
+    let mut fresh = false;
+    while t0.elapsed() < Duration::from_secs(5) && !fresh {
+        let n = s.reader.get_mut().read(&mut buf).unwrap();
+        assert!(n > 0);
+        let text = String::from_utf8_lossy(&buf[..n]);
+        fresh = text
+            .lines()
+            .rev()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .any(|v| v["sample"]["seq"].as_u64().is_some_and(|q| q >= c0));
+    }
+    assert!(fresh, "a drained subscriber never saw a fresh sample");
+}
+
+#[test]
+fn an_over_long_line_is_refused_and_closes() {
+    let h = Harness::start();
+    // Exactly the limit is fine.
+    let mut c = h.conn();
+    let pad = 64 * 1024 - r#"{"cmd":"status","id":""}"#.len();
+    let line = format!(r#"{{"cmd":"status","id":"{}"}}"#, "x".repeat(pad));
+    assert_eq!(line.len(), 64 * 1024);
+    let r = c.raw(&line);
+    assert_eq!(r["ok"], true);
+    // One byte more is not.
+    let line = format!(r#"{{"cmd":"status","id":"{}"}}"#, "x".repeat(pad + 1));
+    let r = c.raw(&line);
+    assert_eq!(code(&r), "invalid_argument");
+    assert!(c.read().is_none(), "the connection stays open");
+    // Without a newline at all, too.
+    let mut c = h.conn();
+    let _ = c.writer.write_all(&vec![b' '; 200 * 1024]);
+    let r = c.read().unwrap();
+    assert_eq!(code(&r), "invalid_argument");
+    assert!(c.read().is_none());
+    h.conn().status();
+}
+
+#[test]
+fn readonly_group_members_get_status_and_subscribe_only() {
+    let me_gid = nix::unistd::getegid().as_raw();
+    let h = Harness::with(
+        |_| {},
+        |ctx| {
+            ctx.access = AccessPolicy {
+                readonly_gid: Some(me_gid),
+                exempt_privileged: false,
+                ..AccessPolicy::open()
+            }
+        },
+        Options::default(),
+    );
+    let mut c = h.conn();
+    let popped = h.control.popped.load(SeqCst);
+    for req in [
+        json!({"cmd": "mode", "mode": "pi"}),
+        json!({"cmd": "stop"}),
+        json!({"cmd": "hold"}),
+        json!({"cmd": "gains", "kp": 1.0, "ki": 1.0}),
+        json!({"cmd": "record", "action": "start"}),
+    ] {
+        let r = c.req(req.clone());
+        assert_eq!(code(&r), "not_allowed", "{req} → {r}");
+        assert!(r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("read-only"));
+    }
+    assert_eq!(h.control.popped.load(SeqCst), popped);
+    assert!(!msmd::log::RecorderControl::status(&*h.recorder).recording);
+    c.status();
+    c.ok(json!({"cmd": "subscribe", "rate_hz": 10}));
+    assert!(c.read().unwrap().get("sample").is_some());
+}
+
+#[test]
+fn the_client_reports_the_daemons_code_and_message() {
+    let h = Harness::start();
+    let mut c = Client::connect(&h.path).unwrap();
+    let e = c
+        .request(&json!({"cmd": "step", "value": 1e-4}))
+        .unwrap_err();
+    assert_eq!(e.code(), Some(ErrorCode::NotAllowed));
+    assert!(e.to_string().contains("mode is off"), "{e}");
+    let s = c.request(&json!({"cmd": "status"})).unwrap();
+    assert_eq!(s["mode"], "off");
+    let e = Client::connect(h.dir.path().join("nothing.sock"))
+        .err()
+        .unwrap();
+    assert!(matches!(e, ClientError::Connect { .. }), "{e}");
+    assert!(e.to_string().contains("nothing.sock"));
+}
+
+fn socket_cfg(dir: &std::path::Path) -> SocketConfig {
+    SocketConfig {
+        path: dir.join("sub/dir/msmd.sock"),
+        ..SocketConfig::default()
+    }
+}
+
+#[test]
+fn bind_creates_the_directory_and_applies_mode_and_group() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = socket_cfg(dir.path());
+    let l = bind(&cfg).unwrap();
+    let meta = std::fs::metadata(&cfg.path).unwrap();
+    assert_eq!(meta.permissions().mode() & 0o777, 0o660);
+    drop(l);
+    cfg.mode = "0600".into();
+    let daemon = nix::unistd::Group::from_name("daemon")
+        .unwrap()
+        .expect("group daemon");
+    cfg.group = "daemon".into();
+    let _l = bind(&cfg).unwrap();
+    let meta = std::fs::metadata(&cfg.path).unwrap();
+    assert_eq!(meta.permissions().mode() & 0o777, 0o600);
+    assert_eq!(meta.gid(), daemon.gid.as_raw());
+}
+
+#[test]
+fn bind_refuses_bad_groups_modes_and_foreign_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = socket_cfg(dir.path());
+    cfg.group = "no-such-group-msmd".into();
+    let e = bind(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("no-such-group-msmd") && e.contains("socket.group"),
+        "{e}"
+    );
+    let mut cfg = socket_cfg(dir.path());
+    cfg.mode = "rw-rw----".into();
+    let e = bind(&cfg).unwrap_err().to_string();
+    assert!(e.contains("socket.mode"), "{e}");
+    let cfg = SocketConfig {
+        path: dir.path().join("plain-file"),
+        ..SocketConfig::default()
+    };
+    std::fs::write(&cfg.path, "keep me").unwrap();
+    let e = bind(&cfg).unwrap_err().to_string();
+    assert!(e.contains("not a socket"), "{e}");
+    assert_eq!(std::fs::read_to_string(&cfg.path).unwrap(), "keep me");
+}
+
+#[test]
+fn a_stale_socket_is_removed_and_a_live_daemon_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = socket_cfg(dir.path());
+    // A daemon that died: its socket file remains, nobody accepts.
+    std::fs::create_dir_all(cfg.path.parent().unwrap()).unwrap();
+    drop(std::os::unix::net::UnixListener::bind(&cfg.path).unwrap());
+    assert!(cfg.path.exists());
+    let live = bind(&cfg).expect("the stale socket is replaced");
+    // A second daemon on the same path while the first is live.
+    let e = bind(&cfg).unwrap_err().to_string();
+    assert!(e.contains("another daemon is live"), "{e}");
+    // The first one's socket was left alone: it still accepts.
+    let _c = std::os::unix::net::UnixStream::connect(&cfg.path).unwrap();
+    let (_s, _) = {
+        live.set_nonblocking(false).unwrap();
+        live.accept().unwrap()
+    };
+}
+
+#[test]
+fn the_server_stops_on_shutdown() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    c.status();
+    let path = h.path.clone();
+    drop(h);
+    assert!(
+        c.read().is_none(),
+        "open connections are closed at shutdown"
+    );
+    let e = std::os::unix::net::UnixStream::connect(&path);
+    assert!(
+        e.is_err() || {
+            let mut s = e.unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+            let _ = s.write_all(b"{\"cmd\":\"status\"}\n");
+            let mut b = [0u8; 1];
+            matches!(s.read(&mut b), Ok(0) | Err(_))
+        }
+    );
+}
