@@ -511,10 +511,18 @@ fn sample_text(s: &Sample) -> String {
         mode,
         reference,
         units::fmt_position(s.position as f64),
-        units::fmt_position(s.error as f64),
+        position_error(s),
         units::fmt_current(s.current as f64),
         flag_text(s.flags)
     )
+}
+
+/// The PI's error in lab units; only position modes have one.
+fn position_error(s: &Sample) -> String {
+    match s.mode() {
+        Some(m) if m.is_position() => units::fmt_position(s.error as f64),
+        _ => "-".into(),
+    }
 }
 
 fn flag_text(flags: u8) -> String {
@@ -666,7 +674,9 @@ fn watch_terminal(
         loop {
             match rx.try_recv() {
                 Ok(Event::Sample(s)) => {
-                    worst_error = worst_error.max((s.error as f64).abs());
+                    if s.mode().is_some_and(|m| m.is_position()) {
+                        worst_error = worst_error.max((s.error as f64).abs());
+                    }
                     latest = Some(s);
                     seen += 1;
                 }
@@ -730,7 +740,7 @@ fn watch_terminal(
                     &mut out,
                     &format!(
                         "error       {}   (largest seen {})",
-                        units::fmt_position(s.error as f64),
+                        position_error(s),
                         units::fmt_position(worst_error)
                     ),
                 )?;
