@@ -431,6 +431,9 @@ fn a_subscriber_that_never_reads_blocks_no_one() {
         worst
     });
     let grown = rss_bytes().saturating_sub(rss0);
+    println!(
+        "8 stalled subscribers: loop {rate:.0} Hz, worst status {worst:?}, RSS grew {grown} B in 3 s"
+    );
     assert!(rate > 0.9 * 2000.0, "the loop ran at {rate} Hz");
     assert!(
         worst < Duration::from_millis(250),
@@ -626,4 +629,34 @@ fn the_server_stops_on_shutdown() {
             matches!(s.read(&mut b), Ok(0) | Err(_))
         }
     );
+}
+
+/// Round-trip times as a client sees them (printed; bounds are loose sanity
+/// checks for a shared machine, not a benchmark).
+#[test]
+fn request_latency() {
+    let h = Harness::start();
+    let mut c = Client::connect(&h.path).unwrap();
+    c.request(&json!({"cmd": "mode", "mode": "2dof"})).unwrap();
+    let mut measure = |req: Value, n: usize| {
+        let mut t: Vec<f64> = (0..n)
+            .map(|_| {
+                let t0 = Instant::now();
+                c.request(&req).unwrap();
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        (t[n / 2], t[n * 99 / 100])
+    };
+    let (s50, s99) = measure(json!({"cmd": "status"}), 500);
+    let (m50, m99) = measure(json!({"cmd": "step", "value": 2e-4}), 200);
+    println!("status round trip: p50 {s50:.3} ms, p99 {s99:.3} ms");
+    println!("step round trip (applied by the loop): p50 {m50:.3} ms, p99 {m99:.3} ms");
+    // A motion command waits for two loop cycles (1 ms at 2 kHz) at least.
+    assert!(
+        m50 >= 1.0,
+        "a step was confirmed before the loop could apply it"
+    );
+    assert!(s99 < 50.0 && m99 < 100.0);
 }

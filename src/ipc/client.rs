@@ -186,7 +186,7 @@ impl Iterator for Subscription {
             match parse_sample(&v) {
                 Some(r) => return Some(r.map_err(ClientError::Protocol)),
                 None if v.get("ok") == Some(&Value::Bool(false)) => {
-                    return Some(into_result(v).map(|_| Sample::default()))
+                    return into_result(v).err().map(Err);
                 }
                 None => continue,
             }

@@ -232,20 +232,44 @@ pub async fn serve(
                     }
                 };
                 let ctx = ctx.clone();
-                if ctx.state.clients.fetch_add(1, AcqRel) >= ctx.max_clients {
-                    ctx.state.clients.fetch_sub(1, AcqRel);
+                let Some(slot) = ClientSlot::take(&ctx) else {
                     tasks.spawn(refuse_busy(stream, ctx.max_clients));
                     continue;
-                }
+                };
                 tasks.spawn(async move {
+                    let _slot = slot;
                     connection(&ctx, stream).await;
-                    ctx.state.clients.fetch_sub(1, AcqRel);
                 });
             }
         }
     }
     tasks.shutdown().await;
     Ok(())
+}
+
+/// One of the `max_clients` places, given back however the connection ends.
+struct ClientSlot(Arc<ServerContext>);
+
+impl ClientSlot {
+    fn take(ctx: &Arc<ServerContext>) -> Option<ClientSlot> {
+        let n = &ctx.state.clients;
+        let mut cur = n.load(Acquire);
+        loop {
+            if cur >= ctx.max_clients {
+                return None;
+            }
+            match n.compare_exchange_weak(cur, cur + 1, AcqRel, Acquire) {
+                Ok(_) => return Some(ClientSlot(ctx.clone())),
+                Err(now) => cur = now,
+            }
+        }
+    }
+}
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        self.0.state.clients.fetch_sub(1, AcqRel);
+    }
 }
 
 async fn refuse_busy(mut stream: UnixStream, max: usize) {
@@ -599,7 +623,8 @@ async fn motion(
             return Err(Refusal::new(
                 ErrorCode::Internal,
                 format!(
-                    "the control loop did not apply the command within {} ms",
+                    "the control loop did not apply the command within {} ms \
+                     (it is queued and may still take effect)",
                     ctx.apply_timeout.as_millis()
                 ),
             ));
