@@ -202,8 +202,9 @@ fn watch_prints_lines_when_not_a_terminal() {
         .iter()
         .map(|l| l.split_whitespace().nth(1).unwrap().parse().unwrap())
         .collect();
+    // Printed to the millisecond: t = seq / 2000 rounds either way.
     for w in times.windows(2) {
-        assert!((w[1] - w[0] - 0.02).abs() < 1e-9, "{times:?}");
+        assert!((w[1] - w[0] - 0.02).abs() < 1.1e-3, "{times:?}");
     }
     assert!(out.lines().next().unwrap().starts_with("loop "), "{out}");
     ok(&h, &["mode", "pi"]);
