@@ -395,6 +395,13 @@ async fn stream_samples(
             Some(n) if s.seq - n < every => n + every,
             _ => s.seq + every,
         });
+        if tx.capacity() == 0 {
+            // The client is not reading: drop without the cost of serializing.
+            if tx.is_closed() {
+                return;
+            }
+            continue;
+        }
         match tx.try_send(sample_line(&s)) {
             Ok(()) | Err(mpsc::error::TrySendError::Full(_)) => {}
             Err(mpsc::error::TrySendError::Closed(_)) => return,
