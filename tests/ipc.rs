@@ -100,7 +100,7 @@ fn every_refusal_has_its_code_and_changes_nothing() {
         "a refusal changed something"
     );
     assert!(
-        rate > 0.8 * h.config.loop_.rate_hz,
+        rate > h.min_rate(),
         "the loop slowed to {rate} Hz during the refusals"
     );
     // The connection survived all of it.
@@ -283,9 +283,7 @@ fn fifty_clients_at_once() {
     });
     assert_eq!(results.len(), 50);
     assert_eq!(h.control.applied.load(SeqCst), 1 + 250);
-    // The stand-in loop is an ordinary thread sharing two cores with 50 clients
-    // and the other tests; the real loop's rate is checked end to end with msmd.
-    assert!(rate > 0.7 * 2000.0, "the loop ran at {rate} Hz");
+    assert!(rate > h.min_rate(), "the loop ran at {rate} Hz");
 }
 
 #[test]
@@ -352,6 +350,7 @@ fn subscribe_decimates_to_the_rate() {
     let r = c.ok(json!({"cmd": "subscribe", "rate_hz": 100, "id": 9}));
     assert_eq!(r["id"], 9);
     let t0 = Instant::now();
+    let c0 = h.shared.cycles.load(SeqCst);
     let mut seqs = Vec::new();
     while t0.elapsed() < Duration::from_secs(1) {
         let v = c.read().unwrap();
@@ -376,11 +375,16 @@ fn subscribe_decimates_to_the_rate() {
         }
         seqs.push(s["seq"].as_u64().unwrap());
     }
-    let elapsed = t0.elapsed().as_secs_f64();
+    let cycles = h.shared.cycles.load(SeqCst) - c0;
     let gaps: Vec<u64> = seqs.windows(2).map(|w| w[1] - w[0]).collect();
     assert!(gaps.iter().all(|&g| g == 20), "gaps {gaps:?}");
-    let rate = seqs.len() as f64 / elapsed;
-    assert!((80.0..=120.0).contains(&rate), "{rate} samples/s");
+    // One sample per 20 loop cycles (2 kHz / 100 Hz), however fast the loop ran.
+    let expected = cycles as f64 / 20.0;
+    assert!(
+        (seqs.len() as f64 - expected).abs() <= 3.0,
+        "{} samples in {cycles} cycles",
+        seqs.len()
+    );
     // Requests still work on a subscribed connection.
     c.send_raw(r#"{"cmd":"status","id":"s"}"#);
     let t0 = Instant::now();

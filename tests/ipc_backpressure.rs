@@ -48,9 +48,7 @@ fn a_subscriber_that_never_reads_blocks_no_one() {
     println!(
         "8 stalled subscribers: loop {rate:.0} Hz, worst status {worst:?}, RSS grew {grown} B in 3 s"
     );
-    // The stand-in loop is an ordinary-priority thread of a debug build sharing two
-    // cores with 8 × 2 kHz of sample serialization; the real loop is SCHED_FIFO.
-    assert!(rate > 0.7 * 2000.0, "the loop ran at {rate} Hz");
+    assert!(rate > h.min_rate(), "the loop ran at {rate} Hz");
     assert!(
         worst < Duration::from_millis(250),
         "a status took {worst:?}"

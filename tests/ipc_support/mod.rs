@@ -77,6 +77,8 @@ pub struct Harness {
     pub control: Arc<LoopControl>,
     pub recorder: Arc<TestRecorder>,
     pub ctx: Arc<ServerContext>,
+    /// Whether the stand-in loop got SCHED_FIFO.
+    fifo: Arc<AtomicBool>,
     loop_thread: Option<std::thread::JoinHandle<()>>,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     server: Option<std::thread::JoinHandle<std::io::Result<()>>>,
@@ -134,9 +136,13 @@ impl Harness {
         .unwrap();
         edit_ctx(&mut ctx);
         let ctx = Arc::new(ctx);
+        let fifo = Arc::new(AtomicBool::new(false));
         let loop_thread = {
             let (config, shared, control) = (config.clone(), shared.clone(), control.clone());
-            std::thread::spawn(move || control_thread(config, shared, consumer, live, control))
+            let fifo = fifo.clone();
+            std::thread::spawn(move || {
+                control_thread(config, shared, consumer, live, control, fifo)
+            })
         };
         let listener = bind(&config.socket).unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
@@ -162,6 +168,7 @@ impl Harness {
             control,
             recorder,
             ctx,
+            fifo,
             loop_thread: Some(loop_thread),
             shutdown: Some(tx),
             server: Some(server),
@@ -185,6 +192,14 @@ impl Harness {
 
     pub fn conn(&self) -> Conn {
         Conn::open(&self.path)
+    }
+
+    /// The lowest loop rate a test accepts: 95 % of nominal when the stand-in loop
+    /// runs SCHED_FIFO like the daemon's, 70 % when it had to share the CPU at normal
+    /// priority with everything else on the machine.
+    pub fn min_rate(&self) -> f64 {
+        let share = if self.fifo.load(SeqCst) { 0.95 } else { 0.7 };
+        share * self.config.loop_.rate_hz
     }
 
     /// Cycles per second over `f`, and what `f` returned.
@@ -213,13 +228,22 @@ impl Drop for Harness {
     }
 }
 
+/// SCHED_FIFO for the calling thread, as the daemon's loop has it, when permitted.
+fn become_fifo() -> bool {
+    let param = libc::sched_param { sched_priority: 20 };
+    // SAFETY: sched_setscheduler on the calling thread (pid 0) with a valid param.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+}
+
 fn control_thread(
     cfg: Config,
     shared: Arc<LoopShared>,
     mut commands: rtrb::Consumer<Command>,
     live: tokio::sync::broadcast::Sender<Sample>,
     control: Arc<LoopControl>,
+    fifo: Arc<AtomicBool>,
 ) {
+    fifo.store(become_fifo(), SeqCst);
     let mut ctl = Controller::new(&cfg);
     let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
     let period = Duration::from_secs_f64(1.0 / cfg.loop_.rate_hz);
