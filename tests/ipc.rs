@@ -10,7 +10,7 @@ use msmd::ipc::client::{Client, ClientError};
 use msmd::ipc::server::bind;
 use msmd::ipc::{AccessPolicy, ErrorCode};
 use serde_json::{json, Value};
-use std::io::{Read, Write};
+use std::io::Write;
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::sync::atomic::Ordering::SeqCst;
 use std::time::{Duration, Instant};
@@ -562,16 +562,42 @@ fn the_server_stops_on_shutdown() {
         c.read().is_none(),
         "open connections are closed at shutdown"
     );
-    let e = std::os::unix::net::UnixStream::connect(&path);
-    assert!(
-        e.is_err() || {
-            let mut s = e.unwrap();
-            s.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
-            let _ = s.write_all(b"{\"cmd\":\"status\"}\n");
-            let mut b = [0u8; 1];
-            matches!(s.read(&mut b), Ok(0) | Err(_))
+    assert!(!path.exists(), "the socket file is removed at shutdown");
+}
+
+/// SO_PEERCRED: the peer's uid and pid are logged with each motion command.
+#[test]
+fn motion_commands_log_the_peer() {
+    #[derive(Clone, Default)]
+    struct Buffer(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+    impl Write for Buffer {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
         }
-    );
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    let buf = Buffer::default();
+    let writer = buf.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .finish();
+    tracing::subscriber::set_global_default(subscriber).unwrap();
+    let h = Harness::start();
+    let mut c = h.conn();
+    c.ok(json!({"cmd": "mode", "mode": "pi"}));
+    let text = String::from_utf8(buf.0.lock().unwrap().clone()).unwrap();
+    let line = text
+        .lines()
+        .find(|l| l.contains("command queued") && l.contains(r#""mode":"pi""#))
+        .unwrap_or_else(|| panic!("no log line for the command in {text}"));
+    let uid = nix::unistd::getuid().as_raw();
+    let pid = std::process::id();
+    assert!(line.contains(&format!("uid={uid}")), "{line}");
+    assert!(line.contains(&format!("pid=Some({pid})")), "{line}");
 }
 
 /// Round-trip times as a client sees them (printed; bounds are loose sanity

@@ -209,12 +209,16 @@ impl Drop for AbortOnDrop {
 }
 
 /// Serve clients on `listener` until `shutdown` resolves; then every connection is
-/// closed and the function returns.
+/// closed, the socket file is removed and the function returns.
 pub async fn serve(
     ctx: Arc<ServerContext>,
     listener: UnixListener,
     shutdown: impl Future,
 ) -> io::Result<()> {
+    let path = listener
+        .local_addr()?
+        .as_pathname()
+        .map(|p| p.to_path_buf());
     let mut tasks = JoinSet::new();
     tokio::pin!(shutdown);
     loop {
@@ -244,6 +248,12 @@ pub async fn serve(
         }
     }
     tasks.shutdown().await;
+    drop(listener);
+    if let Some(p) = path {
+        if let Err(e) = std::fs::remove_file(&p) {
+            tracing::warn!(path = %p.display(), "cannot remove the socket: {e}");
+        }
+    }
     Ok(())
 }
 
