@@ -629,3 +629,27 @@ fn request_latency() {
     );
     assert!(s99 < 50.0 && m99 < 100.0);
 }
+
+#[test]
+fn an_unknown_readonly_group_is_named() {
+    let mut cfg = msmd::config::Config::default();
+    cfg.socket.readonly_group = "no-such-group-msmd".into();
+    let shared = std::sync::Arc::new(msmd::rt::shared::LoopShared::new(2000.0, "mock", Mode::Off));
+    let (producer, _consumer) = rtrb::RingBuffer::new(4);
+    let (live, _) = tokio::sync::broadcast::channel(4);
+    let recorder = std::sync::Arc::new(ipc_support::TestRecorder::default());
+    let e = msmd::ipc::ServerContext::new(
+        cfg,
+        shared,
+        msmd::rt::shared::CommandSender::new(producer),
+        recorder,
+        live,
+    )
+    .err()
+    .expect("refused");
+    let e = e.to_string();
+    assert!(
+        e.contains("no-such-group-msmd") && e.contains("socket.readonly_group"),
+        "{e}"
+    );
+}
