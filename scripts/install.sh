@@ -1,0 +1,256 @@
+#!/usr/bin/env bash
+# Install msmd as a systemd service (docs/service.md, "Install with scripts/install.sh").
+#
+#   [DESTDIR=/tmp/root] [PREFIX=/usr/local] scripts/install.sh [options]
+#
+# Options:
+#   --uninstall       remove what this script installs; keeps /etc/msmd (your config),
+#                     /var/lib/msmd (the logs) and the msmd user and group, and says so
+#   --no-build        do not run cargo; take the binaries from target/release
+#   --bin-dir DIR     take the binaries from DIR (implies --no-build), e.g. target/debug
+#   --prefix P        same as PREFIX=P (default /usr/local)
+#   --unit-dir DIR    where the unit files go (default /etc/systemd/system;
+#                     e.g. $PREFIX/lib/systemd/system)
+#   -h, --help        this text
+#
+# Files (below $DESTDIR):
+#   $PREFIX/bin/msmd                       0755
+#   $PREFIX/bin/msmctl                     0755
+#   $UNIT_DIR/msmd.service                 0644  ExecStart rewritten to $PREFIX/bin/msmd
+#   $UNIT_DIR/msmd@.service                0644  ExecStart rewritten to $PREFIX/bin/msmd
+#   /etc/udev/rules.d/60-msmd.rules        0644
+#   $PREFIX/share/doc/msmd/service.md      0644
+#   $PREFIX/share/doc/msmd/msmd.toml       0644  the built-in defaults, for reference
+#   /etc/msmd/msmd.toml                    0644  only if absent: never overwrites a config
+# and, as root without DESTDIR, the system group and user msmd.
+#
+# Idempotent: an unchanged file is not rewritten (same content, mode and mtime), so a second
+# run changes nothing.
+set -euo pipefail
+
+die() {
+    echo "install.sh: error: $*" >&2
+    exit 2
+}
+
+usage() {
+    sed -n '2,/^set -euo/p' "$0" | sed -e '$d' -e 's/^# \{0,1\}//'
+}
+
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+destdir=${DESTDIR:-}
+prefix=${PREFIX:-/usr/local}
+unit_dir=/etc/systemd/system
+uninstall=0
+build=1
+bin_dir=
+
+while [ $# -gt 0 ]; do
+    case $1 in
+    --uninstall) uninstall=1 ;;
+    --no-build) build=0 ;;
+    --bin-dir)
+        [ $# -ge 2 ] || die "--bin-dir needs a directory"
+        bin_dir=$2
+        build=0
+        shift
+        ;;
+    --bin-dir=*)
+        bin_dir=${1#--bin-dir=}
+        build=0
+        ;;
+    --prefix)
+        [ $# -ge 2 ] || die "--prefix needs a path"
+        prefix=$2
+        shift
+        ;;
+    --prefix=*) prefix=${1#--prefix=} ;;
+    --unit-dir)
+        [ $# -ge 2 ] || die "--unit-dir needs a directory"
+        unit_dir=$2
+        shift
+        ;;
+    --unit-dir=*) unit_dir=${1#--unit-dir=} ;;
+    -h | --help)
+        usage
+        exit 0
+        ;;
+    *) die "unknown option '$1' (see --help)" ;;
+    esac
+    shift
+done
+
+case $prefix in
+/*) ;;
+*) die "PREFIX must be an absolute path, got '$prefix'" ;;
+esac
+case $unit_dir in
+/*) ;;
+*) die "--unit-dir must be an absolute path, got '$unit_dir'" ;;
+esac
+if [ -n "$destdir" ]; then
+    case $destdir in
+    /*) ;;
+    *) die "DESTDIR must be an absolute path, got '$destdir'" ;;
+    esac
+    destdir=${destdir%/}
+fi
+
+bin_path=$prefix/bin
+doc_dir=$prefix/share/doc/msmd
+udev_dir=/etc/udev/rules.d
+config=/etc/msmd/msmd.toml
+
+# The installed files: source, target (without DESTDIR), mode. Units are filtered (below).
+files=(
+    "BIN/msmd|$bin_path/msmd|0755"
+    "BIN/msmctl|$bin_path/msmctl|0755"
+    "UNIT/msmd.service|$unit_dir/msmd.service|0644"
+    "UNIT/msmd@.service|$unit_dir/msmd@.service|0644"
+    "$repo/systemd/60-msmd.rules|$udev_dir/60-msmd.rules|0644"
+    "$repo/docs/service.md|$doc_dir/service.md|0644"
+    "$repo/config/msmd.toml|$doc_dir/msmd.toml|0644"
+)
+
+is_root() { [ "$(id -u)" -eq 0 ]; }
+live_system() { [ -z "$destdir" ] && is_root && [ -d /run/systemd/system ]; }
+
+units_changed=0
+rules_changed=0
+note_change() {
+    case $1 in
+    *.service) units_changed=1 ;;
+    *.rules) rules_changed=1 ;;
+    esac
+}
+
+# install_file SRC TARGET MODE: copy unless the target already has this content and mode.
+install_file() {
+    local src=$1 target=$2 mode=$3 dst=$destdir$2
+    if [ -f "$dst" ] && cmp -s "$src" "$dst" && [ "$(stat -c %a "$dst")" = "${mode#0}" ]; then
+        echo "unchanged  $target"
+        return
+    fi
+    install -d -m 0755 "$(dirname "$dst")"
+    install -m "$mode" "$src" "$dst"
+    echo "installed  $target"
+    note_change "$target"
+}
+
+do_uninstall() {
+    if live_system; then
+        local units
+        units=$(systemctl list-units --all --plain --no-legend 'msmd.service' 'msmd@*.service' | awk '{print $1}')
+        for u in $units; do
+            systemctl disable --now "$u" >/dev/null 2>&1 || true
+            echo "stopped    $u"
+        done
+        if systemctl is-enabled --quiet msmd.service 2>/dev/null; then
+            systemctl disable msmd.service >/dev/null
+            echo "disabled   msmd.service"
+        fi
+    fi
+    local entry target
+    for entry in "${files[@]}"; do
+        target=${entry#*|}
+        target=${target%|*}
+        if [ -e "$destdir$target" ] || [ -L "$destdir$target" ]; then
+            rm -f "$destdir$target"
+            echo "removed    $target"
+            note_change "$target"
+        fi
+    done
+    if [ -d "$destdir$doc_dir" ] && rmdir "$destdir$doc_dir" 2>/dev/null; then
+        echo "removed    $doc_dir/"
+    fi
+    if live_system; then
+        [ $units_changed -eq 0 ] || systemctl daemon-reload
+        [ $rules_changed -eq 0 ] || ! command -v udevadm >/dev/null || udevadm control --reload
+    fi
+    echo "kept       /etc/msmd (your configuration) and /var/lib/msmd (the logs);"
+    echo "           remove them by hand if you want: rm -r /etc/msmd /var/lib/msmd"
+    if [ -z "$destdir" ] && getent passwd msmd >/dev/null; then
+        echo "kept       user and group msmd (they own the logs); remove: userdel msmd; groupdel msmd"
+    fi
+}
+
+if [ $uninstall -eq 1 ]; then
+    do_uninstall
+    exit 0
+fi
+
+if [ $build -eq 1 ]; then
+    command -v cargo >/dev/null || die "cargo not found; build elsewhere and use --bin-dir DIR"
+    echo "building   cargo build --release --locked --bins"
+    (cd "$repo" && cargo build --quiet --release --locked --bins)
+fi
+if [ -z "$bin_dir" ]; then
+    bin_dir=${CARGO_TARGET_DIR:-$repo/target}/release
+fi
+for b in msmd msmctl; do
+    [ -x "$bin_dir/$b" ] || die "no executable $bin_dir/$b (build first, or drop --no-build)"
+done
+for f in systemd/msmd.service systemd/msmd@.service systemd/60-msmd.rules docs/service.md config/msmd.toml; do
+    [ -f "$repo/$f" ] || die "missing $repo/$f"
+done
+
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+for u in msmd.service msmd@.service; do
+    sed -e "s|^ExecStart=/usr/bin/msmd |ExecStart=$bin_path/msmd |" \
+        -e "s|file:///usr/share/doc/msmd/|file://$doc_dir/|" \
+        "$repo/systemd/$u" >"$work/$u"
+    grep -q "^ExecStart=$bin_path/msmd " "$work/$u" || die "could not rewrite ExecStart in systemd/$u"
+done
+
+for entry in "${files[@]}"; do
+    IFS='|' read -r src target mode <<<"$entry"
+    case $src in
+    BIN/*) src=$bin_dir/${src#BIN/} ;;
+    UNIT/*) src=$work/${src#UNIT/} ;;
+    esac
+    install_file "$src" "$target" "$mode"
+done
+
+if [ -e "$destdir$config" ]; then
+    echo "kept       $config (exists; never overwritten)"
+else
+    install -d -m 0755 "$destdir$(dirname "$config")"
+    install -m 0644 "$repo/config/msmd.toml" "$destdir$config"
+    echo "installed  $config (the defaults: mock backend)"
+fi
+
+if [ -n "$destdir" ]; then
+    echo "skipped    user and group msmd: DESTDIR is set (create them on the target system)"
+elif ! is_root; then
+    echo "skipped    user and group msmd: not root (run again as root, or: groupadd --system msmd;"
+    echo "           useradd --system --gid msmd --home-dir /var/lib/msmd --shell /usr/sbin/nologin msmd)"
+else
+    if getent group msmd >/dev/null; then
+        echo "unchanged  group msmd"
+    else
+        groupadd --system msmd
+        echo "created    group msmd"
+    fi
+    if getent passwd msmd >/dev/null; then
+        echo "unchanged  user msmd"
+    else
+        useradd --system --gid msmd --home-dir /var/lib/msmd --no-create-home \
+            --shell /usr/sbin/nologin --comment "msmd control daemon" msmd
+        echo "created    user msmd"
+    fi
+fi
+
+if live_system; then
+    if [ $units_changed -eq 1 ]; then
+        systemctl daemon-reload
+        echo "reloaded   systemd units"
+    fi
+    if [ $rules_changed -eq 1 ] && command -v udevadm >/dev/null; then
+        udevadm control --reload
+        udevadm trigger --subsystem-match=iio --subsystem-match=misc >/dev/null 2>&1 || true
+        echo "reloaded   udev rules"
+    fi
+    echo "next:      usermod -aG msmd YOUR_USER   # socket and log access"
+    echo "           systemctl enable --now msmd   # or msmd@RIG for /etc/msmd/RIG.toml"
+fi
