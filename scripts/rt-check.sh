@@ -268,7 +268,11 @@ if [ "$duration" -gt 0 ]; then
         else
             echo "cyclictest ${args[*]}"
         fi
+        ran=0
         if cyclictest "${args[@]}" >"$out" 2>"$err"; then
+            ran=1
+        fi
+        if [ $ran -eq 1 ]; then
             eval "$(awk '
                 /^[0-9]+[ \t]+[0-9]+/ { n[$1 + 0] = $2 + 0; next }
                 /^# Total:/ { total = $3 + 0 }
@@ -294,9 +298,9 @@ if [ "$duration" -gt 0 ]; then
             echo "cyclictest failed:"
             head -n 20 "$err"
             cyc_status=1
-        fi
-        if grep -qi 'unable to change scheduling policy\|Operation not permitted' "$err"; then
-            finding "cyclictest could not get SCHED_FIFO here (run as root, or with CAP_SYS_NICE): its figures are SCHED_OTHER ones"
+            if grep -qi 'unable to change scheduling policy' "$err"; then
+                echo "(SCHED_FIFO at priority $priority needs root, CAP_SYS_NICE or RLIMIT_RTPRIO >= $priority)"
+            fi
         fi
     fi
 fi

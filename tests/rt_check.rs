@@ -1,8 +1,8 @@
 //! scripts/rt-check.sh (docs/service.md, "Real-time tuning"): it reads the loop's priority,
 //! period and CPU from the config, refuses bad arguments by name, measures with cyclictest
 //! at that priority and period, and puts a running daemon's `msmctl status --json` figures
-//! beside it. cyclictest (Debian's rt-tests) is installed by .ci/run; without it the
-//! cyclictest case fails under CI=true and is skipped, loudly, elsewhere.
+//! beside it. cyclictest (Debian's rt-tests) is installed by .ci/run; without it, or when not
+//! root, the cyclictest case fails under CI=true and is skipped, loudly, elsewhere.
 
 use std::path::Path;
 use std::process::Command;
@@ -160,13 +160,23 @@ fn cyclictest_runs_at_the_configured_priority_and_period() {
         .args(["-c", "command -v cyclictest"])
         .output()
         .is_ok_and(|o| o.status.success());
-    if !have {
+    // SCHED_FIFO needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO; CI runs as root.
+    let root = Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+    if !have || !root {
+        let why = if have {
+            "not root"
+        } else {
+            "cyclictest not found"
+        };
         let ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "false");
         assert!(
             !ci,
-            "cyclictest not found; install Debian's rt-tests (.ci/run does)"
+            "{why}: CI runs as root with Debian's rt-tests (.ci/run installs it)"
         );
-        eprintln!("SKIPPED: cyclictest not found (apt-get install rt-tests)");
+        eprintln!("SKIPPED: {why} (apt-get install rt-tests; run as root)");
         return;
     }
     let r = rt_check(&["--duration", "2", "--priority", "10", "--interval", "1000"]);

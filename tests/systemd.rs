@@ -407,6 +407,22 @@ fn syscall_filter_keeps_what_the_realtime_setup_needs() {
         "ioctl",
         "openat",
         "prlimit64",
+        "futex",
+        "clone3",
+        "mmap",
+        "madvise",
+        "rseq",
+        "set_robust_list",
+        "getrandom",
+        "prctl",
+        "eventfd2",
+        "timerfd_create",
+        "fchmod",
+        "unlinkat",
+        "renameat2",
+        "fsync",
+        "fdatasync",
+        "statx",
     ];
     let missing: Vec<&str> = needed
         .iter()
