@@ -2,9 +2,13 @@
 //! [`Daq::start`], one [`Daq::read`] and one [`Daq::write`] per cycle, a safe state,
 //! a stop. No method called per cycle may allocate, log or lock.
 
+pub mod iio;
 pub mod mock;
+pub mod serial;
 
 use std::fmt;
+
+use crate::config::{Backend, Config};
 
 /// Who paces the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,4 +93,14 @@ pub trait Daq: Send {
     fn stop(&mut self);
 
     fn counters(&self) -> DaqCounters;
+}
+
+/// The backend `cfg.daq.backend` names, built but not started: the caller calls
+/// [`Daq::start`] once, then [`Daq::read`] / [`Daq::write`] per cycle (SPEC §6).
+pub fn open(cfg: &Config) -> Result<Box<dyn Daq>, DaqError> {
+    Ok(match cfg.daq.backend {
+        Backend::Mock => Box::new(mock::MockDaq::new(cfg)),
+        Backend::Iio => Box::new(iio::IioDaq::new(cfg)),
+        Backend::Serial => Box::new(serial::SerialDaq::new(cfg)),
+    })
 }

@@ -1,0 +1,7 @@
+//! The serial DAQ link, protocol 1 (SPEC §6.2): framing, messages, the host backend.
+
+pub mod backend;
+pub mod framing;
+pub mod protocol;
+
+pub use backend::{DeviceInfo, SerialDaq};
