@@ -2,6 +2,7 @@
 //! [`Daq::start`], one [`Daq::read`] and one [`Daq::write`] per cycle, a safe state,
 //! a stop. No method called per cycle may allocate, log or lock.
 
+pub mod emulator;
 pub mod iio;
 pub mod mock;
 pub mod serial;

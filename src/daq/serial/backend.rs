@@ -339,11 +339,7 @@ impl SerialDaq {
             if let Some(last) = self.last_seq {
                 let missing = seq.wrapping_sub(last.wrapping_add(1));
                 if missing != 0 {
-                    self.counters.seq_gaps += if missing < 1 << 31 {
-                        missing as u64
-                    } else {
-                        1
-                    };
+                    self.counters.seq_gaps += if missing < 1 << 31 { missing as u64 } else { 1 };
                 }
             }
             self.last_seq = Some(seq);

@@ -66,7 +66,10 @@ pub enum ParseError {
     /// An unknown message type byte.
     UnknownType(u8),
     /// A known type with the wrong body length.
-    Length { kind: u8, len: usize },
+    Length {
+        kind: u8,
+        len: usize,
+    },
     /// A HELLO_ACK device name that is not UTF-8.
     Name,
 }
@@ -199,10 +202,7 @@ impl<'a> DeviceMsg<'a> {
         match kind {
             HELLO_ACK => {
                 if p.len() < 8 {
-                    return Err(ParseError::Length {
-                        kind,
-                        len: p.len(),
-                    });
+                    return Err(ParseError::Length { kind, len: p.len() });
                 }
                 Ok(DeviceMsg::HelloAck {
                     protocol: p[1],
