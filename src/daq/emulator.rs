@@ -61,8 +61,9 @@ pub struct Options {
     pub faults: Faults,
     /// No valid COMMAND for this long: DAC forced to 0 and the WATCHDOG bit set, s.
     pub watchdog_s: f64,
-    /// In lockstep, how long the device waits for a command before it samples anyway;
-    /// `None` = half of `daq.serial.timeout_ms`.
+    /// In lockstep, how long the device waits for a command before it samples anyway
+    /// (and flags it late); `None` = 1.5 × `daq.serial.timeout_ms`, so that a sample
+    /// the host never got costs it one timeout, not a safe state.
     pub lockstep_wait_s: Option<f64>,
     /// Protocol version announced (1; others only to test refusals).
     pub protocol: u8,
@@ -73,6 +74,8 @@ pub struct Options {
     pub name: String,
     /// Print each pty path on stdout (one line, flushed).
     pub announce: bool,
+    /// Keep the rig's true (noise-free) position of every sample taken, for tests.
+    pub record_truth: bool,
 }
 
 impl Default for Options {
@@ -90,6 +93,7 @@ impl Default for Options {
             dac_bits: 16,
             name: "msmctl emulate serial".into(),
             announce: false,
+            record_truth: false,
         }
     }
 }
@@ -171,6 +175,7 @@ pub struct Emulator {
     disconnect_done: bool,
     next_tick: Instant,
     stats: EmulatorStats,
+    truth: Vec<f64>,
 }
 
 impl Emulator {
@@ -202,7 +207,7 @@ impl Emulator {
         let rate_hz = opts.rate_hz.unwrap_or(cfg.loop_.rate_hz.round() as u32);
         let lockstep_wait = Duration::from_secs_f64(
             opts.lockstep_wait_s
-                .unwrap_or(cfg.daq.serial.timeout_ms * 0.5e-3),
+                .unwrap_or(cfg.daq.serial.timeout_ms * 1.5e-3),
         );
         let emu = Self {
             serial: cfg.daq.serial.clone(),
@@ -223,6 +228,7 @@ impl Emulator {
             disconnect_done: false,
             next_tick: Instant::now(),
             stats: EmulatorStats::default(),
+            truth: Vec::new(),
             opts,
         };
         emu.announce();
@@ -251,6 +257,11 @@ impl Emulator {
         &self.rig
     }
 
+    /// The true position of every sample taken, m (with [`Options::record_truth`]).
+    pub fn truth(&self) -> &[f64] {
+        &self.truth
+    }
+
     fn announce(&self) {
         if self.opts.announce {
             if let Some(p) = &self.pty {
@@ -269,7 +280,7 @@ impl Emulator {
         let path = self.path();
         let thread = std::thread::Builder::new()
             .name("serial-emulator".into())
-            .spawn(move || self.run(&flag))
+            .spawn(move || self.run(&flag).map(|_| self))
             .expect("spawn the emulator thread");
         EmulatorHandle {
             stop,
@@ -287,7 +298,15 @@ impl Emulator {
             }
             if self.opts.lockstep {
                 let k = self.seq;
-                self.tick(stop)?;
+                if !self.tick(stop)? {
+                    // The host cannot answer a sample it did not get: go on one
+                    // period later, as the device on its timer would.
+                    let next = Instant::now() + self.period;
+                    while Instant::now() < next && !stop.load(Ordering::Relaxed) {
+                        self.pump(next)?;
+                    }
+                    continue;
+                }
                 let deadline = Instant::now() + self.lockstep_wait;
                 while self.streaming
                     && self.cmd.map(|c| c.0) != Some(k)
@@ -324,13 +343,15 @@ impl Emulator {
         })
     }
 
-    /// Take sample `seq`, send it, hold the DAC for one period.
-    fn tick(&mut self, stop: &AtomicBool) -> anyhow::Result<()> {
+    /// Take sample `seq`, send it, hold the DAC for one period. Returns whether the
+    /// host can answer it (sent intact).
+    fn tick(&mut self, stop: &AtomicBool) -> anyhow::Result<bool> {
         let f = self.opts.faults.clone();
         if let Some(w) = f.disconnect {
             if !self.disconnect_done && self.time() >= w.at_s {
                 self.disconnect_done = true;
-                return self.disconnect(w.for_s, stop);
+                self.disconnect(w.for_s, stop)?;
+                return Ok(true);
             }
         }
         let mut stalled = false;
@@ -378,6 +399,9 @@ impl Emulator {
             st |= status::CORRUPT_RX;
             self.corrupt_rx = false;
         }
+        if self.opts.record_truth {
+            self.truth.push(self.rig.true_position());
+        }
         let reading = self.rig.read();
         let half = 1i64 << (self.opts.adc_bits - 1);
         let (lo, hi) = (-half, half - 1);
@@ -400,7 +424,7 @@ impl Emulator {
             self.stats.watchdog += 1;
         }
         let drop = f.drop > 0.0 && self.rng.uniform() < f.drop;
-        match adc {
+        let intact = match adc {
             Some(adc) if !drop && !stalled => {
                 let msg = DeviceMsg::Sample {
                     seq: k,
@@ -409,15 +433,18 @@ impl Emulator {
                     status: st,
                 };
                 let corrupt = f.corrupt > 0.0 && self.rng.uniform() < f.corrupt;
-                self.send(&msg, corrupt);
+                self.send(&msg, corrupt) && !corrupt
             }
-            _ => self.stats.dropped += 1,
-        }
+            _ => {
+                self.stats.dropped += 1;
+                false
+            }
+        };
         let current = (self.dac as f64 + self.serial.current_offset) * self.serial.current_scale;
         self.rig.apply(current);
         self.seq = k.wrapping_add(1);
         self.stats.samples += 1;
-        Ok(())
+        Ok(intact)
     }
 
     fn disconnect(&mut self, for_s: f64, stop: &AtomicBool) -> anyhow::Result<()> {
@@ -436,8 +463,9 @@ impl Emulator {
         Ok(())
     }
 
-    fn send(&mut self, msg: &DeviceMsg<'_>, corrupt: bool) {
-        let Some(pty) = &self.pty else { return };
+    /// Frame and write one message; false if it could not be written.
+    fn send(&mut self, msg: &DeviceMsg<'_>, corrupt: bool) -> bool {
+        let Some(pty) = &self.pty else { return false };
         let mut payload = [0u8; MAX_PAYLOAD];
         let n = msg.encode(&mut payload);
         let mut frame = [0u8; MAX_FRAME];
@@ -457,8 +485,10 @@ impl Emulator {
         };
         if r == len as isize {
             self.stats.sent += 1;
+            true
         } else {
             self.stats.overflowed += 1;
+            false
         }
     }
 
@@ -526,7 +556,7 @@ impl Emulator {
                     dac_bits: self.opts.dac_bits,
                     name: &name,
                 };
-                self.send(&ack, false);
+                let _ = self.send(&ack, false);
             }
             HostMsg::Start => {
                 self.streaming = true;
@@ -541,7 +571,7 @@ impl Emulator {
                 self.streaming = false;
                 self.dac = 0;
                 self.cmd = None;
-                self.send(&DeviceMsg::StopAck, false);
+                let _ = self.send(&DeviceMsg::StopAck, false);
             }
             HostMsg::Command { seq, dac } => {
                 if self.streaming {
@@ -558,7 +588,7 @@ impl Emulator {
 /// An emulator running in its own thread; stopped on [`EmulatorHandle::stop`] or drop.
 pub struct EmulatorHandle {
     stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<anyhow::Result<EmulatorStats>>>,
+    thread: Option<JoinHandle<anyhow::Result<Emulator>>>,
     path: PathBuf,
 }
 
@@ -568,8 +598,8 @@ impl EmulatorHandle {
         &self.path
     }
 
-    /// Stop the thread and return what it did.
-    pub fn stop(mut self) -> anyhow::Result<EmulatorStats> {
+    /// Stop the thread and return the emulator (its [`Emulator::stats`], rig, truth).
+    pub fn stop(mut self) -> anyhow::Result<Emulator> {
         self.stop.store(true, Ordering::Relaxed);
         match self.thread.take().expect("joined once").join() {
             Ok(r) => r,

@@ -1,0 +1,368 @@
+//! The serial backend (SPEC §6.2) over a real pty against the emulator: handshake
+//! refusals, the closed loop against the mock rig, faults, reconnection, STOP.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use msmd::config::{Backend, Config};
+use msmd::control::{Command, Controller, Mode, Reference};
+use msmd::daq::emulator::{Emulator, EmulatorHandle, Faults, Options, Window};
+use msmd::daq::serial::SerialDaq;
+use msmd::daq::{self, Daq, DaqFault};
+use msmd::model::MockRig;
+
+fn config(port: PathBuf) -> Config {
+    let mut cfg = Config::default();
+    cfg.daq.backend = Backend::Serial;
+    cfg.daq.serial.port = port;
+    cfg.control.mode = Mode::TwoDof;
+    cfg
+}
+
+fn emulator(cfg: &Config, opts: Options) -> EmulatorHandle {
+    Emulator::new(cfg, opts).expect("emulator").spawn()
+}
+
+fn lockstep() -> Options {
+    Options {
+        lockstep: true,
+        ..Options::default()
+    }
+}
+
+fn sine() -> Reference {
+    Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 1.0,
+        cycles: None,
+    }
+}
+
+/// What the daemon's loop does with a device-clocked backend: read, step, write;
+/// after `safe_after_faults` consecutive faults the safe state (mode off, 0 A).
+struct Loop {
+    ctl: Controller,
+    daq: Box<dyn Daq>,
+    consecutive: u32,
+    safe: bool,
+    safe_entries: u32,
+    faults: u32,
+    last_ok: Instant,
+    /// Wall time from the last good sample to each safe-state entry.
+    silence_to_safe: Vec<Duration>,
+    /// Good samples after the last safe-state entry.
+    ok_after_safe: u64,
+}
+
+impl Loop {
+    fn new(cfg: &Config) -> Self {
+        let mut daq = daq::open(cfg).unwrap();
+        daq.start().unwrap();
+        let mut ctl = Controller::new(cfg);
+        assert!(ctl.apply(Command::Reference(sine())));
+        Self {
+            ctl,
+            daq,
+            consecutive: 0,
+            safe: false,
+            safe_entries: 0,
+            faults: 0,
+            last_ok: Instant::now(),
+            silence_to_safe: Vec::new(),
+            ok_after_safe: 0,
+        }
+    }
+
+    /// One cycle; returns the position read if there was one.
+    fn cycle(&mut self) -> Option<f64> {
+        match self.daq.read() {
+            Ok(x) => {
+                self.consecutive = 0;
+                self.last_ok = Instant::now();
+                if self.safe_entries > 0 {
+                    self.ok_after_safe += 1;
+                }
+                let out = self.ctl.step(x);
+                self.daq.write(out.current).unwrap();
+                Some(x)
+            }
+            Err(f) => {
+                assert!(
+                    matches!(f, DaqFault::Timeout | DaqFault::Disconnected),
+                    "{f}"
+                );
+                self.faults += 1;
+                self.consecutive += 1;
+                if self.consecutive >= self.daq.safe_after_faults() && !self.safe {
+                    self.safe = true;
+                    self.safe_entries += 1;
+                    self.silence_to_safe.push(self.last_ok.elapsed());
+                    self.ctl.apply(Command::Stop);
+                    self.daq.safe();
+                }
+                None
+            }
+        }
+    }
+}
+
+#[test]
+fn a_device_with_another_rate_or_protocol_is_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("tty");
+    let cfg = config(link.clone());
+    let emu = emulator(
+        &cfg,
+        Options {
+            link: Some(link.clone()),
+            rate_hz: Some(1000),
+            ..lockstep()
+        },
+    );
+    let err = SerialDaq::new(&cfg).start().unwrap_err().to_string();
+    assert!(
+        err.contains("1000 Hz") && err.contains("loop.rate_hz is 2000 Hz"),
+        "{err}"
+    );
+    drop(emu);
+    let emu = emulator(
+        &cfg,
+        Options {
+            link: Some(link.clone()),
+            protocol: 2,
+            ..lockstep()
+        },
+    );
+    let err = SerialDaq::new(&cfg).start().unwrap_err().to_string();
+    assert!(
+        err.contains("protocol 2") && err.contains("msmd speaks protocol 1"),
+        "{err}"
+    );
+    drop(emu);
+    let err = SerialDaq::new(&config(dir.path().join("absent")))
+        .start()
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("absent"), "{err}");
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|e| e * e).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+#[test]
+fn closed_loop_over_the_pty_matches_the_mock_rig() {
+    let n = 6000; // 3 s at 2 kHz
+    let skip = 1000;
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("tty");
+    let mut cfg = config(link.clone());
+    // Only the host's patience: a loaded test machine must not turn a slow
+    // scheduling slot into a timeout here (the fault tests use the default).
+    cfg.daq.serial.timeout_ms = 50.0;
+
+    // Controller + MockRig directly.
+    let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+    let mut ctl = Controller::new(&cfg);
+    assert!(ctl.apply(Command::Reference(sine())));
+    let mut direct = Vec::new();
+    for k in 0..n {
+        let x = rig.read().unwrap();
+        let out = ctl.step(x);
+        if k >= skip {
+            direct.push(out.reference - rig.true_position());
+        }
+        rig.apply(out.current);
+    }
+
+    // Controller + serial backend + emulator in lockstep, same config and seed.
+    let emu = emulator(
+        &cfg,
+        Options {
+            link: Some(link),
+            record_truth: true,
+            ..lockstep()
+        },
+    );
+    let mut lp = Loop::new(&cfg);
+    let mut reference = Vec::new();
+    let t0 = Instant::now();
+    for k in 0..n {
+        if lp.cycle().is_none() {
+            panic!(
+                "cycle {k}: a fault in a clean lockstep run: {:?}",
+                lp.daq.counters()
+            );
+        }
+        reference.push(lp.ctl.last().reference);
+    }
+    let rate = n as f64 / t0.elapsed().as_secs_f64();
+    let c = lp.daq.counters();
+    lp.daq.stop();
+    let emu = emu.stop().unwrap();
+    let truth = emu.truth();
+    assert!(truth.len() >= n, "{} samples taken", truth.len());
+    let serial: Vec<f64> = (skip..n).map(|k| reference[k] - truth[k]).collect();
+    let (a, b) = (rms(&direct), rms(&serial));
+    eprintln!(
+        "rms tracking error: direct {:.4} um, serial {:.4} um, ratio {:.4}; {rate:.0} cycles/s; {:?}",
+        a * 1e6,
+        b * 1e6,
+        b / a,
+        emu.stats()
+    );
+    assert!((b / a - 1.0).abs() < 0.05, "direct {a}, serial {b}");
+    assert_eq!(c.faults, 0, "{c:?}");
+    assert_eq!(c.seq_gaps + c.late + c.watchdog + c.crc_errors, 0, "{c:?}");
+    assert!(emu.stats().commands >= n as u64);
+}
+
+/// Run `cycles` loop cycles in lockstep against an emulator with `faults`.
+fn faulty_run(faults: Faults, cycles: usize) -> (Loop, Emulator) {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("tty");
+    let cfg = config(link.clone());
+    let emu = emulator(
+        &cfg,
+        Options {
+            link: Some(link),
+            faults,
+            seed: Some(9),
+            ..lockstep()
+        },
+    );
+    let mut lp = Loop::new(&cfg);
+    for _ in 0..cycles {
+        lp.cycle();
+    }
+    lp.daq.stop();
+    let emu = emu.stop().unwrap();
+    (lp, emu)
+}
+
+#[test]
+fn corrupt_dropped_and_late_samples_are_counted_and_ridden_through() {
+    let (lp, emu) = faulty_run(
+        Faults {
+            corrupt: 0.01,
+            drop: 0.01,
+            late: 0.01,
+            ..Faults::default()
+        },
+        4000,
+    );
+    let c = lp.daq.counters();
+    let s = emu.stats();
+    eprintln!("{c:?}\n{s:?}");
+    assert!(s.corrupted > 10 && s.dropped > 10 && s.late > 10, "{s:?}");
+    assert_eq!(
+        lp.safe_entries, 0,
+        "single lost samples must not stop the loop"
+    );
+    assert!(c.crc_errors >= s.corrupted, "{c:?} {s:?}");
+    // Every sample the host did not get is a gap (a corrupt one or a dropped one).
+    assert!(c.seq_gaps >= s.dropped, "{c:?} {s:?}");
+    assert!(c.seq_gaps <= s.dropped + s.corrupted, "{c:?} {s:?}");
+    // The host sees the late flags of the samples it received.
+    assert!(c.late > 0 && c.late <= s.late, "{c:?} {s:?}");
+    assert_eq!(lp.ctl.mode(), Mode::TwoDof);
+}
+
+#[test]
+fn a_stall_goes_to_the_safe_state_within_10_ms_and_comes_back() {
+    let (lp, emu) = faulty_run(
+        Faults {
+            stall: Some(Window {
+                at_s: 0.25,
+                for_s: 0.1,
+            }),
+            ..Faults::default()
+        },
+        1500,
+    );
+    let c = lp.daq.counters();
+    eprintln!("{c:?} {:?} {:?}", lp.silence_to_safe, emu.stats());
+    assert_eq!(emu.stats().stalls, 1);
+    assert_eq!(lp.safe_entries, 1);
+    assert!(
+        lp.silence_to_safe[0] < Duration::from_millis(10),
+        "{:?}",
+        lp.silence_to_safe
+    );
+    assert!(c.timeouts >= 3, "{c:?}");
+    assert!(
+        lp.ok_after_safe > 500,
+        "samples flow again: {}",
+        lp.ok_after_safe
+    );
+    assert_eq!(lp.ctl.mode(), Mode::Off, "the safe state is mode off");
+}
+
+#[test]
+fn a_disconnect_goes_to_the_safe_state_and_reconnects() {
+    let (lp, emu) = faulty_run(
+        Faults {
+            disconnect: Some(Window {
+                at_s: 0.25,
+                for_s: 0.1,
+            }),
+            ..Faults::default()
+        },
+        1500,
+    );
+    let c = lp.daq.counters();
+    let s = emu.stats();
+    eprintln!("{c:?} {:?} {s:?}", lp.silence_to_safe);
+    assert_eq!(s.disconnects, 1);
+    assert_eq!(s.starts, 2, "the host said HELLO and START again");
+    assert_eq!(c.reconnects, 1, "{c:?}");
+    assert_eq!(lp.safe_entries, 1);
+    assert!(
+        lp.silence_to_safe[0] < Duration::from_millis(10),
+        "{:?}",
+        lp.silence_to_safe
+    );
+    assert!(
+        lp.ok_after_safe > 500,
+        "samples flow again: {}",
+        lp.ok_after_safe
+    );
+}
+
+#[test]
+fn on_its_own_timer_the_device_paces_the_host_and_flags_missing_commands() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("tty");
+    let mut cfg = config(link.clone());
+    cfg.daq.serial.timeout_ms = 20.0;
+    let emu = emulator(
+        &cfg,
+        Options {
+            link: Some(link),
+            ..Options::default()
+        },
+    );
+    let mut d = SerialDaq::new(&cfg);
+    d.start().unwrap();
+    let t0 = Instant::now();
+    for _ in 0..200 {
+        // Read without answering: every sample's previous command is late, and after
+        // the watchdog time the device forces the DAC to 0.
+        d.read().unwrap();
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    let c = d.counters();
+    assert!(dt > 0.09, "200 samples at 2 kHz took {dt} s");
+    assert!(c.late >= 190, "{c:?}");
+    assert!(c.watchdog >= 150, "{c:?}");
+    d.stop();
+    // STOP: the device stops streaming.
+    std::thread::sleep(Duration::from_millis(20));
+    let emu = emu.stop().unwrap();
+    let s = emu.stats();
+    assert!(
+        s.samples < 240,
+        "the device kept sampling after STOP: {s:?}"
+    );
+}
