@@ -416,13 +416,12 @@ impl Daq for SerialDaq {
             return Ok(());
         };
         let dac = self.dac_code(current);
-        self.send(HostMsg::Command { seq, dac }).map_err(|f| {
+        self.send(HostMsg::Command { seq, dac }).inspect_err(|&f| {
             self.counters.faults += 1;
             if f == DaqFault::Disconnected {
                 self.drop_port();
                 self.next_reconnect = Instant::now() + RECONNECT_INTERVAL;
             }
-            f
         })
     }
 
