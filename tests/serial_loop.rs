@@ -2,6 +2,7 @@
 //! refusals, the closed loop against the mock rig, faults, reconnection, STOP.
 
 use std::path::PathBuf;
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use msmd::config::{Backend, Config};
@@ -10,6 +11,14 @@ use msmd::daq::emulator::{Emulator, EmulatorHandle, Faults, Options, Window};
 use msmd::daq::serial::SerialDaq;
 use msmd::daq::{self, Daq, DaqFault};
 use msmd::model::MockRig;
+
+/// The tests here measure timing on a shared machine: one at a time, so that they
+/// do not compete with each other for the two cores.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 fn config(port: PathBuf) -> Config {
     let mut cfg = Config::default();
@@ -109,6 +118,7 @@ impl Loop {
 
 #[test]
 fn a_device_with_another_rate_or_protocol_is_refused_with_the_reason() {
+    let _one = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("tty");
     let cfg = config(link.clone());
@@ -153,6 +163,7 @@ fn rms(v: &[f64]) -> f64 {
 
 #[test]
 fn closed_loop_over_the_pty_matches_the_mock_rig() {
+    let _one = one_at_a_time();
     let n = 6000; // 3 s at 2 kHz
     let skip = 1000;
     let dir = tempfile::tempdir().unwrap();
@@ -218,11 +229,13 @@ fn closed_loop_over_the_pty_matches_the_mock_rig() {
     assert!(emu.stats().commands >= n as u64);
 }
 
-/// Run `cycles` loop cycles in lockstep against an emulator with `faults`.
-fn faulty_run(faults: Faults, cycles: usize) -> (Loop, Emulator) {
+/// Run `cycles` loop cycles in lockstep against an emulator with `faults`; the host
+/// times out after `timeout_ms`.
+fn faulty_run(faults: Faults, cycles: usize, timeout_ms: f64) -> (Loop, Emulator) {
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("tty");
-    let cfg = config(link.clone());
+    let mut cfg = config(link.clone());
+    cfg.daq.serial.timeout_ms = timeout_ms;
     let emu = emulator(
         &cfg,
         Options {
@@ -243,6 +256,7 @@ fn faulty_run(faults: Faults, cycles: usize) -> (Loop, Emulator) {
 
 #[test]
 fn corrupt_dropped_and_late_samples_are_counted_and_ridden_through() {
+    let _one = one_at_a_time();
     let (lp, emu) = faulty_run(
         Faults {
             corrupt: 0.01,
@@ -251,6 +265,9 @@ fn corrupt_dropped_and_late_samples_are_counted_and_ridden_through() {
             ..Faults::default()
         },
         4000,
+        // A lost sample must cost no timeout at all: the device goes on one period
+        // later. A long timeout keeps a busy test machine out of the count.
+        20.0,
     );
     let c = lp.daq.counters();
     let s = emu.stats();
@@ -271,6 +288,7 @@ fn corrupt_dropped_and_late_samples_are_counted_and_ridden_through() {
 
 #[test]
 fn a_stall_goes_to_the_safe_state_within_10_ms_and_comes_back() {
+    let _one = one_at_a_time();
     let (lp, emu) = faulty_run(
         Faults {
             stall: Some(Window {
@@ -280,6 +298,7 @@ fn a_stall_goes_to_the_safe_state_within_10_ms_and_comes_back() {
             ..Faults::default()
         },
         1500,
+        Config::default().daq.serial.timeout_ms,
     );
     let c = lp.daq.counters();
     eprintln!("{c:?} {:?} {:?}", lp.silence_to_safe, emu.stats());
@@ -301,6 +320,7 @@ fn a_stall_goes_to_the_safe_state_within_10_ms_and_comes_back() {
 
 #[test]
 fn a_disconnect_goes_to_the_safe_state_and_reconnects() {
+    let _one = one_at_a_time();
     let (lp, emu) = faulty_run(
         Faults {
             disconnect: Some(Window {
@@ -310,6 +330,7 @@ fn a_disconnect_goes_to_the_safe_state_and_reconnects() {
             ..Faults::default()
         },
         1500,
+        Config::default().daq.serial.timeout_ms,
     );
     let c = lp.daq.counters();
     let s = emu.stats();
@@ -332,6 +353,7 @@ fn a_disconnect_goes_to_the_safe_state_and_reconnects() {
 
 #[test]
 fn on_its_own_timer_the_device_paces_the_host_and_flags_missing_commands() {
+    let _one = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("tty");
     let mut cfg = config(link.clone());

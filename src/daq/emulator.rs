@@ -122,7 +122,7 @@ pub struct EmulatorStats {
 struct Pty {
     master: OwnedFd,
     /// Held open so the master never sees a hang-up between host sessions.
-    _slave: OwnedFd,
+    slave: OwnedFd,
     path: PathBuf,
 }
 
@@ -148,7 +148,7 @@ fn open_pty(link: Option<&Path>) -> anyhow::Result<Pty> {
     }
     Ok(Pty {
         master: r.master,
-        _slave: r.slave,
+        slave: r.slave,
         path,
     })
 }
@@ -293,6 +293,7 @@ impl Emulator {
     pub fn run(&mut self, stop: &AtomicBool) -> anyhow::Result<EmulatorStats> {
         while !stop.load(Ordering::Relaxed) {
             if !self.streaming {
+                self.release_exclusive();
                 self.pump(Instant::now() + Duration::from_millis(20))?;
                 continue;
             }
@@ -394,6 +395,7 @@ impl Emulator {
         if self.last_valid_cmd.elapsed().as_secs_f64() > self.opts.watchdog_s {
             self.dac = 0;
             st |= status::WATCHDOG;
+            self.release_exclusive();
         }
         if self.corrupt_rx {
             st |= status::CORRUPT_RX;
@@ -461,6 +463,16 @@ impl Emulator {
         self.pty = Some(open_pty(self.opts.link.as_deref())?);
         self.announce();
         Ok(())
+    }
+
+    /// A host that opened the port exclusively (TIOCEXCL) and died without clearing it
+    /// would lock its successor out, since this end keeps the tty alive: while no
+    /// host is active the flag is cleared.
+    fn release_exclusive(&self) {
+        if let Some(p) = &self.pty {
+            // SAFETY: TIOCNXCL takes no argument; the descriptor is open.
+            unsafe { libc::ioctl(p.slave.as_raw_fd(), libc::TIOCNXCL) };
+        }
     }
 
     /// Frame and write one message; false if it could not be written.
