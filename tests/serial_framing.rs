@@ -109,3 +109,24 @@ fn decoder_survives_random_bytes_and_resyncs_at_the_next_delimiter() {
     }
     assert_eq!(resynced, 2000);
 }
+
+#[test]
+fn frames_per_cycle_are_16_and_11_bytes_as_docs_wiring_md_budgets() {
+    use msmd::daq::serial::protocol::{DeviceMsg, HostMsg};
+    let mut payload = [0u8; MAX_PAYLOAD];
+    let mut frame = [0u8; MAX_FRAME];
+    let n = DeviceMsg::Sample {
+        seq: u32::MAX,
+        adc: -1,
+        dac_applied: u16::MAX,
+        status: 0xFF,
+    }
+    .encode(&mut payload);
+    assert_eq!(encode_frame(&payload[..n], &mut frame).unwrap(), 16);
+    let n = HostMsg::Command {
+        seq: u32::MAX,
+        dac: u16::MAX,
+    }
+    .encode(&mut payload);
+    assert_eq!(encode_frame(&payload[..n], &mut frame).unwrap(), 11);
+}

@@ -229,6 +229,38 @@ fn closed_loop_over_the_pty_matches_the_mock_rig() {
     assert!(emu.stats().commands >= n as u64);
 }
 
+#[test]
+fn lockstep_runs_are_deterministic() {
+    let _one = one_at_a_time();
+    let run = || {
+        let dir = tempfile::tempdir().unwrap();
+        let link = dir.path().join("tty");
+        let mut cfg = config(link.clone());
+        cfg.daq.serial.timeout_ms = 50.0;
+        let emu = emulator(
+            &cfg,
+            Options {
+                link: Some(link),
+                seed: Some(77),
+                ..lockstep()
+            },
+        );
+        let mut lp = Loop::new(&cfg);
+        let trace: Vec<(u64, u64)> = (0..2000)
+            .map(|_| {
+                let x = lp.cycle().expect("clean run");
+                (x.to_bits(), lp.ctl.last().current.to_bits())
+            })
+            .collect();
+        lp.daq.stop();
+        drop(emu);
+        trace
+    };
+    let (a, b) = (run(), run());
+    assert_eq!(a, b);
+    assert!(a.windows(2).any(|w| w[0] != w[1]), "the run moves");
+}
+
 /// Run `cycles` loop cycles in lockstep against an emulator with `faults`; the host
 /// times out after `timeout_ms`.
 fn faulty_run(faults: Faults, cycles: usize, timeout_ms: f64) -> (Loop, Emulator) {
