@@ -187,6 +187,23 @@ fn closed_loop_over_the_pty_matches_the_mock_rig() {
         rig.apply(out.current);
     }
 
+    // The same with the serial path's extra sample of dead time: the command for
+    // sample k drives the rig during sample k + 1.
+    let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+    let mut ctl = Controller::new(&cfg);
+    assert!(ctl.apply(Command::Reference(sine())));
+    let mut delayed = Vec::new();
+    let mut held = 0.0;
+    for k in 0..n {
+        let x = rig.read().unwrap();
+        let out = ctl.step(x);
+        if k >= skip {
+            delayed.push(out.reference - rig.true_position());
+        }
+        rig.apply(held);
+        held = out.current;
+    }
+
     // Controller + serial backend + emulator in lockstep, same config and seed.
     let emu = emulator(
         &cfg,
@@ -215,15 +232,22 @@ fn closed_loop_over_the_pty_matches_the_mock_rig() {
     let truth = emu.truth();
     assert!(truth.len() >= n, "{} samples taken", truth.len());
     let serial: Vec<f64> = (skip..n).map(|k| reference[k] - truth[k]).collect();
-    let (a, b) = (rms(&direct), rms(&serial));
+    let (a, b, d) = (rms(&direct), rms(&serial), rms(&delayed));
     eprintln!(
-        "rms tracking error: direct {:.4} um, serial {:.4} um, ratio {:.4}; {rate:.0} cycles/s; {:?}",
+        "rms tracking error: direct {:.4} um, with one more sample of dead time {:.4} um, \
+         serial {:.4} um, serial/direct {:.4}; {rate:.0} cycles/s; {:?}",
         a * 1e6,
+        d * 1e6,
         b * 1e6,
         b / a,
         emu.stats()
     );
     assert!((b / a - 1.0).abs() < 0.05, "direct {a}, serial {b}");
+    // What is left once the dead time is accounted for is quantization (1 %).
+    assert!(
+        (b / d - 1.0).abs() < 0.01,
+        "direct {a}, delayed {d}, serial {b}"
+    );
     assert_eq!(c.faults, 0, "{c:?}");
     assert_eq!(c.seq_gaps + c.late + c.watchdog + c.crc_errors, 0, "{c:?}");
     assert!(emu.stats().commands >= n as u64);
