@@ -5,6 +5,18 @@
 //! polls and reads its descriptor directly into fixed buffers, so [`Daq::read`] and
 //! [`Daq::write`] never allocate. Only a reconnection attempt (at most one every
 //! [`RECONNECT_INTERVAL`], and only while the device is gone) allocates.
+//!
+//! Counters ([`DaqCounters`]): `timeouts` — reads with no SAMPLE within `timeout_ms`;
+//! `crc_errors` — frames dropped as corrupt (CRC, COBS, length or an unknown message)
+//! plus the device's own "corrupt frame received" flags; `seq_gaps` — samples missing
+//! between two received seq numbers; `late`, `watchdog`, `over_range` — SAMPLE status
+//! flags; `reconnects` — successful re-handshakes; `faults` — failed cycles of any
+//! kind (a timeout, a cycle while disconnected, a failed write).
+//!
+//! A cycle while the device is gone blocks for `timeout_ms` like a timeout, so the
+//! device-clocked loop keeps its pace and reaches its safe state after
+//! `safe_after_timeouts` cycles; [`Daq::write`] after a failed read sends nothing
+//! (there is no sample to answer).
 
 use std::os::fd::{AsRawFd, RawFd};
 use std::time::{Duration, Instant};
