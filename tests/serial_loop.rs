@@ -444,3 +444,43 @@ fn on_its_own_timer_the_device_paces_the_host_and_flags_missing_commands() {
         "the device kept sampling after STOP: {s:?}"
     );
 }
+
+#[test]
+fn a_stall_on_the_device_timer_is_a_safe_state_then_a_seq_gap() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("tty");
+    let cfg = config(link.clone());
+    let emu = emulator(
+        &cfg,
+        Options {
+            link: Some(link),
+            faults: Faults {
+                stall: Some(Window {
+                    at_s: 0.2,
+                    for_s: 0.05,
+                }),
+                ..Faults::default()
+            },
+            ..Options::default()
+        },
+    );
+    let mut lp = Loop::new(&cfg);
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(500) {
+        lp.cycle();
+    }
+    let c = lp.daq.counters();
+    lp.daq.stop();
+    let s = emu.stop().unwrap().stats();
+    eprintln!("{c:?} {:?} {s:?}", lp.silence_to_safe);
+    assert_eq!(s.stalls, 1);
+    assert!(lp.safe_entries >= 1);
+    // The device kept sampling while silent: 50 ms at 2 kHz is 100 samples.
+    assert!((95..=110).contains(&c.seq_gaps), "{c:?}");
+    assert!(
+        lp.ok_after_safe > 300,
+        "samples flow again: {}",
+        lp.ok_after_safe
+    );
+}
