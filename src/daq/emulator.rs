@@ -197,6 +197,28 @@ impl Emulator {
                 anyhow::bail!("emulator: fault {name} is a probability in [0, 1], got {p}");
             }
         }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(opts.watchdog_s) || !opts.lockstep_wait_s.is_none_or(positive) {
+            anyhow::bail!(
+                "emulator: watchdog_s and lockstep_wait_s must be positive, got {} and {:?}",
+                opts.watchdog_s,
+                opts.lockstep_wait_s
+            );
+        }
+        for (name, w) in [
+            ("stall", opts.faults.stall),
+            ("disconnect", opts.faults.disconnect),
+        ] {
+            if let Some(w) = w {
+                if !(w.at_s.is_finite() && w.at_s >= 0.0 && positive(w.for_s)) {
+                    anyhow::bail!(
+                        "emulator: fault {name} needs at_s ≥ 0 and for_s > 0, got {} and {}",
+                        w.at_s,
+                        w.for_s
+                    );
+                }
+            }
+        }
         let mut mock = cfg.daq.mock.clone();
         if let Some(seed) = opts.seed {
             mock.seed = seed;
