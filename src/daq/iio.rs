@@ -16,7 +16,7 @@ use crate::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
 const SYSFS_MAGIC: i64 = 0x6265_6572;
 
 /// Longest raw value text accepted, bytes (an i64 and a newline fit easily).
-const RAW_MAX: usize = 32;
+pub const RAW_MAX: usize = 32;
 
 /// How long the loop rides through failed cycles before its safe state, s.
 const SAFE_AFTER_S: f64 = 0.01;

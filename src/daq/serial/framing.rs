@@ -8,7 +8,7 @@ use crc::{Crc, CRC_16_IBM_3740};
 /// Largest payload of a frame, bytes (SPEC §6.2).
 pub const MAX_PAYLOAD: usize = 64;
 /// Payload plus its CRC.
-const MAX_BODY: usize = MAX_PAYLOAD + 2;
+pub const MAX_BODY: usize = MAX_PAYLOAD + 2;
 /// COBS of [`MAX_BODY`] bytes (one code byte per 254 data bytes, plus one).
 pub const MAX_ENCODED: usize = MAX_BODY + MAX_BODY / 254 + 1;
 /// A whole frame on the wire: the COBS bytes and the `0x00` delimiter.
