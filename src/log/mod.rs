@@ -1,6 +1,96 @@
 //! The MCAP log of SPEC §5: the recorder, the reader, recovery.
+//!
+//! [`schema`] holds the message formats, [`writer::McapLog`] writes a file,
+//! [`recorder`] is the daemon's recorder thread, [`reader::LogReader`] streams a file
+//! (finished or not) chunk by chunk, and [`recover::recover`] completes a crashed file.
 
-use std::path::PathBuf;
+pub mod reader;
+pub mod recorder;
+mod records;
+pub mod recover;
+pub mod schema;
+pub mod writer;
+
+pub use reader::LogReader;
+
+pub use recover::{recover, RecoverReport};
+pub use schema::Level;
+pub use writer::{LogSummary, McapLog};
+
+use std::path::{Path, PathBuf};
+
+/// What the `msmd` metadata record holds (SPEC §5).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogMeta {
+    /// The effective config as TOML text (key `config`).
+    pub config_toml: String,
+    /// The daemon's version (key `version`).
+    pub version: String,
+    /// The DAQ backend (key `backend`).
+    pub backend: String,
+    /// The control rate, Hz (key `rate_hz`).
+    pub rate_hz: f64,
+}
+
+impl LogMeta {
+    /// The metadata of a run of `cfg` by this build.
+    pub fn for_config(cfg: &crate::config::Config) -> Self {
+        Self {
+            config_toml: cfg.to_toml(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            backend: cfg.daq.backend.as_str().to_string(),
+            rate_hz: cfg.loop_.rate_hz,
+        }
+    }
+}
+
+/// Everything that can go wrong writing or reading a log; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum LogError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{} already exists; msmd never overwrites a log", path.display())]
+    Exists { path: PathBuf },
+    #[error("{}: MCAP write failed: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        source: mcap::McapError,
+    },
+    #[error("{} is empty (0 bytes): not an MCAP log", path.display())]
+    Empty { path: PathBuf },
+    #[error("{} is not an MCAP file: {reason}", path.display())]
+    NotMcap { path: PathBuf, reason: String },
+    #[error("{} is truncated at byte {offset} ({what}){hint}", path.display(), hint = if *recoverable { "; `msmctl log recover` writes a complete copy of what it holds" } else { "" })]
+    Truncated {
+        path: PathBuf,
+        offset: u64,
+        what: String,
+        recoverable: bool,
+    },
+    #[error("{} is not an msmd log: {reason}", path.display())]
+    NotMsmd { path: PathBuf, reason: String },
+    #[error("{} is corrupt at byte {offset}: {reason}", path.display())]
+    Corrupt {
+        path: PathBuf,
+        offset: u64,
+        reason: String,
+    },
+}
+
+impl LogError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        LogError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
+/// Result of the log module.
+pub type Result<T> = std::result::Result<T, LogError>;
 
 /// `record {action}` of SPEC §3.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,6 +120,6 @@ pub struct RecorderStatus {
 pub trait RecorderControl: Send + Sync {
     /// Start, stop or rotate; returns the file now being written (if any) or a message
     /// saying why it could not.
-    fn request(&self, action: RecordAction) -> Result<Option<PathBuf>, String>;
+    fn request(&self, action: RecordAction) -> std::result::Result<Option<PathBuf>, String>;
     fn status(&self) -> RecorderStatus;
 }
