@@ -12,6 +12,7 @@ pub mod schema;
 pub mod writer;
 
 pub use reader::LogReader;
+pub use recorder::Recorder;
 
 pub use recover::{recover, RecoverReport};
 pub use schema::Level;

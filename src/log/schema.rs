@@ -159,7 +159,8 @@ pub fn event_kind(ev: &LoopEvent) -> &'static str {
     }
 }
 
-fn event_seq(ev: &LoopEvent) -> u64 {
+/// The cycle an event is stamped with.
+pub fn event_seq(ev: &LoopEvent) -> u64 {
     match *ev {
         LoopEvent::Started { seq }
         | LoopEvent::Applied { seq, .. }

@@ -1,0 +1,81 @@
+//! Shared by the log tests and benches/recorder.rs: realistic samples from the closed
+//! loop on the mock rig (2dof, 1 Hz sine), with timing figures and wall-clock stamps
+//! as the daemon would log them.
+#![allow(dead_code)]
+
+use msmd::config::Config;
+use msmd::control::{flags, Command, Controller, Mode, Reference};
+use msmd::model::mock_rig::MockRig;
+use msmd::model::rng::Rng;
+use msmd::sample::Sample;
+
+/// Wall clock of sample 0 in the generated runs, ns.
+pub const T0_NS: u64 = 1_765_600_000_000_000_000;
+
+/// `n` cycles of the default config's loop against the mock rig.
+pub fn realistic_samples(n: usize, seed: u64) -> Vec<Sample> {
+    let cfg = Config::default();
+    let mut ctl = Controller::new(&cfg);
+    let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+    let mut rng = Rng::new(seed);
+    ctl.apply(Command::Mode(Mode::TwoDof));
+    ctl.apply(Command::Reference(Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 1.0,
+        cycles: None,
+    }));
+    let period_ns = (1e9 / cfg.loop_.rate_hz) as u64;
+    let mut x = 0.0;
+    (0..n)
+        .map(|i| {
+            let mut fl = 0;
+            match rig.read() {
+                Ok(v) => x = v,
+                Err(_) => fl |= flags::DAQ_FAULT,
+            }
+            let seq = ctl.seq();
+            let o = ctl.step(x);
+            rig.apply(o.current);
+            if o.saturated {
+                fl |= flags::SATURATED;
+            }
+            let wake = (8.0 + 3.0 * rng.gaussian()).abs() as f32;
+            let cycle = (4.0 + rng.gaussian()).abs() as f32;
+            let jitter = (wake * 1000.0) as u64;
+            Sample {
+                seq,
+                t: seq as f64 / cfg.loop_.rate_hz,
+                mode: ctl.mode() as u8,
+                reference: o.reference as f32,
+                position: o.position as f32,
+                position_filtered: o.position_filtered as f32,
+                error: o.error as f32,
+                u_ff: o.u_ff as f32,
+                u_pi: o.u_pi as f32,
+                current: o.current as f32,
+                flags: fl,
+                wake_latency_us: wake,
+                cycle_time_us: cycle,
+                log_time_ns: T0_NS + i as u64 * period_ns + jitter,
+            }
+        })
+        .collect()
+}
+
+/// The metadata of a default-config run.
+pub fn meta() -> msmd::log::LogMeta {
+    msmd::log::LogMeta::for_config(&Config::default())
+}
+
+/// Bitwise equality of two samples (NaN-safe), with a readable message.
+pub fn assert_same(a: &Sample, b: &Sample) {
+    let mut x = Vec::new();
+    let mut y = Vec::new();
+    msmd::log::schema::encode(a, &mut x);
+    msmd::log::schema::encode(b, &mut y);
+    assert!(
+        x == y && a.log_time_ns == b.log_time_ns,
+        "samples differ:\n{a:?}\n{b:?}"
+    );
+}
