@@ -164,10 +164,10 @@ fn a_writer_killed_with_sigkill_keeps_every_flushed_sample() {
     let mut flushed = 0;
     for line in BufReader::new(child.stdout.take().unwrap()).lines() {
         let line = line.unwrap();
-        if let Some(n) = line.strip_prefix("flushed ") {
+        if let Some((_, n)) = line.split_once("flushed ") {
             flushed = n.trim().parse().unwrap();
         }
-        if line.trim() == "waiting" {
+        if line.trim().ends_with("waiting") {
             break;
         }
     }

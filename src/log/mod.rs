@@ -55,7 +55,7 @@ pub enum LogError {
     },
     #[error("{} already exists; msmd never overwrites a log", path.display())]
     Exists { path: PathBuf },
-    #[error("{}: MCAP write failed: {source}", path.display())]
+    #[error("{}: MCAP write failed: {}", path.display(), chain(source))]
     Write {
         path: PathBuf,
         source: mcap::McapError,
@@ -79,6 +79,18 @@ pub enum LogError {
         offset: u64,
         reason: String,
     },
+}
+
+/// An error and its sources, `a: b: c`.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
 }
 
 impl LogError {

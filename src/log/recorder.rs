@@ -137,9 +137,8 @@ pub fn spawn(
         want: log.is_some(),
         log,
         dirty: false,
-        unflushed: 0,
         last_flush: Instant::now(),
-        total: 0,
+        closed_total: 0,
         dropped: 0,
         error: None,
         last_sample: None,
@@ -227,10 +226,9 @@ struct Worker {
     want: bool,
     /// Something was written since the last flush.
     dirty: bool,
-    /// Samples written since the last successful flush.
-    unflushed: u64,
     last_flush: Instant,
-    total: u64,
+    /// Samples in files closed so far (finished, or complete chunks of failed ones).
+    closed_total: u64,
     /// Samples lost to write failures (queue losses are added from `LoopShared`).
     dropped: u64,
     error: Option<String>,
@@ -294,9 +292,15 @@ impl Worker {
                 std::thread::sleep(IDLE);
             }
         }
-        let path = self.log.as_ref().map(|l| l.path().to_path_buf());
         let result = match self.log.take() {
-            Some(log) => log.finish().map(|_| path),
+            Some(log) => {
+                let path = log.path().to_path_buf();
+                let n = log.samples();
+                log.finish().map(|_| {
+                    self.closed_total += n;
+                    Some(path)
+                })
+            }
             None => Ok(None),
         };
         self.publish();
@@ -308,16 +312,8 @@ impl Worker {
         self.last_sample = Some((s.seq, s.log_time_ns));
         match self.log.as_mut() {
             Some(log) => match log.write_sample(s) {
-                Ok(()) => {
-                    self.unflushed += 1;
-                    self.total += 1;
-                    self.dirty = true;
-                }
-                Err(e) => {
-                    self.unflushed += 1;
-                    self.total += 1;
-                    self.fail(e);
-                }
+                Ok(()) => self.dirty = true,
+                Err(e) => self.fail(e),
             },
             None if self.want => self.dropped += 1,
             None => {}
@@ -348,22 +344,25 @@ impl Worker {
     /// A write failed: stop recording, count the samples not known to be on disk.
     fn fail(&mut self, e: LogError) {
         self.error = Some(format!("recording stopped: {e}"));
-        self.dropped += self.unflushed;
-        self.total -= self.unflushed.min(self.total);
-        self.unflushed = 0;
         self.dirty = false;
-        // Dropping the writer tries to finish the file; that fails too and is ignored:
-        // the file keeps its complete chunks for `msmctl log recover`.
-        self.log = None;
+        if let Some(log) = self.log.take() {
+            self.lose(&log);
+            // Dropping the writer tries to finish the file; that fails too and is
+            // ignored: the file keeps its complete chunks for `msmctl log recover`.
+            drop(log);
+        }
+    }
+
+    /// Account a file that could not be finished: only its complete chunks count.
+    fn lose(&mut self, log: &McapLog) {
+        self.closed_total += log.durable_samples();
+        self.dropped += log.samples() - log.durable_samples();
     }
 
     fn flush(&mut self) {
         if let Some(log) = self.log.as_mut() {
             match log.flush() {
-                Ok(()) => {
-                    self.unflushed = 0;
-                    self.dirty = false;
-                }
+                Ok(()) => self.dirty = false,
                 Err(e) => self.fail(e),
             }
         }
@@ -381,7 +380,6 @@ impl Worker {
                 }
                 self.log = Some(log);
                 self.dirty = true;
-                self.unflushed = 0;
                 self.error = None;
                 self.last_flush = Instant::now();
                 Ok(Some(path))
@@ -401,17 +399,16 @@ impl Worker {
             return Ok(None);
         };
         let path = log.path().to_path_buf();
+        let (samples, durable) = (log.samples(), log.durable_samples());
+        self.dirty = false;
         match log.finish() {
             Ok(_) => {
-                self.unflushed = 0;
-                self.dirty = false;
+                self.closed_total += samples;
                 Ok(Some(path))
             }
             Err(e) => {
-                self.dropped += self.unflushed;
-                self.total -= self.unflushed.min(self.total);
-                self.unflushed = 0;
-                self.dirty = false;
+                self.closed_total += durable;
+                self.dropped += samples - durable;
                 let msg = e.to_string();
                 self.error = Some(format!("recording stopped: {msg}"));
                 Err(msg)
@@ -463,7 +460,7 @@ impl Worker {
         s.file = self.log.as_ref().map(|l| l.path().to_path_buf());
         s.recording = self.log.is_some();
         s.samples = self.log.as_ref().map_or(0, |l| l.samples());
-        s.total_samples = self.total;
+        s.total_samples = self.closed_total + s.samples;
         s.dropped = self.dropped;
         s.error.clone_from(&self.error);
     }

@@ -2,7 +2,7 @@
 //! into a new, complete MCAP with summary. The input is only read.
 
 use super::reader::{Cut, Kind, LogReader, Walk};
-use super::writer::{create_new, write_options};
+use super::writer::{create_new, write_options, CHUNK_SIZE};
 use super::{LogError, Result};
 use mcap::records::{MessageHeader, Record};
 use std::collections::HashMap;
@@ -72,7 +72,7 @@ fn copy(
         path: output.to_path_buf(),
         source,
     };
-    let mut w = write_options()
+    let mut w = write_options(Some(CHUNK_SIZE))
         .create(BufWriter::with_capacity(1 << 16, file))
         .map_err(werr)?;
     let mut schemas: HashMap<u16, u16> = HashMap::new();

@@ -16,19 +16,23 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use std::sync::Arc;
 
-/// Target uncompressed chunk size: a chunk closes past this or at every flush.
-pub const CHUNK_SIZE: u64 = 512 * 1024;
+/// A chunk closes at every [`McapLog::flush`] and after this many messages (about
+/// 0.8 MB uncompressed), so the file always knows which samples are in complete chunks.
+pub const CHUNK_MESSAGES: u64 = 8192;
+/// Target uncompressed chunk size of files written by [`crate::log::recover`].
+pub const CHUNK_SIZE: u64 = 1024 * 1024;
 /// zstd level of the chunks.
 pub const ZSTD_LEVEL: u32 = 3;
 
 /// The MCAP options of every msmd file: zstd chunks built in memory (no seeking back),
 /// compressed on the calling thread, with message, chunk and metadata indexes.
-pub(crate) fn write_options() -> mcap::WriteOptions {
+/// `chunk_size` None: chunks close only when the writer is flushed.
+pub(crate) fn write_options(chunk_size: Option<u64>) -> mcap::WriteOptions {
     mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_level(ZSTD_LEVEL)
         .compression_threads(0)
-        .chunk_size(Some(CHUNK_SIZE))
+        .chunk_size(chunk_size)
         .disable_seeking(true)
         .library(format!("msmd {}", env!("CARGO_PKG_VERSION")))
 }
@@ -106,6 +110,10 @@ pub struct McapLog {
     buf: Vec<u8>,
     samples: u64,
     events: u64,
+    /// Samples in chunks that reached the file.
+    durable: u64,
+    /// Messages in the open chunk.
+    in_chunk: u64,
     first_seq: Option<u64>,
     last_seq: Option<u64>,
 }
@@ -125,7 +133,7 @@ impl McapLog {
             path: path.to_path_buf(),
             source,
         };
-        let mut writer = write_options().create(sink).map_err(werr)?;
+        let mut writer = write_options(None).create(sink).map_err(werr)?;
         let metadata = BTreeMap::from([
             ("config".to_string(), meta.config_toml.clone()),
             ("version".to_string(), meta.version.clone()),
@@ -178,6 +186,8 @@ impl McapLog {
             buf: Vec::with_capacity(4096),
             samples: 0,
             events: 0,
+            durable: 0,
+            in_chunk: 0,
             first_seq: None,
             last_seq: None,
         };
@@ -206,13 +216,15 @@ impl McapLog {
             log_time: s.log_time_ns,
             publish_time: s.log_time_ns,
         };
+        // Counted even if the write fails: `samples - durable_samples` is what a
+        // failure loses.
+        self.samples += 1;
         if let Err(e) = self.writer.write_to_known_channel(&header, &self.buf) {
             return Err(self.werr(e));
         }
-        self.samples += 1;
         self.first_seq.get_or_insert(s.seq);
         self.last_seq = Some(s.seq);
-        Ok(())
+        self.count_message()
     }
 
     fn write_json(&mut self, fields: &schema::Fields, log_time_ns: u64) -> Result<()> {
@@ -228,7 +240,7 @@ impl McapLog {
             return Err(self.werr(e));
         }
         self.events += 1;
-        Ok(())
+        self.count_message()
     }
 
     /// Append a loop event to `/msm/event` as foxglove.Log JSON ([`schema::event_fields`]).
@@ -244,13 +256,28 @@ impl McapLog {
         )
     }
 
+    fn count_message(&mut self) -> Result<()> {
+        self.in_chunk += 1;
+        if self.in_chunk >= CHUNK_MESSAGES {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
     /// Close the open chunk and push everything to the file: a crash after this
     /// returns loses nothing written before it.
     pub fn flush(&mut self) -> Result<()> {
         if let Err(e) = self.writer.flush() {
             return Err(self.werr(e));
         }
+        self.durable = self.samples;
+        self.in_chunk = 0;
         Ok(())
+    }
+
+    /// Samples in complete chunks handed to the file (all but the open chunk's).
+    pub fn durable_samples(&self) -> u64 {
+        self.durable
     }
 
     /// Bytes handed to the file so far (the open chunk is not counted until it closes).
@@ -258,7 +285,7 @@ impl McapLog {
         self.size.load(Relaxed)
     }
 
-    /// Samples written so far.
+    /// Samples handed to this file so far.
     pub fn samples(&self) -> u64 {
         self.samples
     }
