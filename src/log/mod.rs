@@ -4,6 +4,7 @@
 //! [`recorder`] is the daemon's recorder thread, [`reader::LogReader`] streams a file
 //! (finished or not) chunk by chunk, and [`recover::recover`] completes a crashed file.
 
+pub mod info;
 pub mod reader;
 pub mod recorder;
 mod records;
