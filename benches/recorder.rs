@@ -90,8 +90,7 @@ fn recorder_thread(c: &mut Criterion) {
                 let (tx, _rx) = tokio::sync::broadcast::channel(1024);
                 let shared = Arc::new(LoopShared::new(2000.0, "mock", Mode::Off));
                 let t = Instant::now();
-                let rec =
-                    recorder::spawn(&cfg, log_common::meta(), sc, ec, tx, shared).unwrap();
+                let rec = recorder::spawn(&cfg, log_common::meta(), sc, ec, tx, shared).unwrap();
                 while rec.status().total_samples < N as u64 {
                     std::thread::sleep(Duration::from_micros(200));
                 }

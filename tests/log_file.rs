@@ -210,7 +210,7 @@ fn open_err(bytes: &[u8]) -> LogError {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.mcap");
     std::fs::write(&path, bytes).unwrap();
-    LogReader::open(&path).err().expect("refused")
+    LogReader::open(&path).expect_err("refused")
 }
 
 #[test]

@@ -314,10 +314,10 @@ fn child_fsize_limit() {
         return;
     };
     let dir = PathBuf::from(dir);
-    let limit = |bytes: u64| unsafe {
+    let limit = |bytes: libc::rlim_t| unsafe {
         let mut r: libc::rlimit = std::mem::zeroed();
         libc::getrlimit(libc::RLIMIT_FSIZE, &mut r);
-        r.rlim_cur = bytes as libc::rlim_t;
+        r.rlim_cur = bytes;
         assert_eq!(libc::setrlimit(libc::RLIMIT_FSIZE, &r), 0);
     };
     unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
@@ -347,7 +347,7 @@ fn child_fsize_limit() {
         st.total_samples + st.dropped == pushed as u64
     });
     let dropped_while_failed = rig.rec.status().dropped;
-    limit(libc::RLIM_INFINITY as u64);
+    limit(libc::RLIM_INFINITY);
     let second = rig.rec.request(RecordAction::Start).unwrap().unwrap();
     for s in &samples[pushed..pushed + 500] {
         rig.samples.push(*s).unwrap();

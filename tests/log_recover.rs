@@ -67,7 +67,11 @@ fn a_file_cut_anywhere_recovers_exactly_its_complete_chunks() {
         let direct = LogReader::open(&input).unwrap();
         assert!(!direct.is_complete());
         let mut it = direct.samples();
-        let n = it.by_ref().map(|s| s.unwrap()).count();
+        let mut n = 0;
+        for s in it.by_ref() {
+            s.unwrap();
+            n += 1;
+        }
         assert_eq!(n, expected.len(), "cut at {cut}: direct read");
         if chunks.iter().any(|&(start, end)| start < cut && cut < end) {
             let c = it.cut().expect("an offset inside a chunk is reported");
