@@ -195,4 +195,21 @@ fn a_writer_killed_with_sigkill_keeps_every_flushed_sample() {
     for (a, b) in expected.iter().zip(&back) {
         assert_same(a, b);
     }
+    // The independent reader agrees on the recovered file.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_mcap.py");
+    let py = Command::new("python3")
+        .arg(script)
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        py.status.success(),
+        "{}",
+        String::from_utf8_lossy(&py.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    assert_eq!(v["samples"], flushed as u64);
+    assert_eq!(v["seq_gaps"], 0);
+    assert_eq!(v["has_summary"], true);
+    assert_eq!(v["last"]["seq"], flushed as u64 - 1);
 }
