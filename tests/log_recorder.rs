@@ -416,3 +416,16 @@ fn a_write_error_mid_run_stops_recording_counts_losses_and_start_resumes() {
     assert!(v["dropped_while_failed"].as_u64().unwrap() >= 1000);
     assert!(v["after_start"].is_null(), "record start clears the error");
 }
+
+#[test]
+fn a_recorder_dropped_without_shutdown_still_finishes_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rig = start(&config(dir.path(), true, 1000, 0.0));
+    for s in &realistic_samples(500, 14) {
+        rig.samples.push(*s).unwrap();
+    }
+    let file = rig.rec.status().file.unwrap();
+    drop(rig);
+    assert!(LogReader::open(&file).unwrap().is_complete());
+    assert_eq!(read(&file).len(), 500);
+}

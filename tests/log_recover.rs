@@ -66,6 +66,7 @@ fn a_file_cut_anywhere_recovers_exactly_its_complete_chunks() {
         // Readable as it is, up to its last complete chunk.
         let direct = LogReader::open(&input).unwrap();
         assert!(!direct.is_complete());
+        assert!(direct.warning().unwrap().contains("msmctl log recover"));
         let mut it = direct.samples();
         let mut n = 0;
         for s in it.by_ref() {
@@ -89,6 +90,7 @@ fn a_file_cut_anywhere_recovers_exactly_its_complete_chunks() {
         );
         let r = LogReader::open(&out).unwrap();
         assert!(r.is_complete(), "cut at {cut}: output has its summary");
+        assert_eq!(r.warning(), None);
         assert_eq!(r.meta(), &meta());
         let back = read_all(&out);
         assert_eq!(back.len(), expected.len(), "cut at {cut}");

@@ -219,6 +219,19 @@ impl LogReader {
         self.complete
     }
 
+    /// For an unfinished file, what to tell the user: it reads up to its last complete
+    /// chunk, and `msmctl log recover` makes a complete copy.
+    pub fn warning(&self) -> Option<String> {
+        (!self.complete).then(|| {
+            format!(
+                "{} is unfinished (no summary: its writer was killed or crashed); reading its \
+                 complete chunks; `msmctl log recover {}` writes a complete copy",
+                self.path.display(),
+                self.path.display()
+            )
+        })
+    }
+
     /// File size, bytes.
     pub fn len(&self) -> u64 {
         self.len

@@ -174,6 +174,10 @@ impl Recorder {
     /// Drain both queues to the end, finish the file, join the thread; returns the last
     /// file written, if recording.
     pub fn shutdown(mut self) -> super::Result<Option<PathBuf>> {
+        self.stop()
+    }
+
+    fn stop(&mut self) -> super::Result<Option<PathBuf>> {
         {
             let tx = self.ctl.tx.lock().unwrap_or_else(|e| e.into_inner());
             let _ = tx.send(Msg::Shutdown);
@@ -185,6 +189,15 @@ impl Recorder {
                 path: PathBuf::from("msmd-recorder"),
                 source: std::io::Error::other("the recorder thread panicked"),
             }),
+        }
+    }
+}
+
+impl Drop for Recorder {
+    /// A recorder dropped without [`Recorder::shutdown`] still drains and finishes its file.
+    fn drop(&mut self) {
+        if self.thread.is_some() {
+            let _ = self.stop();
         }
     }
 }
