@@ -215,3 +215,82 @@ fn a_writer_killed_with_sigkill_keeps_every_flushed_sample() {
     assert_eq!(v["has_summary"], true);
     assert_eq!(v["last"]["seq"], flushed as u64 - 1);
 }
+
+fn chunked_file(dir: &Path, per_chunk: usize, chunks: usize) -> (Vec<u8>, Vec<Sample>) {
+    let full = dir.join("full.mcap");
+    let samples = realistic_samples(per_chunk * chunks, 17);
+    let mut log = McapLog::create(&full, &meta()).unwrap();
+    for (i, s) in samples.iter().enumerate() {
+        log.write_sample(s).unwrap();
+        if (i + 1) % per_chunk == 0 {
+            log.flush().unwrap();
+        }
+    }
+    log.finish().unwrap();
+    (std::fs::read(&full).unwrap(), samples)
+}
+
+#[test]
+fn a_corrupt_chunk_is_an_error_to_read_and_left_out_by_recover() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut bytes, samples) = chunked_file(dir.path(), 500, 10);
+    let chunks = chunk_ends(&bytes);
+    let (start, end) = chunks[4]; // samples 1500..2000
+    let mid = ((start + end) / 2) as usize;
+    bytes[mid] ^= 0x5a;
+    let input = dir.path().join("rot.mcap");
+    std::fs::write(&input, &bytes).unwrap();
+
+    let r = LogReader::open(&input).unwrap();
+    let mut ok = 0;
+    let mut err = None;
+    for s in r.samples() {
+        match s {
+            Ok(_) => ok += 1,
+            Err(e) => {
+                err = Some(e);
+                break;
+            }
+        }
+    }
+    assert_eq!(ok, 1500, "samples before the bad chunk");
+    let e = err.expect("the bad chunk is reported").to_string();
+    assert!(
+        e.contains("corrupt") && e.contains("msmctl log recover"),
+        "{e}"
+    );
+
+    let out = dir.path().join("rot.recovered.mcap");
+    let rep = recover(&input, &out).unwrap();
+    assert_eq!(rep.corrupt_chunks.len(), 1);
+    assert_eq!(rep.corrupt_chunks[0].offset, start);
+    let back = read_all(&out);
+    let expected: Vec<&Sample> = samples[..1500].iter().chain(&samples[2000..]).collect();
+    assert_eq!(back.len(), expected.len());
+    for (a, b) in expected.iter().zip(&back) {
+        assert_same(a, b);
+    }
+}
+
+#[test]
+fn a_zero_filled_tail_after_power_loss_stops_reading_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (bytes, samples) = chunked_file(dir.path(), 400, 6);
+    let chunks = chunk_ends(&bytes);
+    // The file as the disk may hold it after a power cut: data up to chunk 3, then
+    // blocks the file system allocated but never wrote.
+    let mut cut = bytes[..chunks[3].1 as usize].to_vec();
+    cut.extend(std::iter::repeat_n(0u8, 8192));
+    let input = dir.path().join("zeros.mcap");
+    std::fs::write(&input, &cut).unwrap();
+    let r = LogReader::open(&input).unwrap();
+    let mut it = r.samples();
+    let n = it.by_ref().filter(|s| s.is_ok()).count();
+    assert_eq!(n, 1200);
+    assert!(it.cut().unwrap().what.contains("opcode 0x00"));
+    let out = dir.path().join("zeros.recovered.mcap");
+    assert_eq!(recover(&input, &out).unwrap().samples, 1200);
+    for (a, b) in samples.iter().zip(&read_all(&out)) {
+        assert_same(a, b);
+    }
+}

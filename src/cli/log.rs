@@ -47,6 +47,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.events,
                 r.chunks,
             );
+            for c in &r.corrupt_chunks {
+                println!("left out a corrupt chunk at byte {}: {}", c.offset, c.what);
+            }
             if r.input_complete {
                 println!("the input was already complete (it has its summary)");
             } else if let Some(cut) = &r.cut {

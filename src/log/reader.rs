@@ -154,6 +154,16 @@ impl LogReader {
                     }
                 }
                 Step::End => break,
+                Step::BadChunk { offset, what } => {
+                    if !sample_schema || meta.is_none() {
+                        return Err(LogError::Corrupt {
+                            path: path.to_path_buf(),
+                            offset,
+                            reason: format!("{what}, before the msmd/Sample schema and metadata"),
+                        });
+                    }
+                    break;
+                }
                 Step::Stop { offset, what } => {
                     if !sample_schema || meta.is_none() {
                         return Err(LogError::Truncated {
@@ -278,6 +288,10 @@ pub(crate) struct Walk {
     pub unit_offset: u64,
     pub cut: Option<Cut>,
     pub complete: bool,
+    /// Skip chunks that fail to decompress or their CRC (recover) instead of failing.
+    pub skip_bad_chunks: bool,
+    /// The chunks skipped.
+    pub skipped: Vec<Cut>,
     done: bool,
 }
 
@@ -290,6 +304,8 @@ impl Walk {
             unit_offset: 0,
             cut: None,
             complete: false,
+            skip_bad_chunks: false,
+            skipped: Vec::new(),
             done: false,
         }
     }
@@ -313,29 +329,42 @@ impl Walk {
             }
         };
         self.complete = sc.complete;
-        self.unit_offset = sc.offset;
-        match sc.next_unit()? {
-            Step::Records => {
-                for r in &sc.records {
-                    self.channels.observe(r);
+        loop {
+            self.unit_offset = sc.offset;
+            match sc.next_unit()? {
+                Step::Records => {
+                    for r in &sc.records {
+                        self.channels.observe(r);
+                    }
+                    return Ok(Some(()));
                 }
-                Ok(Some(()))
-            }
-            Step::End => {
-                self.done = true;
-                Ok(None)
-            }
-            Step::Stop { offset, what } => {
-                self.done = true;
-                if sc.complete {
+                Step::End => {
+                    self.done = true;
+                    return Ok(None);
+                }
+                Step::BadChunk { offset, what } if self.skip_bad_chunks => {
+                    self.skipped.push(Cut { offset, what });
+                }
+                Step::BadChunk { offset, what } => {
+                    self.done = true;
                     return Err(LogError::Corrupt {
                         path: self.path.clone(),
                         offset,
-                        reason: what,
+                        reason: format!("{what}; `msmctl log recover` copies the rest without it"),
                     });
                 }
-                self.cut = Some(Cut { offset, what });
-                Ok(None)
+                Step::Stop { offset, what } => {
+                    self.done = true;
+                    if sc.complete {
+                        return Err(LogError::Corrupt {
+                            path: self.path.clone(),
+                            offset,
+                            reason: what,
+                        });
+                    }
+                    self.cut = Some(Cut { offset, what });
+                    return Ok(None);
+                }
             }
         }
     }

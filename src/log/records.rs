@@ -24,6 +24,9 @@ pub(crate) enum Step {
     End,
     /// The file is cut or corrupt here; nothing after `offset` is used.
     Stop { offset: u64, what: String },
+    /// A chunk at `offset` is framed correctly but does not decompress or fails its CRC;
+    /// the scanner has moved past it.
+    BadChunk { offset: u64, what: String },
 }
 
 pub(crate) struct Scanner {
@@ -111,7 +114,7 @@ impl Scanner {
                 path: path.to_path_buf(),
                 reason: "its first record is not an MCAP header".into(),
             }),
-            Step::End | Step::Stop { .. } => Err(LogError::Truncated {
+            Step::End | Step::Stop { .. } | Step::BadChunk { .. } => Err(LogError::Truncated {
                 path: path.to_path_buf(),
                 offset: len,
                 what: "inside the MCAP header record".into(),
@@ -150,6 +153,12 @@ impl Scanner {
             });
         }
         let start = self.offset;
+        if opcode == 0 {
+            return Ok(Step::Stop {
+                offset: start,
+                what: "zero bytes where a record should start (opcode 0x00)".into(),
+            });
+        }
         if opcode == op::DATA_END {
             // The summary and footer follow; a finished file ends here for us.
             self.offset = self.len;
@@ -181,7 +190,7 @@ impl Scanner {
                 let reader = match mcap::read::ChunkReader::new(header, &data) {
                     Ok(r) => r,
                     Err(e) => {
-                        return Ok(Step::Stop {
+                        return Ok(Step::BadChunk {
                             offset: start,
                             what: format!("a chunk cannot be read: {e}"),
                         })
@@ -194,7 +203,7 @@ impl Scanner {
                         Err(e) => {
                             out.clear();
                             self.records = out;
-                            return Ok(Step::Stop {
+                            return Ok(Step::BadChunk {
                                 offset: start,
                                 what: format!("a chunk is corrupt: {e}"),
                             });

@@ -21,6 +21,8 @@ pub struct RecoverReport {
     pub kept_bytes: u64,
     /// Where the input stopped being readable, if it did.
     pub cut: Option<Cut>,
+    /// Chunks left out because they fail to decompress or their CRC.
+    pub corrupt_chunks: Vec<Cut>,
     pub chunks: u64,
     pub samples: u64,
     pub events: u64,
@@ -84,6 +86,7 @@ fn copy(
         input_bytes: reader.len(),
         kept_bytes: 0,
         cut: None,
+        corrupt_chunks: Vec::new(),
         chunks: 0,
         samples: 0,
         events: 0,
@@ -93,6 +96,7 @@ fn copy(
         last_seq: None,
     };
     let mut walk = Walk::new(input);
+    walk.skip_bad_chunks = true;
     while let Some(()) = walk.advance()? {
         for r in walk.records() {
             match r {
@@ -153,6 +157,7 @@ fn copy(
     report.chunks = walk.chunks();
     report.kept_bytes = walk.good_until();
     report.cut = walk.cut.clone();
+    report.corrupt_chunks = walk.skipped.clone();
     w.finish().map_err(werr)?;
     let mut inner = w.into_inner();
     inner.flush().map_err(|e| LogError::io(output, e))?;
