@@ -478,3 +478,55 @@ impl Worker {
         s.error.clone_from(&self.error);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_names_are_utc_civil_time() {
+        let at = |s: u64| file_stem(UNIX_EPOCH + Duration::from_secs(s));
+        // Expected names from Python's datetime.strftime in UTC.
+        assert_eq!(at(1_797_138_840), "msmd-20261213-051400");
+        assert_eq!(at(1_709_251_199), "msmd-20240229-235959");
+        assert_eq!(at(0), "msmd-19700101-000000");
+        assert_eq!(at(4_107_585_607), "msmd-21000301-120007");
+    }
+
+    #[test]
+    fn create_in_never_reuses_a_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let meta = LogMeta {
+            config_toml: String::new(),
+            version: "t".into(),
+            backend: "mock".into(),
+            rate_hz: 2000.0,
+        };
+        let now = SystemTime::now();
+        let mut precious = Vec::new();
+        for t in [now, now + Duration::from_secs(1)] {
+            for name in [
+                format!("{}.mcap", file_stem(t)),
+                format!("{}-1.mcap", file_stem(t)),
+            ] {
+                let p = dir.path().join(name);
+                std::fs::write(&p, b"earlier run").unwrap();
+                precious.push(p);
+            }
+        }
+        let logs: Vec<McapLog> = (0..3)
+            .map(|_| create_in(dir.path(), &meta).unwrap())
+            .collect();
+        let mut paths: Vec<_> = logs.iter().map(|l| l.path().to_path_buf()).collect();
+        for p in &precious {
+            assert!(!paths.contains(p), "{} reused", p.display());
+            assert_eq!(std::fs::read(p).unwrap(), b"earlier run");
+        }
+        paths.sort();
+        paths.dedup();
+        assert_eq!(paths.len(), 3);
+        for l in logs {
+            l.finish().unwrap();
+        }
+    }
+}
