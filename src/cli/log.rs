@@ -2,6 +2,7 @@
 
 use crate::log::info::LogInfo;
 use crate::log::recover::{default_output, recover};
+use std::io::Write;
 use std::path::PathBuf;
 
 /// Arguments of `msmctl log`.
@@ -67,12 +68,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         Verb::Info { file, json } => {
             let info = LogInfo::scan(&file)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&info)?);
+            let text = if json {
+                format!("{}\n", serde_json::to_string_pretty(&info)?)
             } else {
-                print!("{info}");
+                info.to_string()
+            };
+            let mut out = std::io::stdout().lock();
+            match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+                // `msmctl log info FILE | head` is fine.
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+                r => Ok(r?),
             }
-            Ok(())
         }
     }
 }

@@ -124,7 +124,8 @@ impl LogInfo {
         Ok(info)
     }
 
-    /// Samples missing from the file: seq gaps plus losses the recorder reported.
+    /// Samples missing from the file: the larger of the seq-gap count and the losses the
+    /// `samples_lost` events report (a queue loss shows up as both).
     pub fn dropped(&self) -> u64 {
         self.missing_samples.max(self.lost_reported)
     }
@@ -183,7 +184,11 @@ impl std::fmt::Display for LogInfo {
             .iter()
             .map(|(k, n)| format!("{k} {n}"))
             .collect();
-        writeln!(f, "events      {} ({})", self.events, kinds.join(", "))?;
+        if kinds.is_empty() {
+            writeln!(f, "events      {}", self.events)?;
+        } else {
+            writeln!(f, "events      {} ({})", self.events, kinds.join(", "))?;
+        }
         writeln!(f, "config:")?;
         for line in self.config_toml.lines() {
             writeln!(f, "  {line}")?;

@@ -49,17 +49,17 @@ impl LogMeta {
 /// Everything that can go wrong writing or reading a log; each names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {cause}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("{} already exists; msmd never overwrites a log", path.display())]
     Exists { path: PathBuf },
-    #[error("{}: MCAP write failed: {}", path.display(), chain(source))]
+    #[error("{}: MCAP write failed: {}", path.display(), chain(cause))]
     Write {
         path: PathBuf,
-        source: mcap::McapError,
+        cause: mcap::McapError,
     },
     #[error("{} is empty (0 bytes): not an MCAP log", path.display())]
     Empty { path: PathBuf },
@@ -98,7 +98,7 @@ impl LogError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         LogError::Io {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         }
     }
 }

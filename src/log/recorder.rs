@@ -187,7 +187,7 @@ impl Recorder {
             Ok(r) => r,
             Err(_) => Err(LogError::Io {
                 path: PathBuf::from("msmd-recorder"),
-                source: std::io::Error::other("the recorder thread panicked"),
+                cause: std::io::Error::other("the recorder thread panicked"),
             }),
         }
     }

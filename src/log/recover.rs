@@ -72,7 +72,7 @@ fn copy(
 ) -> Result<RecoverReport> {
     let werr = |source| LogError::Write {
         path: output.to_path_buf(),
-        source,
+        cause: source,
     };
     let mut w = write_options(Some(CHUNK_SIZE))
         .create(BufWriter::with_capacity(1 << 16, file))

@@ -131,7 +131,7 @@ impl McapLog {
         };
         let werr = |source| LogError::Write {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         };
         let mut writer = write_options(None).create(sink).map_err(werr)?;
         let metadata = BTreeMap::from([
@@ -202,7 +202,7 @@ impl McapLog {
     fn werr(&self, source: mcap::McapError) -> LogError {
         LogError::Write {
             path: self.path.clone(),
-            source,
+            cause: source,
         }
     }
 
