@@ -280,3 +280,30 @@ fn foreign_mcap_files_are_not_msmd_logs() {
     assert!(matches!(e, LogError::NotMsmd { .. }), "{e}");
     assert!(e.to_string().contains("other fields"), "{e}");
 }
+
+#[test]
+fn abandon_counts_exactly_the_samples_on_disk() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("a.mcap");
+    let samples = realistic_samples(1500, 6);
+    let mut log = McapLog::create(&path, &meta()).unwrap();
+    for s in &samples[..1000] {
+        log.write_sample(s).unwrap();
+    }
+    log.flush().unwrap();
+    assert_eq!(log.durable_samples(), 1000);
+    for s in &samples[1000..] {
+        log.write_sample(s).unwrap();
+    }
+    assert_eq!(log.durable_samples(), 1000);
+    // Without a write error the writer's drop still gets the open chunk out; the
+    // count comes from the file, not from what was flushed.
+    let a = log.abandon();
+    assert_eq!((a.samples, a.on_disk), (1500, 1500));
+    let back: Vec<_> = LogReader::open(&path)
+        .unwrap()
+        .samples()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert_eq!(back.len(), 1500);
+}

@@ -359,17 +359,10 @@ impl Worker {
         self.error = Some(format!("recording stopped: {e}"));
         self.dirty = false;
         if let Some(log) = self.log.take() {
-            self.lose(&log);
-            // Dropping the writer tries to finish the file; that fails too and is
-            // ignored: the file keeps its complete chunks for `msmctl log recover`.
-            drop(log);
+            let a = log.abandon();
+            self.closed_total += a.on_disk;
+            self.dropped += a.samples - a.on_disk;
         }
-    }
-
-    /// Account a file that could not be finished: only its complete chunks count.
-    fn lose(&mut self, log: &McapLog) {
-        self.closed_total += log.durable_samples();
-        self.dropped += log.samples() - log.durable_samples();
     }
 
     fn flush(&mut self) {

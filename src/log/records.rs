@@ -123,6 +123,27 @@ impl Scanner {
         }
     }
 
+    /// Continue reading a file at `offset`, a record boundary found earlier (no checks of
+    /// the magic or header).
+    pub fn resume_at(path: &Path, offset: u64) -> Result<Scanner> {
+        let f = File::open(path).map_err(|e| LogError::io(path, e))?;
+        let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
+        let mut file = BufReader::with_capacity(1 << 16, f);
+        file.seek(SeekFrom::Start(offset.min(len)))
+            .map_err(|e| LogError::io(path, e))?;
+        Ok(Scanner {
+            path: path.to_path_buf(),
+            file,
+            offset: offset.min(len),
+            len,
+            body: Vec::new(),
+            complete: false,
+            records: Vec::new(),
+            chunks: 0,
+            good_until: offset.min(len),
+        })
+    }
+
     /// Read the next record (a chunk whole), leaving its records in `self.records`.
     pub fn next_unit(&mut self) -> Result<Step> {
         self.records.clear();

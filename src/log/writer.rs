@@ -66,6 +66,16 @@ pub struct LogSummary {
     pub last_seq: Option<u64>,
 }
 
+/// What [`McapLog::abandon`] found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Abandoned {
+    pub path: PathBuf,
+    /// Samples handed to the file.
+    pub samples: u64,
+    /// Of those, samples in complete chunks on disk.
+    pub on_disk: u64,
+}
+
 /// A `Write + Seek` that tracks the size of what it has been given.
 struct Counting<W> {
     inner: W,
@@ -112,6 +122,8 @@ pub struct McapLog {
     events: u64,
     /// Samples in chunks that reached the file.
     durable: u64,
+    /// File size after the last successful flush: a record boundary.
+    durable_bytes: u64,
     /// Messages in the open chunk.
     in_chunk: u64,
     first_seq: Option<u64>,
@@ -187,6 +199,7 @@ impl McapLog {
             samples: 0,
             events: 0,
             durable: 0,
+            durable_bytes: 0,
             in_chunk: 0,
             first_seq: None,
             last_seq: None,
@@ -271,6 +284,7 @@ impl McapLog {
             return Err(self.werr(e));
         }
         self.durable = self.samples;
+        self.durable_bytes = self.size.load(Relaxed);
         self.in_chunk = 0;
         Ok(())
     }
@@ -288,6 +302,44 @@ impl McapLog {
     /// Samples handed to this file so far.
     pub fn samples(&self) -> u64 {
         self.samples
+    }
+
+    /// Give up on a file after a write error: close it without a summary, then count
+    /// the samples it holds in complete chunks (those of the last flush that failed
+    /// half-way may have made it). The file stays as it is for `msmctl log recover`.
+    pub fn abandon(self) -> Abandoned {
+        let McapLog {
+            writer,
+            path,
+            samples,
+            durable,
+            durable_bytes,
+            sample_channel,
+            ..
+        } = self;
+        // The writer's drop tries to finish the file; after an I/O error that fails
+        // too, and whatever it managed is counted below.
+        drop(writer);
+        let mut on_disk = durable;
+        if let Ok(mut sc) = super::records::Scanner::resume_at(&path, durable_bytes) {
+            while let Ok(super::records::Step::Records | super::records::Step::BadChunk { .. }) =
+                sc.next_unit()
+            {
+                on_disk += sc
+                    .records
+                    .iter()
+                    .filter(|r| {
+                        matches!(r, mcap::records::Record::Message { header, .. }
+                            if header.channel_id == sample_channel)
+                    })
+                    .count() as u64;
+            }
+        }
+        Abandoned {
+            path,
+            samples,
+            on_disk: on_disk.min(samples),
+        }
     }
 
     /// Write the summary and footer, flush and close the file.
