@@ -36,6 +36,33 @@ impl Sink for NullSink {
     }
 }
 
+/// The daemon's MCAP format, written as fast as the simulation runs.
+pub struct McapSink {
+    log: crate::log::writer::McapLog,
+}
+
+impl McapSink {
+    /// Create `path` (never overwriting) with `cfg` in the metadata.
+    pub fn create(path: &std::path::Path, cfg: &Config) -> anyhow::Result<Self> {
+        let log = crate::log::writer::McapLog::create(path, &crate::log::LogMeta::for_config(cfg))?;
+        Ok(Self { log })
+    }
+
+    pub fn finish(self) -> anyhow::Result<()> {
+        self.log.finish()?;
+        Ok(())
+    }
+}
+
+impl Sink for McapSink {
+    fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
+        Ok(self.log.write_sample(s)?)
+    }
+    fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> anyhow::Result<()> {
+        Ok(self.log.write_event(e, log_time_ns)?)
+    }
+}
+
 /// A run: the mode, then the reference segments one after the other.
 #[derive(Debug, Clone)]
 pub struct Plan {

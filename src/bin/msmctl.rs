@@ -38,8 +38,30 @@ enum Verb {
     Emulate(cli::emulate::Args),
 }
 
+/// `msmctl --socket P VERB ...` is accepted as well as `msmctl VERB --socket P ...`
+/// (SPEC §4): a leading `--socket` is moved behind the verb.
+fn arguments() -> Vec<std::ffi::OsString> {
+    let mut args: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    let first = args.get(1).and_then(|a| a.to_str()).unwrap_or("");
+    let take = if first == "--socket" {
+        2
+    } else if first.starts_with("--socket=") {
+        1
+    } else {
+        0
+    };
+    if take > 0 && args.len() > 1 + take {
+        let moved: Vec<_> = args.drain(1..1 + take).collect();
+        let at = 2.min(args.len());
+        for (i, a) in moved.into_iter().enumerate() {
+            args.insert(at + i, a);
+        }
+    }
+    args
+}
+
 fn main() -> std::process::ExitCode {
-    let cli = Cli::parse();
+    let cli = Cli::parse_from(arguments());
     let result = match cli.verb {
         Verb::Daemon(v) => cli::daemon::run(v),
         Verb::Simulate(a) => cli::simulate::run(a),

@@ -1,9 +1,90 @@
-//! `msmctl simulate`: the closed loop against the mock rig, as fast as the CPU allows.
+//! `msmctl simulate`: the closed loop against the mock rig, as fast as the CPU
+//! allows, writing the daemon's MCAP and printing per-segment metrics.
+
+use crate::analysis::metrics;
+use crate::cli::units::parse_reference;
+use crate::config::Config;
+use crate::control::Mode;
+use crate::sim::{self, NullSink, Plan};
+use std::path::PathBuf;
 
 /// Arguments of `msmctl simulate`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Config file (default /etc/msmd/msmd.toml if it exists, else the built-in defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Control mode for the run.
+    #[arg(long, default_value = "2dof")]
+    pub mode: Mode,
+    /// Reference segment `KIND:key=value,...[,for=DURATION]`; repeat to chain.
+    #[arg(long = "reference", short = 'r', required = true)]
+    pub references: Vec<String>,
+    /// Seed of the mock rig's noise (overrides daq.mock.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// MCAP file to write (refuses to overwrite).
+    #[arg(long, short = 'o')]
+    pub out: Option<PathBuf>,
+    /// Metrics start this long into each segment (e.g. 1s, 500ms).
+    #[arg(long, default_value = "1s")]
+    pub settle: String,
+    /// Print the metrics as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("msmctl simulate is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (mut cfg, _) = Config::resolve(args.config.as_deref())?;
+    if let Some(seed) = args.seed {
+        cfg.daq.mock.seed = seed;
+    }
+    let settle = crate::cli::units::parse(&args.settle, crate::cli::units::Quantity::Duration)
+        .map_err(|e| anyhow::anyhow!("--settle: {e}"))?;
+    let segments = args
+        .references
+        .iter()
+        .map(|r| parse_reference(r).map_err(|e| anyhow::anyhow!("--reference {r}: {e}")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let plan = Plan {
+        mode: args.mode,
+        segments,
+    };
+    plan.validate(&cfg)?;
+    let outcome = match &args.out {
+        Some(path) => {
+            let mut sink = sim::McapSink::create(path, &cfg)?;
+            let o = sim::run(&cfg, &plan, settle, &mut sink)?;
+            sink.finish()?;
+            o
+        }
+        None => sim::run(&cfg, &plan, settle, &mut NullSink)?,
+    };
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "samples": outcome.samples,
+                "simulated_s": outcome.simulated_s,
+                "wall_s": outcome.elapsed.as_secs_f64(),
+                "speedup": outcome.speedup(),
+                "out": args.out,
+                "segments": outcome.metrics,
+            })
+        );
+    } else {
+        print!("{}", metrics::table(&outcome.metrics));
+        println!(
+            "{} samples, {:.1} s simulated in {:.3} s ({:.0}× real time), metrics after {:.2} s settle",
+            outcome.samples,
+            outcome.simulated_s,
+            outcome.elapsed.as_secs_f64(),
+            outcome.speedup(),
+            settle
+        );
+        if let Some(p) = &args.out {
+            println!("log: {}", p.display());
+        }
+    }
+    Ok(())
 }

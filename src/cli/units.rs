@@ -46,25 +46,27 @@ fn split_number(text: &str) -> Result<(f64, &str), String> {
 /// Parse `text` as `q`, returning SI.
 pub fn parse(text: &str, q: Quantity) -> Result<f64, String> {
     let (v, unit) = split_number(text)?;
-    let scale = match (q, unit) {
-        (Quantity::Position | Quantity::Value, "" | "m") => 1.0,
-        (Quantity::Position | Quantity::Value, "mm") => 1e-3,
-        (Quantity::Position | Quantity::Value, "um" | "µm") => 1e-6,
-        (Quantity::Position | Quantity::Value, "nm") => 1e-9,
-        (Quantity::Current | Quantity::Value, "A") => 1.0,
-        (Quantity::Current, "") => 1.0,
-        (Quantity::Current | Quantity::Value, "mA") => 1e-3,
-        (Quantity::Frequency, "" | "Hz") => 1.0,
-        (Quantity::Frequency, "kHz") => 1e3,
-        (Quantity::Duration, "" | "s") => 1.0,
-        (Quantity::Duration, "ms") => 1e-3,
-        (Quantity::Duration, "min") => 60.0,
-        (Quantity::Rate, "" | "m/s") => 1.0,
-        (Quantity::Rate, "mm/s") => 1e-3,
-        (Quantity::Rate, "um/s" | "µm/s") => 1e-6,
-        (Quantity::Rate, "A/s") => 1.0,
-        (Quantity::Rate, "mA/s") => 1e-3,
-        (Quantity::Count, "") => 1.0,
+    // Each unit as (multiplier, divisor): dividing by an exact power of ten keeps
+    // `200um` at the double nearest 2e-4 (multiplying by 1e-6 would not).
+    let (mul, div) = match (q, unit) {
+        (Quantity::Position | Quantity::Value, "" | "m") => (1.0, 1.0),
+        (Quantity::Position | Quantity::Value, "mm") => (1.0, 1e3),
+        (Quantity::Position | Quantity::Value, "um" | "µm") => (1.0, 1e6),
+        (Quantity::Position | Quantity::Value, "nm") => (1.0, 1e9),
+        (Quantity::Current | Quantity::Value, "A") => (1.0, 1.0),
+        (Quantity::Current, "") => (1.0, 1.0),
+        (Quantity::Current | Quantity::Value, "mA") => (1.0, 1e3),
+        (Quantity::Frequency, "" | "Hz") => (1.0, 1.0),
+        (Quantity::Frequency, "kHz") => (1e3, 1.0),
+        (Quantity::Duration, "" | "s") => (1.0, 1.0),
+        (Quantity::Duration, "ms") => (1.0, 1e3),
+        (Quantity::Duration, "min") => (60.0, 1.0),
+        (Quantity::Rate, "" | "m/s") => (1.0, 1.0),
+        (Quantity::Rate, "mm/s") => (1.0, 1e3),
+        (Quantity::Rate, "um/s" | "µm/s") => (1.0, 1e6),
+        (Quantity::Rate, "A/s") => (1.0, 1.0),
+        (Quantity::Rate, "mA/s") => (1.0, 1e3),
+        (Quantity::Count, "") => (1.0, 1.0),
         _ => {
             return Err(format!(
                 "`{text}`: unit `{unit}` does not fit a {} ({})",
@@ -73,7 +75,7 @@ pub fn parse(text: &str, q: Quantity) -> Result<f64, String> {
             ))
         }
     };
-    Ok(v * scale)
+    Ok(v * mul / div)
 }
 
 fn name(q: Quantity) -> &'static str {
@@ -213,7 +215,8 @@ mod tests {
 
     #[test]
     fn units() {
-        assert!((parse("200um", Quantity::Position).unwrap() - 200e-6).abs() < 1e-18);
+        assert_eq!(parse("200um", Quantity::Position).unwrap(), 2e-4);
+        assert_eq!(parse("150um", Quantity::Position).unwrap(), 1.5e-4);
         assert_eq!(parse("0.2mm", Quantity::Position).unwrap(), 0.2e-3);
         assert_eq!(parse("2e-4", Quantity::Position).unwrap(), 2e-4);
         assert_eq!(parse("1.5 A", Quantity::Current).unwrap(), 1.5);

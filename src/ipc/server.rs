@@ -622,6 +622,12 @@ async fn motion(
         command = %cmd.to_request(),
         "command queued"
     );
+    ctx.recorder.note(&format!(
+        "uid {} pid {} sent {}",
+        peer.uid,
+        peer.pid.map_or("?".to_string(), |p| p.to_string()),
+        cmd.to_request()
+    ));
     let target_mode = match cmd {
         Command::Mode(m) => Some(m),
         Command::Stop => Some(Mode::Off),

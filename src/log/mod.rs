@@ -136,4 +136,6 @@ pub trait RecorderControl: Send + Sync {
     /// saying why it could not.
     fn request(&self, action: RecordAction) -> std::result::Result<Option<PathBuf>, String>;
     fn status(&self) -> RecorderStatus;
+    /// A text event for the log's `/msm/event` (e.g. who sent which command).
+    fn note(&self, _message: &str) {}
 }

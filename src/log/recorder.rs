@@ -215,6 +215,10 @@ impl RecorderControl for Recorder {
             .map_err(|_| "the recorder did not answer".to_string())?
     }
 
+    fn note(&self, message: &str) {
+        Recorder::note(self, Level::Info, message);
+    }
+
     fn status(&self) -> RecorderStatus {
         let mut s = self
             .ctl

@@ -1,0 +1,210 @@
+//! The real `msmd` binary with the mock backend on a temporary socket (issue 3).
+
+mod common;
+
+use common::{msmctl, python_check, Daemon};
+use msmd::log::reader::LogReader;
+use serde_json::Value;
+use std::time::{Duration, Instant};
+
+fn ok(v: &Value) -> &Value {
+    assert_eq!(v["ok"], true, "refused: {v}");
+    v
+}
+
+fn code(v: &Value) -> &str {
+    assert_eq!(v["ok"], false, "accepted: {v}");
+    v["error"]["code"].as_str().unwrap()
+}
+
+fn samples(file: &std::path::Path) -> Vec<msmd::sample::Sample> {
+    LogReader::open(file)
+        .unwrap()
+        .samples()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap()
+}
+
+#[test]
+fn a_ten_second_run_logs_every_sample() {
+    let started = Instant::now();
+    let mut d = Daemon::start("");
+    ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
+    ok(&d.req(r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":1}"#));
+    std::thread::sleep(Duration::from_secs(5).saturating_sub(started.elapsed()));
+    ok(&d.req(r#"{"cmd":"step","value":2.5e-4}"#));
+    std::thread::sleep(Duration::from_secs(10).saturating_sub(started.elapsed()));
+    let status = ok(&d.req(r#"{"cmd":"status"}"#)).clone();
+    let (code, err) = d.terminate();
+    assert_eq!(code, Some(0), "{err}");
+    let logs = d.logs();
+    assert_eq!(logs.len(), 1, "{logs:?}");
+    let py = python_check(&logs[0]);
+    let n = py["samples"].as_u64().unwrap();
+    assert!((19_800..=20_300).contains(&n), "{n} samples in a 10 s run");
+    assert_eq!(py["seq_gaps"].as_u64(), Some(0), "{py}");
+    assert_eq!(status["log"]["dropped"].as_u64(), Some(0), "{status}");
+    let s = samples(&logs[0]);
+    assert_eq!(s.len() as u64, n);
+    assert!(s.iter().enumerate().all(|(i, s)| s.seq == i as u64));
+    // The sine, then the step, show up in the reference.
+    let during_sine: Vec<f32> = s
+        .iter()
+        .filter(|x| x.t > 1.0 && x.t < 4.0)
+        .map(|x| x.reference)
+        .collect();
+    let (lo, hi) = during_sine
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    assert!(
+        (lo - 1e-4).abs() < 2e-6 && (hi - 3e-4).abs() < 2e-6,
+        "sine {lo}..{hi}"
+    );
+    assert!(s
+        .iter()
+        .rev()
+        .skip(5)
+        .take(1000)
+        .all(|x| x.reference == 2.5e-4_f32));
+    assert_eq!(s.last().unwrap().current, 0.0);
+}
+
+#[test]
+fn every_refusal_gets_its_code_and_changes_nothing() {
+    let d = Daemon::start("");
+    let mut c = d.client();
+    ok(&c.req(r#"{"cmd":"mode","mode":"pi"}"#));
+    ok(&c.req(r#"{"cmd":"step","value":1e-4}"#));
+    let before = ok(&c.req(r#"{"cmd":"status"}"#)).clone();
+    let t0 = Instant::now();
+    let cases = [
+        ("{not json", "parse_error"),
+        (r#"[1,2,3]"#, "parse_error"),
+        (r#"{"cmd":"fly"}"#, "unknown_command"),
+        (r#"{"nocmd":1}"#, "invalid_argument"),
+        (r#"{"cmd":"step","value":NaN}"#, "parse_error"),
+        (r#"{"cmd":"step","value":"NaN"}"#, "invalid_argument"),
+        (r#"{"cmd":"step","value":1e999}"#, "parse_error"),
+        (r#"{"cmd":"step","value":0.01}"#, "out_of_range"),
+        (r#"{"cmd":"step","value":-1e-4}"#, "out_of_range"),
+        (r#"{"cmd":"step","value":"200um"}"#, "invalid_argument"),
+        (r#"{"cmd":"step"}"#, "invalid_argument"),
+        (r#"{"cmd":"mode","mode":"turbo"}"#, "invalid_argument"),
+        (r#"{"cmd":"mode","mode":3}"#, "invalid_argument"),
+        (
+            r#"{"cmd":"sine","offset":2e-4,"amplitude":3e-4,"frequency":1}"#,
+            "out_of_range",
+        ),
+        (
+            r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":5000}"#,
+            "out_of_range",
+        ),
+        (r#"{"cmd":"gains","kp":-1,"ki":1}"#, "out_of_range"),
+        (r#"{"cmd":"gains","kp":true,"ki":1}"#, "invalid_argument"),
+        (r#"{"cmd":"record","action":"pause"}"#, "invalid_argument"),
+        (r#"{"cmd":"subscribe","rate_hz":-5}"#, "out_of_range"),
+    ];
+    for (line, expect) in cases {
+        let r = c.req(line);
+        let got = r["error"]["code"].as_str().unwrap_or("accepted");
+        assert_eq!(got, expect, "{line} → {r}");
+        assert!(r["error"]["message"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()));
+    }
+    let r = c.req(r#"{"cmd":"fly","id":42}"#);
+    assert_eq!(r["id"], 42);
+    assert_eq!(code(&r), "unknown_command");
+    let after = ok(&c.req(r#"{"cmd":"status"}"#)).clone();
+    assert_eq!(before["mode"], after["mode"]);
+    assert_eq!(before["reference"], after["reference"]);
+    assert_eq!(
+        after["loop"]["overruns"], before["loop"]["overruns"],
+        "{after}"
+    );
+    let cycles = |v: &Value| v["loop"]["cycles"].as_u64().unwrap() as f64;
+    let rate = (cycles(&after) - cycles(&before)) / t0.elapsed().as_secs_f64();
+    assert!(
+        (1900.0..2100.0).contains(&rate),
+        "loop rate {rate} Hz during the refusals"
+    );
+    // An over-long line: invalid_argument, then the connection closes.
+    let mut c2 = d.client();
+    let long = format!(
+        "{{\"cmd\":\"status\",\"pad\":\"{}\"}}\n",
+        "x".repeat(70 * 1024)
+    );
+    c2.send_raw(long.as_bytes());
+    assert_eq!(code(&c2.read_line().unwrap()), "invalid_argument");
+    assert!(
+        c2.read_line().is_none(),
+        "the connection stays open after an over-long line"
+    );
+}
+
+#[test]
+fn sigterm_finishes_the_log_and_leaves_zero_amps() {
+    let mut d = Daemon::start("");
+    ok(&d.req(r#"{"cmd":"mode","mode":"current"}"#));
+    ok(&d.req(r#"{"cmd":"step","value":2.0}"#));
+    std::thread::sleep(Duration::from_millis(1500));
+    let (code, err) = d.terminate();
+    assert_eq!(code, Some(0), "{err}");
+    let file = &d.logs()[0];
+    let py = python_check(file);
+    assert_eq!(py["has_summary"], true, "{py}");
+    let s = samples(file);
+    assert!(s.iter().any(|x| x.current == 2.0));
+    assert_eq!(s.last().unwrap().current, 0.0);
+    assert_eq!(s.last().unwrap().mode, 0);
+}
+
+#[test]
+fn kill_9_loses_at_most_the_unflushed_window() {
+    let mut d = Daemon::start("[log]\nflush_ms = 500\n");
+    ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
+    ok(&d.req(r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":2}"#));
+    std::thread::sleep(Duration::from_millis(2600));
+    let cycles = d.req(r#"{"cmd":"status"}"#)["loop"]["cycles"]
+        .as_u64()
+        .unwrap();
+    d.signal(libc::SIGKILL);
+    d.wait();
+    let file = d.logs()[0].clone();
+    let out = file.with_extension("recovered.mcap");
+    let r = msmctl(&[
+        "log",
+        "recover",
+        file.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let s = samples(&out);
+    assert!(s.iter().enumerate().all(|(i, s)| s.seq == i as u64));
+    // Everything up to the last flush: at most flush_ms (+ one flush period of slack).
+    let lost = cycles.saturating_sub(s.len() as u64);
+    assert!(lost <= 2 * 1000, "lost {lost} of {cycles} samples");
+    assert!(python_check(&out)["has_summary"] == true);
+}
+
+#[test]
+fn bad_config_is_refused_with_the_key_named() {
+    for (toml, key) in [
+        ("[control]\ncurrent_max = 7.5\n", "control.current_max"),
+        ("[loop]\nrate_hz = 0\n", "loop.rate_hz"),
+        ("[control]\nkp = nan\n", "control.kp"),
+        ("[control]\nturbo = true\n", "turbo"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.toml");
+        std::fs::write(&path, toml).unwrap();
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_msmd"))
+            .args(["--check-config", "--config", path.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(key), "{key}: {err}");
+    }
+}
