@@ -57,7 +57,9 @@ impl Daemon {
     fn wait_ready(&mut self) {
         let t = Instant::now();
         while t.elapsed() < Duration::from_secs(20) {
-            if UnixStream::connect(&self.socket).is_ok() {
+            // Connecting succeeds as soon as the socket is bound; the daemon answers
+            // only once its loop runs (DAQ started, READY).
+            if UnixStream::connect(&self.socket).is_ok() && self.req(r#"{"cmd":"status"}"#)["ok"] == true {
                 return;
             }
             if let Some(status) = self.child.as_mut().unwrap().try_wait().unwrap() {
