@@ -197,7 +197,7 @@ done
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 for u in msmd.service msmd@.service; do
-    sed -e "s|^ExecStart=/usr/bin/msmd |ExecStart=$bin_path/msmd |" \
+    sed -e "s|^\(Exec[A-Za-z]*\)=/usr/bin/msmd |\1=$bin_path/msmd |" \
         -e "s|file:///usr/share/doc/msmd/|file://$doc_dir/|" \
         "$repo/systemd/$u" >"$work/$u"
     grep -q "^ExecStart=$bin_path/msmd " "$work/$u" || die "could not rewrite ExecStart in systemd/$u"

@@ -46,7 +46,10 @@ fn unit_copy(dir: &Path, name: &str) -> PathBuf {
         text.lines().any(|l| l.starts_with(prefix)),
         "systemd/{name} has no line starting with {prefix:?} (install.sh and the .deb rely on it)"
     );
-    let rewritten = text.replace(prefix, &format!("ExecStart={bin} "));
+    let rewritten = text.replace(prefix, &format!("ExecStart={bin} ")).replace(
+        "ExecStopPost=/usr/bin/msmd ",
+        &format!("ExecStopPost={bin} "),
+    );
     let path = dir.join(name);
     std::fs::write(&path, rewritten).unwrap();
     path
@@ -312,7 +315,7 @@ fn service_has_the_contracted_settings() {
 fn template_differs_from_msmd_service_only_where_it_must() {
     let plain = read_unit("msmd.service");
     let template = read_unit("msmd@.service");
-    let allowed = ["Description", "ExecStart", "StateDirectory"];
+    let allowed = ["Description", "ExecStart", "ExecStopPost", "StateDirectory"];
     for sec in ["Unit", "Service", "Install"] {
         let a: BTreeMap<String, Vec<String>> =
             section(&plain, sec)

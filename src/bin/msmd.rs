@@ -29,6 +29,10 @@ struct Args {
     /// Validate the config, print the effective config and the loop margins, exit.
     #[arg(long)]
     check_config: bool,
+    /// Open the configured DAQ, command 0 A, stop it, exit (for `ExecStopPost=`: a
+    /// daemon killed by the watchdog cannot do it itself).
+    #[arg(long)]
+    zero_output: bool,
     /// Override `socket.path`.
     #[arg(long)]
     socket: Option<PathBuf>,
@@ -71,6 +75,14 @@ fn run(args: Args) -> anyhow::Result<()> {
             path.map_or("built-in defaults".into(), |p| p.display().to_string())
         );
         println!("{}", cfg.to_toml());
+        return Ok(());
+    }
+    if args.zero_output {
+        let mut daq = msmd::daq::open(&cfg).context("DAQ")?;
+        daq.start().context("DAQ")?;
+        daq.safe();
+        daq.stop();
+        tracing::info!(backend = daq.name(), "output at 0 A");
         return Ok(());
     }
     tracing::info!(
