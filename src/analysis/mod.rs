@@ -1,1 +1,13 @@
 //! From logs to insight: margins, tuning, identification, replay.
+//!
+//! - [`margins`]: gain and phase margins of the loop of MODEL §6,
+//! - [`tune`]: PI gains for target margins (issue 6 item 4),
+//! - [`identify`]: KP hysteresis from a current-mode run (issue 6 item 3),
+//! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
+//! - [`nnls`]: non-negative least squares used by the fits.
+
+pub mod frf;
+pub mod identify;
+pub mod margins;
+pub mod nnls;
+pub mod tune;

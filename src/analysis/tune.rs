@@ -1,0 +1,286 @@
+//! PI gains for target margins (issue 6 item 4) on the loop of MODEL §6.
+//!
+//! The PI C(s) = Kp (1 + ωi/s) (MODEL §4) is parametrized by its unit-slope
+//! crossover ωc and the ratio ρ = ωi/ωc of its integral corner to that crossover:
+//! Kp = 1 / (√(1 + ρ²)·|G(jωc) F(jωc)|), Ki = ρ·ωc·Kp, so that |L(jωc)| = 1 at g = 1.
+//! With ρ fixed the phase margin falls monotonically as ωc rises, and the search
+//! finds the largest ωc whose worst margins meet the targets — at g = 1, or with
+//! `robust` at every slope from the configured model's flattest to its steepest
+//! (MODEL §2, [`super::margins::slope_range`]).
+//!
+//! ρ keeps the PI's shape: by default it is taken from the configured gains,
+//! ρ = (ki/kp)/ωc(configured). Without the ratio the problem would be degenerate
+//! (maximum crossover at ρ → 0, a pure P controller).
+
+use std::fmt;
+
+use super::margins::{slope_range, LoopModel, Margins};
+use crate::config::Config;
+use crate::model::KpHysteresis;
+
+/// Slopes examined across the range in the robust search (log-spaced, ends included).
+const ROBUST_SLOPES: usize = 24;
+/// Crossover candidates of the coarse scan (log-spaced).
+const SCAN_POINTS: usize = 240;
+
+/// What to tune for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TuneTarget {
+    /// Required phase margin, degrees.
+    pub phase_margin_deg: f64,
+    /// Required gain margin, dB.
+    pub gain_margin_db: f64,
+    /// ωi/ωc; `None` = from the configured gains.
+    pub integral_ratio: Option<f64>,
+    /// Meet the margins at every slope of the configured model, not only g = 1.
+    pub robust: bool,
+}
+
+/// The tuned gains and what they achieve.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Tuning {
+    pub kp: f64,
+    pub ki: f64,
+    /// ωi/ωc used.
+    pub integral_ratio: f64,
+    /// Margins at g = 1.
+    pub nominal: Margins,
+    /// Slopes the margins were required at (g = 1 alone unless robust).
+    pub slopes: Vec<f64>,
+    /// The worst phase margin over `slopes`, degrees, and its slope.
+    pub worst_phase_margin_deg: Option<f64>,
+    pub worst_phase_margin_slope: f64,
+    /// The worst gain margin over `slopes`, dB, and its slope.
+    pub worst_gain_margin_db: Option<f64>,
+    pub worst_gain_margin_slope: f64,
+    pub target_phase_margin_deg: f64,
+    pub target_gain_margin_db: f64,
+    pub robust: bool,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum TuneError {
+    #[error("{0}")]
+    BadTarget(String),
+    #[error("no crossover between {lo:.3} and {hi:.1} rad/s meets a phase margin of {pm}° and a gain margin of {gm} dB")]
+    Infeasible { lo: f64, hi: f64, pm: f64, gm: f64 },
+}
+
+/// Gains of the PI for crossover `wc` at g = 1 and ratio `rho`.
+pub fn gains_for(lm: &LoopModel, wc: f64, rho: f64) -> (f64, f64) {
+    let (re, im) = lm.plant_and_filter(wc);
+    let kp = 1.0 / ((1.0 + rho * rho).sqrt() * re.hypot(im));
+    (kp, rho * wc * kp)
+}
+
+struct Evaluation {
+    kp: f64,
+    ki: f64,
+    nominal: Margins,
+    worst_pm: (Option<f64>, f64),
+    worst_gm: (Option<f64>, f64),
+    ok: bool,
+}
+
+fn evaluate(lm: &LoopModel, wc: f64, rho: f64, slopes: &[f64], target: &TuneTarget) -> Evaluation {
+    let (kp, ki) = gains_for(lm, wc, rho);
+    let grid = lm.with_gains(kp, ki).sample();
+    let nominal = grid.margins(1.0);
+    let mut worst_pm = (nominal.phase_margin_deg, 1.0);
+    let mut worst_gm = (nominal.gain_margin_db, 1.0);
+    let mut ok = true;
+    for &g in slopes {
+        let m = if g == 1.0 { nominal } else { grid.margins(g) };
+        ok &= m.meets(target.phase_margin_deg, target.gain_margin_db);
+        let lower = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(x), Some(y)) => x < y,
+            (Some(_), None) => true,
+            _ => false,
+        };
+        if lower(m.phase_margin_deg, worst_pm.0) {
+            worst_pm = (m.phase_margin_deg, g);
+        }
+        if lower(m.gain_margin_db, worst_gm.0) {
+            worst_gm = (m.gain_margin_db, g);
+        }
+    }
+    // A loop without any gain crossover at a required slope is not a design.
+    ok &= nominal.crossover_rad_s.is_some();
+    Evaluation {
+        kp,
+        ki,
+        nominal,
+        worst_pm,
+        worst_gm,
+        ok,
+    }
+}
+
+/// Tune the configured loop (`[control]` filter, `[model]` plant, delay and KP slopes).
+pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
+    if !(target.phase_margin_deg.is_finite() && (0.0..180.0).contains(&target.phase_margin_deg)) {
+        return Err(TuneError::BadTarget(format!(
+            "phase margin {}° must be in [0, 180)",
+            target.phase_margin_deg
+        )));
+    }
+    if !(target.gain_margin_db.is_finite() && target.gain_margin_db >= 0.0) {
+        return Err(TuneError::BadTarget(format!(
+            "gain margin {} dB must be a non-negative number",
+            target.gain_margin_db
+        )));
+    }
+    let lm = LoopModel::from_config(cfg);
+    let rho = match target.integral_ratio {
+        Some(r) if r.is_finite() && r >= 0.0 => r,
+        Some(r) => {
+            return Err(TuneError::BadTarget(format!(
+                "integral ratio {r} must be a non-negative number"
+            )))
+        }
+        None => {
+            let wc = lm.margins(1.0).crossover_rad_s;
+            match wc {
+                Some(wc) if cfg.control.kp > 0.0 => cfg.control.ki / cfg.control.kp / wc,
+                _ => {
+                    return Err(TuneError::BadTarget(
+                        "the configured gains have no crossover (kp = 0?): give the integral ratio ωi/ωc explicitly".into(),
+                    ))
+                }
+            }
+        }
+    };
+    let slopes: Vec<f64> = if target.robust {
+        let (flat, steep) = slope_range(&KpHysteresis::from_config(&cfg.model));
+        if flat <= 0.0 || steep <= 0.0 {
+            return Err(TuneError::BadTarget(
+                "the configured [model] has no nonzero slope to be robust over".into(),
+            ));
+        }
+        (0..ROBUST_SLOPES)
+            .map(|i| flat * (steep / flat).powf(i as f64 / (ROBUST_SLOPES - 1) as f64))
+            .collect()
+    } else {
+        vec![1.0]
+    };
+    let lo = 1e-2_f64;
+    let hi = lm.omega_max / 2.0;
+    let at = |i: usize| lo * (hi / lo).powf(i as f64 / (SCAN_POINTS - 1) as f64);
+    let best = (0..SCAN_POINTS)
+        .rev()
+        .find(|&i| evaluate(&lm, at(i), rho, &slopes, target).ok)
+        .ok_or(TuneError::Infeasible {
+            lo,
+            hi,
+            pm: target.phase_margin_deg,
+            gm: target.gain_margin_db,
+        })?;
+    let (mut good, mut bad) = (at(best), at((best + 1).min(SCAN_POINTS - 1)));
+    if best + 1 < SCAN_POINTS {
+        for _ in 0..50 {
+            let mid = (good * bad).sqrt();
+            if evaluate(&lm, mid, rho, &slopes, target).ok {
+                good = mid;
+            } else {
+                bad = mid;
+            }
+        }
+    }
+    let e = evaluate(&lm, good, rho, &slopes, target);
+    Ok(Tuning {
+        kp: e.kp,
+        ki: e.ki,
+        integral_ratio: rho,
+        nominal: e.nominal,
+        slopes,
+        worst_phase_margin_deg: e.worst_pm.0,
+        worst_phase_margin_slope: e.worst_pm.1,
+        worst_gain_margin_db: e.worst_gm.0,
+        worst_gain_margin_slope: e.worst_gm.1,
+        target_phase_margin_deg: target.phase_margin_deg,
+        target_gain_margin_db: target.gain_margin_db,
+        robust: target.robust,
+    })
+}
+
+impl Tuning {
+    /// The `[control]` lines to paste into the config (SPEC §2).
+    pub fn toml(&self) -> String {
+        format!("[control]\nkp = {:.6e}\nki = {:.6e}\n", self.kp, self.ki)
+    }
+}
+
+impl fmt::Display for Tuning {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "PI tuned for phase margin ≥ {}°, gain margin ≥ {} dB{} (ωi/ωc = {:.4})",
+            self.target_phase_margin_deg,
+            self.target_gain_margin_db,
+            if self.robust {
+                format!(
+                    ", over slopes {:.3}..{:.3}",
+                    self.slopes[0],
+                    self.slopes[self.slopes.len() - 1]
+                )
+            } else {
+                String::new()
+            },
+            self.integral_ratio
+        )?;
+        writeln!(f, "  kp = {:.1} A/m, ki = {:.1} A/(m·s)", self.kp, self.ki)?;
+        writeln!(f, "g = 1:")?;
+        write!(f, "{}", self.nominal)?;
+        let show =
+            |v: Option<f64>, u: &str| v.map_or("none (∞)".to_string(), |x| format!("{x:.2} {u}"));
+        writeln!(
+            f,
+            "worst phase margin {} at g = {:.3}; worst gain margin {} at g = {:.3}",
+            show(self.worst_phase_margin_deg, "°"),
+            self.worst_phase_margin_slope,
+            show(self.worst_gain_margin_db, "dB"),
+            self.worst_gain_margin_slope
+        )?;
+        write!(f, "{}", self.toml())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gains_for_put_the_crossover_where_asked() {
+        let lm = LoopModel::from_config(&Config::default());
+        for wc in [10.0, 31.4, 100.0] {
+            let (kp, ki) = gains_for(&lm, wc, 0.8);
+            let (re, im) = lm.with_gains(kp, ki).response(wc);
+            assert!((re.hypot(im) - 1.0).abs() < 1e-12);
+            assert!((ki / kp / wc - 0.8).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn bad_targets_are_refused_by_name() {
+        let cfg = Config::default();
+        let t = TuneTarget {
+            phase_margin_deg: f64::NAN,
+            gain_margin_db: 6.0,
+            integral_ratio: None,
+            robust: false,
+        };
+        assert!(tune(&cfg, &t)
+            .unwrap_err()
+            .to_string()
+            .contains("phase margin"));
+        let t = TuneTarget {
+            phase_margin_deg: 60.0,
+            gain_margin_db: -1.0,
+            ..t
+        };
+        assert!(tune(&cfg, &t)
+            .unwrap_err()
+            .to_string()
+            .contains("gain margin"));
+    }
+}
