@@ -500,6 +500,45 @@ pub fn fit_grid(
     finish(qs, kept, m, "grid")
 }
 
+/// A synthetic current-mode run for tests and benchmarks: drive `h` (from its present
+/// state) and the plant with `current` at `rate_hz`, sample the position as the mock
+/// rig does (read, then apply: MODEL §5) and add white noise of σ = `noise_m` from
+/// [`crate::model::rng::Rng`] seeded with `seed`.
+pub fn synthetic_run(
+    h: &mut KpHysteresis,
+    plant: &PlantModel,
+    current: &[f64],
+    rate_hz: f64,
+    noise_m: f64,
+    seed: u64,
+) -> Vec<f64> {
+    let mut p = plant.discretize(1.0 / rate_hz);
+    let mut rng = crate::model::rng::Rng::new(seed);
+    current
+        .iter()
+        .map(|&u| {
+            let x = p.output() + noise_m * rng.gaussian();
+            p.advance(h.update(u));
+            x
+        })
+        .collect()
+}
+
+/// The seed's identification excitation generalised (issue 6 item 3): one triangle
+/// from `low` up to each amplitude in `peaks` and back, each lasting `period_s`.
+pub fn triangle_sequence(low: f64, peaks: &[f64], period_s: f64, rate_hz: f64) -> Vec<f64> {
+    let n = (period_s * rate_hz).round() as usize;
+    peaks
+        .iter()
+        .flat_map(|&a| {
+            (0..n).map(move |k| {
+                let ph = k as f64 / n as f64;
+                low + (a - low) * if ph < 0.5 { 2.0 * ph } else { 2.0 - 2.0 * ph }
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
