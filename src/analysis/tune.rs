@@ -1,16 +1,17 @@
 //! PI gains for target margins (issue 6 item 4) on the loop of MODEL §6.
 //!
-//! The PI C(s) = Kp (1 + ωi/s) (MODEL §4) is parametrized by its unit-slope
-//! crossover ωc and the ratio ρ = ωi/ωc of its integral corner to that crossover:
-//! Kp = 1 / (√(1 + ρ²)·|G(jωc) F(jωc)|), Ki = ρ·ωc·Kp, so that |L(jωc)| = 1 at g = 1.
-//! With ρ fixed the phase margin falls monotonically as ωc rises, and the search
-//! finds the largest ωc whose worst margins meet the targets — at g = 1, or with
-//! `robust` at every slope from the configured model's flattest to its steepest
-//! (MODEL §2, [`super::margins::slope_range`]).
+//! The PI C(s) = Kp (1 + ωi/s) (MODEL §4) is parametrized by its crossover ωc at a
+//! reference slope g_ref (1, or with `robust` the model's steepest slope, where the
+//! phase margin is smallest) and the ratio ρ = ωi/ωc of its integral corner to that
+//! crossover: Kp = 1 / (g_ref·√(1 + ρ²)·|G(jωc) F(jωc)|), Ki = ρ·ωc·Kp, so that
+//! g_ref·|L(jωc)| = 1. With ρ fixed the phase margin falls monotonically as ωc rises,
+//! and the search finds the largest ωc whose worst margins meet the targets — at
+//! g = 1, or with `robust` at every slope from the configured model's flattest to its
+//! steepest (MODEL §2, [`super::margins::slope_range`]).
 //!
 //! ρ keeps the PI's shape: by default it is taken from the configured gains,
-//! ρ = (ki/kp)/ωc(configured). Without the ratio the problem would be degenerate
-//! (maximum crossover at ρ → 0, a pure P controller).
+//! ρ = (ki/kp)/ωc(configured, at g_ref). Without the ratio the problem would be
+//! degenerate (maximum crossover at ρ → 0, a pure P controller).
 
 use std::fmt;
 
@@ -43,6 +44,9 @@ pub struct Tuning {
     pub ki: f64,
     /// ωi/ωc used.
     pub integral_ratio: f64,
+    /// The slope g_ref the crossover was placed at, and that crossover, rad/s.
+    pub reference_slope: f64,
+    pub reference_crossover_rad_s: f64,
     /// Margins at g = 1.
     pub nominal: Margins,
     /// Slopes the margins were required at (g = 1 alone unless robust).
@@ -66,10 +70,10 @@ pub enum TuneError {
     Infeasible { lo: f64, hi: f64, pm: f64, gm: f64 },
 }
 
-/// Gains of the PI for crossover `wc` at g = 1 and ratio `rho`.
-pub fn gains_for(lm: &LoopModel, wc: f64, rho: f64) -> (f64, f64) {
+/// Gains of the PI for crossover `wc` at slope `g_ref` and ratio `rho`.
+pub fn gains_for(lm: &LoopModel, wc: f64, rho: f64, g_ref: f64) -> (f64, f64) {
     let (re, im) = lm.plant_and_filter(wc);
-    let kp = 1.0 / ((1.0 + rho * rho).sqrt() * re.hypot(im));
+    let kp = 1.0 / (g_ref * (1.0 + rho * rho).sqrt() * re.hypot(im));
     (kp, rho * wc * kp)
 }
 
@@ -82,8 +86,15 @@ struct Evaluation {
     ok: bool,
 }
 
-fn evaluate(lm: &LoopModel, wc: f64, rho: f64, slopes: &[f64], target: &TuneTarget) -> Evaluation {
-    let (kp, ki) = gains_for(lm, wc, rho);
+fn evaluate(
+    lm: &LoopModel,
+    wc: f64,
+    rho: f64,
+    g_ref: f64,
+    slopes: &[f64],
+    target: &TuneTarget,
+) -> Evaluation {
+    let (kp, ki) = gains_for(lm, wc, rho, g_ref);
     let grid = lm.with_gains(kp, ki).sample();
     let nominal = grid.margins(1.0);
     let mut worst_pm = (nominal.phase_margin_deg, 1.0);
@@ -131,6 +142,13 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
         )));
     }
     let lm = LoopModel::from_config(cfg);
+    let (flat, steep) = slope_range(&KpHysteresis::from_config(&cfg.model));
+    if target.robust && (flat <= 0.0 || steep <= 0.0) {
+        return Err(TuneError::BadTarget(
+            "the configured [model] has no nonzero slope to be robust over".into(),
+        ));
+    }
+    let g_ref = if target.robust { steep } else { 1.0 };
     let rho = match target.integral_ratio {
         Some(r) if r.is_finite() && r >= 0.0 => r,
         Some(r) => {
@@ -139,7 +157,7 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
             )))
         }
         None => {
-            let wc = lm.margins(1.0).crossover_rad_s;
+            let wc = lm.margins(g_ref).crossover_rad_s;
             match wc {
                 Some(wc) if cfg.control.kp > 0.0 => cfg.control.ki / cfg.control.kp / wc,
                 _ => {
@@ -151,12 +169,6 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
         }
     };
     let slopes: Vec<f64> = if target.robust {
-        let (flat, steep) = slope_range(&KpHysteresis::from_config(&cfg.model));
-        if flat <= 0.0 || steep <= 0.0 {
-            return Err(TuneError::BadTarget(
-                "the configured [model] has no nonzero slope to be robust over".into(),
-            ));
-        }
         (0..ROBUST_SLOPES)
             .map(|i| flat * (steep / flat).powf(i as f64 / (ROBUST_SLOPES - 1) as f64))
             .collect()
@@ -168,7 +180,7 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
     let at = |i: usize| lo * (hi / lo).powf(i as f64 / (SCAN_POINTS - 1) as f64);
     let best = (0..SCAN_POINTS)
         .rev()
-        .find(|&i| evaluate(&lm, at(i), rho, &slopes, target).ok)
+        .find(|&i| evaluate(&lm, at(i), rho, g_ref, &slopes, target).ok)
         .ok_or(TuneError::Infeasible {
             lo,
             hi,
@@ -179,18 +191,20 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
     if best + 1 < SCAN_POINTS {
         for _ in 0..50 {
             let mid = (good * bad).sqrt();
-            if evaluate(&lm, mid, rho, &slopes, target).ok {
+            if evaluate(&lm, mid, rho, g_ref, &slopes, target).ok {
                 good = mid;
             } else {
                 bad = mid;
             }
         }
     }
-    let e = evaluate(&lm, good, rho, &slopes, target);
+    let e = evaluate(&lm, good, rho, g_ref, &slopes, target);
     Ok(Tuning {
         kp: e.kp,
         ki: e.ki,
         integral_ratio: rho,
+        reference_slope: g_ref,
+        reference_crossover_rad_s: good,
         nominal: e.nominal,
         slopes,
         worst_phase_margin_deg: e.worst_pm.0,
@@ -229,6 +243,13 @@ impl fmt::Display for Tuning {
             self.integral_ratio
         )?;
         writeln!(f, "  kp = {:.1} A/m, ki = {:.1} A/(m·s)", self.kp, self.ki)?;
+        writeln!(
+            f,
+            "  crossover {:.2} rad/s ({:.3} Hz) at g = {:.3}",
+            self.reference_crossover_rad_s,
+            self.reference_crossover_rad_s / (2.0 * std::f64::consts::PI),
+            self.reference_slope
+        )?;
         writeln!(f, "g = 1:")?;
         write!(f, "{}", self.nominal)?;
         let show =
@@ -253,7 +274,7 @@ mod tests {
     fn gains_for_put_the_crossover_where_asked() {
         let lm = LoopModel::from_config(&Config::default());
         for wc in [10.0, 31.4, 100.0] {
-            let (kp, ki) = gains_for(&lm, wc, 0.8);
+            let (kp, ki) = gains_for(&lm, wc, 0.8, 1.0);
             let (re, im) = lm.with_gains(kp, ki).response(wc);
             assert!((re.hypot(im) - 1.0).abs() < 1e-12);
             assert!((ki / kp / wc - 0.8).abs() < 1e-12);

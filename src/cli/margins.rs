@@ -1,9 +1,29 @@
-//! `msmctl margins`: loop margins of MODEL §6 from the config.
+//! `msmctl margins`: loop margins of MODEL §6 from the config (SPEC §4), for g = 1
+//! and for the steepest and flattest nonzero slopes of the configured `[model]`.
+
+use std::path::PathBuf;
+
+use crate::analysis::margins::report;
+use crate::config::Config;
 
 /// Arguments of `msmctl margins`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Config file (default: /etc/msmd/msmd.toml if it exists, else the built-in defaults).
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Print the report as JSON (SI units: rad/s, Hz, degrees, dB).
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("msmctl margins is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (cfg, _) = Config::resolve(args.config.as_deref())?;
+    let r = report(&cfg);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print!("{r}");
+    }
+    Ok(())
 }

@@ -1,9 +1,49 @@
-//! `msmctl tune`: PI gains for target margins.
+//! `msmctl tune`: PI gains for target phase and gain margins (issue 6 item 4) on the
+//! configured G, F and delay; `--robust` over the configured model's slope range.
+
+use std::path::PathBuf;
+
+use crate::analysis::tune::{tune, TuneTarget};
+use crate::config::Config;
 
 /// Arguments of `msmctl tune`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Config file (default: /etc/msmd/msmd.toml if it exists, else the built-in defaults).
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Required phase margin, degrees (the seed asks for more than 60).
+    #[arg(long, default_value_t = 60.0, value_name = "DEG")]
+    pub phase_margin: f64,
+    /// Required gain margin, dB.
+    #[arg(long, default_value_t = 6.0, value_name = "DB")]
+    pub gain_margin: f64,
+    /// Meet the margins at every slope from the model's flattest to its steepest.
+    #[arg(long)]
+    pub robust: bool,
+    /// Integral corner over crossover, ωi/ωc = (ki/kp)/ωc (default: the configured gains').
+    #[arg(long, value_name = "RATIO")]
+    pub integral_ratio: Option<f64>,
+    /// Print the result as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("msmctl tune is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (cfg, _) = Config::resolve(args.config.as_deref())?;
+    let t = tune(
+        &cfg,
+        &TuneTarget {
+            phase_margin_deg: args.phase_margin,
+            gain_margin_db: args.gain_margin,
+            integral_ratio: args.integral_ratio,
+            robust: args.robust,
+        },
+    )?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&t)?);
+    } else {
+        print!("{t}");
+    }
+    Ok(())
 }
