@@ -308,8 +308,8 @@ impl HysteresisFit {
     pub fn toml(&self) -> String {
         let list = |v: &[f64], e: bool| {
             v.iter()
-                .map(|x| {
-                    if e {
+                .map(|&x| {
+                    if e && x != 0.0 && x.abs() < 1e-2 {
                         format!("{x:.6e}")
                     } else {
                         format!("{x:.6}")

@@ -1,9 +1,314 @@
-//! `msmctl identify`: KP hysteresis and FRF identification from logs.
+//! `msmctl identify hysteresis|frf FILE` (SPEC §4, issue 6 item 3): KP hysteresis
+//! and plant FRF identification from a current-mode MCAP log (SPEC §5).
+//!
+//! The log is read by [`local_log`], a minimal decoder of `/msm/sample` kept here
+//! until the shared `crate::log::reader` lands; then it should be replaced by it.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+
+use crate::analysis::frf;
+use crate::analysis::identify::{
+    fit_grid, fit_operators, quasi_static, quasi_static_delay, QuasiStaticOptions,
+};
+use crate::cli::units::{parse, Quantity};
+use crate::config::Config;
+use crate::control::Mode;
+use crate::model::{KpHysteresis, PlantModel};
 
 /// Arguments of `msmctl identify`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    pub what: What,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("msmctl identify is not built yet")
+/// What to identify.
+#[derive(Debug, clap::Subcommand)]
+pub enum What {
+    /// Fit a KP model to a current-mode run (the seed: 0.1 Hz, 5 A triangles).
+    Hysteresis(HysteresisArgs),
+    /// Estimate the FRF of a current-mode sine sequence and fit G(s) with its delay.
+    Frf(FrfArgs),
+}
+
+/// Arguments of `msmctl identify hysteresis`.
+#[derive(Debug, clap::Args)]
+pub struct HysteresisArgs {
+    /// The MCAP log of a current-mode run.
+    pub file: PathBuf,
+    /// Config file: the plant (κ, delay) and the starting model come from its [model].
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Number of KP operators (α, β, γ each; m fixed).
+    #[arg(long, default_value_t = 3, conflicts_with = "grid")]
+    pub operators: usize,
+    /// Fit a Preisach-plane grid of N×N thresholds (α ≥ β) instead, weights by NNLS.
+    #[arg(long, value_name = "N")]
+    pub grid: Option<usize>,
+    /// Operator saturation m (default: the config's first m; for a grid half its step).
+    #[arg(long)]
+    pub m: Option<f64>,
+    /// Lowest grid threshold, e.g. `0A` (default: the run's lowest current).
+    #[arg(long, value_name = "CURRENT")]
+    pub grid_low: Option<String>,
+    /// Highest grid threshold, e.g. `5A` (default: the run's highest current).
+    #[arg(long, value_name = "CURRENT")]
+    pub grid_high: Option<String>,
+    /// Plant DC gain κ in m/A (default: the config's model.dc_gain).
+    #[arg(long)]
+    pub dc_gain: Option<f64>,
+    /// Lag of the position behind the current in samples (default: from the config's
+    /// plant, round((T + a1/a0)·rate)).
+    #[arg(long)]
+    pub delay_samples: Option<usize>,
+    /// About this many quasi-static rows are fitted.
+    #[arg(long, default_value_t = 3000)]
+    pub rows: usize,
+    /// Print the result as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `msmctl identify frf`.
+#[derive(Debug, clap::Args)]
+pub struct FrfArgs {
+    /// The MCAP log of a current-mode sine sequence.
+    pub file: PathBuf,
+    /// Config file: its [model] KP maps the current to the equivalent current G sees.
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Use the commanded current itself as G's input (the FRF then includes H's gain).
+    #[arg(long)]
+    pub raw_current: bool,
+    /// Skip this long at the start of each frequency (and at least two periods).
+    #[arg(long, default_value = "100ms")]
+    pub settle: String,
+    /// Largest delay considered by the fit.
+    #[arg(long, default_value = "10ms")]
+    pub max_delay: String,
+    /// Print the points and the fit as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.what {
+        What::Hysteresis(a) => hysteresis(a),
+        What::Frf(a) => frf_cmd(a),
+    }
+}
+
+fn current(text: &Option<String>, what: &str) -> anyhow::Result<Option<f64>> {
+    text.as_deref()
+        .map(|t| parse(t, Quantity::Current).map_err(|e| anyhow::anyhow!("--{what}: {e}")))
+        .transpose()
+}
+
+fn hysteresis(a: HysteresisArgs) -> anyhow::Result<()> {
+    let (cfg, _) = Config::resolve(a.config.as_deref())?;
+    let run = local_log::read_current_run(&a.file)?;
+    let plant = PlantModel::from_config(&cfg.model);
+    let dc_gain = a.dc_gain.unwrap_or(cfg.model.dc_gain);
+    let delay = a
+        .delay_samples
+        .unwrap_or_else(|| quasi_static_delay(&plant, run.rate_hz));
+    let qs = quasi_static(
+        &run.current,
+        &run.position,
+        run.rate_hz,
+        &QuasiStaticOptions {
+            dc_gain,
+            delay_samples: delay,
+            rows: a.rows,
+        },
+    )?;
+    let fit = match a.grid {
+        Some(n) => {
+            let lo = current(&a.grid_low, "grid-low")?.unwrap_or(qs.current_min);
+            let hi = current(&a.grid_high, "grid-high")?.unwrap_or(qs.current_max);
+            let m = a.m.unwrap_or((hi - lo) / (n.max(2) - 1) as f64 / 2.0);
+            fit_grid(&qs, n, lo, hi, m)?
+        }
+        None => {
+            let m = a.m.unwrap_or(cfg.model.m[0]);
+            let start: Vec<(f64, f64)> = cfg
+                .model
+                .alpha
+                .iter()
+                .zip(&cfg.model.beta)
+                .map(|(&x, &y)| (x, y))
+                .collect();
+            fit_operators(&qs, a.operators, m, &[start])?
+        }
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&fit)?);
+    } else {
+        println!(
+            "# {}: {} current-mode samples at {:.1} Hz, delay {} samples, κ = {:.4e} m/A",
+            a.file.display(),
+            run.current.len(),
+            run.rate_hz,
+            delay,
+            dc_gain
+        );
+        print!("{}", fit.toml());
+    }
+    Ok(())
+}
+
+fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
+    let (cfg, _) = Config::resolve(a.config.as_deref())?;
+    let settle =
+        parse(&a.settle, Quantity::Duration).map_err(|e| anyhow::anyhow!("--settle: {e}"))?;
+    let max_delay =
+        parse(&a.max_delay, Quantity::Duration).map_err(|e| anyhow::anyhow!("--max-delay: {e}"))?;
+    let run = local_log::read_current_run(&a.file)?;
+    let input: Vec<f64> = if a.raw_current {
+        run.current.clone()
+    } else {
+        let mut h = KpHysteresis::from_config(&cfg.model);
+        run.current.iter().map(|&u| h.update(u)).collect()
+    };
+    // Segments come from the commanded current (the equivalent current may be clipped).
+    let segs = frf::detect_segments(&run.current, run.rate_hz)?;
+    let pts = frf::estimate(&input, &run.position, run.rate_hz, &segs, settle)?;
+    let fit = frf::fit(&pts, max_delay)?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"points": pts, "fit": fit}))?
+        );
+    } else {
+        println!(
+            "# {}: {} current-mode samples at {:.1} Hz, input {}",
+            a.file.display(),
+            run.current.len(),
+            run.rate_hz,
+            if a.raw_current {
+                "commanded current"
+            } else {
+                "equivalent current H(i) of the config's [model]"
+            }
+        );
+        println!("# freq_hz  gain  phase_deg  periods");
+        for p in &pts {
+            println!(
+                "# {:8.2}  {:.4e}  {:8.2}  {}",
+                p.freq_hz,
+                p.magnitude(),
+                p.im.atan2(p.re).to_degrees(),
+                p.periods
+            );
+        }
+        print!("{}", fit.toml());
+    }
+    Ok(())
+}
+
+/// Minimal local decode of the MCAP log of SPEC §5 (`/msm/sample`, `msmd/Sample`,
+/// ros1 packed little-endian) — to be replaced by `crate::log::reader::LogReader`
+/// after the merge.
+pub mod local_log {
+    use super::*;
+
+    /// The longest stretch of consecutive current-mode samples of a log.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct CurrentRun {
+        pub rate_hz: f64,
+        pub current: Vec<f64>,
+        pub position: Vec<f64>,
+    }
+
+    /// Bytes of the fields of SPEC §5 (later fields may follow).
+    const SAMPLE_BYTES: usize = 54;
+
+    fn f32_at(d: &[u8], at: usize) -> f64 {
+        f32::from_le_bytes([d[at], d[at + 1], d[at + 2], d[at + 3]]) as f64
+    }
+
+    pub fn read_current_run(path: &Path) -> anyhow::Result<CurrentRun> {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let stream = mcap::MessageStream::new(&bytes)
+            .with_context(|| format!("{} is not an MCAP file", path.display()))?;
+        let mut seq = Vec::new();
+        let mut t = Vec::new();
+        let mut mode = Vec::new();
+        let mut cur = Vec::new();
+        let mut pos = Vec::new();
+        for msg in stream {
+            let msg = msg
+                .with_context(|| format!("{} is not an MCAP file or is corrupt", path.display()))?;
+            if msg.channel.topic != "/msm/sample" {
+                continue;
+            }
+            let schema = msg.channel.schema.as_ref().map(|s| s.name.as_str());
+            if schema != Some("msmd/Sample") || msg.channel.message_encoding != "ros1" {
+                bail!(
+                    "{}: /msm/sample has schema {:?} and encoding `{}`, expected msmd/Sample in ros1",
+                    path.display(),
+                    schema,
+                    msg.channel.message_encoding
+                );
+            }
+            let d = &msg.data;
+            if d.len() < SAMPLE_BYTES {
+                bail!(
+                    "{}: a sample has {} bytes, expected at least {SAMPLE_BYTES}",
+                    path.display(),
+                    d.len()
+                );
+            }
+            seq.push(u64::from_le_bytes(d[0..8].try_into().expect("8 bytes")));
+            t.push(f64::from_le_bytes(d[8..16].try_into().expect("8 bytes")));
+            mode.push(d[16]);
+            pos.push(f32_at(d, 21));
+            cur.push(f32_at(d, 41));
+        }
+        if seq.is_empty() {
+            bail!("{}: no /msm/sample messages", path.display());
+        }
+        // The longest run of consecutive seq in current mode.
+        let (mut best, mut start) = ((0, 0), None::<usize>);
+        for i in 0..=seq.len() {
+            let ok = i < seq.len()
+                && mode[i] == Mode::Current as u8
+                && start.is_none_or(|_| seq[i] == seq[i - 1] + 1);
+            match (ok, start) {
+                (true, None) => start = Some(i),
+                (true, Some(_)) => {}
+                (false, Some(s)) => {
+                    if i - s > best.1 - best.0 {
+                        best = (s, i);
+                    }
+                    start = if i < seq.len() && mode[i] == Mode::Current as u8 {
+                        Some(i)
+                    } else {
+                        None
+                    };
+                }
+                (false, None) => {}
+            }
+        }
+        let (a, b) = best;
+        if b - a < 2 {
+            bail!(
+                "{}: no current-mode run ({} samples, none in mode `current`)",
+                path.display(),
+                seq.len()
+            );
+        }
+        let rate_hz = (seq[b - 1] - seq[a]) as f64 / (t[b - 1] - t[a]);
+        if !(rate_hz.is_finite() && rate_hz > 0.0) {
+            bail!("{}: sample times do not give a rate", path.display());
+        }
+        Ok(CurrentRun {
+            rate_hz,
+            current: cur[a..b].to_vec(),
+            position: pos[a..b].to_vec(),
+        })
+    }
 }

@@ -1,0 +1,127 @@
+//! `msmctl identify`, `margins` and `tune` end to end: a synthetic current-mode run
+//! written as the MCAP of SPEC §5, identified through the binary.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use msmd::analysis::identify::{synthetic_run, triangle_sequence};
+use msmd::cli::identify::local_log::read_current_run;
+use msmd::config::ModelConfig;
+use msmd::model::{KpHysteresis, PlantModel};
+
+const RATE: f64 = 2000.0;
+
+/// Write samples as SPEC §5 `/msm/sample` messages (mode current = 1).
+fn write_log(path: &Path, current: &[f64], position: &[f64], mode: u8) {
+    let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::Writer::new(f).unwrap();
+    let schema = w
+        .add_schema("msmd/Sample", "ros1msg", b"uint64 seq\nfloat64 t\n")
+        .unwrap();
+    let ch = w
+        .add_channel(schema, "/msm/sample", "ros1", &BTreeMap::new())
+        .unwrap();
+    for (k, (&u, &x)) in current.iter().zip(position).enumerate() {
+        let mut d = Vec::with_capacity(54);
+        d.extend((k as u64).to_le_bytes());
+        d.extend((k as f64 / RATE).to_le_bytes());
+        d.push(mode);
+        for v in [0.0, x, x, 0.0, 0.0, 0.0, u] {
+            d.extend((v as f32).to_le_bytes());
+        }
+        d.push(0);
+        d.extend(0f32.to_le_bytes());
+        d.extend(0f32.to_le_bytes());
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: ch,
+                sequence: k as u32,
+                log_time: k as u64 * 500_000,
+                publish_time: k as u64 * 500_000,
+            },
+            &d,
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn msmctl(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_msmctl"))
+        .args(args)
+        .env_remove("MSMD_SOCKET")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn identify_hysteresis_from_an_mcap_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tri.mcap");
+    let cfg = ModelConfig::default();
+    let u = triangle_sequence(0.0, &[5.0, 4.2, 3.4, 2.6], 10.0, RATE);
+    let plant = PlantModel::from_config(&cfg);
+    let x = synthetic_run(
+        &mut KpHysteresis::from_config(&cfg),
+        &plant,
+        &u,
+        RATE,
+        8e-6,
+        2,
+    );
+    write_log(&path, &u, &x, 1);
+    let run = read_current_run(&path).unwrap();
+    assert_eq!(run.current.len(), u.len());
+    assert!((run.rate_hz - RATE).abs() < 1e-6);
+    let p = path.to_str().unwrap();
+    let (ok, out, err) = msmctl(&["identify", "hysteresis", p, "--config", "config/msmd.toml"]);
+    assert!(ok, "{err}");
+    println!("{out}");
+    assert!(out.contains("[model]") && out.contains("alpha = [") && out.contains("dc_gain"));
+    let (ok, out, err) = msmctl(&["identify", "hysteresis", p, "--grid", "20", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["error"]["max_pct"].as_f64().unwrap() < 2.0, "{v}");
+}
+
+#[test]
+fn foreign_and_wrong_mode_logs_are_refused_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap at all").unwrap();
+    let e = read_current_run(&junk).unwrap_err().to_string();
+    assert!(e.contains("not an MCAP"), "{e}");
+    let pi = dir.path().join("pi.mcap");
+    write_log(&pi, &[1.0; 100], &[1e-5; 100], 2);
+    let e = read_current_run(&pi).unwrap_err().to_string();
+    assert!(e.contains("current-mode"), "{e}");
+    let (ok, _, err) = msmctl(&["identify", "frf", pi.to_str().unwrap()]);
+    assert!(!ok && err.contains("current-mode"), "{err}");
+}
+
+#[test]
+fn margins_and_tune_print_lab_units_and_toml() {
+    let (ok, out, err) = msmctl(&["margins", "--config", "config/msmd.toml"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("rad/s") && out.contains("Hz") && out.contains("dB"));
+    assert!(out.contains("warning: phase margin"), "{out}");
+    let (ok, out, _) = msmctl(&["margins", "--json"]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let pm = v["nominal"]["phase_margin_deg"].as_f64().unwrap();
+    assert!((pm - 80.0).abs() < 0.5);
+    let (ok, out, err) = msmctl(&["tune", "--phase-margin", "60", "--robust"]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("[control]\nkp = ") && out.contains("ki = "),
+        "{out}"
+    );
+    let (ok, _, err) = msmctl(&["tune", "--phase-margin", "200"]);
+    assert!(!ok && err.contains("phase margin"), "{err}");
+}
