@@ -72,13 +72,15 @@ impl NormalEquations {
         residual_of(&g, &self.rhs, self.bb, x)
     }
 
-    /// Solve with x ≥ 0: Lawson–Hanson up to 64 unknowns, coordinate descent above.
+    /// Solve with x ≥ 0: Lawson–Hanson up to 64 unknowns, above it at most 1000 sweeps
+    /// of [`coordinate_descent`] (enough for a fit error far below the sensor noise on
+    /// a 50×50 grid; see tests/analysis_identify.rs).
     pub fn solve_nonnegative(&self) -> Vec<f64> {
         let g = self.symmetric();
         if self.n <= 64 {
             lawson_hanson(&g, &self.rhs, self.n)
         } else {
-            coordinate_descent(&g, &self.rhs, self.n, 4000, 1e-10)
+            coordinate_descent(&g, &self.rhs, self.n, 1000, 1e-10)
         }
     }
 }
@@ -200,17 +202,38 @@ pub fn lawson_hanson(g: &[f64], c: &[f64], n: usize) -> Vec<f64> {
     x
 }
 
-/// Cyclic projected coordinate descent on ½ xᵀG x − cᵀx, x ≥ 0, until the largest
-/// update is below `tol` relative to the largest x or `sweeps` passes are done.
+/// Cyclic projected coordinate descent on ½ xᵀG x − cᵀx, x ≥ 0, until a sweep over
+/// every coordinate moves none by more than `tol` relative to the largest x, or
+/// `sweeps` passes are done. Between full sweeps (every eighth, and whenever the nonzero ones have
+/// settled) only the nonzero coordinates move.
 pub fn coordinate_descent(g: &[f64], c: &[f64], n: usize, sweeps: usize, tol: f64) -> Vec<f64> {
-    let mut x = vec![0.0; n];
+    coordinate_descent_from(g, c, n, vec![0.0; n], sweeps, tol)
+}
+
+/// [`coordinate_descent`] from a feasible start `x`.
+fn coordinate_descent_from(
+    g: &[f64],
+    c: &[f64],
+    n: usize,
+    mut x: Vec<f64>,
+    sweeps: usize,
+    tol: f64,
+) -> Vec<f64> {
     // r = G x − c, kept up to date.
-    let mut r: Vec<f64> = c.iter().map(|v| -v).collect();
-    for _ in 0..sweeps {
+    let mut r: Vec<f64> = (0..n)
+        .map(|i| {
+            let row = &g[i * n..(i + 1) * n];
+            row.iter().zip(&x).map(|(a, b)| a * b).sum::<f64>() - c[i]
+        })
+        .collect();
+    // Sweeps alternate between all coordinates and only the nonzero ones: the full
+    // sweep that finds nothing to move ends the descent.
+    let mut full = true;
+    for sweep in 0..sweeps {
         let mut biggest = 0.0_f64;
         for j in 0..n {
             let d = g[j * n + j];
-            if d <= 0.0 {
+            if d <= 0.0 || (!full && x[j] == 0.0) {
                 continue;
             }
             let new = (x[j] - r[j] / d).max(0.0);
@@ -229,9 +252,11 @@ pub fn coordinate_descent(g: &[f64], c: &[f64], n: usize, sweeps: usize, tol: f6
             .enumerate()
             .map(|(j, &v)| v * g[j * n + j].sqrt())
             .fold(0.0_f64, f64::max);
-        if biggest <= tol * size.max(f64::MIN_POSITIVE) {
+        let converged = biggest <= tol * size.max(f64::MIN_POSITIVE);
+        if converged && full {
             break;
         }
+        full = converged || sweep % 8 == 7;
     }
     x
 }
