@@ -192,3 +192,38 @@ fn a_grid_fits_the_seed_model_under_two_percent_with_noise() {
         fit.error
     );
 }
+
+#[test]
+fn the_mock_rig_is_identified_by_a_grid_under_two_percent() {
+    // The mock rig of MODEL §5: its own dense KP (36 operators), +6 % gain error and
+    // σ = 8 µm noise; the identification knows only the nominal κ and delay.
+    use msmd::config::MockConfig;
+    use msmd::model::MockRig;
+    let cfg = ModelConfig::default();
+    let mut rig = MockRig::new(&cfg, &MockConfig::default(), RATE);
+    let u = forc_excitation(20, 4.0);
+    let x: Vec<f64> = u
+        .iter()
+        .map(|&i| {
+            let y = rig.read().unwrap();
+            rig.apply(i);
+            y
+        })
+        .collect();
+    let plant = seed_plant();
+    let qs = quasi_static(&u, &x, RATE, &options(&plant, 1200)).unwrap();
+    let n = 30;
+    let grid = fit_grid(&qs, n, 0.0, 5.0, 5.0 / (n - 1) as f64 / 2.0).unwrap();
+    let three = fit_operators(&qs, 3, 0.72, &[]).unwrap();
+    println!(
+        "rig, grid {n}: {:?}\nrig, N = 3: {:?}",
+        grid.error, three.error
+    );
+    assert!(grid.error.max_pct < 2.0, "{:?}", grid.error);
+    // Three operators cannot be the rig's 36, but they come close.
+    assert!(three.error.rms_pct < 3.0, "{:?}", three.error);
+    // The gain error shows up in the weights: the fitted full stroke is the rig's.
+    let full = grid.hysteresis().max_output() * grid.dc_gain;
+    let rig_full = rig.hysteresis().max_output() * plant.g.dc_gain() * 1.06;
+    assert!((full / rig_full - 1.0).abs() < 0.03, "{full} vs {rig_full}");
+}
