@@ -117,3 +117,31 @@ fn mismatched_input_is_refused() {
         "{e}"
     );
 }
+
+#[test]
+fn the_mock_rig_through_the_configured_model() {
+    // The rig (MODEL §5) has its own KP and +6 % gain; G's input is estimated with the
+    // controller's KP. Dynamics (ωn, ζ, delay) come out; the gain carries the mismatch.
+    use msmd::config::MockConfig;
+    use msmd::model::MockRig;
+    let cfg = ModelConfig::default();
+    let mut rig = MockRig::new(&cfg, &MockConfig::default(), RATE);
+    let (u, _) = sine_sequence(2.6, 1.2);
+    let x: Vec<f64> = u
+        .iter()
+        .map(|&i| {
+            let y = rig.read().unwrap();
+            rig.apply(i);
+            y
+        })
+        .collect();
+    let mut h = KpHysteresis::from_config(&cfg);
+    let eq: Vec<f64> = u.iter().map(|&v| h.update(v)).collect();
+    let segs = detect_segments(&u, RATE).unwrap();
+    let pts = estimate(&eq, &x, RATE, &segs, 0.05).unwrap();
+    let f = fit(&pts, 0.01).unwrap();
+    println!("{f}");
+    let plant = PlantModel::from_config(&cfg);
+    assert!((f.natural_frequency / plant.g.natural_frequency() - 1.0).abs() < 0.05);
+    assert!((f.delay_s / plant.delay_s - 1.0).abs() < 0.05);
+}
