@@ -36,7 +36,7 @@ fn three_operators_are_recovered_noise_free() {
     let u = seed_excitation();
     let x = synthetic_run(&mut truth, &plant, &u, RATE, 0.0, 1);
     let qs = quasi_static(&u, &x, RATE, &options(&plant, 2000)).unwrap();
-    let fit = fit_operators(&qs, 3, 0.72, &[]).unwrap();
+    let fit = fit_operators(&qs, 3, 0.72, false, &[]).unwrap();
     println!("{fit}");
     for i in 0..3 {
         for (name, got, want) in [
@@ -63,7 +63,7 @@ fn three_operators_fit_under_two_percent_with_sensor_noise() {
     let u = seed_excitation();
     let x = synthetic_run(&mut truth, &plant, &u, RATE, 8e-6, 7);
     let qs = quasi_static(&u, &x, RATE, &options(&plant, 2000)).unwrap();
-    let fit = fit_operators(&qs, 3, 0.72, &[]).unwrap();
+    let fit = fit_operators(&qs, 3, 0.72, false, &[]).unwrap();
     println!("{fit}");
     assert!(
         fit.error.rms_pct < 2.0 && fit.error.max_pct < 2.0,
@@ -214,7 +214,7 @@ fn the_mock_rig_is_identified_by_a_grid_under_two_percent() {
     let qs = quasi_static(&u, &x, RATE, &options(&plant, 1200)).unwrap();
     let n = 30;
     let grid = fit_grid(&qs, n, 0.0, 5.0, 5.0 / (n - 1) as f64 / 2.0).unwrap();
-    let three = fit_operators(&qs, 3, 0.72, &[]).unwrap();
+    let three = fit_operators(&qs, 3, 0.72, false, &[]).unwrap();
     println!(
         "rig, grid {n}: {:?}\nrig, N = 3: {:?}",
         grid.error, three.error
@@ -226,4 +226,38 @@ fn the_mock_rig_is_identified_by_a_grid_under_two_percent() {
     let full = grid.hysteresis().max_output() * grid.dc_gain;
     let rig_full = rig.hysteresis().max_output() * plant.g.dc_gain() * 1.06;
     assert!((full / rig_full - 1.0).abs() < 0.03, "{full} vs {rig_full}");
+}
+
+#[test]
+fn three_operators_and_their_saturation_are_recovered() {
+    let cfg = ModelConfig {
+        m: vec![0.6, 0.6, 0.6],
+        ..ModelConfig::default()
+    };
+    let plant = seed_plant();
+    let mut truth = KpHysteresis::from_config(&cfg);
+    let u = seed_excitation();
+    let x = synthetic_run(&mut truth, &plant, &u, RATE, 0.0, 1);
+    let qs = quasi_static(&u, &x, RATE, &options(&plant, 1500)).unwrap();
+    // Started from the seed's m = 0.72: the search finds 0.6.
+    let fit = fit_operators(&qs, 3, 0.72, true, &[]).unwrap();
+    println!("{fit}");
+    assert!((fit.m[0] / 0.6 - 1.0).abs() < 0.02, "{:?}", fit.m);
+    for i in 0..3 {
+        assert!(
+            (fit.alpha[i] / cfg.alpha[i] - 1.0).abs() < 0.02,
+            "{:?}",
+            fit.alpha
+        );
+        assert!(
+            (fit.beta[i] / cfg.beta[i] - 1.0).abs() < 0.02,
+            "{:?}",
+            fit.beta
+        );
+        assert!(
+            (fit.gamma[i] / cfg.gamma[i] - 1.0).abs() < 0.02,
+            "{:?}",
+            fit.gamma
+        );
+    }
 }

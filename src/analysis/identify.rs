@@ -361,11 +361,13 @@ fn build(thresholds: &[f64], m: f64) -> Vec<KpOperator> {
 
 /// Fit `n` KP operators with saturation `m` (the seed: N = 3, m = 0.72): α, β by a
 /// coordinate search from each start in `starts` (each a list of (α, β)) and from an
-/// even spread over the current range; γ by NNLS.
+/// even spread over the current range; γ by NNLS. With `fit_m` a common m is searched
+/// too, starting from `m`.
 pub fn fit_operators(
     qs: &QuasiStatic,
     n: usize,
     m: f64,
+    fit_m: bool,
     starts: &[Vec<(f64, f64)>],
 ) -> Result<HysteresisFit, IdentifyError> {
     if n == 0 || n > 32 {
@@ -391,10 +393,18 @@ pub fn fit_operators(
                 .collect(),
         );
     }
-    let objective = |t: &[f64]| weights(qs, &build(t, m)).1;
+    // The searched vector: α1, β1, …, αn, βn and, with fit_m, m last.
+    let split = |t: &[f64]| -> (Vec<KpOperator>, f64) {
+        let mm = if fit_m { t[2 * n] } else { m };
+        (build(&t[..2 * n], mm), mm)
+    };
+    let objective = |t: &[f64]| weights(qs, &split(t).0).1;
     let mut best: Option<(Vec<f64>, f64)> = None;
     for start in all_starts {
         let mut t = start;
+        if fit_m {
+            t.push(m);
+        }
         let mut f = objective(&t);
         let mut step = 0.1 * range;
         while step > 1e-6 * range {
@@ -403,8 +413,12 @@ pub fn fit_operators(
                 for s in [step, -step] {
                     let mut c = t.clone();
                     c[i] += s;
-                    let (a, b) = (c[i - i % 2], c[i - i % 2 + 1]);
-                    if a < b {
+                    let feasible = if i == 2 * n {
+                        c[i] > 1e-3 * range
+                    } else {
+                        c[i - i % 2] >= c[i - i % 2 + 1]
+                    };
+                    if !feasible {
                         continue;
                     }
                     let fc = objective(&c);
@@ -425,7 +439,7 @@ pub fn fit_operators(
         }
     }
     let (t, _) = best.expect("at least one start");
-    let ops = build(&t, m);
+    let (ops, m) = split(&t);
     let (g, _) = weights(qs, &ops);
     let mut fitted: Vec<(f64, f64, f64)> = ops
         .iter()

@@ -50,6 +50,9 @@ pub struct HysteresisArgs {
     /// Operator saturation m (default: the config's first m; for a grid half its step).
     #[arg(long)]
     pub m: Option<f64>,
+    /// Search a common saturation m too (starting from --m or the config's).
+    #[arg(long, conflicts_with = "grid")]
+    pub fit_m: bool,
     /// Lowest grid threshold, e.g. `0A` (default: the run's lowest current).
     #[arg(long, value_name = "CURRENT")]
     pub grid_low: Option<String>,
@@ -140,7 +143,7 @@ fn hysteresis(a: HysteresisArgs) -> anyhow::Result<()> {
                 .zip(&cfg.model.beta)
                 .map(|(&x, &y)| (x, y))
                 .collect();
-            fit_operators(&qs, a.operators, m, &[start])?
+            fit_operators(&qs, a.operators, m, a.fit_m, &[start])?
         }
     };
     if a.json {
