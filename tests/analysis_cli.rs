@@ -125,3 +125,41 @@ fn margins_and_tune_print_lab_units_and_toml() {
     let (ok, _, err) = msmctl(&["tune", "--phase-margin", "200"]);
     assert!(!ok && err.contains("phase margin"), "{err}");
 }
+
+#[test]
+fn identify_frf_from_an_mcap_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sines.mcap");
+    let cfg = ModelConfig::default();
+    let plant = PlantModel::from_config(&cfg);
+    let mut u = Vec::new();
+    for f in [2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 150.0, 200.0, 300.0] {
+        let n = ((10.0f64).max((0.5 * f as f64).ceil()) / f * RATE).round() as usize;
+        u.extend(
+            (0..n).map(|k| 2.6 + 1.2 * (2.0 * std::f64::consts::PI * f * k as f64 / RATE).sin()),
+        );
+    }
+    let x = synthetic_run(
+        &mut KpHysteresis::from_config(&cfg),
+        &plant,
+        &u,
+        RATE,
+        0.0,
+        1,
+    );
+    write_log(&path, &u, &x, 1);
+    let (ok, out, err) = msmctl(&["identify", "frf", path.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let f = &v["fit"];
+    let wn = f["natural_frequency"].as_f64().unwrap();
+    let delay = f["delay_s"].as_f64().unwrap();
+    let dc = f["dc_gain"].as_f64().unwrap();
+    assert!((wn / plant.g.natural_frequency() - 1.0).abs() < 0.03, "{f}");
+    assert!((delay / plant.delay_s - 1.0).abs() < 0.03, "{f}");
+    assert!((dc / plant.g.dc_gain() - 1.0).abs() < 0.03, "{f}");
+    assert_eq!(v["points"].as_array().unwrap().len(), 9);
+    let (ok, out, err) = msmctl(&["identify", "frf", path.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("[model]\nplant_b0 = "), "{out}");
+}
