@@ -133,7 +133,7 @@ fn identify_frf_from_an_mcap_log() {
     let cfg = ModelConfig::default();
     let plant = PlantModel::from_config(&cfg);
     let mut u = Vec::new();
-    for f in [2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 150.0, 200.0, 300.0] {
+    for f in [2.0f64, 5.0, 10.0, 20.0, 50.0, 100.0, 150.0, 200.0, 300.0] {
         let n = ((10.0f64).max((0.5 * f).ceil()) / f * RATE).round() as usize;
         u.extend(
             (0..n).map(|k| 2.6 + 1.2 * (2.0 * std::f64::consts::PI * f * k as f64 / RATE).sin()),
