@@ -149,7 +149,8 @@ pub fn detect_segments(input: &[f64], rate_hz: f64) -> Result<Vec<Segment>, FrfE
 
 /// The FRF at each segment: correlation over whole periods after `settle_s` (and at
 /// least two periods) into the segment, means removed, the ZOH divided out.
-/// Segments whose input component is below 1e-9 of the largest are skipped.
+/// Segments whose input component is below 1 % of the largest are skipped (an
+/// equivalent current stuck in a play-slot, MODEL §2, carries no information).
 pub fn estimate(
     input: &[f64],
     output: &[f64],
@@ -223,7 +224,7 @@ pub fn estimate(
         .iter()
         .map(|p| p.input_amplitude)
         .fold(0.0_f64, f64::max);
-    points.retain(|p| p.input_amplitude > 1e-9 * top && p.input_amplitude > 0.0);
+    points.retain(|p| p.input_amplitude > 1e-2 * top && p.input_amplitude > 0.0);
     Ok(points)
 }
 
