@@ -75,6 +75,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             path.map_or("built-in defaults".into(), |p| p.display().to_string())
         );
         println!("{}", cfg.to_toml());
+        println!("{}", msmd::analysis::margins::report(&cfg));
         return Ok(());
     }
     if args.zero_output {

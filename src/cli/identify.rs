@@ -1,12 +1,11 @@
 //! `msmctl identify hysteresis|frf FILE` (SPEC §4, issue 6 item 3): KP hysteresis
 //! and plant FRF identification from a current-mode MCAP log (SPEC §5).
 //!
-//! The log is read by [`local_log`], a minimal decoder of `/msm/sample` kept here
-//! until the shared `crate::log::reader` lands; then it should be replaced by it.
+//! The log is read with [`crate::log::reader::LogReader`] (complete or crashed files).
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 
 use crate::analysis::frf;
 use crate::analysis::identify::{
@@ -111,7 +110,7 @@ fn current(text: &Option<String>, what: &str) -> anyhow::Result<Option<f64>> {
 
 fn hysteresis(a: HysteresisArgs) -> anyhow::Result<()> {
     let (cfg, _) = Config::resolve(a.config.as_deref())?;
-    let run = local_log::read_current_run(&a.file)?;
+    let run = current_run::read_current_run(&a.file)?;
     let plant = PlantModel::from_config(&cfg.model);
     let dc_gain = a.dc_gain.unwrap_or(cfg.model.dc_gain);
     let delay = a
@@ -168,7 +167,7 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
         parse(&a.settle, Quantity::Duration).map_err(|e| anyhow::anyhow!("--settle: {e}"))?;
     let max_delay =
         parse(&a.max_delay, Quantity::Duration).map_err(|e| anyhow::anyhow!("--max-delay: {e}"))?;
-    let run = local_log::read_current_run(&a.file)?;
+    let run = current_run::read_current_run(&a.file)?;
     let input: Vec<f64> = if a.raw_current {
         run.current.clone()
     } else {
@@ -214,7 +213,8 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
 /// Minimal local decode of the MCAP log of SPEC §5 (`/msm/sample`, `msmd/Sample`,
 /// ros1 packed little-endian) — to be replaced by `crate::log::reader::LogReader`
 /// after the merge.
-pub mod local_log {
+/// The current-mode part of a log.
+pub mod current_run {
     use super::*;
 
     /// The longest stretch of consecutive current-mode samples of a log.
@@ -225,51 +225,19 @@ pub mod local_log {
         pub position: Vec<f64>,
     }
 
-    /// Bytes of the fields of SPEC §5 (later fields may follow).
-    const SAMPLE_BYTES: usize = 54;
-
-    fn f32_at(d: &[u8], at: usize) -> f64 {
-        f32::from_le_bytes([d[at], d[at + 1], d[at + 2], d[at + 3]]) as f64
-    }
-
     pub fn read_current_run(path: &Path) -> anyhow::Result<CurrentRun> {
-        let bytes =
-            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let stream = mcap::MessageStream::new(&bytes)
-            .with_context(|| format!("{} is not an MCAP file", path.display()))?;
-        let mut seq = Vec::new();
-        let mut t = Vec::new();
-        let mut mode = Vec::new();
-        let mut cur = Vec::new();
-        let mut pos = Vec::new();
-        for msg in stream {
-            let msg = msg
-                .with_context(|| format!("{} is not an MCAP file or is corrupt", path.display()))?;
-            if msg.channel.topic != "/msm/sample" {
-                continue;
-            }
-            let schema = msg.channel.schema.as_ref().map(|s| s.name.as_str());
-            if schema != Some("msmd/Sample") || msg.channel.message_encoding != "ros1" {
-                bail!(
-                    "{}: /msm/sample has schema {:?} and encoding `{}`, expected msmd/Sample in ros1",
-                    path.display(),
-                    schema,
-                    msg.channel.message_encoding
-                );
-            }
-            let d = &msg.data;
-            if d.len() < SAMPLE_BYTES {
-                bail!(
-                    "{}: a sample has {} bytes, expected at least {SAMPLE_BYTES}",
-                    path.display(),
-                    d.len()
-                );
-            }
-            seq.push(u64::from_le_bytes(d[0..8].try_into().expect("8 bytes")));
-            t.push(f64::from_le_bytes(d[8..16].try_into().expect("8 bytes")));
-            mode.push(d[16]);
-            pos.push(f32_at(d, 21));
-            cur.push(f32_at(d, 41));
+        let log = crate::log::reader::LogReader::open(path)?;
+        if let Some(w) = log.warning() {
+            eprintln!("msmctl: {w}");
+        }
+        let (mut seq, mut mode, mut cur, mut pos) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for s in log.samples() {
+            let s = s?;
+            seq.push(s.seq);
+            mode.push(s.mode);
+            pos.push(s.position as f64);
+            cur.push(s.current as f64);
         }
         if seq.is_empty() {
             bail!("{}: no /msm/sample messages", path.display());
@@ -304,9 +272,9 @@ pub mod local_log {
                 seq.len()
             );
         }
-        let rate_hz = (seq[b - 1] - seq[a]) as f64 / (t[b - 1] - t[a]);
+        let rate_hz = log.meta().rate_hz;
         if !(rate_hz.is_finite() && rate_hz > 0.0) {
-            bail!("{}: sample times do not give a rate", path.display());
+            bail!("{}: the log's metadata holds no rate", path.display());
         }
         Ok(CurrentRun {
             rate_hz,
