@@ -1,0 +1,598 @@
+//! Replay of a recorded run (issue 6 item 1): the per-segment metrics of
+//! [`crate::analysis::metrics`] recomputed from the samples of a log, the run's
+//! totals, CSV export of chosen [`Sample`] fields and the side-by-side comparison
+//! table of several runs (the seed's Fig. 9 for real runs).
+//!
+//! Everything streams: samples are pushed one at a time ([`Summarizer::push`],
+//! [`CsvWriter::push`]) and nothing grows with the length of the log, so a 1-hour
+//! log (7.2 M samples at 2 kHz) replays in constant memory. Samples and events are
+//! those of the MCAP log of SPEC §5; segments start where an applied reference
+//! command took effect, exactly as the simulator feeds [`Metrics::segment`].
+
+use crate::analysis::metrics::{Metrics, SegmentMetrics};
+use crate::config::Config;
+use crate::control::{flags, Command};
+use crate::sample::{LoopEvent, SafeReason, Sample};
+use crate::sim::event_seq;
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use std::io::Write;
+
+/// Totals of a whole run (SPEC §5 `flags` and `/msm/event`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct Totals {
+    /// Samples in the log.
+    pub samples: u64,
+    pub first_seq: Option<u64>,
+    pub last_seq: Option<u64>,
+    /// From the first to the end of the last sample's cycle, s.
+    pub duration_s: f64,
+    /// Places where `seq` jumps by more than one (SPEC §5: there should be none).
+    pub seq_gaps: u64,
+    /// Cycles missing in those gaps.
+    pub missing_samples: u64,
+    /// Samples flagged `overrun`.
+    pub overrun_cycles: u64,
+    /// Periods skipped by overruns, from the `overruns` events.
+    pub missed_periods: u64,
+    /// Time with the command saturated, s.
+    pub saturated_s: f64,
+    /// Samples flagged `daq_fault`.
+    pub daq_fault_cycles: u64,
+    /// Fault episodes (`daq_fault` events).
+    pub daq_fault_events: u64,
+    /// Time in the safe state, s.
+    pub safe_state_s: f64,
+    /// Safe-state entries by the operator's `stop`.
+    pub safe_state_stops: u64,
+    /// Safe-state entries after consecutive DAQ faults.
+    pub safe_state_faults: u64,
+    /// Samples the control thread could not queue (the largest `samples_lost` count).
+    pub samples_lost: u64,
+    /// Commands applied, and commands dropped because they no longer fitted the mode.
+    pub commands_applied: u64,
+    pub commands_dropped: u64,
+}
+
+/// What [`summarize`] returns.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReplayReport {
+    pub rate_hz: f64,
+    pub settle_s: f64,
+    pub segments: Vec<SegmentMetrics>,
+    pub totals: Totals,
+}
+
+/// Checks that the events are in cycle order (the order the loop emitted them).
+pub fn check_events(events: &[LoopEvent]) -> Result<()> {
+    for w in events.windows(2) {
+        let (a, b) = (event_seq(&w[0]), event_seq(&w[1]));
+        if b < a {
+            bail!("events are not in cycle order: an event of cycle {b} follows one of cycle {a}");
+        }
+    }
+    Ok(())
+}
+
+/// The streaming form of [`summarize`]: push the samples in order, then
+/// [`Self::finish`].
+pub struct Summarizer<'a> {
+    events: &'a [LoopEvent],
+    next_event: usize,
+    metrics: Metrics,
+    rate_hz: f64,
+    settle_s: f64,
+    totals: Totals,
+    saturated: u64,
+    safe: u64,
+}
+
+impl<'a> Summarizer<'a> {
+    /// `events` in the order of the log; metrics start `settle_s` into each segment
+    /// (as `simulate` and `demo` compute them).
+    pub fn new(events: &'a [LoopEvent], cfg: &Config, settle_s: f64) -> Result<Self> {
+        if !settle_s.is_finite() || settle_s < 0.0 {
+            bail!("settle time must be a finite, non-negative duration, got {settle_s} s");
+        }
+        check_events(events)?;
+        let rate_hz = cfg.loop_.rate_hz;
+        Ok(Self {
+            events,
+            next_event: 0,
+            metrics: Metrics::new(rate_hz, settle_s),
+            rate_hz,
+            settle_s,
+            totals: Totals::default(),
+            saturated: 0,
+            safe: 0,
+        })
+    }
+
+    /// Events of cycles up to `seq` (all of them with `None`).
+    fn take_events(&mut self, seq: Option<u64>) {
+        while let Some(e) = self.events.get(self.next_event) {
+            if seq.is_some_and(|s| event_seq(e) > s) {
+                break;
+            }
+            self.next_event += 1;
+            let t = &mut self.totals;
+            match *e {
+                LoopEvent::Applied { command, .. } => {
+                    t.commands_applied += 1;
+                    if let (Command::Reference(r), Some(_)) = (command, seq) {
+                        self.metrics.segment(r);
+                    }
+                }
+                LoopEvent::Dropped { .. } => t.commands_dropped += 1,
+                LoopEvent::DaqFault { .. } => t.daq_fault_events += 1,
+                LoopEvent::SafeState { reason, .. } => match reason {
+                    SafeReason::Stop => t.safe_state_stops += 1,
+                    SafeReason::DaqFaults(_) => t.safe_state_faults += 1,
+                    SafeReason::Shutdown => {}
+                },
+                LoopEvent::Overruns { missed_periods, .. } => t.missed_periods += missed_periods,
+                LoopEvent::SamplesLost { samples, .. } => {
+                    t.samples_lost = t.samples_lost.max(samples)
+                }
+                LoopEvent::Started { .. }
+                | LoopEvent::DaqRecovered { .. }
+                | LoopEvent::Stopped { .. } => {}
+            }
+        }
+    }
+
+    /// The next sample of the log. Samples must come in increasing `seq`.
+    pub fn push(&mut self, s: &Sample) -> Result<()> {
+        if let Some(last) = self.totals.last_seq {
+            if s.seq <= last {
+                bail!(
+                    "sample seq {} follows seq {last}: the samples are not in cycle order",
+                    s.seq
+                );
+            }
+            if s.seq > last + 1 {
+                self.totals.seq_gaps += 1;
+                self.totals.missing_samples += s.seq - last - 1;
+            }
+        } else {
+            self.totals.first_seq = Some(s.seq);
+        }
+        self.totals.last_seq = Some(s.seq);
+        self.take_events(Some(s.seq));
+        self.metrics.push(s);
+        let t = &mut self.totals;
+        t.samples += 1;
+        if s.flags & flags::SATURATED != 0 {
+            self.saturated += 1;
+        }
+        if s.flags & flags::OVERRUN != 0 {
+            t.overrun_cycles += 1;
+        }
+        if s.flags & flags::DAQ_FAULT != 0 {
+            t.daq_fault_cycles += 1;
+        }
+        if s.flags & flags::SAFE_STATE != 0 {
+            self.safe += 1;
+        }
+        Ok(())
+    }
+
+    /// The samples pushed so far.
+    pub fn samples(&self) -> u64 {
+        self.totals.samples
+    }
+
+    pub fn finish(mut self) -> ReplayReport {
+        self.take_events(None);
+        let ts = 1.0 / self.rate_hz;
+        let mut totals = self.totals;
+        if let (Some(a), Some(b)) = (totals.first_seq, totals.last_seq) {
+            totals.duration_s = (b - a + 1) as f64 * ts;
+        }
+        totals.saturated_s = self.saturated as f64 * ts;
+        totals.safe_state_s = self.safe as f64 * ts;
+        ReplayReport {
+            rate_hz: self.rate_hz,
+            settle_s: self.settle_s,
+            segments: self.metrics.finish(),
+            totals,
+        }
+    }
+}
+
+/// Per-segment metrics and totals of a recorded run, streaming the samples once.
+/// `cfg` is the run's config (the log's metadata); `settle_s` as for `simulate`.
+pub fn summarize(
+    samples: impl Iterator<Item = Result<Sample>>,
+    events: &[LoopEvent],
+    cfg: &Config,
+    settle_s: f64,
+) -> Result<ReplayReport> {
+    let mut s = Summarizer::new(events, cfg, settle_s)?;
+    for (i, sample) in samples.enumerate() {
+        let sample = sample.with_context(|| format!("reading sample {}", i + 1))?;
+        s.push(&sample)?;
+    }
+    Ok(s.finish())
+}
+
+/// The totals as text, lab units.
+pub fn totals_text(t: &Totals) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let seqs = match (t.first_seq, t.last_seq) {
+        (Some(a), Some(b)) => format!("seq {a}..={b}"),
+        _ => "no samples".into(),
+    };
+    let _ = writeln!(
+        s,
+        "duration {:.3} s, {} samples ({seqs}), {} seq gaps ({} missing), {} lost in the queue",
+        t.duration_s, t.samples, t.seq_gaps, t.missing_samples, t.samples_lost
+    );
+    let _ = writeln!(
+        s,
+        "overruns {} cycles ({} periods missed), saturated {:.3} s, DAQ faults {} cycles in {} episodes",
+        t.overrun_cycles, t.missed_periods, t.saturated_s, t.daq_fault_cycles, t.daq_fault_events
+    );
+    let _ = writeln!(
+        s,
+        "safe state {:.3} s ({} stops, {} after DAQ faults), commands {} applied, {} dropped",
+        t.safe_state_s,
+        t.safe_state_stops,
+        t.safe_state_faults,
+        t.commands_applied,
+        t.commands_dropped
+    );
+    s
+}
+
+/// Several runs side by side (the seed's Fig. 9): one row per run × segment.
+pub fn comparison_table(runs: &[(&str, &[SegmentMetrics])]) -> String {
+    use std::fmt::Write;
+    let width = runs
+        .iter()
+        .map(|(n, _)| n.chars().count())
+        .max()
+        .unwrap_or(0)
+        .max(4);
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<width$} {:>3} {:<6} {:>9} {:>9} {:>9} {:>8} {:>7}  reference",
+        "run", "#", "mode", "rms", "max", "steady", "settle", "over"
+    );
+    let _ = writeln!(
+        out,
+        "{:<width$} {:>3} {:<6} {:>9} {:>9} {:>9} {:>8} {:>7}",
+        "", "", "", "um", "um", "um", "ms", "%"
+    );
+    for (name, segments) in runs {
+        for (i, s) in segments.iter().enumerate() {
+            let _ = writeln!(
+                out,
+                "{:<width$} {:>3} {:<6} {:>9.2} {:>9.2} {:>9.2} {:>8} {:>7}  {}",
+                name,
+                i + 1,
+                s.mode,
+                s.rms_m * 1e6,
+                s.max_m * 1e6,
+                s.steady_state_m * 1e6,
+                s.settling_s
+                    .map_or("-".into(), |v| format!("{:.0}", v * 1e3)),
+                s.overshoot_pct.map_or("-".into(), |v| format!("{v:.1}")),
+                s.label
+            );
+        }
+    }
+    out
+}
+
+/// A field of [`Sample`] (SPEC §5 names) for the CSV export.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Field {
+    Seq,
+    T,
+    Mode,
+    Reference,
+    Position,
+    PositionFiltered,
+    Error,
+    UFf,
+    UPi,
+    Current,
+    Flags,
+    WakeLatencyUs,
+    CycleTimeUs,
+    LogTimeNs,
+}
+
+impl Field {
+    pub const ALL: [Field; 14] = [
+        Field::Seq,
+        Field::T,
+        Field::Mode,
+        Field::Reference,
+        Field::Position,
+        Field::PositionFiltered,
+        Field::Error,
+        Field::UFf,
+        Field::UPi,
+        Field::Current,
+        Field::Flags,
+        Field::WakeLatencyUs,
+        Field::CycleTimeUs,
+        Field::LogTimeNs,
+    ];
+
+    /// Exported when no `--fields` are given: everything but the timing fields.
+    pub const DEFAULT: [Field; 11] = [
+        Field::Seq,
+        Field::T,
+        Field::Mode,
+        Field::Reference,
+        Field::Position,
+        Field::PositionFiltered,
+        Field::Error,
+        Field::UFf,
+        Field::UPi,
+        Field::Current,
+        Field::Flags,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Field::Seq => "seq",
+            Field::T => "t",
+            Field::Mode => "mode",
+            Field::Reference => "reference",
+            Field::Position => "position",
+            Field::PositionFiltered => "position_filtered",
+            Field::Error => "error",
+            Field::UFf => "u_ff",
+            Field::UPi => "u_pi",
+            Field::Current => "current",
+            Field::Flags => "flags",
+            Field::WakeLatencyUs => "wake_latency_us",
+            Field::CycleTimeUs => "cycle_time_us",
+            Field::LogTimeNs => "log_time_ns",
+        }
+    }
+
+    fn valid_names() -> String {
+        Field::ALL.map(Field::name).join(", ")
+    }
+
+    /// A comma-separated list like `seq,t,reference,position`.
+    pub fn parse_list(text: &str) -> Result<Vec<Field>> {
+        let mut out = Vec::new();
+        for name in text.split(',').map(str::trim) {
+            if name.is_empty() {
+                bail!(
+                    "--fields `{text}` has an empty field name (valid: {})",
+                    Field::valid_names()
+                );
+            }
+            let Some(f) = Field::ALL.iter().copied().find(|f| f.name() == name) else {
+                bail!(
+                    "unknown field `{name}` in --fields (valid: {})",
+                    Field::valid_names()
+                );
+            };
+            if out.contains(&f) {
+                bail!("field `{name}` is given twice in --fields");
+            }
+            out.push(f);
+        }
+        Ok(out)
+    }
+
+    /// The value as CSV text: integers exact, floats in their shortest
+    /// round-trip form (the f32 the log stores, not a widened f64).
+    fn write(self, s: &Sample, out: &mut impl Write) -> std::io::Result<()> {
+        match self {
+            Field::Seq => write!(out, "{}", s.seq),
+            Field::T => write!(out, "{}", s.t),
+            Field::Mode => write!(out, "{}", s.mode),
+            Field::Reference => write!(out, "{}", s.reference),
+            Field::Position => write!(out, "{}", s.position),
+            Field::PositionFiltered => write!(out, "{}", s.position_filtered),
+            Field::Error => write!(out, "{}", s.error),
+            Field::UFf => write!(out, "{}", s.u_ff),
+            Field::UPi => write!(out, "{}", s.u_pi),
+            Field::Current => write!(out, "{}", s.current),
+            Field::Flags => write!(out, "{}", s.flags),
+            Field::WakeLatencyUs => write!(out, "{}", s.wake_latency_us),
+            Field::CycleTimeUs => write!(out, "{}", s.cycle_time_us),
+            Field::LogTimeNs => write!(out, "{}", s.log_time_ns),
+        }
+    }
+}
+
+/// CSV export of chosen fields, one line per sample, with a header line.
+pub struct CsvWriter<W: Write> {
+    out: W,
+    fields: Vec<Field>,
+}
+
+impl<W: Write> CsvWriter<W> {
+    /// Writes the header. Wrap files in a `BufWriter`.
+    pub fn new(mut out: W, fields: Vec<Field>) -> Result<Self> {
+        if fields.is_empty() {
+            bail!("no fields to export (valid: {})", Field::valid_names());
+        }
+        let header: Vec<&str> = fields.iter().map(|f| f.name()).collect();
+        writeln!(out, "{}", header.join(",")).context("writing the CSV header")?;
+        Ok(Self { out, fields })
+    }
+
+    pub fn push(&mut self, s: &Sample) -> Result<()> {
+        for (i, f) in self.fields.iter().enumerate() {
+            if i > 0 {
+                self.out.write_all(b",")?;
+            }
+            f.write(s, &mut self.out)?;
+        }
+        self.out.write_all(b"\n").context("writing CSV")?;
+        Ok(())
+    }
+
+    /// Flush and hand back the writer.
+    pub fn finish(mut self) -> Result<W> {
+        self.out.flush().context("flushing the CSV")?;
+        Ok(self.out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{Mode, Reference};
+
+    fn sample(seq: u64, flags: u8) -> Sample {
+        Sample {
+            seq,
+            t: seq as f64 / 2000.0,
+            mode: Mode::Pi as u8,
+            reference: 1e-4,
+            position: 0.9e-4,
+            position_filtered: 0.9e-4,
+            flags,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn totals_count_gaps_flags_and_events() {
+        let cfg = Config::default();
+        let r = Reference::Step { value: 1e-4 };
+        let events = [
+            LoopEvent::Started { seq: 0 },
+            LoopEvent::Applied {
+                seq: 0,
+                command: Command::Reference(r),
+            },
+            LoopEvent::DaqFault {
+                seq: 3,
+                consecutive: 1,
+            },
+            LoopEvent::Dropped {
+                seq: 5,
+                command: Command::Reference(r),
+            },
+            LoopEvent::Stopped { seq: 99 },
+        ];
+        let samples = (0..10u64).filter(|&k| k != 4 && k != 7 && k != 8).map(|k| {
+            let f = match k {
+                3 => flags::DAQ_FAULT | flags::SATURATED,
+                9 => flags::SAFE_STATE | flags::OVERRUN,
+                _ => 0,
+            };
+            Ok(sample(k, f))
+        });
+        let rep = summarize(samples, &events, &cfg, 0.0).unwrap();
+        let t = &rep.totals;
+        assert_eq!(t.samples, 7);
+        assert_eq!((t.first_seq, t.last_seq), (Some(0), Some(9)));
+        assert_eq!((t.seq_gaps, t.missing_samples), (2, 3));
+        assert_eq!(t.duration_s, 10.0 / 2000.0);
+        assert_eq!((t.daq_fault_cycles, t.daq_fault_events), (1, 1));
+        assert_eq!(t.overrun_cycles, 1);
+        assert_eq!(t.saturated_s, 1.0 / 2000.0);
+        assert_eq!(t.safe_state_s, 1.0 / 2000.0);
+        assert_eq!((t.commands_applied, t.commands_dropped), (1, 1));
+        assert_eq!(rep.segments.len(), 1);
+        assert_eq!(rep.segments[0].samples, 7);
+        assert!((rep.segments[0].rms_m - 1e-5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn out_of_order_samples_and_events_are_refused() {
+        let cfg = Config::default();
+        let e = summarize(
+            [Ok(sample(5, 0)), Ok(sample(5, 0))].into_iter(),
+            &[],
+            &cfg,
+            0.0,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("not in cycle order"), "{e}");
+        let events = [LoopEvent::Stopped { seq: 9 }, LoopEvent::Started { seq: 0 }];
+        let e = summarize(std::iter::empty(), &events, &cfg, 0.0).unwrap_err();
+        assert!(
+            e.to_string().contains("events are not in cycle order"),
+            "{e}"
+        );
+        let e = summarize(std::iter::empty(), &[], &cfg, -1.0).unwrap_err();
+        assert!(e.to_string().contains("settle"), "{e}");
+        let e = summarize(
+            [Ok(sample(0, 0)), Err(anyhow::anyhow!("chunk 3 is corrupt"))].into_iter(),
+            &[],
+            &cfg,
+            0.0,
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("chunk 3 is corrupt"), "{e:#}");
+    }
+
+    #[test]
+    fn fields_parse_and_name_the_valid_ones() {
+        assert_eq!(
+            Field::parse_list("seq, t,current").unwrap(),
+            vec![Field::Seq, Field::T, Field::Current]
+        );
+        let e = Field::parse_list("seq,positon").unwrap_err().to_string();
+        assert!(
+            e.contains("`positon`") && e.contains("position_filtered"),
+            "{e}"
+        );
+        assert!(Field::parse_list("seq,,t").is_err());
+        assert!(Field::parse_list("t,t")
+            .unwrap_err()
+            .to_string()
+            .contains("twice"));
+        for f in Field::ALL {
+            assert_eq!(Field::parse_list(f.name()).unwrap(), vec![f]);
+        }
+    }
+
+    #[test]
+    fn csv_holds_the_exact_values() {
+        let mut s = sample(7, flags::SATURATED);
+        s.current = 1.234_567_8;
+        s.log_time_ns = 1_700_000_000_123_456_789;
+        let mut w = CsvWriter::new(
+            Vec::new(),
+            Field::parse_list("seq,t,current,flags,log_time_ns").unwrap(),
+        )
+        .unwrap();
+        w.push(&s).unwrap();
+        let text = String::from_utf8(w.finish().unwrap()).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some("seq,t,current,flags,log_time_ns"));
+        let row: Vec<&str> = lines.next().unwrap().split(',').collect();
+        assert_eq!(row[0], "7");
+        assert_eq!(row[1].parse::<f64>().unwrap(), s.t);
+        assert_eq!(
+            row[2].parse::<f32>().unwrap().to_bits(),
+            s.current.to_bits()
+        );
+        assert_eq!(row[3], "1");
+        assert_eq!(row[4], "1700000000123456789");
+        assert!(lines.next().is_none());
+    }
+
+    #[test]
+    fn comparison_table_has_a_row_per_run_and_segment() {
+        let cfg = Config::default();
+        let events = [LoopEvent::Applied {
+            seq: 0,
+            command: Command::Reference(Reference::Step { value: 1e-4 }),
+        }];
+        let rep = summarize((0..100).map(|k| Ok(sample(k, 0))), &events, &cfg, 0.0).unwrap();
+        let t = comparison_table(&[("a.mcap", &rep.segments), ("bb.mcap", &rep.segments)]);
+        let rows: Vec<&str> = t.lines().skip(2).collect();
+        assert_eq!(rows.len(), 2);
+        assert!(rows[0].starts_with("a.mcap") && rows[1].starts_with("bb.mcap"));
+        assert!(rows[0].contains("10.00"), "{t}");
+    }
+}
