@@ -118,9 +118,8 @@ impl<'a> Resimulator<'a> {
             self.next_event += 1;
             match *e {
                 LoopEvent::Applied { command, .. } => {
-                    if !self.controller.apply(command) {
-                        self.report.refused_commands += 1;
-                    }
+                    let applied = self.controller.apply(command);
+                    self.report.refused_commands += u64::from(!applied);
                 }
                 LoopEvent::SafeState { .. } => {
                     self.controller.apply(Command::Stop);
