@@ -287,6 +287,65 @@ pub fn comparison_table(runs: &[(&str, &[SegmentMetrics])]) -> String {
     out
 }
 
+/// Two runs of the same command timeline side by side (`replay --config OTHER`):
+/// one row per segment, the metrics of `a` then of `b`, paired by position.
+pub fn side_by_side(
+    a_name: &str,
+    a: &[SegmentMetrics],
+    b_name: &str,
+    b: &[SegmentMetrics],
+) -> String {
+    use std::fmt::Write;
+    let cells = |s: Option<&SegmentMetrics>| match s {
+        Some(s) => format!(
+            "{:>8.2} {:>8.2} {:>8.2} {:>7} {:>6}",
+            s.rms_m * 1e6,
+            s.max_m * 1e6,
+            s.steady_state_m * 1e6,
+            s.settling_s
+                .map_or("-".into(), |v| format!("{:.0}", v * 1e3)),
+            s.overshoot_pct.map_or("-".into(), |v| format!("{v:.1}"))
+        ),
+        None => format!("{:>8} {:>8} {:>8} {:>7} {:>6}", "-", "-", "-", "-", "-"),
+    };
+    let head = |name: &str| {
+        let name: String = name.chars().take(41).collect();
+        format!("{name:^41}")
+    };
+    let units = format!(
+        "{:>8} {:>8} {:>8} {:>7} {:>6}",
+        "rms um", "max um", "stdy um", "setl ms", "over %"
+    );
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<3} {:<6} | {} | {}",
+        "",
+        "",
+        head(a_name),
+        head(b_name)
+    );
+    let _ = writeln!(
+        out,
+        "{:<3} {:<6} | {units} | {units}  reference",
+        "#", "mode"
+    );
+    for i in 0..a.len().max(b.len()) {
+        let (x, y) = (a.get(i), b.get(i));
+        let seg = x.or(y).expect("one of the two has segment i");
+        let _ = writeln!(
+            out,
+            "{:<3} {:<6} | {} | {}  {}",
+            i + 1,
+            seg.mode,
+            cells(x),
+            cells(y),
+            seg.label
+        );
+    }
+    out
+}
+
 /// A field of [`Sample`] (SPEC §5 names) for the CSV export.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Field {
@@ -594,5 +653,10 @@ mod tests {
         assert_eq!(rows.len(), 2);
         assert!(rows[0].starts_with("a.mcap") && rows[1].starts_with("bb.mcap"));
         assert!(rows[0].contains("10.00"), "{t}");
+        let t = side_by_side("logged", &rep.segments, "other.toml", &[]);
+        let rows: Vec<&str> = t.lines().collect();
+        assert_eq!(rows.len(), 3, "{t}");
+        assert!(rows[0].contains("logged") && rows[0].contains("other.toml"));
+        assert!(rows[2].contains("10.00") && rows[2].contains(" - "), "{t}");
     }
 }

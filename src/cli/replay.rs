@@ -108,13 +108,19 @@ pub struct FileReport {
     pub replay: ReplayReport,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub resim: Option<ResimReport>,
-    /// `--config OTHER`: its name and the metrics of the re-run.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub other: Option<(String, Rerun)>,
+    pub other: Option<OtherRun>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub csv: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plot: Option<PathBuf>,
+}
+
+/// `--config OTHER`: the logged commands re-run on the mock rig with OTHER.
+#[derive(Debug, Clone, Serialize)]
+pub struct OtherRun {
+    pub config: String,
+    pub rerun: Rerun,
 }
 
 /// A log's config, events in order and streaming samples.
@@ -213,7 +219,10 @@ pub fn process(
                 &mut NullSink,
             )
             .with_context(|| format!("{name}: re-running with {other_name}"))?;
-            Some((other_name.clone(), r))
+            Some(OtherRun {
+                config: other_name.clone(),
+                rerun: r,
+            })
         }
         None => None,
     };
@@ -248,15 +257,12 @@ pub fn text(r: &FileReport) -> String {
         s += &x.text();
         s.push('\n');
     }
-    if let Some((name, rerun)) = &r.other {
+    if let Some(o) = &r.other {
         s += &format!(
-            "logged run against the mock rig with {name} ({} commands refused there):\n",
-            rerun.dropped_commands
+            "the logged commands on the mock rig with {} ({} refused there):\n",
+            o.config, o.rerun.dropped_commands
         );
-        s += &replay::comparison_table(&[
-            ("logged", &r.replay.segments),
-            (name.as_str(), &rerun.metrics),
-        ]);
+        s += &replay::side_by_side("logged", &r.replay.segments, &o.config, &o.rerun.metrics);
     }
     if let Some(p) = &r.csv {
         s += &format!("csv: {}\n", p.display());
@@ -447,17 +453,20 @@ mod tests {
             serde_json::to_string(&out.metrics).unwrap()
         );
         assert!(r.resim.as_ref().unwrap().is_exact());
-        let (_, rerun) = r.other.as_ref().unwrap();
-        assert_eq!(rerun.samples, out.samples);
+        let o = r.other.as_ref().unwrap();
+        assert_eq!(o.rerun.samples, out.samples);
+        assert_eq!(o.rerun.metrics.len(), out.metrics.len());
         let csv = std::fs::read_to_string(dir.path().join("run.csv")).unwrap();
         assert_eq!(csv.lines().count() as u64, out.samples + 1);
         let last = csv.lines().last().unwrap();
         assert_eq!(last, format!("{},0", out.samples - 1));
         assert!(std::fs::metadata(dir.path().join("run.svg")).unwrap().len() > 10_000);
         let t = text(&r);
+        println!("{t}");
         assert!(t.contains("resim:") && t.contains("half-kp.toml"), "{t}");
         let j: serde_json::Value = serde_json::to_value(&r).unwrap();
         assert_eq!(j["replay"]["totals"]["samples"], out.samples);
+        assert_eq!(j["other"]["config"], "half-kp.toml");
         // An existing output is never overwritten.
         let e = process(
             "run.mcap",
