@@ -9,10 +9,12 @@
 
 use msmd::analysis::plot::PlotData;
 use msmd::analysis::replay::{self, CsvWriter, Field, Summarizer};
-use msmd::analysis::resim;
+use msmd::analysis::resim::{self, Resimulator};
+use msmd::cli::units::Segment;
 use msmd::config::Config;
 use msmd::control::{flags, Command, Mode, Reference};
 use msmd::sample::{LoopEvent, Sample};
+use msmd::sim::{self, Plan, Sink};
 use std::time::Instant;
 
 const RATE_HZ: f64 = 2000.0;
@@ -138,6 +140,31 @@ fn events(n: u64) -> Vec<LoopEvent> {
     v
 }
 
+/// Keeps the events of a simulated run (its samples are not stored).
+struct Events(Vec<LoopEvent>);
+
+impl Sink for Events {
+    fn sample(&mut self, _: &Sample) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn event(&mut self, e: &LoopEvent, _: u64) -> anyhow::Result<()> {
+        self.0.push(*e);
+        Ok(())
+    }
+}
+
+/// Streams a simulated run's samples into the re-simulation.
+struct ToResim<'a>(Resimulator<'a>);
+
+impl Sink for ToResim<'_> {
+    fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
+        self.0.push(s)
+    }
+    fn event(&mut self, _: &LoopEvent, _: u64) -> anyhow::Result<()> {
+        Ok(())
+    }
+}
+
 /// A CSV destination that only counts the bytes (no disk in the measurement).
 struct Counting(u64);
 
@@ -247,6 +274,38 @@ fn main() -> anyhow::Result<()> {
         "resim:              {dt:7.3} s  {:6.1} M samples/s  peak RSS {peak:6.1} MiB  (synthetic currents: mismatches expected)",
         n as f64 / dt / 1e6
     );
+    // A real closed-loop hour: simulated once for its events, then again (the
+    // simulator is deterministic) streaming every sample into the re-simulation.
+    let plan = Plan {
+        mode: Mode::TwoDof,
+        segments: (0..(seconds / SEGMENT_S).ceil() as u64)
+            .map(|k| Segment {
+                reference: reference(k),
+                duration: Some(SEGMENT_S),
+            })
+            .collect(),
+    };
+    let mut events = Events(Vec::new());
+    let t0 = Instant::now();
+    let out = sim::run(&cfg, &plan, 1.0, &mut events)?;
+    let sim_s = t0.elapsed().as_secs_f64();
+    reset_peak();
+    let t0 = Instant::now();
+    let mut sink = ToResim(Resimulator::new(&events.0, &cfg)?);
+    sim::run(&cfg, &plan, 1.0, &mut sink)?;
+    let dt = t0.elapsed().as_secs_f64();
+    let (peak, _) = memory();
+    let r = sink.0.finish();
+    println!(
+        "simulated run:      {sim_s:7.3} s to simulate {} s ({} samples); simulate again + resim {dt:.3} s, peak RSS {peak:.1} MiB: {}",
+        seconds,
+        out.samples,
+        r.text()
+    );
+    if !r.is_exact() || r.cycles != out.samples {
+        println!("  FAILS: the re-simulation is not bit-identical");
+        failed = true;
+    }
     if !resets {
         println!("(the kernel refused to reset the peak RSS: each peak is the maximum so far)");
     }
