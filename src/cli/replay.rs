@@ -130,8 +130,13 @@ pub type OpenedLog = (
     Box<dyn Iterator<Item = Result<Sample>>>,
 );
 
-/// Open an MCAP log: its config (metadata TOML), its events in order and its
-/// samples, streaming.
+/// Open an MCAP log (SPEC §5): its config (the `msmd` metadata's `config` TOML),
+/// its `/msm/event` events as [`LoopEvent`]s and its `/msm/sample` samples,
+/// streaming in constant memory (the iterator owns what it reads from).
+///
+/// The events must keep the order they were written in: several events of one
+/// cycle (a mode and a reference applied together) share a log time, and
+/// applying them swapped changes the run, which `--resim` then reports.
 pub fn open_log(path: &Path) -> Result<OpenedLog> {
     bail!(
         "cannot open {}: the log reader is not merged yet (crate::log::reader)",
