@@ -68,14 +68,25 @@ const STEP_SINE: [&str; 3] = [
     "triangle:offset=150um,amplitude=100um,frequency=2Hz,for=1s",
 ];
 
+const CURRENT_REFS: [&str; 2] = [
+    "step:value=2A,for=0.5s",
+    "triangle:offset=2.5A,amplitude=2A,frequency=1Hz,for=1s",
+];
+
 #[test]
 fn replay_metrics_equal_the_simulators() {
-    for mode in [Mode::Pi, Mode::Ff, Mode::TwoDof] {
+    let current: &[&str] = &CURRENT_REFS;
+    for (mode, refs) in [
+        (Mode::Current, current),
+        (Mode::Pi, &STEP_SINE),
+        (Mode::Ff, &STEP_SINE),
+        (Mode::TwoDof, &STEP_SINE),
+    ] {
         let cfg = Config::default();
-        let (out, log) = simulate(&cfg, &plan(mode, &STEP_SINE), 0.5);
+        let (out, log) = simulate(&cfg, &plan(mode, refs), 0.5);
         let rep =
             replay::summarize(log.samples.iter().copied().map(Ok), &log.events, &cfg, 0.5).unwrap();
-        assert_eq!(rep.segments.len(), 3, "{mode}");
+        assert_eq!(rep.segments.len(), refs.len(), "{mode}");
         assert_eq!(json(&rep.segments), json(&out.metrics), "{mode}");
         let t = &rep.totals;
         assert_eq!(t.samples, out.samples);
@@ -99,10 +110,7 @@ fn resim_is_bit_identical_in_every_mode() {
         let mut cfg = Config::default();
         cfg.control.filter_reference = mode != Mode::Pi;
         let refs: &[&str] = if mode == Mode::Current {
-            &[
-                "step:value=2A,for=0.5s",
-                "triangle:offset=2.5A,amplitude=2A,frequency=1Hz,for=1s",
-            ]
+            &CURRENT_REFS
         } else {
             &STEP_SINE
         };
@@ -195,6 +203,27 @@ fn resim_is_bit_identical_with_daq_faults_and_the_safe_state() {
         }
         let r = resim::resimulate(log.samples.iter().copied().map(Ok), &log.events, &cfg).unwrap();
         assert!(r.is_exact(), "dropout {rate}: {}", r.text());
+        let rep =
+            replay::summarize(log.samples.iter().copied().map(Ok), &log.events, &cfg, 0.0).unwrap();
+        let t = &rep.totals;
+        assert_eq!(t.daq_fault_cycles, faults as u64);
+        let episodes = log
+            .events
+            .iter()
+            .filter(|e| matches!(e, LoopEvent::DaqFault { .. }))
+            .count();
+        assert_eq!(t.daq_fault_events, episodes as u64);
+        let safe = log
+            .samples
+            .iter()
+            .filter(|s| s.flags & flags::SAFE_STATE != 0)
+            .count();
+        assert_eq!(t.safe_state_s, safe as f64 / cfg.loop_.rate_hz);
+        assert_eq!(t.safe_state_faults > 0, rate > 0.1);
+        if rate > 0.1 {
+            // Off after the safe state: the later references no longer fit the mode.
+            assert!(t.commands_dropped > 0);
+        }
         // Without the fault events the safe state is missed and the currents differ.
         let no_safe: Vec<LoopEvent> = log
             .events
