@@ -6,9 +6,14 @@ use msmd::analysis::metrics::SegmentMetrics;
 use msmd::analysis::{replay, resim};
 use msmd::cli::units::parse_reference;
 use msmd::config::Config;
+use msmd::control::Controller;
 use msmd::control::{flags, Command, Mode};
+use msmd::daq::mock::MockDaq;
+use msmd::rt::shared::LoopShared;
+use msmd::rt::{ControlLoop, CycleTiming};
 use msmd::sample::{LoopEvent, SafeReason, Sample};
 use msmd::sim::{self, Plan, Sink};
+use std::sync::Arc;
 
 #[derive(Default)]
 struct Collect {
@@ -121,37 +126,77 @@ fn resim_is_bit_identical_in_every_mode() {
     }
 }
 
-/// Mode switches, gain changes and a stop mid-run: driven on the daemon's loop
-/// through `rerun`, which applies a command timeline like the socket would.
+/// A run on the daemon's own loop and the mock rig, commands pushed at chosen
+/// cycles as the socket would (independent of `resim::rerun`).
+fn drive(cfg: &Config, timeline: &[(u64, Command)], cycles: u64) -> Collect {
+    let rate = cfg.loop_.rate_hz;
+    let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::new(64);
+    let (sample_tx, mut sample_rx) = rtrb::RingBuffer::new(16);
+    let (event_tx, mut event_rx) = rtrb::RingBuffer::new(256);
+    let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
+    let mut lp = ControlLoop::new(
+        Controller::new(cfg),
+        Box::new(MockDaq::new(cfg)),
+        cmd_rx,
+        sample_tx,
+        event_tx,
+        shared,
+        rate,
+    )
+    .with_virtual_time(0);
+    let mut log = Collect::default();
+    let mut drain = |log: &mut Collect| {
+        while let Ok(e) = event_rx.pop() {
+            log.events.push(e);
+        }
+        while let Ok(s) = sample_rx.pop() {
+            log.samples.push(s);
+        }
+    };
+    lp.begin();
+    for seq in 0..cycles - 1 {
+        for (_, c) in timeline.iter().filter(|(at, _)| *at == seq) {
+            cmd_tx.push(*c).unwrap();
+        }
+        lp.cycle(CycleTiming::default(), 0);
+        drain(&mut log);
+    }
+    lp.shutdown();
+    drain(&mut log);
+    log
+}
+
+/// Mode switches, gain changes and a stop mid-run.
 #[test]
 fn resim_is_bit_identical_across_mode_switches_gains_and_stops() {
     let cfg = Config::default();
     let r = |s: &str| Command::Reference(parse_reference(s).unwrap().reference);
-    let at = |seq: u64, command: Command| LoopEvent::Applied { seq, command };
     let timeline = vec![
-        at(0, Command::Mode(Mode::Current)),
-        at(0, r("step:value=2.5A")),
-        at(1000, Command::Mode(Mode::TwoDof)),
-        at(1000, r("sine:offset=200um,amplitude=120um,frequency=1Hz")),
-        at(3000, Command::Mode(Mode::Pi)),
-        at(
+        (0, Command::Mode(Mode::Current)),
+        (0, r("step:value=2.5A")),
+        (1000, Command::Mode(Mode::TwoDof)),
+        (1000, r("sine:offset=200um,amplitude=120um,frequency=1Hz")),
+        (3000, Command::Mode(Mode::Pi)),
+        (
             3500,
             Command::Gains {
                 kp: 2.0e4,
                 ki: 2.0e5,
             },
         ),
-        at(4000, Command::Mode(Mode::Ff)),
-        at(4000, r("ramp:value=300um,rate=1mm/s")),
-        at(5000, Command::Mode(Mode::TwoDof)),
-        at(6000, Command::Stop),
-        at(6500, Command::Mode(Mode::Pi)),
-        at(6500, r("step:value=100um")),
+        (4000, Command::Mode(Mode::Ff)),
+        (4000, r("ramp:value=300um,rate=1mm/s")),
+        (5000, Command::Mode(Mode::TwoDof)),
+        (6000, Command::Stop),
+        (6500, Command::Mode(Mode::Pi)),
+        (6500, r("step:value=100um")),
     ];
-    let mut log = Collect::default();
-    let rerun = resim::rerun(&timeline, 2000.0, 8000, &cfg, 0.0, &mut log).unwrap();
-    assert_eq!(rerun.samples, 8000);
-    assert_eq!(rerun.dropped_commands, 0);
+    let log = drive(&cfg, &timeline, 8000);
+    assert_eq!(log.samples.len(), 8000);
+    assert!(!log
+        .events
+        .iter()
+        .any(|e| matches!(e, LoopEvent::Dropped { .. })));
     let modes: Vec<u8> = [500, 2000, 3200, 4500, 5500, 6200, 7000]
         .iter()
         .map(|&k| log.samples[k].mode)
@@ -176,6 +221,23 @@ fn resim_is_bit_identical_across_mode_switches_gains_and_stops() {
     let r = resim::resimulate(log.samples.iter().copied().map(Ok), &log.events, &cfg).unwrap();
     assert!(r.is_exact(), "{}", r.text());
     assert_eq!(r.cycles, 8000);
+    // The gains command took part: without it the currents differ from then on.
+    let no_gains: Vec<LoopEvent> = log
+        .events
+        .iter()
+        .copied()
+        .filter(|e| {
+            !matches!(
+                e,
+                LoopEvent::Applied {
+                    command: Command::Gains { .. },
+                    ..
+                }
+            )
+        })
+        .collect();
+    let r = resim::resimulate(log.samples.iter().copied().map(Ok), &no_gains, &cfg).unwrap();
+    assert_eq!(r.first_mismatch.map(|m| m.seq), Some(3500), "{}", r.text());
 }
 
 #[test]
@@ -311,6 +373,28 @@ fn rerun_reproduces_the_run_and_compares_other_settings() {
     assert_eq!(other.samples, n);
     assert_eq!(other.metrics.len(), out.metrics.len());
     assert_ne!(json(&other.metrics), json(&out.metrics));
+    // Logged gains commands are left out: the other settings' gains hold.
+    let mut ordered: Vec<LoopEvent> = log
+        .events
+        .iter()
+        .copied()
+        .chain([LoopEvent::Applied {
+            seq: 100,
+            command: Command::Gains { kp: 1.0, ki: 1.0 },
+        }])
+        .collect();
+    ordered.sort_by_key(sim::event_seq);
+    let g = resim::rerun(
+        &ordered,
+        cfg.loop_.rate_hz,
+        n,
+        &slow,
+        0.5,
+        &mut sim::NullSink,
+    )
+    .unwrap();
+    assert_eq!(g.gains_skipped, 1);
+    assert_eq!(json(&g.metrics), json(&other.metrics));
     let table = replay::comparison_table(&[("logged", &out.metrics), ("other", &other.metrics)]);
     assert_eq!(table.lines().count(), 2 + 2 * out.metrics.len());
     // At another rate the timeline is rescaled: same duration, same segments.

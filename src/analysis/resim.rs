@@ -196,12 +196,16 @@ pub struct Rerun {
     pub samples: u64,
     /// Logged commands the other settings refused (e.g. outside their limits).
     pub dropped_commands: u64,
+    /// Logged `gains` commands left out: the other settings' gains stay in force.
+    pub gains_skipped: u64,
 }
 
-/// The logged command timeline (every `applied` command at its cycle, rescaled in
-/// time if `cfg` has another rate) run on the mock rig of `cfg` for the same
-/// duration, `cycles` samples at `logged_rate_hz`; metrics as [`crate::sim::run`]
-/// computes them. The last cycle is the loop's shutdown, as in a logged run.
+/// The logged command timeline (every `applied` mode, reference and stop at its
+/// cycle, rescaled in time if `cfg` has another rate) run on the mock rig of `cfg`
+/// for the same duration, `cycles` samples at `logged_rate_hz`; metrics as
+/// [`crate::sim::run`] computes them. Logged `gains` commands are left out, so the
+/// gains compared are those of `cfg`. The last cycle is the loop's shutdown, as in
+/// a logged run.
 pub fn rerun(
     events: &[LoopEvent],
     logged_rate_hz: f64,
@@ -230,9 +234,17 @@ pub fn rerun(
         }
     };
     let n = to_seq(cycles).max(1);
+    let mut gains_skipped = 0;
     let commands: Vec<(u64, Command)> = events
         .iter()
         .filter_map(|e| match *e {
+            LoopEvent::Applied {
+                command: Command::Gains { .. },
+                ..
+            } => {
+                gains_skipped += 1;
+                None
+            }
             LoopEvent::Applied { seq, command } => Some((to_seq(seq), command)),
             _ => None,
         })
@@ -295,6 +307,7 @@ pub fn rerun(
         metrics: metrics.finish(),
         samples,
         dropped_commands: dropped,
+        gains_skipped,
     })
 }
 

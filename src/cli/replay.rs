@@ -264,8 +264,8 @@ pub fn text(r: &FileReport) -> String {
     }
     if let Some(o) = &r.other {
         s += &format!(
-            "the logged commands on the mock rig with {} ({} refused there):\n",
-            o.config, o.rerun.dropped_commands
+            "the logged commands on the mock rig with {} ({} refused there, {} gains commands left out):\n",
+            o.config, o.rerun.dropped_commands, o.rerun.gains_skipped
         );
         s += &replay::side_by_side("logged", &r.replay.segments, &o.config, &o.rerun.metrics);
     }
