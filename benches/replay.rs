@@ -198,11 +198,14 @@ fn reset_peak() -> bool {
 }
 
 fn main() -> anyhow::Result<()> {
+    // `cargo bench` passes --bench; `cargo test --all-targets` runs this as a
+    // quick smoke test on a 10 s log.
+    let benching = std::env::args().any(|a| a == "--bench");
     let seconds: f64 = std::env::var("REPLAY_BENCH_SECONDS")
         .ok()
         .map(|s| s.parse())
         .transpose()?
-        .unwrap_or(3600.0);
+        .unwrap_or(if benching { 3600.0 } else { 10.0 });
     let n = (seconds * RATE_HZ) as u64;
     let mut cfg = Config::default();
     cfg.control.mode = Mode::TwoDof;
