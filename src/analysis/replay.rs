@@ -449,21 +449,39 @@ impl Field {
     /// round-trip form (the f32 the log stores, not a widened f64).
     fn write(self, s: &Sample, out: &mut impl Write) -> std::io::Result<()> {
         match self {
-            Field::Seq => write!(out, "{}", s.seq),
-            Field::T => write!(out, "{}", s.t),
-            Field::Mode => write!(out, "{}", s.mode),
-            Field::Reference => write!(out, "{}", s.reference),
-            Field::Position => write!(out, "{}", s.position),
-            Field::PositionFiltered => write!(out, "{}", s.position_filtered),
-            Field::Error => write!(out, "{}", s.error),
-            Field::UFf => write!(out, "{}", s.u_ff),
-            Field::UPi => write!(out, "{}", s.u_pi),
-            Field::Current => write!(out, "{}", s.current),
-            Field::Flags => write!(out, "{}", s.flags),
-            Field::WakeLatencyUs => write!(out, "{}", s.wake_latency_us),
-            Field::CycleTimeUs => write!(out, "{}", s.cycle_time_us),
-            Field::LogTimeNs => write!(out, "{}", s.log_time_ns),
+            Field::Seq => write_json(out, &s.seq),
+            Field::T => write_float(out, s.t),
+            Field::Mode => write_json(out, &s.mode),
+            Field::Reference => write_float(out, s.reference),
+            Field::Position => write_float(out, s.position),
+            Field::PositionFiltered => write_float(out, s.position_filtered),
+            Field::Error => write_float(out, s.error),
+            Field::UFf => write_float(out, s.u_ff),
+            Field::UPi => write_float(out, s.u_pi),
+            Field::Current => write_float(out, s.current),
+            Field::Flags => write_json(out, &s.flags),
+            Field::WakeLatencyUs => write_float(out, s.wake_latency_us),
+            Field::CycleTimeUs => write_float(out, s.cycle_time_us),
+            Field::LogTimeNs => write_json(out, &s.log_time_ns),
         }
+    }
+}
+
+/// Numbers through serde_json's writer: exact integers and shortest round-trip
+/// floats, several times faster than `Display` (a 1-hour export is ~8 M lines).
+fn write_json<T: Serialize>(out: &mut impl Write, v: &T) -> std::io::Result<()> {
+    serde_json::to_writer(out, v).map_err(std::io::Error::other)
+}
+
+/// A float; NaN and infinities (which JSON cannot hold) as Rust prints them.
+fn write_float<T: Serialize + std::fmt::Display + Into<f64> + Copy>(
+    out: &mut impl Write,
+    v: T,
+) -> std::io::Result<()> {
+    if v.into().is_finite() {
+        write_json(out, &v)
+    } else {
+        write!(out, "{v}")
     }
 }
 
@@ -638,6 +656,32 @@ mod tests {
         assert_eq!(row[3], "1");
         assert_eq!(row[4], "1700000000123456789");
         assert!(lines.next().is_none());
+        // Every f32 comes back bit for bit; non-finite values stay readable.
+        let mut w = CsvWriter::new(Vec::new(), vec![Field::Position, Field::T]).unwrap();
+        let values: Vec<f32> = (0..2000u32)
+            .map(|k| f32::from_bits(0x3000_0000 + k * 0x0012_3457))
+            .chain([0.0, -0.0, 1e-38, f32::MAX, f32::NAN, f32::INFINITY])
+            .collect();
+        for &v in &values {
+            w.push(&Sample {
+                position: v,
+                t: v as f64 / 3.0,
+                ..Default::default()
+            })
+            .unwrap();
+        }
+        let text = String::from_utf8(w.finish().unwrap()).unwrap();
+        for (line, &v) in text.lines().skip(1).zip(&values) {
+            let (x, t) = line.split_once(',').unwrap();
+            let x: f32 = x.parse().unwrap();
+            let t: f64 = t.parse().unwrap();
+            if v.is_nan() {
+                assert!(x.is_nan() && t.is_nan(), "{line}");
+            } else {
+                assert_eq!(x.to_bits(), v.to_bits(), "{line}");
+                assert_eq!(t.to_bits(), (v as f64 / 3.0).to_bits(), "{line}");
+            }
+        }
     }
 
     #[test]
