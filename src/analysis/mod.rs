@@ -5,11 +5,15 @@
 //! - [`tune`]: PI gains for target margins (issue 6 item 4),
 //! - [`identify`]: KP hysteresis from a current-mode run (issue 6 item 3),
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
-//! - [`nnls`]: non-negative least squares used by the fits.
+//! - [`nnls`]: non-negative least squares used by the fits,
+//! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.
 
 pub mod frf;
 pub mod identify;
 pub mod margins;
 pub mod metrics;
 pub mod nnls;
+pub mod plot;
+pub mod replay;
+pub mod resim;
 pub mod tune;
