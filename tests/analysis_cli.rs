@@ -1,7 +1,6 @@
 //! `msmctl identify`, `margins` and `tune` end to end: a synthetic current-mode run
 //! written as the MCAP of SPEC §5, identified through the binary.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
@@ -12,37 +11,22 @@ use msmd::model::{KpHysteresis, PlantModel};
 
 const RATE: f64 = 2000.0;
 
-/// Write samples as SPEC §5 `/msm/sample` messages (mode current = 1).
+/// Write samples with the daemon's own MCAP writer (mode current = 1).
 fn write_log(path: &Path, current: &[f64], position: &[f64], mode: u8) {
-    let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    let mut w = mcap::Writer::new(f).unwrap();
-    let schema = w
-        .add_schema("msmd/Sample", "ros1msg", b"uint64 seq\nfloat64 t\n")
-        .unwrap();
-    let ch = w
-        .add_channel(schema, "/msm/sample", "ros1", &BTreeMap::new())
-        .unwrap();
+    let meta = msmd::log::LogMeta::for_config(&msmd::config::Config::default());
+    let mut w = msmd::log::writer::McapLog::create(path, &meta).unwrap();
     for (k, (&u, &x)) in current.iter().zip(position).enumerate() {
-        let mut d = Vec::with_capacity(54);
-        d.extend((k as u64).to_le_bytes());
-        d.extend((k as f64 / RATE).to_le_bytes());
-        d.push(mode);
-        for v in [0.0, x, x, 0.0, 0.0, 0.0, u] {
-            d.extend((v as f32).to_le_bytes());
-        }
-        d.push(0);
-        d.extend(0f32.to_le_bytes());
-        d.extend(0f32.to_le_bytes());
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: ch,
-                sequence: k as u32,
-                log_time: k as u64 * 500_000,
-                publish_time: k as u64 * 500_000,
-            },
-            &d,
-        )
-        .unwrap();
+        let s = msmd::sample::Sample {
+            seq: k as u64,
+            t: k as f64 / RATE,
+            mode,
+            position: x as f32,
+            position_filtered: x as f32,
+            current: u as f32,
+            log_time_ns: k as u64 * 500_000,
+            ..Default::default()
+        };
+        w.write_sample(&s).unwrap();
     }
     w.finish().unwrap();
 }

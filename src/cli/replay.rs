@@ -420,12 +420,16 @@ mod tests {
     }
 
     #[test]
-    fn the_stub_reader_says_it_is_not_merged() {
-        let e = run(args(&["some.mcap"]).unwrap()).unwrap_err().to_string();
-        assert!(
-            e.contains("some.mcap") && e.contains("not merged yet"),
-            "{e}"
-        );
+    fn a_file_that_is_not_a_log_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("some.mcap");
+        std::fs::write(&path, b"definitely not an MCAP file").unwrap();
+        let e = run(args(&[path.to_str().unwrap()]).unwrap()).unwrap_err();
+        let e = format!("{e:#}");
+        assert!(e.contains("some.mcap") && e.contains("MCAP"), "{e}");
+        let missing = dir.path().join("missing.mcap");
+        let e = format!("{:#}", run(args(&[missing.to_str().unwrap()]).unwrap()).unwrap_err());
+        assert!(e.contains("missing.mcap"), "{e}");
     }
 
     #[test]
@@ -473,7 +477,7 @@ mod tests {
         let csv = std::fs::read_to_string(dir.path().join("run.csv")).unwrap();
         assert_eq!(csv.lines().count() as u64, out.samples + 1);
         let last = csv.lines().last().unwrap();
-        assert_eq!(last, format!("{},0", out.samples - 1));
+        assert_eq!(last, format!("{},0.0", out.samples - 1));
         assert!(std::fs::metadata(dir.path().join("run.svg")).unwrap().len() > 10_000);
         let t = text(&r);
         println!("{t}");

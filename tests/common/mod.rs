@@ -59,7 +59,9 @@ impl Daemon {
         while t.elapsed() < Duration::from_secs(20) {
             // Connecting succeeds as soon as the socket is bound; the daemon answers
             // only once its loop runs (DAQ started, READY).
-            if UnixStream::connect(&self.socket).is_ok() && self.req(r#"{"cmd":"status"}"#)["ok"] == true {
+            if UnixStream::connect(&self.socket).is_ok()
+                && self.req(r#"{"cmd":"status"}"#)["ok"] == true
+            {
                 return;
             }
             if let Some(status) = self.child.as_mut().unwrap().try_wait().unwrap() {
