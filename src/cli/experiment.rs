@@ -513,36 +513,40 @@ fn catch_interrupts() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Either excitation, its daemon-free arguments checked.
+enum Excitation {
+    Hysteresis(Hysteresis),
+    Frf(Frf),
+}
+
+impl Excitation {
+    /// The plan, once the arguments also fit the daemon's limits.
+    fn plan(&self, lim: &DaemonLimits) -> anyhow::Result<Plan> {
+        match self {
+            Excitation::Hysteresis(h) => {
+                h.check(lim)?;
+                Ok(h.plan())
+            }
+            Excitation::Frf(f) => {
+                f.check(lim)?;
+                Ok(f.plan())
+            }
+        }
+    }
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (conn, check): (
-        Connection,
-        Box<dyn Fn(&DaemonLimits) -> anyhow::Result<Plan>>,
-    ) = match args.what {
-        What::Hysteresis(a) => {
-            let h = Hysteresis::from_args(&a)?;
-            (
-                a.conn,
-                Box::new(move |lim| {
-                    h.check(lim)?;
-                    Ok(h.plan())
-                }),
-            )
-        }
-        What::Frf(a) => {
-            let f = Frf::from_args(&a)?;
-            (
-                a.conn,
-                Box::new(move |lim| {
-                    f.check(lim)?;
-                    Ok(f.plan())
-                }),
-            )
-        }
+    let (conn, excitation) = match args.what {
+        What::Hysteresis(a) => (
+            a.conn.clone(),
+            Excitation::Hysteresis(Hysteresis::from_args(&a)?),
+        ),
+        What::Frf(a) => (a.conn.clone(), Excitation::Frf(Frf::from_args(&a)?)),
     };
     let mut client = conn.connect()?;
     let status = client.request(&json!({"cmd": "status"}))?;
     let lim = DaemonLimits::from_status(&status)?;
-    let plan = check(&lim)?;
+    let plan = excitation.plan(&lim)?;
     plan.validate(&lim)?;
     catch_interrupts()?;
     let files = execute(&conn, client, &plan, &status, lim.rate_hz)?;
