@@ -285,7 +285,7 @@ fn hysteresis_runs_each_triangle_from_zero_to_its_amplitude() {
     let step = largest_step(&samples);
     assert!(
         step < 0.05,
-        "the subscription lost too many samples: step {step} A"
+        "the reference jumped, or the subscription lost samples: step {step} A"
     );
     let tp = turning_points(&values, 0.05);
     let expected = [1.0, 0.0, 0.5, 0.25, 0.5, 0.0, 0.25, 0.0];
@@ -476,19 +476,44 @@ fn bad_arguments_are_refused_before_anything_moves() {
     assert_eq!(h.control.popped.load(SeqCst), 0);
 }
 
+/// A running msmctl, killed and reaped if a test fails before it ends.
+struct Running(Option<Child>);
+
+impl Running {
+    fn id(&self) -> u32 {
+        self.0.as_ref().expect("running").id()
+    }
+
+    fn finish(mut self, timeout: Duration) -> Output {
+        finish(self.0.take().expect("running"), timeout)
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
 /// Start a slow excitation and wait until the daemon runs its first ramp.
-fn start_slow(h: &Harness, proxy: &Proxy) -> Child {
-    let child = spawn(
+fn start_slow(h: &Harness, proxy: &Proxy) -> Running {
+    let child = Running(Some(spawn(
         &proxy.path,
         &["hysteresis", "--amplitudes", "2A", "--frequency", "0.1Hz"],
-    );
+    )));
     let t0 = Instant::now();
     loop {
         let s = h.conn().status();
         if s["mode"] == "current" && s["reference"].as_str().unwrap().starts_with("ramp") {
             return child;
         }
-        assert!(t0.elapsed() < Duration::from_secs(20), "never started: {s}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the experiment never started its ramp: {s}"
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
 }
@@ -500,7 +525,7 @@ fn ctrl_c_stops_the_daemon_then_exits_non_zero() {
     let child = start_slow(&h, &proxy);
     // SAFETY: kill(2) on our own child's pid.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
-    let o = finish(child, Duration::from_secs(10));
+    let o = child.finish(Duration::from_secs(10));
     let err = failed(&o);
     assert!(
         err.contains("interrupted") && err.contains("msmd stopped"),
@@ -524,7 +549,7 @@ fn the_safe_state_mid_run_ends_the_experiment_with_an_error() {
     let proxy = Proxy::start(&h);
     let child = start_slow(&h, &proxy);
     h.control.fault.store(true, SeqCst);
-    let err = failed(&finish(child, Duration::from_secs(10)));
+    let err = failed(&child.finish(Duration::from_secs(10)));
     assert!(err.contains("safe state"), "{err}");
     assert_eq!(h.conn().status()["mode"], "off");
 }
@@ -535,7 +560,7 @@ fn another_client_taking_over_is_reported_and_left_alone() {
     let proxy = Proxy::start(&h);
     let child = start_slow(&h, &proxy);
     h.conn().ok(json!({"cmd": "step", "value": 0.3}));
-    let err = failed(&finish(child, Duration::from_secs(10)));
+    let err = failed(&child.finish(Duration::from_secs(10)));
     assert!(
         err.contains("reference changed to `step value=3e-1`") && err.contains("another client"),
         "{err}"
