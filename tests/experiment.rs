@@ -582,3 +582,86 @@ fn no_daemon_is_a_clear_error() {
     let err = failed(&experiment(&missing, &["hysteresis"]));
     assert!(err.contains("none.sock"), "{err}");
 }
+
+/// msmctl on a pty (util-linux `script`), its input from `keys` once `ready` holds.
+fn on_a_pty(socket: &Path, args: &str, ready: impl Fn() -> bool, keys: &[u8]) -> (bool, String) {
+    let cmd = format!(
+        "{} experiment {args} --socket {}",
+        env!("CARGO_BIN_EXE_msmctl"),
+        socket.display()
+    );
+    let mut child = Running(Some(
+        std::process::Command::new("script")
+            .args(["-qfec", &cmd, "/dev/null"])
+            .env_remove("MSMD_SOCKET")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("util-linux `script` runs msmctl on a pty"),
+    ));
+    let t0 = Instant::now();
+    while !ready() {
+        assert!(t0.elapsed() < Duration::from_secs(20), "not ready");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let c = child.0.as_mut().unwrap();
+    c.stdin.as_mut().unwrap().write_all(keys).unwrap();
+    let o = child.finish(Duration::from_secs(30));
+    (o.status.success(), stdout(&o))
+}
+
+#[test]
+fn on_a_terminal_a_progress_bar_and_ctrl_c_from_the_keyboard() {
+    let h = Harness::start();
+    let (ok, text) = on_a_pty(
+        &h.path,
+        "hysteresis --amplitudes 1A --frequency 2Hz",
+        || true,
+        b"",
+    );
+    assert!(ok, "{text}");
+    assert!(text.contains("2/2 triangle 0.000 A .. 1.000 A"), "{text}");
+    assert!(text.contains('%') && text.contains("eta"), "{text}");
+    assert!(text.contains("run-0.mcap"), "{text}");
+    // Step lines are for logs, not for a terminal.
+    assert!(!text.contains("experiment: "), "{text}");
+    // ^C typed on the terminal: SIGINT from the line discipline.
+    let (ok, text) = on_a_pty(
+        &h.path,
+        "hysteresis --amplitudes 2A --frequency 0.1Hz",
+        || {
+            let s = h.conn().status();
+            s["mode"] == "current" && s["reference"].as_str().unwrap().starts_with("ramp")
+        },
+        b"\x03",
+    );
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("interrupted") && text.contains("msmd stopped"),
+        "{text}"
+    );
+    assert_eq!(h.conn().status()["mode"], "off");
+}
+
+#[test]
+fn without_a_terminal_steps_are_lines_and_no_bar_is_drawn() {
+    let h = Harness::start();
+    let o = experiment(
+        &h.path,
+        &["hysteresis", "--amplitudes", "1A", "--frequency", "2Hz"],
+    );
+    succeeded(&o);
+    let err = stderr(&o);
+    let steps: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("experiment: "))
+        .collect();
+    assert_eq!(steps.len(), 4, "{err}");
+    assert!(steps[1].contains("1/2 ramp to 0.500 A at 4 A/s"), "{err}");
+    assert!(steps[3].contains("back: ramp to 0.000 A at 4 A/s"), "{err}");
+    assert!(
+        !err.contains('\u{1b}'),
+        "escape codes without a terminal: {err:?}"
+    );
+}

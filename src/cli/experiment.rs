@@ -471,10 +471,10 @@ pub fn describe(r: &Reference) -> String {
             frequency,
             cycles,
         } => format!(
-            "triangle {} .. {} at {frequency} Hz, {} period(s)",
+            "triangle {} .. {} at {frequency} Hz, {}",
             a(offset - amplitude),
             a(offset + amplitude),
-            cycles.unwrap_or(f64::INFINITY)
+            periods(cycles)
         ),
         Reference::Sine {
             offset,
@@ -482,12 +482,20 @@ pub fn describe(r: &Reference) -> String {
             frequency,
             cycles,
         } => format!(
-            "sine {} ± {} at {frequency:.4} Hz, {} period(s)",
+            "sine {} ± {} at {frequency:.4} Hz, {}",
             a(offset),
             a(amplitude),
-            cycles.unwrap_or(f64::INFINITY)
+            periods(cycles)
         ),
         other => other.describe(),
+    }
+}
+
+fn periods(cycles: Option<f64>) -> String {
+    match cycles {
+        Some(c) if c == 1.0 => "1 period".into(),
+        Some(c) => format!("{c} periods"),
+        None => "endless".into(),
     }
 }
 
@@ -589,7 +597,7 @@ fn execute(
     };
     let bar = ProgressBar::with_draw_target(Some(cycles.iter().sum()), target);
     bar.set_style(
-        ProgressStyle::with_template("{msg:48!} [{wide_bar}] {percent:>3}% eta {eta}")
+        ProgressStyle::with_template("{msg:60!} [{wide_bar}] {percent:>3}% eta {eta}")
             .expect("a valid template")
             .progress_chars("=> "),
     );
