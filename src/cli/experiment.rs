@@ -493,7 +493,7 @@ pub fn describe(r: &Reference) -> String {
 
 fn periods(cycles: Option<f64>) -> String {
     match cycles {
-        Some(c) if c == 1.0 => "1 period".into(),
+        Some(1.0) => "1 period".into(),
         Some(c) => format!("{c} periods"),
         None => "endless".into(),
     }
