@@ -1,0 +1,278 @@
+//! scripts/soak (issue 7 case 6) in `--attach` mode against the in-process server:
+//! the sampling, the table and each verdict check, passing and failing. The full
+//! run (building and starting the real msmd) needs the daemon binary.
+//!
+//! The RSS the script reads is this test process's (the server's peer), so the
+//! scenarios run one at a time.
+
+mod ipc_support;
+
+use ipc_support::Harness;
+use serde_json::json;
+use std::process::{Command, Output};
+use std::sync::atomic::Ordering::SeqCst;
+use std::sync::Mutex;
+use std::time::Duration;
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn soak(h: &Harness, args: &[&str]) -> Output {
+    Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/soak"))
+        .arg("--attach")
+        .arg(&h.path)
+        .args(["--msmctl", env!("CARGO_BIN_EXE_msmctl")])
+        .args(args)
+        .env_remove("MSMD_SOCKET")
+        .output()
+        .expect("scripts/soak runs (python3)")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}\n--- stderr\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn running_sine() -> Harness {
+    let h = Harness::start();
+    let mut c = h.conn();
+    c.ok(json!({"cmd": "mode", "mode": "2dof"}));
+    c.ok(json!({"cmd": "sine", "offset": 2e-4, "amplitude": 1.5e-4, "frequency": 1.0}));
+    h
+}
+
+/// The loop's cycle-time p99 in the stand-in (a debug build sharing the CPU with
+/// the other tests) is no steady figure over 1 s windows; this scenario checks the
+/// sampling and the other verdicts, so the p99 bound is loose here.
+const LOOSE_P99: &[&str] = &["--p99-growth", "1000"];
+
+#[test]
+fn a_steady_daemon_passes_and_is_sent_nothing() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let h = running_sine();
+    let popped = h.control.popped.load(SeqCst);
+    let o = soak(
+        &h,
+        &[
+            &["--duration", "3", "--interval", "1", "--warmup", "1"][..],
+            LOOSE_P99,
+        ]
+        .concat(),
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("verdict: PASS"), "{t}");
+    for check in [
+        "PASS  no drops",
+        "PASS  memory flat",
+        "PASS  cycle time not growing",
+        "PASS  loop never stalled",
+    ] {
+        assert!(t.contains(check), "{check}: {t}");
+    }
+    // Attached: no shutdown of somebody else's daemon is judged.
+    assert!(!t.contains("clean shutdown"), "{t}");
+    // The table: the start and one row per interval.
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let head = stdout.lines().position(|l| l.contains("RSS MiB")).unwrap();
+    let rows: Vec<&str> = stdout
+        .lines()
+        .skip(head + 1)
+        .take_while(|l| !l.starts_with('('))
+        .collect();
+    assert_eq!(rows.len(), 4, "{t}");
+    // Window rates near the loop's: the sampling reads real cycles.
+    for r in &rows[1..] {
+        let rate: f64 = r.split_whitespace().nth(3).unwrap().parse().unwrap();
+        assert!(
+            rate > h.min_rate() && rate < 1.05 * h.config.loop_.rate_hz,
+            "{r}"
+        );
+    }
+    assert_eq!(
+        h.control.popped.load(SeqCst),
+        popped,
+        "--attach sent commands"
+    );
+    assert_eq!(h.conn().status()["mode"], "2dof");
+}
+
+#[test]
+fn lost_samples_fail_the_soak() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let h = running_sine();
+    h.shared.samples_lost.store(3, SeqCst);
+    let o = soak(
+        &h,
+        &[
+            &["--duration", "2", "--interval", "1", "--warmup", "1"][..],
+            LOOSE_P99,
+        ]
+        .concat(),
+    );
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(
+        t.contains("FAIL  no drops: log.dropped 0, log.samples_lost 3"),
+        "{t}"
+    );
+    assert!(t.contains("verdict: FAIL"), "{t}");
+}
+
+#[test]
+fn growing_memory_fails_the_soak() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let h = running_sine();
+    // After the warm-up reference sample (1 s), this process grows by 64 MiB.
+    let grow = std::thread::spawn(|| {
+        std::thread::sleep(Duration::from_millis(1500));
+        let v = vec![1u8; 64 << 20];
+        std::thread::sleep(Duration::from_secs(3));
+        v.iter().map(|&b| b as u64).sum::<u64>()
+    });
+    let o = soak(
+        &h,
+        &[
+            &["--duration", "3", "--interval", "1", "--warmup", "1"][..],
+            LOOSE_P99,
+        ]
+        .concat(),
+    );
+    assert_eq!(grow.join().unwrap(), 64 << 20);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains("FAIL  memory flat"), "{t}");
+    assert!(t.contains("PASS  no drops"), "{t}");
+}
+
+#[test]
+fn a_stalled_loop_fails_the_soak() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let h = running_sine();
+    let control = h.control.clone();
+    // The loop hangs from 1.2 s to past the end of the 3 s run.
+    let hang = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(1200));
+        control.paused.store(true, SeqCst);
+        std::thread::sleep(Duration::from_millis(2500));
+        control.paused.store(false, SeqCst);
+    });
+    let o = soak(
+        &h,
+        &[
+            &["--duration", "3", "--interval", "1", "--warmup", "1"][..],
+            LOOSE_P99,
+        ]
+        .concat(),
+    );
+    hang.join().unwrap();
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(
+        t.contains("FAIL  loop never stalled: no cycles in the windows ending at"),
+        "{t}"
+    );
+}
+
+#[test]
+fn bad_arguments_are_named() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let h = Harness::start();
+    for (args, needle) in [
+        (
+            &["--interval", "10", "--duration", "5"][..],
+            "--interval 10 is longer than --duration 5",
+        ),
+        (
+            &["--duration", "2", "--interval", "1", "--warmup", "5"],
+            "no window after --warmup 5",
+        ),
+        (&["--duration", "-1"], "--duration -1"),
+        (&["--rss-growth", "nan"], "--rss-growth"),
+    ] {
+        let o = soak(&h, args);
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {t}");
+        assert!(t.contains(needle), "{args:?}: {t}");
+    }
+    let o = Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/soak"))
+        .args([
+            "--attach",
+            "/nonexistent/msmd.sock",
+            "--duration",
+            "2",
+            "--interval",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("/nonexistent/msmd.sock"), "{}", text(&o));
+}
+
+/// Without --attach the script starts the daemon itself; one that dies at start is
+/// reported with its own message.
+#[test]
+fn a_daemon_dying_at_start_is_reported_with_its_stderr() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let fake = dir.path().join("msmd");
+    std::fs::write(
+        &fake,
+        "#!/bin/sh\n[ \"$1\" = --config ] && [ -f \"$2\" ] || exit 9\n\
+         echo \"msmd: config $2: daq.backend: no such device\" >&2\nexit 3\n",
+    )
+    .unwrap();
+    std::fs::set_permissions(&fake, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let o = Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/soak"))
+        .args(["--no-build", "--duration", "2", "--interval", "1"])
+        .arg("--msmd")
+        .arg(&fake)
+        .args(["--msmctl", env!("CARGO_BIN_EXE_msmctl")])
+        .arg("--dir")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(t.contains("msmd exited with status 3 at start"), "{t}");
+    assert!(t.contains("daq.backend: no such device"), "{t}");
+    // Its temporary directory is gone (no --keep).
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("msmd-soak-"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+/// The whole script on the real daemon: build skipped, the test profile's msmd.
+/// src/bin/msmd.rs is still a placeholder on this branch; run with `--ignored`
+/// once the daemon has landed.
+#[test]
+#[ignore = "needs the real msmd binary"]
+fn the_real_msmd_soaks_and_shuts_down_cleanly() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let o = Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/soak"))
+        .args([
+            "--no-build",
+            "--duration",
+            "4",
+            "--interval",
+            "1",
+            "--warmup",
+            "1",
+        ])
+        .args(["--msmd", env!("CARGO_BIN_EXE_msmd")])
+        .args(["--msmctl", env!("CARGO_BIN_EXE_msmctl")])
+        .args(LOOSE_P99)
+        .output()
+        .unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("PASS  clean shutdown: SIGTERM -> exit 0"), "{t}");
+    assert!(t.contains("PASS  no drops"), "{t}");
+    assert!(t.contains("bytes/sample"), "{t}");
+}
