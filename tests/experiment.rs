@@ -665,3 +665,30 @@ fn without_a_terminal_steps_are_lines_and_no_bar_is_drawn() {
         "escape codes without a terminal: {err:?}"
     );
 }
+
+#[test]
+fn the_first_ramp_starts_from_the_present_current() {
+    let h = Harness::start();
+    let mut c = h.conn();
+    c.ok(json!({"cmd": "mode", "mode": "current"}));
+    c.ok(json!({"cmd": "step", "value": 3.0}));
+    h.wait_cycles(5);
+    let rec = Recording::start(&h);
+    let o = experiment(
+        &h.path,
+        &["hysteresis", "--amplitudes", "2A", "--frequency", "2Hz"],
+    );
+    let samples = rec.finish();
+    succeeded(&o);
+    // From 3 A down to the offset 1 A, up to 2 A, down to 0, up to 1 A, back to 0.
+    let values: Vec<f64> = samples.iter().map(|s| s.1).collect();
+    assert!((values[0] - 3.0).abs() < 1e-6, "{:?}", &values[..5]);
+    let step = largest_step(&samples);
+    assert!(step < 0.05, "step {step} A");
+    let tp = turning_points(&values, 0.05);
+    let expected = [1.0, 2.0, 0.0, 1.0, 0.0];
+    assert_eq!(tp.len(), expected.len(), "{tp:?}");
+    for (got, want) in tp.iter().zip(expected) {
+        assert!((got - want).abs() <= step + 1e-6, "{tp:?} vs {expected:?}");
+    }
+}

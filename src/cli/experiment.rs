@@ -603,6 +603,7 @@ fn execute(
     );
     let mut run = Run {
         client,
+        rate_hz,
         bar,
         visible,
         moved: false,
@@ -622,6 +623,7 @@ fn execute(
 
 struct Run {
     client: Client,
+    rate_hz: f64,
     bar: ProgressBar,
     visible: bool,
     /// A motion command was sent: on failure the daemon must be stopped.
@@ -711,10 +713,19 @@ impl Run {
         Ok(r["file"].as_str().map(str::to_string))
     }
 
-    /// Set `r` and wait, in controller time, the `cycles` it takes. Every poll
-    /// checks that the daemon still runs it.
-    fn reference(&mut self, r: Reference, cycles: u64) -> anyhow::Result<()> {
+    /// Set `r` and wait, in controller time, the cycles it takes from the
+    /// reference in force (a ramp's length depends on it; `planned` is the plan's
+    /// estimate, for the progress bar). Every poll checks that the daemon still runs it.
+    fn reference(&mut self, r: Reference, planned: u64) -> anyhow::Result<()> {
         self.interrupted()?;
+        let before = self.status()?;
+        let start = before["reference_value"]
+            .as_f64()
+            .context("the daemon's status has no `reference_value`")?;
+        let duration = r
+            .duration(start)
+            .with_context(|| format!("{} never ends", describe(&r)))?;
+        let cycles = cycles_of(duration, self.rate_hz);
         self.command(Command::Reference(r))?;
         let expected = r.describe();
         let mut seq0 = None;
@@ -764,7 +775,7 @@ impl Run {
             }
             let seq0 = *seq0.get_or_insert(seq);
             let ran = seq - seq0;
-            self.bar.set_position(self.done + ran.min(cycles));
+            self.bar.set_position(self.done + ran.min(planned));
             if ran >= cycles {
                 break;
             }
@@ -779,7 +790,7 @@ impl Run {
             self.interrupted()?;
             std::thread::sleep(POLL);
         }
-        self.done += cycles;
+        self.done += planned;
         Ok(())
     }
 
