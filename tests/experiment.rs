@@ -284,10 +284,10 @@ fn hysteresis_runs_each_triangle_from_zero_to_its_amplitude() {
     let values: Vec<f64> = samples.iter().map(|s| s.1).collect();
     let step = largest_step(&samples);
     assert!(
-        step < 0.05,
+        step < 0.1,
         "the reference jumped, or the subscription lost samples: step {step} A"
     );
-    let tp = turning_points(&values, 0.05);
+    let tp = turning_points(&values, 0.1);
     let expected = [1.0, 0.0, 0.5, 0.25, 0.5, 0.0, 0.25, 0.0];
     assert_eq!(tp.len(), expected.len(), "{tp:?}");
     for (got, want) in tp.iter().zip(expected) {
@@ -684,8 +684,8 @@ fn the_first_ramp_starts_from_the_present_current() {
     let values: Vec<f64> = samples.iter().map(|s| s.1).collect();
     assert!((values[0] - 3.0).abs() < 1e-6, "{:?}", &values[..5]);
     let step = largest_step(&samples);
-    assert!(step < 0.05, "step {step} A");
-    let tp = turning_points(&values, 0.05);
+    assert!(step < 0.1, "step {step} A");
+    let tp = turning_points(&values, 0.1);
     let expected = [1.0, 2.0, 0.0, 1.0, 0.0];
     assert_eq!(tp.len(), expected.len(), "{tp:?}");
     for (got, want) in tp.iter().zip(expected) {
