@@ -528,7 +528,7 @@ fn ctrl_c_stops_the_daemon_then_exits_non_zero() {
     let o = child.finish(Duration::from_secs(10));
     let err = failed(&o);
     assert!(
-        err.contains("interrupted") && err.contains("msmd stopped"),
+        err.contains("interrupted by SIGINT") && err.contains("msmd stopped"),
         "{err}"
     );
     let got = proxy.received();
@@ -691,4 +691,45 @@ fn the_first_ramp_starts_from_the_present_current() {
     for (got, want) in tp.iter().zip(expected) {
         assert!((got - want).abs() <= step + 1e-6, "{tp:?} vs {expected:?}");
     }
+}
+
+#[test]
+fn sigterm_stops_the_daemon_too() {
+    let h = Harness::start();
+    let proxy = Proxy::start(&h);
+    let child = start_slow(&h, &proxy);
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    let err = failed(&child.finish(Duration::from_secs(10)));
+    assert!(
+        err.contains("interrupted by SIGTERM") && err.contains("msmd stopped"),
+        "{err}"
+    );
+    assert_eq!(h.conn().status()["mode"], "off");
+}
+
+#[test]
+fn samples_lost_during_the_excitation_are_reported() {
+    let h = Harness::start();
+    let child = Running(Some(spawn(
+        &h.path,
+        &["hysteresis", "--amplitudes", "1A", "--frequency", "2Hz"],
+    )));
+    let t0 = Instant::now();
+    while !h.conn().status()["reference"]
+        .as_str()
+        .unwrap()
+        .starts_with("triangle")
+    {
+        assert!(t0.elapsed() < Duration::from_secs(20), "no triangle");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    h.shared.samples_lost.fetch_add(7, SeqCst);
+    let o = child.finish(Duration::from_secs(30));
+    succeeded(&o);
+    assert!(
+        stderr(&o).contains("warning: 7 samples were dropped from the log"),
+        "{}",
+        stderr(&o)
+    );
 }

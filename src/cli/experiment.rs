@@ -24,7 +24,7 @@ use anyhow::{anyhow, bail, Context as _};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::{json, Value};
 use std::io::IsTerminal as _;
-use std::sync::atomic::{AtomicBool, Ordering::SeqCst};
+use std::sync::atomic::{AtomicI32, Ordering::SeqCst};
 use std::time::{Duration, Instant};
 
 /// Ramp rate to and from the bias of `frf` unless `--ramp-rate` says otherwise,
@@ -499,10 +499,11 @@ fn periods(cycles: Option<f64>) -> String {
     }
 }
 
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+/// The signal that interrupted the run, 0 while none has.
+static INTERRUPTED: AtomicI32 = AtomicI32::new(0);
 
-extern "C" fn on_signal(_: libc::c_int) {
-    INTERRUPTED.store(true, SeqCst);
+extern "C" fn on_signal(sig: libc::c_int) {
+    INTERRUPTED.store(sig, SeqCst);
 }
 
 /// SIGINT, SIGTERM and SIGHUP set a flag the run checks between polls. The
@@ -643,12 +644,13 @@ impl Run {
         self.interrupted()?;
         self.moved = true;
         self.command(Command::Mode(Mode::Current))?;
-        let dropped_before = self.dropped()?;
-        let file = self.record(if was_recording { "rotate" } else { "start" })?;
-        let file =
-            file.context("the daemon reports no log file after starting the excitation's")?;
+        let action = if was_recording { "rotate" } else { "start" };
+        let file = self
+            .record(action)?
+            .with_context(|| format!("`record {action}` named no log file for the excitation"))?;
         self.note(&format!("recording to {file}"));
         self.files.push(file);
+        let dropped_before = self.dropped()?;
         self.track_files = true;
         let n = plan.steps.len();
         for (i, (r, &c)) in plan.steps.iter().zip(cycles).enumerate() {
@@ -656,8 +658,8 @@ impl Run {
             self.reference(*r, c)?;
         }
         self.track_files = false;
+        let dropped = self.dropped()?.saturating_sub(dropped_before);
         self.record(if was_recording { "rotate" } else { "stop" })?;
-        let dropped = self.dropped()? - dropped_before;
         let back = plan.return_ramp();
         self.note(&format!("back: {}", describe(&back)));
         self.reference(back, cycles[n])?;
@@ -681,8 +683,12 @@ impl Run {
     }
 
     fn interrupted(&self) -> anyhow::Result<()> {
-        if INTERRUPTED.load(SeqCst) {
-            bail!("interrupted");
+        let sig = INTERRUPTED.load(SeqCst);
+        if sig != 0 {
+            let name = nix::sys::signal::Signal::try_from(sig)
+                .map(|s| s.as_str())
+                .unwrap_or("a signal");
+            bail!("interrupted by {name}");
         }
         Ok(())
     }
