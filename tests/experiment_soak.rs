@@ -276,3 +276,105 @@ fn the_real_msmd_soaks_and_shuts_down_cleanly() {
     assert!(t.contains("PASS  no drops"), "{t}");
     assert!(t.contains("bytes/sample"), "{t}");
 }
+
+/// Not a test: the stand-in daemon of `the_launch_path_...`. The soak starts it
+/// as its `msmd --config FILE` (through a two-line shell wrapper); it loads FILE
+/// with msmd's own config parser, serves the in-process server on the socket
+/// FILE names, and exits 0 on SIGTERM as msmd does. Without its environment
+/// variable it does nothing.
+#[test]
+#[ignore = "a helper process of the launch-path test, not a test"]
+fn helper_stand_in_msmd() {
+    use nix::sys::signal::{sigaction, SaFlags, SigAction, SigHandler, SigSet, Signal};
+    use std::sync::atomic::AtomicBool;
+    static TERM: AtomicBool = AtomicBool::new(false);
+    extern "C" fn on_term(_: libc::c_int) {
+        TERM.store(true, SeqCst);
+    }
+    let Some(path) = std::env::var_os("SOAK_STAND_IN_CONFIG") else {
+        return;
+    };
+    let cfg = msmd::config::Config::load(std::path::Path::new(&path))
+        .unwrap_or_else(|e| panic!("msmd would refuse the soak's config: {e}"));
+    let act = SigAction::new(
+        SigHandler::Handler(on_term),
+        SaFlags::empty(),
+        SigSet::empty(),
+    );
+    // SAFETY: the handler only stores to an atomic.
+    unsafe { sigaction(Signal::SIGTERM, &act) }.unwrap();
+    let h = Harness::with(|c| *c = cfg, |_| {}, Default::default());
+    // The harness binds the config's socket; `h.path` is its own default.
+    let socket = h.config.socket.path.clone();
+    eprintln!("stand-in msmd serving {}", socket.display());
+    while !TERM.load(SeqCst) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let s = msmd::ipc::client::Client::connect(&socket)
+        .unwrap()
+        .request(&json!({"cmd": "status"}))
+        .unwrap();
+    eprintln!(
+        "stand-in msmd at SIGTERM: mode {} reference {} recording {}",
+        s["mode"], s["reference"], s["log"]["recording"]
+    );
+    drop(h);
+    std::process::exit(0);
+}
+
+#[test]
+fn the_launch_path_starts_drives_samples_and_stops_the_daemon() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let fake = dir.path().join("msmd");
+    std::fs::write(
+        &fake,
+        format!(
+            "#!/bin/sh\n[ \"$1\" = --config ] || exit 9\n\
+             SOAK_STAND_IN_CONFIG=\"$2\" exec {} helper_stand_in_msmd --exact --ignored --nocapture\n",
+            std::env::current_exe().unwrap().display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&fake, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let o = Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/soak"))
+        .args([
+            "--no-build",
+            "--duration",
+            "3",
+            "--interval",
+            "1",
+            "--warmup",
+            "1",
+        ])
+        .arg("--msmd")
+        .arg(&fake)
+        .args(["--msmctl", env!("CARGO_BIN_EXE_msmctl")])
+        .arg("--dir")
+        .arg(dir.path())
+        .args(LOOSE_P99)
+        .arg("--keep")
+        .env_remove("MSMD_SOCKET")
+        .output()
+        .unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("2000 Hz, mock backend, 2dof, 1 Hz sine"), "{t}");
+    assert!(t.contains("PASS  clean shutdown: SIGTERM -> exit 0"), "{t}");
+    assert!(t.contains("verdict: PASS"), "{t}");
+    assert!(t.contains("soak: kept "), "{t}");
+    // What the daemon ran, as it said at SIGTERM (its stderr is kept with --keep).
+    let kept = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .find(|e| e.file_name().to_string_lossy().starts_with("msmd-soak-"))
+        .expect("the kept directory");
+    let daemon = std::fs::read_to_string(kept.path().join("msmd.stderr")).unwrap();
+    assert!(
+        daemon.contains(
+            "at SIGTERM: mode \"2dof\" reference \"sine offset=2e-4 amplitude=1.5e-4 frequency=1\" \
+             recording true"
+        ),
+        "{daemon}"
+    );
+}
