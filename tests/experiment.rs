@@ -451,13 +451,16 @@ fn bad_arguments_are_refused_before_anything_moves() {
     let proxy = Proxy::start(&h);
     let cases: &[(&[&str], &str)] = &[
         (&["hysteresis", "--amplitudes", "5V"], "--amplitudes"),
-        (&["hysteresis", "--amplitudes", "6A"], "above 5 A"),
+        (
+            &["hysteresis", "--amplitudes", "6A"],
+            "amplifier limit of 5 A",
+        ),
         (&["hysteresis", "--amplitudes", "2A,,1A"], "empty entry"),
         (&["hysteresis", "--frequency", "0Hz"], "--frequency"),
         (&["hysteresis", "--frequency", "1500Hz"], "Nyquist"),
         (&["hysteresis", "--cycles", "-1"], "--cycles"),
         (&["hysteresis", "--ramp-rate", "1um/s"], "position rate"),
-        (&["frf", "--bias", "4.8A"], "5.300 A"),
+        (&["frf", "--bias", "4.8A"], "amplifier limit of 5 A"),
         (&["frf", "--bias", "0.2A"], "below 0 A"),
         (&["frf", "--to", "1500Hz"], "Nyquist"),
         (&["frf", "--from", "10Hz", "--to", "5Hz"], "--to"),

@@ -242,7 +242,11 @@ impl Hysteresis {
                     a.amplitudes
                 );
             }
-            amplitudes.push(positive("--amplitudes", part, Quantity::Current)?);
+            let a = positive("--amplitudes", part, Quantity::Current)?;
+            if a > CURRENT_LIMIT_A {
+                bail!("--amplitudes: {part} is above the amplifier limit of {CURRENT_LIMIT_A} A");
+            }
+            amplitudes.push(a);
         }
         let frequency = positive("--frequency", &a.frequency, Quantity::Frequency)?;
         let cycles = positive("--cycles", &a.cycles, Quantity::Count)?;
@@ -320,6 +324,13 @@ impl Frf {
         if bias - amplitude < 0.0 {
             bail!(
                 "--bias {} minus --amplitude {} goes below 0 A (current mode takes 0 A .. current_max)",
+                a.bias,
+                a.amplitude
+            );
+        }
+        if bias + amplitude > CURRENT_LIMIT_A {
+            bail!(
+                "--bias {} plus --amplitude {} goes above the amplifier limit of {CURRENT_LIMIT_A} A",
                 a.bias,
                 a.amplitude
             );
@@ -915,10 +926,11 @@ mod tests {
         assert!(e(hyst("2A", "0Hz", "1")).contains("--frequency"));
         assert!(e(hyst("2A", "1Hz", "0")).contains("--cycles"));
         assert!(e(hyst("2A", "1Hz", "nan")).contains("--cycles"));
-        let h = hyst("6A", "0.1Hz", "1").unwrap();
-        let msg = h.check(&lim(5.0)).unwrap_err().to_string();
+        assert!(e(hyst("6A", "0.1Hz", "1")).contains("amplifier limit of 5 A"));
+        let h = hyst("4A", "0.1Hz", "1").unwrap();
+        let msg = h.check(&lim(3.0)).unwrap_err().to_string();
         assert!(
-            msg.contains("--amplitudes") && msg.contains("6.000 A") && msg.contains("5 A"),
+            msg.contains("--amplitudes") && msg.contains("4.000 A") && msg.contains("above 3 A"),
             "{msg}"
         );
         let h = hyst("2A", "1kHz", "1").unwrap();
@@ -988,10 +1000,11 @@ mod tests {
         assert!(e(frf("2A", "0.5A", "1Hz", "300Hz", "2.5")).contains("whole number"));
         assert!(e(frf("2A", "0.5A", "5Hz", "5Hz", "3")).contains("--points 1"));
         assert!(e(frf("2umA", "0.5A", "1Hz", "300Hz", "20")).contains("--bias"));
-        let f = frf("4.8A", "0.5A", "1Hz", "300Hz", "20").unwrap();
-        let msg = f.check(&lim(5.0)).unwrap_err().to_string();
+        assert!(e(frf("4.8A", "0.5A", "1Hz", "300Hz", "20")).contains("amplifier limit of 5 A"));
+        let f = frf("2.8A", "0.5A", "1Hz", "300Hz", "20").unwrap();
+        let msg = f.check(&lim(3.0)).unwrap_err().to_string();
         assert!(
-            msg.contains("5.300 A") && msg.contains("above 5 A"),
+            msg.contains("3.300 A") && msg.contains("above 3 A"),
             "{msg}"
         );
         let f = frf("2A", "0.5A", "1Hz", "1kHz", "20").unwrap();
