@@ -378,3 +378,39 @@ fn the_launch_path_starts_drives_samples_and_stops_the_daemon() {
         "{daemon}"
     );
 }
+
+#[test]
+fn a_decimated_stream_still_sees_every_sample_due() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let h = running_sine();
+    let o = soak(
+        &h,
+        &[
+            &[
+                "--duration",
+                "2",
+                "--interval",
+                "1",
+                "--warmup",
+                "1",
+                "--stream-rate",
+                "200",
+            ][..],
+            LOOSE_P99,
+        ]
+        .concat(),
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("from a 200 Hz subscribe stream"), "{t}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let head = stdout.lines().position(|l| l.contains("RSS MiB")).unwrap();
+    for r in stdout
+        .lines()
+        .skip(head + 2)
+        .take_while(|l| !l.starts_with('('))
+    {
+        let seen: f64 = r.split_whitespace().nth(13).unwrap().parse().unwrap();
+        assert!((90.0..=105.0).contains(&seen), "{r}");
+    }
+}
