@@ -53,10 +53,20 @@ fn a_steady_daemon_passes_and_is_sent_nothing() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let h = running_sine();
     let popped = h.control.popped.load(SeqCst);
+    let csv = h.dir.path().join("soak.csv");
     let o = soak(
         &h,
         &[
-            &["--duration", "3", "--interval", "1", "--warmup", "1"][..],
+            &[
+                "--duration",
+                "3",
+                "--interval",
+                "1",
+                "--warmup",
+                "1",
+                "--csv",
+            ][..],
+            &[csv.to_str().unwrap()],
             LOOSE_P99,
         ]
         .concat(),
