@@ -669,7 +669,13 @@ impl Run {
             self.reference(*r, c)?;
         }
         self.track_files = false;
-        let dropped = self.dropped()?.saturating_sub(dropped_before);
+        let after = self.dropped()?;
+        // The recorder may already count the queue's losses in `dropped`: the larger
+        // change, so that nothing is counted twice.
+        let dropped = after
+            .0
+            .saturating_sub(dropped_before.0)
+            .max(after.1.saturating_sub(dropped_before.1));
         self.record(if was_recording { "rotate" } else { "stop" })?;
         let back = plan.return_ramp();
         self.note(&format!("back: {}", describe(&back)));
@@ -708,10 +714,14 @@ impl Run {
         Ok(self.client.request(&json!({"cmd": "status"}))?)
     }
 
-    fn dropped(&mut self) -> anyhow::Result<u64> {
+    /// `log.dropped` (the recorder's losses) and `log.samples_lost` (the loop's
+    /// queue to it), SPEC §3 status.
+    fn dropped(&mut self) -> anyhow::Result<(u64, u64)> {
         let s = self.status()?;
-        Ok(s["log"]["dropped"].as_u64().unwrap_or(0)
-            + s["log"]["samples_lost"].as_u64().unwrap_or(0))
+        Ok((
+            s["log"]["dropped"].as_u64().unwrap_or(0),
+            s["log"]["samples_lost"].as_u64().unwrap_or(0),
+        ))
     }
 
     /// Send a motion command; a refusal is an error carrying the daemon's message.
