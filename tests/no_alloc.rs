@@ -87,10 +87,7 @@ fn the_control_cycle_never_allocates() {
             Command::Mode(Mode::Ff),
             Command::Reference(Reference::Step { value: 1e-4 }),
             Command::Mode(Mode::Current),
-            Command::Reference(Reference::Ramp {
-                value: 3.0,
-                rate: 10.0,
-            }),
+            Command::Reference(Reference::Ramp { value: 3.0, rate: 10.0 }),
             Command::Stop,
             Command::Reference(Reference::Hold), // dropped: mode off
             Command::Mode(Mode::Pi),
@@ -109,16 +106,8 @@ fn the_control_cycle_never_allocates() {
             }
             lp.shutdown();
         });
-        assert!(
-            shared
-                .samples_lost
-                .load(std::sync::atomic::Ordering::Relaxed)
-                > 0
-        );
-        assert_eq!(
-            allocations, 0,
-            "N = {model_ops}: the control path allocated"
-        );
+        assert!(shared.samples_lost.load(std::sync::atomic::Ordering::Relaxed) > 0);
+        assert_eq!(allocations, 0, "N = {model_ops}: the control path allocated");
     }
 }
 
