@@ -27,10 +27,6 @@ use std::io::IsTerminal as _;
 use std::sync::atomic::{AtomicI32, Ordering::SeqCst};
 use std::time::{Duration, Instant};
 
-/// Ramp rate to and from the bias of `frf` unless `--ramp-rate` says otherwise,
-/// A/s: the slope of the seed's own identification triangle (5 A at 0.1 Hz, MODEL §7).
-pub const FRF_RAMP_A_PER_S: f64 = 1.0;
-
 /// How often the daemon's `status` is polled while a reference runs.
 const POLL: Duration = Duration::from_millis(20);
 
@@ -103,7 +99,8 @@ pub struct FrfArgs {
     /// Periods run before the measured ones at each frequency, for the transient.
     #[arg(long, default_value = "3", allow_hyphen_values = true)]
     pub settle_periods: String,
-    /// Rate of the ramps to the bias and back to 0 A.
+    /// Rate of the ramps to the bias and back to 0 A (default: the slope of the
+    /// seed's identification triangle, 5 A at 0.1 Hz, MODEL §7).
     #[arg(long, default_value = "1A/s", value_name = "RATE")]
     pub ramp_rate: String,
     #[command(flatten)]
