@@ -259,10 +259,7 @@ fn a_daemon_dying_at_start_is_reported_with_its_stderr() {
 }
 
 /// The whole script on the real daemon: build skipped, the test profile's msmd.
-/// src/bin/msmd.rs is still a placeholder on this branch; run with `--ignored`
-/// once the daemon has landed.
 #[test]
-#[ignore = "needs the real msmd binary"]
 fn the_real_msmd_soaks_and_shuts_down_cleanly() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let o = Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/soak"))

@@ -428,7 +428,10 @@ mod tests {
         let e = format!("{e:#}");
         assert!(e.contains("some.mcap") && e.contains("MCAP"), "{e}");
         let missing = dir.path().join("missing.mcap");
-        let e = format!("{:#}", run(args(&[missing.to_str().unwrap()]).unwrap()).unwrap_err());
+        let e = format!(
+            "{:#}",
+            run(args(&[missing.to_str().unwrap()]).unwrap()).unwrap_err()
+        );
         assert!(e.contains("missing.mcap"), "{e}");
     }
 

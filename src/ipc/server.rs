@@ -706,6 +706,11 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         "error": last.error,
         "safe_state": sh.safe_state.load(Acquire),
         "gains": {"kp": kp, "ki": ki},
+        "limits": {
+            "current_max": ctx.limits.current_max,
+            "position_min": ctx.limits.position_min,
+            "position_max": ctx.limits.position_max,
+        },
         "loop": {
             "rate_hz": sh.rate_hz,
             "cycles": sh.cycles.load(Acquire),
