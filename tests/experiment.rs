@@ -419,9 +419,9 @@ fn frf_runs_whole_sines_at_log_spaced_frequencies_around_the_bias() {
 }
 
 #[test]
-fn a_refusal_stops_the_daemon_and_exits_with_its_message() {
-    // The daemon allows 0.8 A; its status does not say so, so msmctl lets 1 A pass
-    // (below the 5 A amplifier limit) and the daemon refuses the 0..1 A triangle.
+fn the_daemons_current_limit_is_respected_before_anything_moves() {
+    // The daemon allows 0.8 A and says so in its status: a 0..1 A triangle is
+    // refused by msmctl itself, naming the daemon's limit, and nothing is sent.
     let h = Harness::with(|c| c.control.current_max = 0.8, |_| {}, Default::default());
     let proxy = Proxy::start(&h);
     let o = experiment(
@@ -430,17 +430,14 @@ fn a_refusal_stops_the_daemon_and_exits_with_its_message() {
     );
     let err = failed(&o);
     assert!(
-        err.contains("out_of_range") && err.contains("outside the limits"),
+        err.contains("above 0.8 A") && err.contains("control.current_max"),
         "{err}"
     );
-    assert!(err.contains("msmd stopped (mode off, 0 A)"), "{err}");
-    assert!(err.contains("partial log"), "{err}");
     assert_eq!(stdout(&o), "");
     let got = proxy.received();
-    assert_eq!(
-        got.last(),
-        Some(&Received::Command(Command::Stop)),
-        "{got:?}"
+    assert!(
+        got.iter().all(|r| !matches!(r, Received::Command(_))),
+        "a command reached the daemon: {got:?}"
     );
     assert_eq!(h.conn().status()["mode"], "off");
 }
