@@ -98,6 +98,10 @@ pub struct ControlConfig {
     pub position_min: f64,
     /// Highest position reference accepted, m.
     pub position_max: f64,
+    /// Reference in force at start, in the command-line form of SPEC §4
+    /// (`sine:offset=200um,amplitude=150um,frequency=1Hz`); absent = hold.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference: Option<String>,
 }
 
 impl Default for ControlConfig {
@@ -113,6 +117,7 @@ impl Default for ControlConfig {
             slew_a_per_s: 0.0,
             position_min: 0.0,
             position_max: 450e-6,
+            reference: None,
         }
     }
 }
@@ -441,6 +446,7 @@ impl Config {
                 "must be greater than control.position_min",
             ));
         }
+        self.start_reference()?;
         let m = &self.model;
         positive("model.dc_gain", m.dc_gain)?;
         positive("model.plant_b0", m.plant_b0)?;
@@ -534,6 +540,29 @@ impl Config {
             return Err(invalid("log.flush_ms", "must be at least 1 ms"));
         }
         Ok(())
+    }
+
+    /// `control.reference` parsed and checked against the mode at start.
+    pub fn start_reference(&self) -> Result<Option<crate::control::Reference>, ConfigError> {
+        let Some(text) = &self.control.reference else {
+            return Ok(None);
+        };
+        let key = "control.reference";
+        let seg = crate::cli::units::parse_reference(text).map_err(|e| invalid(key, e))?;
+        if seg.duration.is_some() {
+            return Err(invalid(
+                key,
+                "`for=` has no meaning for the reference at start",
+            ));
+        }
+        let cmd = crate::control::Command::Reference(seg.reference);
+        crate::control::validate(
+            &cmd,
+            self.control.mode,
+            &crate::control::Limits::from_config(self),
+        )
+        .map_err(|e| invalid(key, e.to_string()))?;
+        Ok(Some(seg.reference))
     }
 
     /// `socket.mode` parsed as octal permission bits.
@@ -635,6 +664,22 @@ mod tests {
         assert!(e.contains("daq.backend"), "{e}");
         let e = err("[socket]\nmode = \"rw\"\n");
         assert!(e.contains("socket.mode"), "{e}");
+        let e = err("[control]\nmode = \"2dof\"\nreference = \"step:value=2mm\"\n");
+        assert!(
+            e.contains("control.reference") && e.contains("outside the limits"),
+            "{e}"
+        );
+        let e = err("[control]\nreference = \"step:value=100um\"\n");
+        assert!(
+            e.contains("control.reference") && e.contains("mode is off"),
+            "{e}"
+        );
+        let ok = "[control]\nmode = \"2dof\"\nreference = \"sine:offset=200um,amplitude=100um,frequency=1Hz\"\n";
+        assert!(Config::from_toml(ok)
+            .unwrap()
+            .start_reference()
+            .unwrap()
+            .is_some());
         let e = err("[bogus]\nx = 1\n");
         assert!(e.contains("bogus"), "{e}");
     }

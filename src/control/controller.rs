@@ -158,6 +158,9 @@ impl Controller {
             blend_decay: (-ts / TRANSFER_TIME_CONSTANT_S).exp(),
         };
         ctl.apply(Command::Mode(c.mode));
+        if let Ok(Some(r)) = cfg.start_reference() {
+            ctl.apply(Command::Reference(r));
+        }
         ctl
     }
 
