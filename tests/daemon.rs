@@ -39,13 +39,15 @@ fn a_ten_second_run_logs_every_sample() {
     assert_eq!(code, Some(0), "{err}");
     let logs = d.logs();
     assert_eq!(logs.len(), 1, "{logs:?}");
-    let py = python_check(&logs[0]);
-    let n = py["samples"].as_u64().unwrap();
-    assert!((19_800..=20_300).contains(&n), "{n} samples in a 10 s run");
-    assert_eq!(py["seq_gaps"].as_u64(), Some(0), "{py}");
-    assert_eq!(status["log"]["dropped"].as_u64(), Some(0), "{status}");
     let s = samples(&logs[0]);
-    assert_eq!(s.len() as u64, n);
+    let n = s.len() as u64;
+    assert!((19_800..=20_300).contains(&n), "{n} samples in a 10 s run");
+    if let Some(py) = python_check(&logs[0]) {
+        assert_eq!(py["samples"].as_u64(), Some(n), "{py}");
+        assert_eq!(py["seq_gaps"].as_u64(), Some(0), "{py}");
+        assert_eq!(py["has_summary"], true, "{py}");
+    }
+    assert_eq!(status["log"]["dropped"].as_u64(), Some(0), "{status}");
     assert!(s.iter().enumerate().all(|(i, s)| s.seq == i as u64));
     // The sine, then the step, show up in the reference.
     let during_sine: Vec<f32> = s
@@ -150,8 +152,10 @@ fn sigterm_finishes_the_log_and_leaves_zero_amps() {
     let (code, err) = d.terminate();
     assert_eq!(code, Some(0), "{err}");
     let file = &d.logs()[0];
-    let py = python_check(file);
-    assert_eq!(py["has_summary"], true, "{py}");
+    assert!(LogReader::open(file).unwrap().is_complete());
+    if let Some(py) = python_check(file) {
+        assert_eq!(py["has_summary"], true, "{py}");
+    }
     let s = samples(file);
     assert!(s.iter().any(|x| x.current == 2.0));
     assert_eq!(s.last().unwrap().current, 0.0);
@@ -184,7 +188,10 @@ fn kill_9_loses_at_most_the_unflushed_window() {
     // Everything up to the last flush: at most flush_ms (+ one flush period of slack).
     let lost = cycles.saturating_sub(s.len() as u64);
     assert!(lost <= 2 * 1000, "lost {lost} of {cycles} samples");
-    assert!(python_check(&out)["has_summary"] == true);
+    assert!(LogReader::open(&out).unwrap().is_complete());
+    if let Some(py) = python_check(&out) {
+        assert_eq!(py["has_summary"], true, "{py}");
+    }
 }
 
 #[test]

@@ -129,10 +129,15 @@ impl Drop for Unmount<'_> {
 fn a_full_disk_stops_the_recorder_not_the_loop() {
     let root = tempfile::tempdir().unwrap();
     let logs = root.path().join("logs");
-    assert!(
-        mount_tmpfs(&logs, "4m"),
-        "mounting a tmpfs needs root (CI runs as root): this test cannot run otherwise"
-    );
+    if !mount_tmpfs(&logs, "4m") {
+        // Mounting needs root: CI runs as root and must not skip this.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI: cannot mount a tmpfs (needs root)"
+        );
+        eprintln!("skipped: mounting a small tmpfs for the full-disk case needs root");
+        return;
+    }
     let _guard = Unmount(&logs);
     // Leave about 150 KiB free: a few seconds of samples.
     let filler = logs.join("filler");

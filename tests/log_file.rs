@@ -9,7 +9,6 @@ use msmd::log::schema::{self, parse_event, Level};
 use msmd::log::{LogError, LogReader, McapLog};
 use msmd::sample::{LoopEvent, SafeReason};
 use std::path::Path;
-use std::process::Command as Proc;
 
 fn events() -> Vec<LoopEvent> {
     vec![
@@ -147,20 +146,8 @@ fn create_never_overwrites() {
     assert_eq!(std::fs::read(&path).unwrap(), b"precious");
 }
 
-fn python_check(path: &Path) -> serde_json::Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_mcap.py");
-    let out = Proc::new("python3")
-        .arg(&script)
-        .arg(path)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "check_mcap.py failed (pip install mcap mcap-ros1-support): {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
+#[path = "support/python_reader.rs"]
+mod python_reader;
 
 #[test]
 fn the_python_mcap_reader_sees_the_same_log() {
@@ -168,7 +155,9 @@ fn the_python_mcap_reader_sees_the_same_log() {
     let path = dir.path().join("run.mcap");
     let samples = realistic_samples(5000, 4);
     write(&path, &samples, 2000);
-    let v = python_check(&path);
+    let Some(v) = python_reader::check(&path) else {
+        return;
+    };
     assert_eq!(v["samples"], 5000);
     assert_eq!(v["seq_gaps"], 0);
     assert_eq!(v["has_summary"], true);

@@ -30,6 +30,9 @@ fn chunk_ends(bytes: &[u8]) -> Vec<(u64, u64)> {
         .collect()
 }
 
+#[path = "support/python_reader.rs"]
+mod python_reader;
+
 #[test]
 fn a_file_cut_anywhere_recovers_exactly_its_complete_chunks() {
     let dir = tempfile::tempdir().unwrap();
@@ -198,18 +201,9 @@ fn a_writer_killed_with_sigkill_keeps_every_flushed_sample() {
         assert_same(a, b);
     }
     // The independent reader agrees on the recovered file.
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_mcap.py");
-    let py = Command::new("python3")
-        .arg(script)
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        py.status.success(),
-        "{}",
-        String::from_utf8_lossy(&py.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    let Some(v) = python_reader::check(&out) else {
+        return;
+    };
     assert_eq!(v["samples"], flushed as u64);
     assert_eq!(v["seq_gaps"], 0);
     assert_eq!(v["has_summary"], true);

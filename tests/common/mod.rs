@@ -204,22 +204,12 @@ impl Client {
     }
 }
 
-/// `python3 scripts/check_mcap.py FILE` (the independent reader) as JSON.
-pub fn python_check(file: &Path) -> Value {
-    let out = Command::new("python3")
-        .arg(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/scripts/check_mcap.py"
-        ))
-        .arg(file)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "check_mcap.py failed (pip install mcap mcap-ros1-support):\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("check_mcap.py prints JSON")
+#[path = "../support/python_reader.rs"]
+mod python_reader;
+
+/// The independent reader's summary (`None`: not installed, outside CI).
+pub fn python_check(file: &Path) -> Option<Value> {
+    python_reader::check(file)
 }
 
 pub fn msmctl(args: &[&str]) -> std::process::Output {
