@@ -8,6 +8,7 @@ use crate::cli::units::Segment;
 use crate::config::Config;
 use crate::control::{validate, Command, Controller, Limits, Mode};
 use crate::daq::mock::MockDaq;
+use crate::log::schema::event_seq;
 use crate::rt::shared::LoopShared;
 use crate::rt::{ControlLoop, CycleTiming};
 use crate::sample::{LoopEvent, Sample};
@@ -60,6 +61,95 @@ impl Sink for McapSink {
     }
     fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> anyhow::Result<()> {
         Ok(self.log.write_event(e, log_time_ns)?)
+    }
+}
+
+/// The daemon's [`ControlLoop`] with the mock backend on virtual time, and the
+/// queues around it: what `simulate`, `demo` and `replay --config` drive. Each
+/// [`Self::cycle`] streams what the cycle produced into metrics and a sink.
+pub struct VirtualLoop {
+    lp: ControlLoop,
+    commands: rtrb::Producer<Command>,
+    samples: rtrb::Consumer<Sample>,
+    events: rtrb::Consumer<LoopEvent>,
+    epoch_ns: u64,
+    period_ns: f64,
+    /// Samples produced so far.
+    pub produced: u64,
+    /// Commands the loop dropped (they no longer fitted the mode).
+    pub dropped: u64,
+}
+
+impl VirtualLoop {
+    pub fn new(cfg: &Config) -> Self {
+        let rate = cfg.loop_.rate_hz;
+        let (commands, cmd_rx) = rtrb::RingBuffer::new(64);
+        let (sample_tx, samples) = rtrb::RingBuffer::new(16);
+        let (event_tx, events) = rtrb::RingBuffer::new(256);
+        let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
+        let epoch_ns = crate::rt::clock::wall_ns();
+        let mut lp = ControlLoop::new(
+            Controller::new(cfg),
+            Box::new(MockDaq::new(cfg)),
+            cmd_rx,
+            sample_tx,
+            event_tx,
+            shared,
+            rate,
+        )
+        .with_virtual_time(epoch_ns);
+        lp.begin();
+        Self {
+            lp,
+            commands,
+            samples,
+            events,
+            epoch_ns,
+            period_ns: 1e9 / rate,
+            produced: 0,
+            dropped: 0,
+        }
+    }
+
+    /// Queue a command; it takes effect at the next cycle, as in the daemon.
+    pub fn command(&mut self, c: Command) -> anyhow::Result<()> {
+        self.commands
+            .push(c)
+            .map_err(|_| anyhow::anyhow!("more than 64 commands queued for one cycle"))
+    }
+
+    /// One cycle, its events and sample streamed to `metrics` and `sink`.
+    pub fn cycle(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> anyhow::Result<()> {
+        self.lp.cycle(CycleTiming::default(), 0);
+        self.drain(metrics, sink)
+    }
+
+    /// The last cycle (mode off, 0 A), as at the daemon's shutdown.
+    pub fn finish(mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> anyhow::Result<u64> {
+        self.lp.shutdown();
+        self.drain(metrics, sink)?;
+        Ok(self.produced)
+    }
+
+    fn drain(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> anyhow::Result<()> {
+        while let Ok(e) = self.events.pop() {
+            match e {
+                LoopEvent::Applied {
+                    command: Command::Reference(r),
+                    ..
+                } => metrics.segment(r),
+                LoopEvent::Dropped { .. } => self.dropped += 1,
+                _ => {}
+            }
+            let at = self.epoch_ns + (event_seq(&e) as f64 * self.period_ns) as u64;
+            sink.event(&e, at)?;
+        }
+        while let Ok(s) = self.samples.pop() {
+            metrics.push(&s);
+            sink.sample(&s)?;
+            self.produced += 1;
+        }
+        Ok(())
     }
 }
 
@@ -128,83 +218,24 @@ pub fn run(
 ) -> anyhow::Result<Outcome> {
     plan.validate(cfg)?;
     let rate = cfg.loop_.rate_hz;
-    let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::new(64);
-    let (sample_tx, mut sample_rx) = rtrb::RingBuffer::new(16);
-    let (event_tx, mut event_rx) = rtrb::RingBuffer::new(256);
-    let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
-    let epoch = crate::rt::clock::wall_ns();
-    let mut lp = ControlLoop::new(
-        Controller::new(cfg),
-        Box::new(MockDaq::new(cfg)),
-        cmd_rx,
-        sample_tx,
-        event_tx,
-        shared,
-        rate,
-    )
-    .with_virtual_time(epoch);
-    let mut metrics = Metrics::new(rate, settle_s);
-    let mut drain = |metrics: &mut Metrics,
-                     sample_rx: &mut rtrb::Consumer<Sample>,
-                     event_rx: &mut rtrb::Consumer<LoopEvent>|
-     -> anyhow::Result<u64> {
-        while let Ok(e) = event_rx.pop() {
-            if let LoopEvent::Applied {
-                command: Command::Reference(r),
-                ..
-            } = e
-            {
-                metrics.segment(r);
-            }
-            sink.event(&e, epoch + event_seq(&e) * (1e9 / rate) as u64)?;
-        }
-        let mut n = 0;
-        while let Ok(s) = sample_rx.pop() {
-            metrics.push(&s);
-            sink.sample(&s)?;
-            n += 1;
-        }
-        Ok(n)
-    };
     let started = Instant::now();
-    let mut samples = 0;
-    lp.begin();
-    cmd_tx
-        .push(Command::Mode(plan.mode))
-        .map_err(|_| anyhow::anyhow!("command queue full"))?;
+    let mut metrics = Metrics::new(rate, settle_s);
+    let mut vl = VirtualLoop::new(cfg);
+    vl.command(Command::Mode(plan.mode))?;
     for i in 0..plan.segments.len() {
         let cycles = (plan.segment_length(i) * rate).round() as u64;
-        cmd_tx
-            .push(Command::Reference(plan.segments[i].reference))
-            .map_err(|_| anyhow::anyhow!("command queue full"))?;
+        vl.command(Command::Reference(plan.segments[i].reference))?;
         for _ in 0..cycles {
-            lp.cycle(CycleTiming::default(), 0);
-            samples += drain(&mut metrics, &mut sample_rx, &mut event_rx)?;
+            vl.cycle(&mut metrics, sink)?;
         }
     }
-    lp.shutdown();
-    samples += drain(&mut metrics, &mut sample_rx, &mut event_rx)?;
+    let samples = vl.finish(&mut metrics, sink)?;
     Ok(Outcome {
         metrics: metrics.finish(),
         samples,
         elapsed: started.elapsed(),
         simulated_s: samples as f64 / rate,
     })
-}
-
-/// The cycle an event belongs to.
-pub fn event_seq(e: &LoopEvent) -> u64 {
-    match *e {
-        LoopEvent::Started { seq }
-        | LoopEvent::Applied { seq, .. }
-        | LoopEvent::Dropped { seq, .. }
-        | LoopEvent::DaqFault { seq, .. }
-        | LoopEvent::DaqRecovered { seq, .. }
-        | LoopEvent::SafeState { seq, .. }
-        | LoopEvent::Overruns { seq, .. }
-        | LoopEvent::SamplesLost { seq, .. }
-        | LoopEvent::Stopped { seq } => seq,
-    }
 }
 
 #[cfg(test)]

@@ -383,7 +383,7 @@ fn rerun_reproduces_the_run_and_compares_other_settings() {
             command: Command::Gains { kp: 1.0, ki: 1.0 },
         }])
         .collect();
-    ordered.sort_by_key(sim::event_seq);
+    ordered.sort_by_key(msmd::log::schema::event_seq);
     let g = resim::rerun(
         &ordered,
         cfg.loop_.rate_hz,

@@ -12,8 +12,8 @@
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
 use crate::control::{flags, Command};
+use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, SafeReason, Sample};
-use crate::sim::event_seq;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use std::io::Write;

@@ -14,14 +14,11 @@
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
 use crate::control::{Command, Controller};
-use crate::daq::mock::MockDaq;
-use crate::rt::shared::LoopShared;
-use crate::rt::{ControlLoop, CycleTiming};
+use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, Sample};
-use crate::sim::{event_seq, Sink};
+use crate::sim::{Sink, VirtualLoop};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
-use std::sync::Arc;
 
 /// The first cycle whose current differs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -249,60 +246,21 @@ pub fn rerun(
             _ => None,
         })
         .collect();
-    let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::new(64);
-    let (sample_tx, mut sample_rx) = rtrb::RingBuffer::new(16);
-    let (event_tx, mut event_rx) = rtrb::RingBuffer::new(256);
-    let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
-    let epoch = crate::rt::clock::wall_ns();
-    let mut lp = ControlLoop::new(
-        Controller::new(cfg),
-        Box::new(MockDaq::new(cfg)),
-        cmd_rx,
-        sample_tx,
-        event_tx,
-        shared,
-        rate,
-    )
-    .with_virtual_time(epoch);
     let mut metrics = Metrics::new(rate, settle_s);
-    let mut samples = 0u64;
-    let mut dropped = 0u64;
-    let mut drain = |metrics: &mut Metrics| -> Result<()> {
-        while let Ok(e) = event_rx.pop() {
-            match e {
-                LoopEvent::Applied {
-                    command: Command::Reference(r),
-                    ..
-                } => metrics.segment(r),
-                LoopEvent::Dropped { .. } => dropped += 1,
-                _ => {}
-            }
-            sink.event(&e, epoch + event_seq(&e) * (1e9 / rate) as u64)?;
-        }
-        while let Ok(s) = sample_rx.pop() {
-            metrics.push(&s);
-            sink.sample(&s)?;
-            samples += 1;
-        }
-        Ok(())
-    };
-    lp.begin();
+    let mut vl = VirtualLoop::new(cfg);
     let mut next = 0;
     for seq in 0..n - 1 {
         while let Some(&(at, cmd)) = commands.get(next) {
             if at > seq {
                 break;
             }
-            cmd_tx
-                .push(cmd)
-                .map_err(|_| anyhow!("more than 64 commands at cycle {seq}: queue full"))?;
+            vl.command(cmd).map_err(|e| anyhow!("cycle {seq}: {e}"))?;
             next += 1;
         }
-        lp.cycle(CycleTiming::default(), 0);
-        drain(&mut metrics)?;
+        vl.cycle(&mut metrics, sink)?;
     }
-    lp.shutdown();
-    drain(&mut metrics)?;
+    let dropped = vl.dropped;
+    let samples = vl.finish(&mut metrics, sink)?;
     Ok(Rerun {
         metrics: metrics.finish(),
         samples,

@@ -86,7 +86,7 @@ impl std::str::FromStr for Mode {
 }
 
 /// What reaches the control thread, applied at a cycle boundary. Built only from
-/// validated input: see [`Controller::check`].
+/// validated input: see [`validate`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
     Mode(Mode),
