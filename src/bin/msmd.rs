@@ -96,6 +96,7 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     // The socket first: refuse early if another daemon owns it.
     let listener = server::bind(&cfg.socket).context("control socket")?;
+    let _socket_file = SocketFile(cfg.socket.path.clone());
 
     // Process-wide real-time setup.
     let mlocked = match setup::lock_memory() {
@@ -213,11 +214,19 @@ fn run(args: Args) -> anyhow::Result<()> {
         Ok(None) => {}
         Err(e) => tracing::error!("finishing the log failed: {e:#}"),
     }
-    let _ = std::fs::remove_file(&cfg.socket.path);
     drop(dma);
     result.context("control socket")?;
     tracing::info!("stopped at 0 A");
     Ok(())
+}
+
+/// Removes our socket file however `run` ends (a refused start leaves nothing behind).
+struct SocketFile(PathBuf);
+
+impl Drop for SocketFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
 }
 
 /// Ping systemd's watchdog only while the control thread's heartbeat advances, so a
