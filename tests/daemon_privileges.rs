@@ -73,7 +73,7 @@ fn without_the_rights_it_warns_and_runs_at_normal_priority() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), "");
     let Some(mut c) = unprivileged() else { return };
-    let mut child = c
+    let child = c
         .arg("--config")
         .arg(&cfg)
         .stdin(Stdio::null())
