@@ -297,7 +297,7 @@ impl Default for SerialConfig {
         Self {
             port: PathBuf::from("/dev/ttyACM0"),
             baud: 2_000_000,
-            timeout_ms: 2.0,
+            timeout_ms: 1.5,
             safe_after_timeouts: 3,
             position_scale: 1.0e-8,
             position_offset: 0.0,

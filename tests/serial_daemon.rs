@@ -85,8 +85,14 @@ fn wait_cycles(d: &Daemon, cycles: u64, limit: Duration) -> serde_json::Value {
 fn lockstep_over_a_pty_matches_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let link: PathBuf = dir.path().join("tty");
-    let _emu = emulator(&link, &[]);
-    let mut d = Daemon::start(&config(&link));
+    // Lockstep is exact only while every command beats the device's wait
+    // (1.5 × timeout_ms): a generous timeout keeps a loaded machine from adding
+    // late commands, which would change the closed loop.
+    let slow = "[daq.serial]\ntimeout_ms = 50.0\n";
+    let emu_cfg = dir.path().join("emulator.toml");
+    std::fs::write(&emu_cfg, slow).unwrap();
+    let _emu = emulator(&link, &["--config", emu_cfg.to_str().unwrap()]);
+    let mut d = Daemon::start(&format!("{}{slow}", config(&link)));
     let t0 = Instant::now();
     let status = wait_cycles(&d, 24_000, Duration::from_secs(60));
     let wall = t0.elapsed().as_secs_f64();
@@ -119,6 +125,7 @@ fn lockstep_over_a_pty_matches_the_simulator() {
         status["loop"]["cycles"].as_f64().unwrap() / wall
     );
     assert!((a / b - 1.0).abs() < 0.05, "daemon {a} vs simulate {b}");
+    assert_eq!(status["daq"]["faults"]["late"], 0, "{status}");
 }
 
 #[test]
@@ -162,4 +169,70 @@ fn a_stalled_device_ends_in_the_safe_state_within_10_ms_and_the_loop_runs_on() {
             .count()
             > 1000
     );
+}
+
+#[test]
+fn one_percent_corrupt_frames_are_counted_and_ridden_through() {
+    let dir = tempfile::tempdir().unwrap();
+    let link: PathBuf = dir.path().join("tty");
+    let _emu = emulator(&link, &["--fault", "corrupt=0.01"]);
+    let mut d = Daemon::start(&config(&link));
+    let s = wait_cycles(&d, 12_000, Duration::from_secs(60));
+    assert_eq!(s["mode"], "2dof", "{s}");
+    assert_eq!(s["safe_state"], false, "{s}");
+    let crc = s["daq"]["faults"]["crc_errors"].as_u64().unwrap();
+    assert!(crc > 30, "{crc} CRC errors counted: {s}");
+    let (code, _) = d.terminate();
+    assert_eq!(code, Some(0));
+    let e = rms(&d.logs()[0], 4_000..12_000);
+    println!("RMS error with 1 % corrupt frames: {:.2} um", e * 1e6);
+    assert!(e < 10e-6, "RMS error {e} m with 1 % corrupt frames");
+}
+
+#[test]
+fn thirty_percent_corrupt_frames_end_in_the_safe_state_within_10_ms() {
+    // A link that loses 30 % of its frames soon loses several in a row: after
+    // daq.serial.safe_after_timeouts consecutive timeouts the loop goes to its safe
+    // state (mode off, 0 A) and runs on there, counting.
+    let dir = tempfile::tempdir().unwrap();
+    let link: PathBuf = dir.path().join("tty");
+    let _emu = emulator(&link, &["--fault", "corrupt=0.3"]);
+    let mut d = Daemon::start(&config(&link));
+    let s = wait_cycles(&d, 12_000, Duration::from_secs(60));
+    assert_eq!(s["mode"], "off", "{s}");
+    assert_eq!(s["safe_state"], true, "{s}");
+    assert!(
+        s["daq"]["faults"]["crc_errors"].as_u64().unwrap() > 1000,
+        "{s}"
+    );
+    let (code, _) = d.terminate();
+    assert_eq!(code, Some(0));
+    let samples: Vec<_> = LogReader::open(&d.logs()[0])
+        .unwrap()
+        .samples()
+        .map(|s| s.unwrap())
+        .collect();
+    let (fault, safe) = (
+        msmd::control::flags::DAQ_FAULT,
+        msmd::control::flags::SAFE_STATE,
+    );
+    let at = samples.iter().position(|s| s.flags & safe != 0).unwrap();
+    let run_start = samples[..at]
+        .iter()
+        .rposition(|s| s.flags & fault == 0)
+        .unwrap();
+    let silent = (samples[at].log_time_ns - samples[run_start].log_time_ns) as f64 * 1e-9;
+    println!(
+        "30 % corrupt: safe state at seq {} after {:.1} ms without a sample",
+        samples[at].seq,
+        silent * 1e3
+    );
+    assert!(
+        silent <= 0.010,
+        "safe state {silent} s after the last good sample"
+    );
+    assert_eq!(samples[at].current, 0.0);
+    assert!(samples[at..]
+        .iter()
+        .all(|s| s.current == 0.0 && s.mode == 0));
 }
