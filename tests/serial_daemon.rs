@@ -147,13 +147,18 @@ fn a_stalled_device_ends_in_the_safe_state_within_10_ms_and_the_loop_runs_on() {
         .map(|s| s.unwrap())
         .collect();
     let flags = msmd::control::flags::DAQ_FAULT;
-    let first_fault = samples.iter().position(|s| s.flags & flags != 0).unwrap();
     let safe = samples
         .iter()
         .position(|s| s.flags & msmd::control::flags::SAFE_STATE != 0)
         .unwrap();
-    // Timeouts are timeout_ms (2 ms) each; the safe state follows the third.
-    let silent = (samples[safe].log_time_ns - samples[first_fault - 1].log_time_ns) as f64 * 1e-9;
+    // The last sample that arrived before the run of failed cycles that ended in
+    // the safe state.
+    let last_good = samples[..safe]
+        .iter()
+        .rposition(|s| s.flags & flags == 0)
+        .unwrap();
+    // Timeouts are timeout_ms (1.5 ms) each; the safe state follows the third.
+    let silent = (samples[safe].log_time_ns - samples[last_good].log_time_ns) as f64 * 1e-9;
     println!("safe state {:.1} ms after the last sample", silent * 1e3);
 
     assert!(
