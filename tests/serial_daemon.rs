@@ -81,6 +81,54 @@ fn wait_cycles(d: &Daemon, cycles: u64, limit: Duration) -> serde_json::Value {
     }
 }
 
+/// `msmd` on the serial backend against an emulator started with `fault`, run
+/// until `cycles`; the emulator is kept alive with the daemon.
+struct FaultyRun {
+    d: Daemon,
+    status: serde_json::Value,
+    _emu: Emulator,
+}
+
+fn faulty_run(fault: &str, cycles: u64) -> FaultyRun {
+    let dir = tempfile::tempdir().unwrap();
+    let link: PathBuf = dir.path().join("tty");
+    let emu = emulator(&link, &["--fault", fault]);
+    let d = Daemon::start_in(dir, &config(&link));
+    let status = wait_cycles(&d, cycles, Duration::from_secs(60));
+    FaultyRun {
+        d,
+        status,
+        _emu: emu,
+    }
+}
+
+/// The samples of the daemon's log after SIGTERM (which must exit 0).
+fn finish(run: &mut FaultyRun) -> Vec<msmd::sample::Sample> {
+    let (code, err) = run.d.terminate();
+    assert_eq!(code, Some(0), "{err}");
+    LogReader::open(&run.d.logs()[0])
+        .unwrap()
+        .samples()
+        .map(|s| s.unwrap())
+        .collect()
+}
+
+/// The first sample in the safe state and the time since the last sample that
+/// arrived before the run of failed cycles leading to it, s.
+fn safe_state_delay(samples: &[msmd::sample::Sample]) -> (usize, f64) {
+    let (fault, safe) = (
+        msmd::control::flags::DAQ_FAULT,
+        msmd::control::flags::SAFE_STATE,
+    );
+    let at = samples.iter().position(|s| s.flags & safe != 0).unwrap();
+    let last_good = samples[..at]
+        .iter()
+        .rposition(|s| s.flags & fault == 0)
+        .unwrap();
+    let silent = (samples[at].log_time_ns - samples[last_good].log_time_ns) as f64 * 1e-9;
+    (at, silent)
+}
+
 #[test]
 fn lockstep_over_a_pty_matches_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
@@ -130,47 +178,26 @@ fn lockstep_over_a_pty_matches_the_simulator() {
 
 #[test]
 fn a_stalled_device_ends_in_the_safe_state_within_10_ms_and_the_loop_runs_on() {
-    let dir = tempfile::tempdir().unwrap();
-    let link: PathBuf = dir.path().join("tty");
-    let _emu = emulator(&link, &["--fault", "stall=2s+200ms"]);
-    let mut d = Daemon::start(&config(&link));
-    wait_cycles(&d, 8_000, Duration::from_secs(60));
-    let s = d.req(r#"{"cmd":"status"}"#);
+    let mut run = faulty_run("stall=2s+200ms", 8_000);
+    let s = run.d.req(r#"{"cmd":"status"}"#);
     assert_eq!(s["mode"], "off", "{s}");
     assert_eq!(s["safe_state"], true, "{s}");
     assert!(s["daq"]["faults"]["timeouts"].as_u64().unwrap() >= 3, "{s}");
-    let (code, _) = d.terminate();
-    assert_eq!(code, Some(0));
-    let samples: Vec<_> = LogReader::open(&d.logs()[0])
-        .unwrap()
-        .samples()
-        .map(|s| s.unwrap())
-        .collect();
-    let flags = msmd::control::flags::DAQ_FAULT;
-    let safe = samples
-        .iter()
-        .position(|s| s.flags & msmd::control::flags::SAFE_STATE != 0)
-        .unwrap();
-    // The last sample that arrived before the run of failed cycles that ended in
-    // the safe state.
-    let last_good = samples[..safe]
-        .iter()
-        .rposition(|s| s.flags & flags == 0)
-        .unwrap();
+    let samples = finish(&mut run);
     // Timeouts are timeout_ms (1.5 ms) each; the safe state follows the third.
-    let silent = (samples[safe].log_time_ns - samples[last_good].log_time_ns) as f64 * 1e-9;
+    let (safe, silent) = safe_state_delay(&samples);
     println!("safe state {:.1} ms after the last sample", silent * 1e3);
-
     assert!(
         silent <= 0.010,
         "safe state {silent} s after the device fell silent"
     );
     assert_eq!(samples[safe].current, 0.0);
     // The device came back: samples flow again after the stall, in mode off.
+    let fault = msmd::control::flags::DAQ_FAULT;
     assert!(
         samples[safe..]
             .iter()
-            .filter(|s| s.flags & flags == 0)
+            .filter(|s| s.flags & fault == 0)
             .count()
             > 1000
     );
@@ -178,18 +205,14 @@ fn a_stalled_device_ends_in_the_safe_state_within_10_ms_and_the_loop_runs_on() {
 
 #[test]
 fn one_percent_corrupt_frames_are_counted_and_ridden_through() {
-    let dir = tempfile::tempdir().unwrap();
-    let link: PathBuf = dir.path().join("tty");
-    let _emu = emulator(&link, &["--fault", "corrupt=0.01"]);
-    let mut d = Daemon::start(&config(&link));
-    let s = wait_cycles(&d, 12_000, Duration::from_secs(60));
+    let mut run = faulty_run("corrupt=0.01", 12_000);
+    let s = run.status.clone();
     assert_eq!(s["mode"], "2dof", "{s}");
     assert_eq!(s["safe_state"], false, "{s}");
     let crc = s["daq"]["faults"]["crc_errors"].as_u64().unwrap();
     assert!(crc > 30, "{crc} CRC errors counted: {s}");
-    let (code, _) = d.terminate();
-    assert_eq!(code, Some(0));
-    let e = rms(&d.logs()[0], 4_000..12_000);
+    finish(&mut run);
+    let e = rms(&run.d.logs()[0], 4_000..12_000);
     println!("RMS error with 1 % corrupt frames: {:.2} um", e * 1e6);
     assert!(e < 10e-6, "RMS error {e} m with 1 % corrupt frames");
 }
@@ -199,34 +222,16 @@ fn thirty_percent_corrupt_frames_end_in_the_safe_state_within_10_ms() {
     // A link that loses 30 % of its frames soon loses several in a row: after
     // daq.serial.safe_after_timeouts consecutive timeouts the loop goes to its safe
     // state (mode off, 0 A) and runs on there, counting.
-    let dir = tempfile::tempdir().unwrap();
-    let link: PathBuf = dir.path().join("tty");
-    let _emu = emulator(&link, &["--fault", "corrupt=0.3"]);
-    let mut d = Daemon::start(&config(&link));
-    let s = wait_cycles(&d, 12_000, Duration::from_secs(60));
+    let mut run = faulty_run("corrupt=0.3", 12_000);
+    let s = run.status.clone();
     assert_eq!(s["mode"], "off", "{s}");
     assert_eq!(s["safe_state"], true, "{s}");
     assert!(
         s["daq"]["faults"]["crc_errors"].as_u64().unwrap() > 1000,
         "{s}"
     );
-    let (code, _) = d.terminate();
-    assert_eq!(code, Some(0));
-    let samples: Vec<_> = LogReader::open(&d.logs()[0])
-        .unwrap()
-        .samples()
-        .map(|s| s.unwrap())
-        .collect();
-    let (fault, safe) = (
-        msmd::control::flags::DAQ_FAULT,
-        msmd::control::flags::SAFE_STATE,
-    );
-    let at = samples.iter().position(|s| s.flags & safe != 0).unwrap();
-    let run_start = samples[..at]
-        .iter()
-        .rposition(|s| s.flags & fault == 0)
-        .unwrap();
-    let silent = (samples[at].log_time_ns - samples[run_start].log_time_ns) as f64 * 1e-9;
+    let samples = finish(&mut run);
+    let (at, silent) = safe_state_delay(&samples);
     println!(
         "30 % corrupt: safe state at seq {} after {:.1} ms without a sample",
         samples[at].seq,
