@@ -282,6 +282,9 @@ pub struct SerialConfig {
     pub timeout_ms: f64,
     /// Consecutive timeouts after which the loop goes to its safe state.
     pub safe_after_timeouts: u32,
+    /// Share of the last 64 frames lost or damaged (seq gaps, CRC failures, the
+    /// device's damaged-command flags) at which the loop goes to its safe state.
+    pub max_frame_loss: f64,
     /// Metres per ADC LSB.
     pub position_scale: f64,
     /// ADC offset in LSB added before scaling.
@@ -299,6 +302,7 @@ impl Default for SerialConfig {
             baud: 2_000_000,
             timeout_ms: 1.5,
             safe_after_timeouts: 3,
+            max_frame_loss: 0.25,
             position_scale: 1.0e-8,
             position_offset: 0.0,
             current_scale: 5.0 / 65535.0,
@@ -527,6 +531,15 @@ impl Config {
             return Err(invalid(
                 "daq.serial.safe_after_timeouts",
                 "must be at least 1",
+            ));
+        }
+        if !(s.max_frame_loss > 0.0 && s.max_frame_loss <= 1.0) {
+            return Err(invalid(
+                "daq.serial.max_frame_loss",
+                format!(
+                    "must be a fraction in (0, 1] (0.25 = 16 of the last 64 frames), got {}",
+                    s.max_frame_loss
+                ),
             ));
         }
         nonzero_finite("daq.serial.position_scale", s.position_scale)?;

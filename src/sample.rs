@@ -40,6 +40,8 @@ pub enum SafeReason {
     Stop,
     /// The DAQ failed this many cycles in a row.
     DaqFaults(u32),
+    /// The DAQ link lost too many of its recent frames ([`crate::daq::DaqFault::FrameLoss`]).
+    FrameLoss,
     /// Shutdown (SIGTERM/SIGINT).
     Shutdown,
 }

@@ -6,41 +6,61 @@ mod common;
 
 use common::{msmctl, Daemon};
 use msmd::log::reader::LogReader;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 const SINE: &str = "sine:offset=200um,amplitude=150um,frequency=1Hz";
 
-struct Emulator(Child);
+/// One daemon–emulator pair at a time: two pairs on a 2-core machine would compete
+/// for the cores and turn the timing under test into the test machine's.
+static ONE_PAIR_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+struct Emulator {
+    child: Child,
+    _turn: MutexGuard<'static, ()>,
+}
 
 impl Drop for Emulator {
     fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
-/// `msmctl emulate serial --lockstep` with the default rig, linked at `link`.
+/// `msmctl emulate serial --lockstep` with the default rig, linked at `link`,
+/// serving at SCHED_FIFO 70 (below the daemon's 80) as a board answers at once.
 fn emulator(link: &Path, extra: &[&str]) -> Emulator {
+    let turn = ONE_PAIR_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
     let mut child = Command::new(env!("CARGO_BIN_EXE_msmctl"))
-        .args(["emulate", "serial", "--lockstep", "--link"])
+        .args([
+            "emulate",
+            "serial",
+            "--lockstep",
+            "--priority",
+            "70",
+            "--link",
+        ])
         .arg(link)
         .args(extra)
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap())
         .read_line(&mut line)
         .unwrap();
-    assert!(
-        line.trim().starts_with("/dev/pts/"),
-        "emulator printed {line:?}"
-    );
-    Emulator(child)
+    if !line.trim().starts_with("/dev/pts/") {
+        let mut err = String::new();
+        let _ = child.stderr.take().unwrap().read_to_string(&mut err);
+        panic!("emulator printed {line:?}, stderr: {err}");
+    }
+    Emulator { child, _turn: turn }
 }
 
 fn config(link: &Path) -> String {
@@ -219,23 +239,29 @@ fn one_percent_corrupt_frames_are_counted_and_ridden_through() {
 
 #[test]
 fn thirty_percent_corrupt_frames_end_in_the_safe_state_within_10_ms() {
-    // A link that loses 30 % of its frames soon loses several in a row: after
-    // daq.serial.safe_after_timeouts consecutive timeouts the loop goes to its safe
-    // state (mode off, 0 A) and runs on there, counting.
+    // A link that loses 30 % of its frames still delivers most samples, but is unfit
+    // to close a loop over: once daq.serial.max_frame_loss (25 %) of the last 64
+    // frames are lost the loop goes to its safe state (mode off, 0 A) and runs on
+    // there, counting.
     let mut run = faulty_run("corrupt=0.3", 12_000);
     let s = run.status.clone();
     assert_eq!(s["mode"], "off", "{s}");
     assert_eq!(s["safe_state"], true, "{s}");
-    assert!(
-        s["daq"]["faults"]["crc_errors"].as_u64().unwrap() > 1000,
-        "{s}"
-    );
+    let faults = &s["daq"]["faults"];
+    assert!(faults["crc_errors"].as_u64().unwrap() > 1000, "{s}");
+    assert!(faults["frame_loss"].as_u64().unwrap() >= 1, "{s}");
     let samples = finish(&mut run);
     let (at, silent) = safe_state_delay(&samples);
     println!(
-        "30 % corrupt: safe state at seq {} after {:.1} ms without a sample",
+        "30 % corrupt: safe state at seq {} ({:.1} ms after the first sample), {:.1} ms after the last good one",
         samples[at].seq,
+        (samples[at].log_time_ns - samples[0].log_time_ns) as f64 * 1e-6,
         silent * 1e3
+    );
+    let events = LogReader::open(&run.d.logs()[0]).unwrap().events().unwrap();
+    assert!(
+        events.iter().any(|(_, e)| e["reason"] == "frame_loss"),
+        "no frame-loss safe state among {events:?}"
     );
     assert!(
         silent <= 0.010,

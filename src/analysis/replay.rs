@@ -127,7 +127,7 @@ impl<'a> Summarizer<'a> {
                 LoopEvent::DaqFault { .. } => t.daq_fault_events += 1,
                 LoopEvent::SafeState { reason, .. } => match reason {
                     SafeReason::Stop => t.safe_state_stops += 1,
-                    SafeReason::DaqFaults(_) => t.safe_state_faults += 1,
+                    SafeReason::DaqFaults(_) | SafeReason::FrameLoss => t.safe_state_faults += 1,
                     SafeReason::Shutdown => {}
                 },
                 LoopEvent::Overruns { missed_periods, .. } => t.missed_periods += missed_periods,

@@ -58,6 +58,10 @@ struct SerialArgs {
     /// DAC resolution, bits.
     #[arg(long, default_value_t = 16)]
     dac_bits: u8,
+    /// Serve at this SCHED_FIFO priority (1–99), as a board answers in microseconds
+    /// whatever else the machine runs; refused with the reason if not permitted.
+    #[arg(long, value_parser = clap::value_parser!(i32).range(1..=99))]
+    priority: Option<i32>,
 }
 
 fn window(key: &str, v: &str) -> Result<Window, String> {
@@ -146,6 +150,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         unsafe { nix::sys::signal::signal(sig, handler) }.context("installing a signal handler")?;
     }
     let link = opts.link.clone();
+    if let Some(priority) = a.priority {
+        crate::rt::setup::set_fifo(priority)
+            .map_err(|e| anyhow::anyhow!("--priority {priority}: {e}"))?;
+    }
     let mut emu = Emulator::new(&cfg, opts)?;
     let result = emu.run(&STOP);
     if let Some(link) = link {

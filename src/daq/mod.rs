@@ -34,6 +34,9 @@ pub enum DaqFault {
     Io(i32),
     /// The device is gone (port closed, file vanished).
     Disconnected,
+    /// The link lost or damaged too many of its recent frames to close a loop over
+    /// (`daq.serial.max_frame_loss`): the loop goes to its safe state at once.
+    FrameLoss,
 }
 
 impl fmt::Display for DaqFault {
@@ -44,6 +47,7 @@ impl fmt::Display for DaqFault {
             DaqFault::Parse => f.write_str("unparsable value"),
             DaqFault::Io(e) => write!(f, "I/O error: {}", std::io::Error::from_raw_os_error(*e)),
             DaqFault::Disconnected => f.write_str("device disconnected"),
+            DaqFault::FrameLoss => f.write_str("too many frames lost (daq.serial.max_frame_loss)"),
         }
     }
 }
@@ -66,6 +70,8 @@ pub struct DaqCounters {
     pub watchdog: u64,
     pub over_range: u64,
     pub reconnects: u64,
+    /// Cycles refused because the link lost too many frames (serial).
+    pub frame_loss: u64,
 }
 
 pub trait Daq: Send {

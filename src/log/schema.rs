@@ -253,6 +253,12 @@ pub fn event_fields(ev: &LoopEvent, log_time_ns: u64) -> Fields {
                     format!("{n} DAQ faults in a row"),
                     Some(n),
                 ),
+                SafeReason::FrameLoss => (
+                    Level::Error,
+                    "frame_loss",
+                    "the DAQ link lost too many frames (daq.serial.max_frame_loss)".to_string(),
+                    None,
+                ),
             };
             let mut fields = vec![("reason", json!(kind))];
             if let Some(n) = faults {
@@ -364,6 +370,7 @@ pub fn parse_event(v: &Value) -> Option<LoopEvent> {
                 "stop" => SafeReason::Stop,
                 "shutdown" => SafeReason::Shutdown,
                 "daq_faults" => SafeReason::DaqFaults(u32_of("faults")?),
+                "frame_loss" => SafeReason::FrameLoss,
                 _ => return None,
             },
         },
@@ -515,6 +522,10 @@ mod tests {
             LoopEvent::SafeState {
                 seq: 9,
                 reason: SafeReason::DaqFaults(10),
+            },
+            LoopEvent::SafeState {
+                seq: 9,
+                reason: SafeReason::FrameLoss,
             },
             LoopEvent::Overruns {
                 seq: 10,

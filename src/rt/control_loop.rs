@@ -8,7 +8,7 @@ use super::clock::{monotonic_ns, sleep_until, wall_ns};
 use super::setup::{self, SetupReport};
 use super::shared::LoopShared;
 use crate::control::{flags, Command, Controller, Mode};
-use crate::daq::{Clocking, Daq};
+use crate::daq::{Clocking, Daq, DaqFault};
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use std::sync::atomic::{AtomicBool, Ordering::*};
 use std::sync::Arc;
@@ -141,7 +141,7 @@ impl ControlLoop {
                 // The controller sees what the log stores, so a replay is bit-exact.
                 self.last_position = x as f32 as f64;
             }
-            Err(_) => {
+            Err(fault) => {
                 self.consecutive_faults += 1;
                 f |= flags::DAQ_FAULT;
                 if self.consecutive_faults == 1 {
@@ -150,14 +150,19 @@ impl ControlLoop {
                         consecutive: 1,
                     });
                 }
-                if self.consecutive_faults == self.safe_after && !self.safe_state {
+                // `>=`: a mode command during a run of faults is undone the
+                // next faulted cycle, not left running on a stale position.
+                let reason = if fault == DaqFault::FrameLoss {
+                    Some(SafeReason::FrameLoss)
+                } else if self.consecutive_faults >= self.safe_after {
+                    Some(SafeReason::DaqFaults(self.consecutive_faults))
+                } else {
+                    None
+                };
+                if let (Some(reason), false) = (reason, self.safe_state) {
                     self.controller.apply(Command::Stop);
                     self.safe_state = true;
-                    let n = self.consecutive_faults;
-                    self.event(LoopEvent::SafeState {
-                        seq,
-                        reason: SafeReason::DaqFaults(n),
-                    });
+                    self.event(LoopEvent::SafeState { seq, reason });
                 }
             }
         }

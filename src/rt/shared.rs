@@ -89,7 +89,7 @@ impl SampleCell {
 /// DAQ counters as atomics.
 #[derive(Default)]
 pub struct DaqCells {
-    cells: [AtomicU64; 9],
+    cells: [AtomicU64; 10],
 }
 
 impl DaqCells {
@@ -104,6 +104,7 @@ impl DaqCells {
             c.watchdog,
             c.over_range,
             c.reconnects,
+            c.frame_loss,
         ];
         for (a, b) in self.cells.iter().zip(v) {
             a.store(b, Relaxed);
@@ -111,7 +112,7 @@ impl DaqCells {
     }
 
     pub fn load(&self) -> DaqCounters {
-        let v: Vec<u64> = self.cells.iter().map(|a| a.load(Relaxed)).collect();
+        let v: [u64; 10] = std::array::from_fn(|i| self.cells[i].load(Relaxed));
         DaqCounters {
             faults: v[0],
             timeouts: v[1],
@@ -122,6 +123,7 @@ impl DaqCells {
             watchdog: v[6],
             over_range: v[7],
             reconnects: v[8],
+            frame_loss: v[9],
         }
     }
 }

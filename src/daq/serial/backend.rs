@@ -10,13 +10,20 @@
 //! `crc_errors` — frames dropped as corrupt (CRC, COBS, length or an unknown message)
 //! plus the device's own "corrupt frame received" flags; `seq_gaps` — samples missing
 //! between two received seq numbers; `late`, `watchdog`, `over_range` — SAMPLE status
-//! flags; `reconnects` — successful re-handshakes; `faults` — failed cycles of any
-//! kind (a timeout, a cycle while disconnected, a failed write).
+//! flags; `reconnects` — successful re-handshakes; `frame_loss` — cycles refused
+//! because too many recent frames were lost; `faults` — failed cycles of any kind (a
+//! timeout, a cycle while disconnected, a failed write, a refused cycle).
+//!
+//! Two rules end in the safe state. `safe_after_timeouts` consecutive timeouts catch
+//! a device that fell silent. A link that still delivers but loses many frames is
+//! caught by [`LinkQuality`]: once `ceil(max_frame_loss · 64)` of the last 64 frames
+//! were lost or damaged, [`Daq::read`] returns [`DaqFault::FrameLoss`] (the sample
+//! is still answered, with the safe 0 A) until the window is clean enough again.
 //!
 //! A cycle while the device is gone blocks for `timeout_ms` like a timeout, so the
 //! device-clocked loop keeps its pace and reaches its safe state after
-//! `safe_after_timeouts` cycles; [`Daq::write`] after a failed read sends nothing
-//! (there is no sample to answer).
+//! `safe_after_timeouts` cycles; [`Daq::write`] after a timeout or a disconnection
+//! sends nothing (there is no sample to answer).
 
 use std::os::fd::{AsRawFd, RawFd};
 use std::time::{Duration, Instant};
@@ -24,6 +31,7 @@ use std::time::{Duration, Instant};
 use serialport::{ClearBuffer, SerialPort, TTYPort};
 
 use super::framing::{encode_frame, Decoder, Event, MAX_FRAME, MAX_PAYLOAD};
+use super::link::{loss_limit, LinkQuality};
 use super::protocol::{status, DeviceMsg, HostMsg, PROTOCOL_VERSION};
 use crate::config::{Config, SerialConfig};
 use crate::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
@@ -63,6 +71,8 @@ pub struct SerialDaq {
     /// The SAMPLE seq the next [`Daq::write`] answers.
     pending: Option<u32>,
     last_seq: Option<u32>,
+    link: LinkQuality,
+    loss_limit: u32,
     dac_max: f64,
     device: Option<DeviceInfo>,
     counters: DaqCounters,
@@ -86,12 +96,19 @@ impl SerialDaq {
             tx: [0; MAX_FRAME],
             pending: None,
             last_seq: None,
+            link: LinkQuality::default(),
+            loss_limit: loss_limit(cfg.daq.serial.max_frame_loss),
             dac_max: 0.0,
             device: None,
             counters: DaqCounters::default(),
             next_reconnect: Instant::now(),
             last_error: None,
         }
+    }
+
+    /// Lost or damaged frames among the last 64 (see [`LinkQuality`]).
+    pub fn frames_lost(&self) -> u32 {
+        self.link.lost()
     }
 
     /// What the device announced at the last successful handshake.
@@ -213,6 +230,7 @@ impl SerialDaq {
             .map_err(|f| format!("serial port {path}: sending START failed: {f}"))?;
         self.pending = None;
         self.last_seq = None;
+        self.link.reset();
         Ok(())
     }
 
@@ -348,12 +366,15 @@ impl SerialDaq {
                     continue;
                 }
             };
+            let mut lost = 0;
             if let Some(last) = self.last_seq {
                 let missing = seq.wrapping_sub(last.wrapping_add(1));
                 if missing != 0 {
-                    self.counters.seq_gaps += if missing < 1 << 31 { missing as u64 } else { 1 };
+                    lost = if missing < 1 << 31 { missing } else { 1 };
+                    self.counters.seq_gaps += lost as u64;
                 }
             }
+            self.link.received(lost);
             self.last_seq = Some(seq);
             self.pending = Some(seq);
             if st & status::WATCHDOG != 0 {
@@ -364,9 +385,15 @@ impl SerialDaq {
             }
             if st & status::CORRUPT_RX != 0 {
                 self.counters.crc_errors += 1;
+                self.link.damaged();
             }
             if st & status::OVER_RANGE != 0 {
                 self.counters.over_range += 1;
+            }
+            if self.link.lost() >= self.loss_limit {
+                self.counters.frame_loss += 1;
+                self.counters.faults += 1;
+                return Err(DaqFault::FrameLoss);
             }
             return Ok(self.position(adc));
         }

@@ -2,6 +2,7 @@
 
 pub mod backend;
 pub mod framing;
+pub mod link;
 pub mod protocol;
 
 pub use backend::{DeviceInfo, SerialDaq};
