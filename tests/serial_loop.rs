@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use msmd::config::{Backend, Config};
 use msmd::control::{Command, Controller, Mode, Reference};
 use msmd::daq::emulator::{Emulator, EmulatorHandle, Faults, Options, Window};
+use msmd::daq::serial::link::{loss_limit, WINDOW};
 use msmd::daq::serial::SerialDaq;
 use msmd::daq::{self, Daq, DaqFault};
 use msmd::model::MockRig;
@@ -62,6 +63,8 @@ struct Loop {
     silence_to_safe: Vec<Duration>,
     /// Good samples after the last safe-state entry.
     ok_after_safe: u64,
+    /// Cycles refused for frame loss.
+    frame_loss: u64,
 }
 
 impl Loop {
@@ -80,6 +83,7 @@ impl Loop {
             last_ok: Instant::now(),
             silence_to_safe: Vec::new(),
             ok_after_safe: 0,
+            frame_loss: 0,
         }
     }
 
@@ -98,12 +102,22 @@ impl Loop {
             }
             Err(f) => {
                 assert!(
-                    matches!(f, DaqFault::Timeout | DaqFault::Disconnected),
+                    matches!(
+                        f,
+                        DaqFault::Timeout | DaqFault::Disconnected | DaqFault::FrameLoss
+                    ),
                     "{f}"
                 );
                 self.faults += 1;
                 self.consecutive += 1;
-                if self.consecutive >= self.daq.safe_after_faults() && !self.safe {
+                if f == DaqFault::FrameLoss {
+                    self.frame_loss += 1;
+                    // The sample is answered, with the safe 0 A, as rt::ControlLoop does.
+                    self.daq.write(0.0).unwrap();
+                }
+                let trip =
+                    f == DaqFault::FrameLoss || self.consecutive >= self.daq.safe_after_faults();
+                if trip && !self.safe {
                     self.safe = true;
                     self.safe_entries += 1;
                     self.silence_to_safe.push(self.last_ok.elapsed());
@@ -476,8 +490,12 @@ fn a_stall_on_the_device_timer_is_a_safe_state_then_a_seq_gap() {
     eprintln!("{c:?} {:?} {s:?}", lp.silence_to_safe);
     assert_eq!(s.stalls, 1);
     assert!(lp.safe_entries >= 1);
-    // The device kept sampling while silent: 50 ms at 2 kHz is 100 samples.
+    // The device kept sampling while silent: 50 ms at 2 kHz is 100 samples. That
+    // gap fills the 64-frame window: cycles are refused for frame loss until fewer
+    // than 16 of the last 64 frames are lost, 64 − 16 = 48 of them.
     assert!((95..=110).contains(&c.seq_gaps), "{c:?}");
+    let refused = (WINDOW - loss_limit(cfg.daq.serial.max_frame_loss)) as u64;
+    assert_eq!((c.frame_loss, lp.frame_loss), (refused, refused), "{c:?}");
     assert!(
         lp.ok_after_safe > 300,
         "samples flow again: {}",
