@@ -99,6 +99,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     let _socket_file = SocketFile(cfg.socket.path.clone());
 
     // Process-wide real-time setup.
+    if !setup::fix_malloc_thresholds() {
+        tracing::warn!("cannot fix the malloc mmap threshold: RSS may step up at log rotations");
+    }
     let mlocked = match setup::lock_memory() {
         Ok(()) => true,
         Err(e) => {

@@ -15,6 +15,33 @@ pub struct SetupReport {
     pub problems: Vec<String>,
 }
 
+/// Allocations from this size up get their own mapping, returned to the kernel when
+/// freed, bytes (glibc's initial threshold).
+pub const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
+
+/// Keep the process's resident memory flat over days: fix glibc's mmap threshold at
+/// [`MMAP_THRESHOLD_BYTES`] (and the trim threshold at twice that). Left dynamic,
+/// glibc raises the threshold the first time a large block is freed — the recorder's
+/// zstd context (about 3.5 MiB) at the first log rotation — and from then on serves
+/// such blocks from the heap, which under `mlockall` stays resident: a permanent
+/// step of one context in RSS. Fixed, each file's context and chunk index are
+/// mapped while the file is open and unmapped at rotation. Call before any thread
+/// starts. Returns false if the C library refused (or is not glibc).
+pub fn fix_malloc_thresholds() -> bool {
+    #[cfg(target_env = "gnu")]
+    {
+        // SAFETY: mallopt only sets allocator parameters; called before other threads.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, 2 * MMAP_THRESHOLD_BYTES) == 1
+        }
+    }
+    #[cfg(not(target_env = "gnu"))]
+    {
+        false
+    }
+}
+
 /// Lock all present and future pages of the process (before spawning the loop).
 pub fn lock_memory() -> Result<(), String> {
     use nix::sys::mman::{mlockall, MlockAllFlags};
