@@ -16,17 +16,20 @@ pub struct SetupReport {
 }
 
 /// Allocations from this size up get their own mapping, returned to the kernel when
-/// freed, bytes (glibc's initial threshold).
-pub const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
+/// freed, bytes. Below glibc's initial 128 KiB so that the mcap writer's mid-size
+/// blocks — its chunk index, a Vec that doubles past 48 KiB, and the per-chunk
+/// message indexes — never leave holes in the heap, which `mlockall` keeps resident.
+pub const MMAP_THRESHOLD_BYTES: i32 = 32 * 1024;
 
 /// Keep the process's resident memory flat over days: fix glibc's mmap threshold at
 /// [`MMAP_THRESHOLD_BYTES`] (and the trim threshold at twice that). Left dynamic,
 /// glibc raises the threshold the first time a large block is freed — the recorder's
 /// zstd context (about 3.5 MiB) at the first log rotation — and from then on serves
-/// such blocks from the heap, which under `mlockall` stays resident: a permanent
-/// step of one context in RSS. Fixed, each file's context and chunk index are
-/// mapped while the file is open and unmapped at rotation. Call before any thread
-/// starts. Returns false if the C library refused (or is not glibc).
+/// such blocks from the heap: a permanent step of one context in RSS. Fixed, each
+/// file's context and the larger blocks of its index are mapped while the file is
+/// open and unmapped at rotation (`scripts/soak --rotate-mb 28 --flush-ms 100`:
+/// flat over files 2–5). Call before any thread starts. Returns false if the C
+/// library refused (or is not glibc).
 pub fn fix_malloc_thresholds() -> bool {
     #[cfg(target_env = "gnu")]
     {
