@@ -110,10 +110,15 @@ struct FaultyRun {
 }
 
 fn faulty_run(fault: &str, cycles: u64) -> FaultyRun {
+    faulty_run_with(fault, cycles, "")
+}
+
+/// [`faulty_run`] with `extra` appended to the daemon's config.
+fn faulty_run_with(fault: &str, cycles: u64, extra: &str) -> FaultyRun {
     let dir = tempfile::tempdir().unwrap();
     let link: PathBuf = dir.path().join("tty");
     let emu = emulator(&link, &["--fault", fault]);
-    let d = Daemon::start_in(dir, &config(&link));
+    let d = Daemon::start_in(dir, &format!("{}{extra}", config(&link)));
     let status = wait_cycles(&d, cycles, Duration::from_secs(60));
     FaultyRun {
         d,
@@ -225,12 +230,24 @@ fn a_stalled_device_ends_in_the_safe_state_within_10_ms_and_the_loop_runs_on() {
 
 #[test]
 fn one_percent_corrupt_frames_are_counted_and_ridden_through() {
-    let mut run = faulty_run("corrupt=0.01", 12_000);
+    // In lockstep a frame whose damage hides its delimiter takes the next one with
+    // it, and the emulator then waits 1.5 × timeout_ms for a command the host cannot
+    // send: now and then a timeout, and on this 2-core VM (the pty's flush work
+    // shares the cores) sometimes three in a row, which is the stall rule's business,
+    // tested above. Here the corruption itself must be ridden through, so the stall
+    // rule is widened to 20 and the frame-loss rule must not trip.
+    let mut run = faulty_run_with(
+        "corrupt=0.01",
+        12_000,
+        "[daq.serial]\nsafe_after_timeouts = 20\n",
+    );
     let s = run.status.clone();
     assert_eq!(s["mode"], "2dof", "{s}");
     assert_eq!(s["safe_state"], false, "{s}");
-    let crc = s["daq"]["faults"]["crc_errors"].as_u64().unwrap();
+    let faults = &s["daq"]["faults"];
+    let crc = faults["crc_errors"].as_u64().unwrap();
     assert!(crc > 30, "{crc} CRC errors counted: {s}");
+    assert_eq!(faults["frame_loss"], 0, "{s}");
     finish(&mut run);
     let e = rms(&run.d.logs()[0], 4_000..12_000);
     println!("RMS error with 1 % corrupt frames: {:.2} um", e * 1e6);
