@@ -112,7 +112,7 @@ impl DaqCells {
     }
 
     pub fn load(&self) -> DaqCounters {
-        let v: [u64; 10] = std::array::from_fn(|i| self.cells[i].load(Relaxed));
+        let v = self.cells.each_ref().map(|a| a.load(Relaxed));
         DaqCounters {
             faults: v[0],
             timeouts: v[1],

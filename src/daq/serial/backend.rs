@@ -106,11 +106,6 @@ impl SerialDaq {
         }
     }
 
-    /// Lost or damaged frames among the last 64 (see [`LinkQuality`]).
-    pub fn frames_lost(&self) -> u32 {
-        self.link.lost()
-    }
-
     /// What the device announced at the last successful handshake.
     pub fn device(&self) -> Option<&DeviceInfo> {
         self.device.as_ref()
