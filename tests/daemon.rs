@@ -27,8 +27,9 @@ fn samples(file: &std::path::Path) -> Vec<msmd::sample::Sample> {
 
 #[test]
 fn a_ten_second_run_logs_every_sample() {
-    let started = Instant::now();
     let mut d = Daemon::start("");
+    // From READY: the loop has run at least as long as the test waits from here.
+    let started = Instant::now();
     ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
     ok(&d.req(r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":1}"#));
     std::thread::sleep(Duration::from_secs(5).saturating_sub(started.elapsed()));
@@ -41,7 +42,15 @@ fn a_ten_second_run_logs_every_sample() {
     assert_eq!(logs.len(), 1, "{logs:?}");
     let s = samples(&logs[0]);
     let n = s.len() as u64;
-    assert!((19_800..=20_300).contains(&n), "{n} samples in a 10 s run");
+    assert!(n >= 19_800, "{n} samples in a run of at least 10 s");
+    // Every sample of the run at 2 kHz, judged on the samples' own wall-clock stamps
+    // (how long the start and the stop took under load does not matter).
+    let span_s = (s[s.len() - 1].log_time_ns - s[0].log_time_ns) as f64 * 1e-9;
+    let rate = (n - 1) as f64 / span_s;
+    assert!(
+        (rate - 2000.0).abs() < 20.0,
+        "{n} samples in {span_s:.3} s: {rate:.1} Hz"
+    );
     if let Some(py) = python_check(&logs[0]) {
         assert_eq!(py["samples"].as_u64(), Some(n), "{py}");
         assert_eq!(py["seq_gaps"].as_u64(), Some(0), "{py}");

@@ -101,6 +101,7 @@ fn dac_file_holds_the_code_for_0_2_5_and_5_amperes() {
     }
     // With an offset: raw = round(mv / scale − offset).
     t.put("out_voltage0_offset", "100\n");
+    drop(d);
     let mut d = t.started();
     d.write(2.5).unwrap();
     assert_eq!(t.get("out_voltage0_raw"), "1900\n");

@@ -166,3 +166,28 @@ fn a_mode_command_during_a_run_of_faults_is_undone_by_the_next_faulted_cycle() {
     // Faults began at cycle 5: cycles 5–11 before the command, then its own.
     assert_eq!(reasons[1].1, SafeReason::DaqFaults(12 - 5 + 1));
 }
+
+#[test]
+fn a_reading_that_is_not_finite_is_a_daq_fault_and_never_reaches_the_controller() {
+    let mut script = vec![Ok(2e-4); 10];
+    script.extend([Ok(f64::NAN), Ok(f64::INFINITY)]);
+    script.extend(vec![Ok(2e-4); 10]);
+    script.extend([Ok(f64::NAN), Ok(f64::NEG_INFINITY), Ok(f64::NAN)]);
+    let mut rig = Rig::new(script);
+    let s = rig.run(40);
+    // Ridden through on the last good reading, flagged, never stored as the position.
+    assert!(s[10].flags & flags::DAQ_FAULT != 0 && s[11].flags & flags::DAQ_FAULT != 0);
+    assert!(s
+        .iter()
+        .all(|s| s.position.is_finite() && s.current.is_finite()));
+    assert!(s[..24].iter().all(|s| s.current == 1.0), "{:?}", &s[..24]);
+    // Three in a row: the safe state, like any other fault.
+    assert!(in_safe_state(&s[24]), "{:?}", s[24]);
+    assert_eq!(
+        rig.safe_reasons(),
+        vec![(s[24].seq, SafeReason::DaqFaults(3))]
+    );
+    let published = rig.lp.shared.daq.load();
+    assert_eq!(published.non_finite, 5);
+    assert_eq!(published.faults, 5);
+}

@@ -10,7 +10,7 @@ use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 use crate::config::{Config, IioConfig};
-use crate::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
+use crate::daq::{claim, Clocking, Daq, DaqCounters, DaqError, DaqFault, EmergencyZero};
 
 /// `f_type` of sysfs (linux/magic.h): its attributes must not be truncated.
 const SYSFS_MAGIC: i64 = 0x6265_6572;
@@ -38,6 +38,8 @@ struct Open {
     /// Truncate the DAC file after each write (a regular file, not sysfs).
     truncate: bool,
     last_len: usize,
+    /// Held while the device is driven (docs/service.md, "One daemon per device").
+    _claim: File,
 }
 
 /// SPEC §6.1. Build with [`IioDaq::new`], then [`Daq::start`].
@@ -160,6 +162,62 @@ fn vanished(f: &File) -> bool {
     r != 0 || st.st_nlink == 0
 }
 
+fn is_sysfs(f: &File) -> bool {
+    // SAFETY: fstatfs on an open descriptor into a zeroed statfs.
+    let mut fs: libc::statfs = unsafe { std::mem::zeroed() };
+    unsafe { libc::fstatfs(f.as_raw_fd(), &mut fs) == 0 && fs.f_type as i64 == SYSFS_MAGIC }
+}
+
+/// Open `out_<channel>_raw` and write the code for 0 A: `round(−offset)`, which needs
+/// the channel's offset (0 if absent) but not its scale. Returns the open DAC, its
+/// path and the calibration used for the code.
+fn open_dac_at_zero(dev: &Path, channel: &str) -> Result<(File, PathBuf, ChannelScale), DaqError> {
+    let path = dev.join(format!("out_{channel}_raw"));
+    let dac = OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .map_err(|e| DaqError(format!("iio: cannot open {}: {e}", path.display())))?;
+    let offset = match find_attr(dev, "out", channel, "offset") {
+        Some(p) => read_number(&p)?,
+        None => 0.0,
+    };
+    let zero = ChannelScale { scale: 1.0, offset };
+    let mut buf = [0u8; RAW_MAX];
+    let len = format_raw((-offset).round() as i64, &mut buf);
+    let written = dac.write_at(&buf[..len], 0);
+    if !matches!(written, Ok(n) if n == len) {
+        let why = written.map_or_else(|e| e.to_string(), |n| format!("short write of {n} bytes"));
+        return Err(DaqError(format!(
+            "iio: cannot write 0 A to {}: {why}",
+            path.display()
+        )));
+    }
+    if !is_sysfs(&dac) {
+        // A regular file (a test tree): drop whatever longer text was there.
+        let _ = dac.set_len(len as u64);
+    }
+    Ok((dac, path, zero))
+}
+
+/// `msmd --zero-output` on IIO: claim the device, write the code for 0 A to its output
+/// channel, nothing else (the ADC, the name and the scales are not read, so a broken
+/// input side cannot stop it). Returns what was written where.
+pub fn zero_output(device: &Path, channel: &str) -> Result<String, DaqError> {
+    if !device.is_dir() {
+        return Err(DaqError(format!(
+            "iio: device directory {} does not exist",
+            device.display()
+        )));
+    }
+    let _claim = claim::claim_dir(device).map_err(|e| DaqError(format!("iio: {e}")))?;
+    let (_dac, path, zero) = open_dac_at_zero(device, channel)?;
+    Ok(format!(
+        "iio: wrote code {} (0 A) to {}",
+        (-zero.offset).round() as i64,
+        path.display()
+    ))
+}
+
 impl IioDaq {
     /// Nothing is opened here; [`Daq::start`] opens and calibrates.
     pub fn new(cfg: &Config) -> Self {
@@ -236,6 +294,7 @@ impl Daq for IioDaq {
                 dev.display()
             )));
         }
+        let claim = claim::claim_dir(&dev).map_err(|e| DaqError(format!("iio: {e}")))?;
         if let Some(want) = &self.cfg.name {
             let path = dev.join("name");
             let got = read_text(&path)?;
@@ -247,22 +306,16 @@ impl Daq for IioDaq {
                 )));
             }
         }
+        // The output first: whatever is wrong with the rest of the tree, the DAC is
+        // at 0 A before anything else is read (0 A needs only the DAC's offset).
+        let (dac, dac_path, _) = open_dac_at_zero(&dev, &self.cfg.current_channel)?;
         let pch = &self.cfg.position_channel;
         let cch = &self.cfg.current_channel;
         let adc_path = dev.join(format!("in_{pch}_raw"));
-        let dac_path = dev.join(format!("out_{cch}_raw"));
         let adc = File::open(&adc_path)
             .map_err(|e| DaqError(format!("iio: cannot open {}: {e}", adc_path.display())))?;
-        let dac = OpenOptions::new()
-            .write(true)
-            .open(&dac_path)
-            .map_err(|e| DaqError(format!("iio: cannot open {}: {e}", dac_path.display())))?;
         let adc_scale = channel_scale(&dev, "in", pch)?;
         let dac_scale = channel_scale(&dev, "out", cch)?;
-        // SAFETY: fstatfs on an open descriptor into a zeroed statfs.
-        let mut fs: libc::statfs = unsafe { std::mem::zeroed() };
-        let sysfs = unsafe { libc::fstatfs(dac.as_raw_fd(), &mut fs) } == 0
-            && fs.f_type as i64 == SYSFS_MAGIC;
         // The first reading must parse: a tree that cannot be read is refused now.
         let mut buf = [0u8; RAW_MAX];
         let n = adc
@@ -275,13 +328,15 @@ impl Daq for IioDaq {
                 String::from_utf8_lossy(&buf[..n]).trim()
             )));
         }
+        let truncate = !is_sysfs(&dac);
         self.open = Some(Open {
             adc,
             dac,
             adc_scale,
             dac_scale,
-            truncate: !sysfs,
+            truncate,
             last_len: usize::MAX,
+            _claim: claim,
         });
         self.write_code(0.0).map_err(|f| {
             DaqError(format!(
@@ -337,6 +392,17 @@ impl Daq for IioDaq {
 
     fn counters(&self) -> DaqCounters {
         self.counters
+    }
+
+    fn emergency_zero(&self) -> Option<EmergencyZero> {
+        let o = self.open.as_ref()?;
+        let fd = crate::rt::guard::dup_for_emergency(&o.dac).ok()?;
+        let mut buf = [0u8; RAW_MAX];
+        let len = format_raw(self.dac_code(o.dac_scale, 0.0), &mut buf);
+        Some(EmergencyZero {
+            fd,
+            bytes: buf[..len].to_vec(),
+        })
     }
 }
 

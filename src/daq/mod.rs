@@ -2,10 +2,13 @@
 //! [`Daq::start`], one [`Daq::read`] and one [`Daq::write`] per cycle, a safe state,
 //! a stop. No method called per cycle may allocate, log or lock.
 
+pub mod claim;
 pub mod emulator;
 pub mod iio;
+pub mod inject;
 pub mod mock;
 pub mod serial;
+pub mod zero;
 
 use std::fmt;
 
@@ -37,6 +40,9 @@ pub enum DaqFault {
     /// The link lost or damaged too many of its recent frames to close a loop over
     /// (`daq.serial.max_frame_loss`): the loop goes to its safe state at once.
     FrameLoss,
+    /// The backend returned a reading that is not a finite number (refused by the
+    /// loop before it reaches the filter and the PI).
+    NonFinite,
 }
 
 impl fmt::Display for DaqFault {
@@ -48,6 +54,7 @@ impl fmt::Display for DaqFault {
             DaqFault::Io(e) => write!(f, "I/O error: {}", std::io::Error::from_raw_os_error(*e)),
             DaqFault::Disconnected => f.write_str("device disconnected"),
             DaqFault::FrameLoss => f.write_str("too many frames lost (daq.serial.max_frame_loss)"),
+            DaqFault::NonFinite => f.write_str("a reading that is not a finite number"),
         }
     }
 }
@@ -72,6 +79,8 @@ pub struct DaqCounters {
     pub reconnects: u64,
     /// Cycles refused because the link lost too many frames (serial).
     pub frame_loss: u64,
+    /// Readings that were not a finite number, refused by the loop (any backend).
+    pub non_finite: u64,
 }
 
 pub trait Daq: Send {
@@ -100,6 +109,21 @@ pub trait Daq: Send {
     fn stop(&mut self);
 
     fn counters(&self) -> DaqCounters;
+
+    /// A duplicate of the output's descriptor and the bytes that, written at offset 0
+    /// with one `pwrite`, put it at 0 A — for the emergency path that runs in a
+    /// panic or a fatal signal (`rt::guard`). `None` where there is no such write:
+    /// the mock has no output, and a serial board zeroes its DAC by its own watchdog
+    /// once commands stop (docs/wiring.md).
+    fn emergency_zero(&self) -> Option<EmergencyZero> {
+        None
+    }
+}
+
+/// See [`Daq::emergency_zero`].
+pub struct EmergencyZero {
+    pub fd: std::os::fd::OwnedFd,
+    pub bytes: Vec<u8>,
 }
 
 /// The backend `cfg.daq.backend` names, built but not started: the caller calls

@@ -100,16 +100,12 @@ impl ServerContext {
         self.state.clients.load(Relaxed)
     }
 
+    /// The reference the loop runs (it publishes it each cycle), or "off".
     fn reference_description(&self) -> String {
-        let mut r = self
-            .state
-            .reference
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
         if self.shared.safe_state.load(Acquire) || self.shared.mode() == Mode::Off {
-            "off".clone_into(&mut r);
+            return "off".into();
         }
-        r.clone()
+        self.shared.reference.load().describe()
     }
 
     fn set_reference_description(&self, text: String) {

@@ -36,6 +36,8 @@ pub struct ControlLoop {
     overruns_unreported: u64,
     missed_unreported: u64,
     last_overrun_report: u64,
+    /// Readings refused as not finite (published with the backend's counters).
+    non_finite: u64,
     /// Simulation: log times are `epoch + seq·Ts` and cycle times 0, so the samples
     /// depend on nothing but the config, the seed and the commands.
     virtual_epoch_ns: Option<u64>,
@@ -86,6 +88,7 @@ impl ControlLoop {
             overruns_unreported: 0,
             missed_unreported: 0,
             last_overrun_report: 0,
+            non_finite: 0,
             virtual_epoch_ns: None,
         }
     }
@@ -131,7 +134,17 @@ impl ControlLoop {
         self.apply_commands();
         let seq = self.controller.seq();
         let mut f = 0u8;
-        match self.daq.read() {
+        // A reading that is not a finite number never reaches the filter and the PI:
+        // it is a DAQ fault like any other.
+        let reading = self.daq.read().and_then(|x| {
+            if x.is_finite() {
+                Ok(x)
+            } else {
+                self.non_finite += 1;
+                Err(DaqFault::NonFinite)
+            }
+        });
+        match reading {
             Ok(x) => {
                 if self.consecutive_faults > 0 {
                     let faults = self.consecutive_faults;
@@ -225,7 +238,11 @@ impl ControlLoop {
             .store(self.consecutive_faults, Relaxed);
         sh.wake_latency.record(wake_latency_ns);
         sh.cycle_time.record(cycle_ns);
-        sh.daq.store(&self.daq.counters());
+        let mut counters = self.daq.counters();
+        counters.non_finite = self.non_finite;
+        counters.faults += self.non_finite;
+        sh.daq.store(&counters);
+        sh.reference.store(self.controller.reference());
         sh.cycles.store(s.seq + 1, Release);
     }
 
@@ -345,6 +362,9 @@ pub fn spawn(
             if let Err(e) = lp.daq.start() {
                 let _ = tx.send(Err(format!("DAQ {} failed to start: {e}", lp.daq.name())));
                 return;
+            }
+            if let Some(z) = lp.daq.emergency_zero() {
+                super::guard::EmergencyOutput::arm(z.fd, &z.bytes);
             }
             let _ = lp.shared.realtime.set(report.info);
             let _ = tx.send(Ok(report));

@@ -3,6 +3,7 @@
 
 pub mod clock;
 pub mod control_loop;
+pub mod guard;
 pub mod setup;
 pub mod shared;
 pub mod stats;

@@ -2,7 +2,7 @@
 //! atomics: the control thread never locks. Plus the command path into the loop.
 
 use super::stats::Histogram;
-use crate::control::{Command, Mode};
+use crate::control::{Command, Mode, Reference};
 use crate::daq::DaqCounters;
 use crate::sample::Sample;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, AtomicU8, Ordering::*};
@@ -89,7 +89,7 @@ impl SampleCell {
 /// DAQ counters as atomics.
 #[derive(Default)]
 pub struct DaqCells {
-    cells: [AtomicU64; 10],
+    cells: [AtomicU64; 11],
 }
 
 impl DaqCells {
@@ -105,6 +105,7 @@ impl DaqCells {
             c.over_range,
             c.reconnects,
             c.frame_loss,
+            c.non_finite,
         ];
         for (a, b) in self.cells.iter().zip(v) {
             a.store(b, Relaxed);
@@ -124,6 +125,104 @@ impl DaqCells {
             over_range: v[7],
             reconnects: v[8],
             frame_loss: v[9],
+            non_finite: v[10],
+        }
+    }
+}
+
+/// The reference in force, behind a seqlock (single writer: the control thread), so
+/// `status` shows what the loop runs — also a reference from the config at start.
+#[derive(Default)]
+pub struct ReferenceCell {
+    version: AtomicU64,
+    words: [AtomicU64; 6],
+}
+
+impl ReferenceCell {
+    #[inline]
+    pub fn store(&self, r: &Reference) {
+        let none = f64::NAN;
+        let (kind, v): (u64, [f64; 5]) = match *r {
+            Reference::Step { value } => (0, [value, 0.0, 0.0, 0.0, 0.0]),
+            Reference::Ramp { value, rate } => (1, [value, rate, 0.0, 0.0, 0.0]),
+            Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => (
+                2,
+                [offset, amplitude, frequency, cycles.unwrap_or(none), 0.0],
+            ),
+            Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => (
+                3,
+                [offset, amplitude, frequency, cycles.unwrap_or(none), 0.0],
+            ),
+            Reference::Chirp {
+                offset,
+                amplitude,
+                f0,
+                f1,
+                duration,
+            } => (4, [offset, amplitude, f0, f1, duration]),
+            Reference::Hold => (5, [0.0; 5]),
+        };
+        let ver = self.version.load(Relaxed);
+        self.version.store(ver.wrapping_add(1), Relaxed);
+        std::sync::atomic::fence(Release);
+        self.words[0].store(kind, Relaxed);
+        for (a, x) in self.words[1..].iter().zip(v) {
+            a.store(x.to_bits(), Relaxed);
+        }
+        self.version.store(ver.wrapping_add(2), Release);
+    }
+
+    pub fn load(&self) -> Reference {
+        loop {
+            let v0 = self.version.load(Acquire);
+            if v0 % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let w: [u64; 6] = std::array::from_fn(|i| self.words[i].load(Relaxed));
+            std::sync::atomic::fence(Acquire);
+            if self.version.load(Relaxed) != v0 {
+                continue;
+            }
+            let f = |i: usize| f64::from_bits(w[i]);
+            let cycles = |i: usize| Some(f(i)).filter(|c| !c.is_nan());
+            return match w[0] {
+                0 => Reference::Step { value: f(1) },
+                1 => Reference::Ramp {
+                    value: f(1),
+                    rate: f(2),
+                },
+                2 => Reference::Sine {
+                    offset: f(1),
+                    amplitude: f(2),
+                    frequency: f(3),
+                    cycles: cycles(4),
+                },
+                3 => Reference::Triangle {
+                    offset: f(1),
+                    amplitude: f(2),
+                    frequency: f(3),
+                    cycles: cycles(4),
+                },
+                4 => Reference::Chirp {
+                    offset: f(1),
+                    amplitude: f(2),
+                    f0: f(3),
+                    f1: f(4),
+                    duration: f(5),
+                },
+                _ => Reference::Hold,
+            };
         }
     }
 }
@@ -147,6 +246,8 @@ pub struct LoopShared {
     pub wake_latency: Histogram,
     pub cycle_time: Histogram,
     pub daq: DaqCells,
+    /// The reference the controller runs.
+    pub reference: ReferenceCell,
     pub realtime: OnceLock<RealtimeInfo>,
 }
 
@@ -167,6 +268,7 @@ impl LoopShared {
             wake_latency: Histogram::new(),
             cycle_time: Histogram::new(),
             daq: DaqCells::default(),
+            reference: ReferenceCell::default(),
             realtime: OnceLock::new(),
         }
     }

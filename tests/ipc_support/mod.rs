@@ -306,6 +306,7 @@ fn control_thread(
             log_time_ns: 0,
         };
         shared.last.store(&s);
+        shared.reference.store(ctl.reference());
         shared.mode.store(ctl.mode() as u8, SeqCst);
         let _ = live.send(s);
         shared.cycle_time.record(woke.elapsed().as_nanos() as u64);

@@ -34,7 +34,7 @@ use super::framing::{encode_frame, Decoder, Event, MAX_FRAME, MAX_PAYLOAD};
 use super::link::{loss_limit, LinkQuality};
 use super::protocol::{status, DeviceMsg, HostMsg, PROTOCOL_VERSION};
 use crate::config::{Config, SerialConfig};
-use crate::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
+use crate::daq::{claim, Clocking, Daq, DaqCounters, DaqError, DaqFault};
 
 /// Budget of the HELLO/HELLO_ACK exchange at [`Daq::start`] (a USB device may take a
 /// moment to answer after the port opens). Reconnections use `timeout_ms` instead.
@@ -155,6 +155,7 @@ impl SerialDaq {
             .timeout(self.timeout)
             .open_native()
             .map_err(|e| format!("cannot open serial port {path}: {e}"))?;
+        claim::claim_fd(&port, &self.cfg.port).map_err(|e| format!("serial: {e}"))?;
         let _ = port.clear(ClearBuffer::All);
         self.fd = port.as_raw_fd();
         self.port = Some(port);
@@ -417,6 +418,84 @@ impl SerialDaq {
         self.counters.faults += 1;
         Err(DaqFault::Disconnected)
     }
+}
+
+/// `msmd --zero-output` on serial: open the port, claim it, send COMMAND with the
+/// code for 0 A and STOP (on which the board sets its DAC to 0, docs/wiring.md), and
+/// wait briefly for STOP_ACK. No handshake: a board in any state takes STOP.
+pub fn zero_output(
+    port_path: &std::path::Path,
+    baud: u32,
+    current_offset: f64,
+) -> Result<String, DaqError> {
+    let path = port_path.display().to_string();
+    let port = serialport::new(path.as_str(), baud)
+        .timeout(STOP_ACK_TIMEOUT)
+        .open_native()
+        .map_err(|e| DaqError(format!("serial: cannot open serial port {path}: {e}")))?;
+    claim::claim_fd(&port, port_path).map_err(|e| DaqError(format!("serial: {e}")))?;
+    let fd = port.as_raw_fd();
+    let zero = (-current_offset).round().clamp(0.0, u16::MAX as f64) as u16;
+    for msg in [HostMsg::Command { seq: 0, dac: zero }, HostMsg::Stop] {
+        let mut payload = [0u8; MAX_PAYLOAD];
+        let n = msg.encode(&mut payload);
+        let mut frame = [0u8; MAX_FRAME];
+        let len = encode_frame(&payload[..n], &mut frame)
+            .map_err(|e| DaqError(format!("serial: cannot frame {msg:?}: {e:?}")))?;
+        write_all_fd(fd, &frame[..len])
+            .map_err(|e| DaqError(format!("serial: writing {msg:?} to {path} failed: {e}")))?;
+    }
+    let deadline = Instant::now() + STOP_ACK_TIMEOUT * 2;
+    let mut decoder = Decoder::new();
+    let mut buf = [0u8; 256];
+    while Instant::now() < deadline {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one pollfd on the open port.
+        let r = unsafe { libc::poll(&mut pfd, 1, left.as_millis().max(1) as libc::c_int) };
+        if r <= 0 {
+            continue;
+        }
+        // SAFETY: reading into a stack buffer of its length from the open port.
+        let n = unsafe { libc::read(fd, buf.as_mut_ptr() as *mut libc::c_void, buf.len()) };
+        if n <= 0 {
+            break;
+        }
+        for &b in &buf[..n as usize] {
+            if let Event::Frame = decoder.push(b) {
+                if let Ok(DeviceMsg::StopAck) = DeviceMsg::parse(decoder.payload()) {
+                    return Ok(format!(
+                        "serial: sent COMMAND code {zero} (0 A) and STOP to {path}; the board acknowledged"
+                    ));
+                }
+            }
+        }
+    }
+    Ok(format!(
+        "serial: sent COMMAND code {zero} (0 A) and STOP to {path}; no STOP_ACK within {} ms \
+         (the board's own watchdog zeroes its DAC when commands stop)",
+        (STOP_ACK_TIMEOUT * 2).as_millis()
+    ))
+}
+
+fn write_all_fd(fd: RawFd, mut bytes: &[u8]) -> std::io::Result<()> {
+    while !bytes.is_empty() {
+        // SAFETY: writing from a live slice of its length to an open descriptor.
+        let r = unsafe { libc::write(fd, bytes.as_ptr() as *const libc::c_void, bytes.len()) };
+        if r > 0 {
+            bytes = &bytes[r as usize..];
+            continue;
+        }
+        let e = std::io::Error::last_os_error();
+        if !matches!(e.raw_os_error(), Some(libc::EINTR) | Some(libc::EAGAIN)) {
+            return Err(e);
+        }
+    }
+    Ok(())
 }
 
 impl Daq for SerialDaq {

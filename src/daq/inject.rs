@@ -1,0 +1,86 @@
+//! Fault injection for the daemon's own tests of its exit paths (docs/service.md,
+//! "How msmd ends"): `MSMD_FAULT_INJECT=panic-control:N` wraps the configured
+//! backend so that the control thread panics in its N-th read, the way a bug in a
+//! backend or in the controller would. Nothing is wrapped unless the variable is set.
+
+use super::{Clocking, Daq, DaqCounters, DaqError, DaqFault, EmergencyZero};
+
+/// The configured backend, panicking in its `reads`-th read.
+pub struct PanicOnRead {
+    inner: Box<dyn Daq>,
+    reads_left: u64,
+}
+
+impl PanicOnRead {
+    pub fn new(inner: Box<dyn Daq>, reads: u64) -> Self {
+        Self {
+            inner,
+            reads_left: reads.max(1),
+        }
+    }
+}
+
+impl Daq for PanicOnRead {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+    fn clocking(&self) -> Clocking {
+        self.inner.clocking()
+    }
+    fn safe_after_faults(&self) -> u32 {
+        self.inner.safe_after_faults()
+    }
+    fn start(&mut self) -> Result<(), DaqError> {
+        self.inner.start()
+    }
+    fn read(&mut self) -> Result<f64, DaqFault> {
+        self.reads_left -= 1;
+        if self.reads_left == 0 {
+            panic!("injected fault: panic in the control thread (MSMD_FAULT_INJECT)");
+        }
+        self.inner.read()
+    }
+    fn write(&mut self, current: f64) -> Result<(), DaqFault> {
+        self.inner.write(current)
+    }
+    fn safe(&mut self) {
+        self.inner.safe()
+    }
+    fn stop(&mut self) {
+        self.inner.stop()
+    }
+    fn counters(&self) -> DaqCounters {
+        self.inner.counters()
+    }
+    fn emergency_zero(&self) -> Option<EmergencyZero> {
+        self.inner.emergency_zero()
+    }
+}
+
+/// What `MSMD_FAULT_INJECT` asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Injection {
+    /// Panic in the control thread at its N-th DAQ read.
+    PanicControl(u64),
+    /// Panic in a task of the socket server's runtime after N ms.
+    PanicServer(u64),
+}
+
+impl Injection {
+    /// Parse `panic-control:N` or `panic-server:MS`.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let (kind, n) = text.split_once(':').ok_or_else(|| {
+            format!("MSMD_FAULT_INJECT=`{text}`: expected panic-control:N or panic-server:MS")
+        })?;
+        let n: u64 = n
+            .parse()
+            .map_err(|_| format!("MSMD_FAULT_INJECT=`{text}`: `{n}` is not a whole number"))?;
+        match kind {
+            "panic-control" => Ok(Injection::PanicControl(n)),
+            "panic-server" => Ok(Injection::PanicServer(n)),
+            other => Err(format!(
+                "MSMD_FAULT_INJECT=`{text}`: unknown fault `{other}` (panic-control, panic-server)"
+            )),
+        }
+    }
+}

@@ -1,0 +1,360 @@
+//! Every way the real `msmd` process ends leaves the output at 0 A: the catchable
+//! terminating signals, panics in any thread, config errors found late, a refused
+//! start, `--zero-output` with a broken input side, and a second daemon on a device
+//! that another one owns. The output is an IIO DAC in a temporary sysfs-like tree,
+//! so "0 A" is the text of `out_voltage0_raw`.
+
+mod common;
+
+use common::Daemon;
+use msmd::log::reader::LogReader;
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The DAC code of 2 A in the test tree: scale 1 mV/LSB, amplifier 5e-4 A/mV.
+const CODE_2A: i64 = 4000;
+
+fn iio_tree(dir: &Path) -> PathBuf {
+    let dev = dir.join("iio:device0");
+    std::fs::create_dir_all(&dev).unwrap();
+    for (f, v) in [
+        ("name", "msm-test\n"),
+        ("in_voltage0_raw", "1000\n"),
+        ("in_voltage0_scale", "1.0\n"),
+        ("out_voltage0_raw", "0\n"),
+        ("out_voltage0_scale", "1.0\n"),
+    ] {
+        std::fs::write(dev.join(f), v).unwrap();
+    }
+    dev
+}
+
+/// IIO backend, mode current, 2 A from the start.
+fn energized(dev: &Path) -> String {
+    format!(
+        "[daq]\nbackend = \"iio\"\n[daq.iio]\ndevice = \"{}\"\nname = \"msm-test\"\n\
+         [control]\nmode = \"current\"\nreference = \"step:value=2A\"\n",
+        dev.display()
+    )
+}
+
+fn dac(dev: &Path) -> i64 {
+    let text = std::fs::read_to_string(dev.join("out_voltage0_raw")).unwrap();
+    text.trim()
+        .parse()
+        .unwrap_or_else(|_| panic!("DAC holds {text:?}"))
+}
+
+fn wait_for_dac(dev: &Path, code: i64) {
+    let t = Instant::now();
+    while dac(dev) != code {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "the DAC never reached {code}: {}",
+            dac(dev)
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// A test config with `extra` (sections merged as `Daemon` does it).
+fn write_config(dir: &Path, extra: &str) -> PathBuf {
+    let socket = dir.join("msmd.sock");
+    let logs = dir.join("logs");
+    let text = format!(
+        "[socket]\npath = \"{}\"\n[log]\ndir = \"{}\"\nflush_ms = 200\n{extra}",
+        socket.display(),
+        logs.display()
+    );
+    let path = dir.join("msmd.toml");
+    std::fs::write(&path, merge(&text)).unwrap();
+    path
+}
+
+/// Join repeated section headers (a later `[control]` continues the first).
+fn merge(text: &str) -> String {
+    let mut sections: Vec<(String, Vec<String>)> = vec![(String::new(), vec![])];
+    for line in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
+        if line.starts_with('[') {
+            if !sections.iter().any(|(h, _)| h == line) {
+                sections.push((line.to_string(), vec![]));
+            }
+            let i = sections.iter().position(|(h, _)| h == line).unwrap();
+            let s = sections.remove(i);
+            sections.push(s);
+        } else {
+            sections.last_mut().unwrap().1.push(line.to_string());
+        }
+    }
+    sections
+        .into_iter()
+        .map(|(h, l)| format!("{h}\n{}\n", l.join("\n")))
+        .collect()
+}
+
+fn msmd(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_msmd"));
+    c.args(args).stdin(Stdio::null());
+    c
+}
+
+/// Run to completion with a generous bound; (exit code, stderr).
+fn run_to_end(mut c: Command) -> (Option<i32>, String) {
+    let mut child = c
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let t = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return (s.code(), err);
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "msmd did not exit");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn finished_log(d: &Daemon) -> PathBuf {
+    let logs = d.logs();
+    assert_eq!(logs.len(), 1, "{logs:?}");
+    let info = LogReader::open(&logs[0]).unwrap();
+    let last = info.samples().last().unwrap().unwrap();
+    assert_eq!(last.current, 0.0, "the last logged cycle is at 0 A");
+    logs[0].clone()
+}
+
+#[test]
+fn every_catchable_terminating_signal_takes_the_sigterm_path() {
+    let rtmin = libc::SIGRTMIN();
+    for (name, sig) in [
+        ("SIGHUP", libc::SIGHUP),
+        ("SIGQUIT", libc::SIGQUIT),
+        ("SIGUSR1", libc::SIGUSR1),
+        ("SIGUSR2", libc::SIGUSR2),
+        ("SIGALRM", libc::SIGALRM),
+        ("SIGPWR", libc::SIGPWR),
+        ("SIGXCPU", libc::SIGXCPU),
+        ("SIGRTMIN+3", rtmin + 3),
+        ("SIGINT", libc::SIGINT),
+        ("SIGTERM", libc::SIGTERM),
+    ] {
+        let root = tempfile::tempdir().unwrap();
+        let dev = iio_tree(root.path());
+        let mut d = Daemon::start(&energized(&dev));
+        wait_for_dac(&dev, CODE_2A);
+        d.signal(sig);
+        let (code, err) = d.wait();
+        assert_eq!(code, Some(0), "{name}: {err}");
+        assert_eq!(dac(&dev), 0, "{name}: the DAC is not at 0 A\n{err}");
+        assert!(
+            !d.socket.exists(),
+            "{name}: the socket file was left behind"
+        );
+        assert!(
+            err.contains(name),
+            "{name}: the journal does not say why\n{err}"
+        );
+        finished_log(&d);
+    }
+}
+
+#[test]
+fn a_panic_in_the_control_thread_ends_at_zero_amps_and_exits_non_zero() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    let cfg = write_config(root.path(), &energized(&dev));
+    // 2000 reads: one second at 2 A, then the control thread panics.
+    let mut c = msmd(&["--config", cfg.to_str().unwrap()]);
+    c.env("MSMD_FAULT_INJECT", "panic-control:2000");
+    let (code, err) = run_to_end(c);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("panicked"), "{err}");
+    assert!(err.contains("msmd-control"), "names the thread: {err}");
+    assert_eq!(dac(&dev), 0, "{err}");
+    assert!(!root.path().join("msmd.sock").exists());
+    // The log of the run is complete up to the panic and readable.
+    let logs: Vec<_> = std::fs::read_dir(root.path().join("logs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(logs.len(), 1);
+    let n = LogReader::open(&logs[0]).unwrap().samples().count();
+    assert!(n > 1000, "{n} samples");
+}
+
+#[test]
+fn a_panic_in_a_server_task_stops_the_loop_at_zero_amps_and_exits_non_zero() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    let cfg = write_config(root.path(), &energized(&dev));
+    let mut c = msmd(&["--config", cfg.to_str().unwrap()]);
+    c.env("MSMD_FAULT_INJECT", "panic-server:800");
+    let (code, err) = run_to_end(c);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("panicked"), "{err}");
+    assert_eq!(dac(&dev), 0, "{err}");
+    assert!(!root.path().join("msmd.sock").exists());
+    let logs: Vec<_> = std::fs::read_dir(root.path().join("logs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    let last = LogReader::open(&logs[0])
+        .unwrap()
+        .samples()
+        .last()
+        .unwrap()
+        .unwrap();
+    assert_eq!(last.current, 0.0, "the orderly last cycle ran");
+}
+
+#[test]
+fn a_config_error_found_late_is_refused_before_anything_runs_and_leaves_zero_amps() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    // As a killed predecessor would have left it.
+    std::fs::write(dev.join("out_voltage0_raw"), format!("{CODE_2A}\n")).unwrap();
+    let cfg = write_config(
+        root.path(),
+        &format!(
+            "{}[socket]\nreadonly_group = \"no-such-group\"\n",
+            energized(&dev)
+        ),
+    );
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap(), "--check-config"]));
+    assert_eq!(code, Some(1), "--check-config accepts it: {err}");
+    assert!(err.contains("no-such-group"), "{err}");
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap()]));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("no-such-group"), "{err}");
+    assert_eq!(dac(&dev), 0, "a refused start leaves 0 A: {err}");
+    assert!(!root.path().join("msmd.sock").exists());
+}
+
+#[test]
+fn a_refused_start_with_a_broken_adc_leaves_zero_amps() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    std::fs::write(dev.join("out_voltage0_raw"), format!("{CODE_2A}\n")).unwrap();
+    std::fs::write(dev.join("in_voltage0_raw"), "garbage\n").unwrap();
+    let cfg = write_config(root.path(), &energized(&dev));
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap()]));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("garbage"), "{err}");
+    assert_eq!(dac(&dev), 0, "{err}");
+}
+
+#[test]
+fn zero_output_needs_only_the_output_channel() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    // Everything but the output is broken, and the config has an unknown key.
+    std::fs::write(dev.join("in_voltage0_raw"), "garbage\n").unwrap();
+    std::fs::remove_file(dev.join("in_voltage0_scale")).unwrap();
+    std::fs::remove_file(dev.join("out_voltage0_scale")).unwrap();
+    std::fs::write(dev.join("name"), "another-name\n").unwrap();
+    std::fs::write(dev.join("out_voltage0_offset"), "-12\n").unwrap();
+    let cfg = write_config(
+        root.path(),
+        &format!("{}[control]\nno_such_key = 1\n", energized(&dev)),
+    );
+    std::fs::write(dev.join("out_voltage0_raw"), format!("{CODE_2A}\n")).unwrap();
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap(), "--zero-output"]));
+    assert_eq!(code, Some(0), "{err}");
+    // 0 A is the code −offset.
+    assert_eq!(dac(&dev), 12, "{err}");
+    assert!(
+        err.contains("no_such_key"),
+        "reports the config error: {err}"
+    );
+    assert!(
+        err.contains("wrote code 12 (0 A)") && err.contains("out_voltage0_raw"),
+        "says what it did: {err}"
+    );
+}
+
+#[test]
+fn zero_output_on_serial_sends_stop_and_the_board_acknowledges() {
+    let root = tempfile::tempdir().unwrap();
+    let link = root.path().join("board");
+    let mut emu = Command::new(env!("CARGO_BIN_EXE_msmctl"))
+        .args(["emulate", "serial", "--link"])
+        .arg(&link)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(emu.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.starts_with("/dev/pts/"), "{line:?}");
+    let cfg = write_config(
+        root.path(),
+        &format!(
+            "[daq]\nbackend = \"serial\"\n[daq.serial]\nport = \"{}\"\n",
+            link.display()
+        ),
+    );
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap(), "--zero-output"]));
+    let _ = emu.kill();
+    let _ = emu.wait();
+    assert_eq!(code, Some(0), "{err}");
+    assert!(
+        err.contains("STOP") && err.contains("acknowledged"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_second_daemon_on_the_same_device_is_refused_and_leaves_the_first_ones_output_alone() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    let mut first = Daemon::start(&energized(&dev));
+    wait_for_dac(&dev, CODE_2A);
+    // Freeze the first daemon (it keeps its claim) so that any write by the second
+    // one would stay visible in the DAC file.
+    first.signal(libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(dac(&dev), CODE_2A);
+    let other = tempfile::tempdir().unwrap();
+    let cfg = write_config(other.path(), &energized(&dev));
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap()]));
+    assert_eq!(code, Some(1), "a second daemon ran: {err}");
+    assert!(err.contains("in use by another process"), "{err}");
+    assert!(err.contains("left the output alone"), "{err}");
+    assert_eq!(dac(&dev), CODE_2A, "the refused daemon touched the output");
+    // Its ExecStopPost does not zero the running daemon's output either.
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap(), "--zero-output"]));
+    assert_eq!(code, Some(0), "{err}");
+    assert!(err.contains("left the output alone"), "{err}");
+    assert_eq!(dac(&dev), CODE_2A);
+    first.signal(libc::SIGCONT);
+    let (code, err) = first.terminate();
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(dac(&dev), 0);
+    // Once the owner is gone, the safety net does its job.
+    std::fs::write(dev.join("out_voltage0_raw"), format!("{CODE_2A}\n")).unwrap();
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap(), "--zero-output"]));
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(dac(&dev), 0, "{err}");
+}
+
+#[test]
+fn status_shows_the_reference_the_loop_runs_also_from_the_config() {
+    let d = Daemon::start(
+        "[control]\nmode = \"2dof\"\nreference = \"sine:offset=200um,amplitude=100um,frequency=1Hz\"\n",
+    );
+    let s = d.req(r#"{"cmd":"status"}"#);
+    let r = s["reference"].as_str().unwrap();
+    assert!(r.starts_with("sine"), "{s}");
+}
