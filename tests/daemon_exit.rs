@@ -147,6 +147,9 @@ fn every_catchable_terminating_signal_takes_the_sigterm_path() {
         ("SIGRTMIN+3", rtmin + 3),
         ("SIGINT", libc::SIGINT),
         ("SIGTERM", libc::SIGTERM),
+        // Fault signals sent with kill by another process are requests too.
+        ("SIGSEGV", libc::SIGSEGV),
+        ("SIGABRT", libc::SIGABRT),
     ] {
         let root = tempfile::tempdir().unwrap();
         let dev = iio_tree(root.path());
@@ -163,6 +166,10 @@ fn every_catchable_terminating_signal_takes_the_sigterm_path() {
         assert!(
             err.contains(name),
             "{name}: the journal does not say why\n{err}"
+        );
+        assert!(
+            !err.contains('\x1b'),
+            "{name}: ANSI codes in a journal that is not a terminal\n{err}"
         );
         finished_log(&d);
     }

@@ -117,6 +117,9 @@ pub struct Signals {
 
 static CAUSE: Mutex<Option<StopCause>> = Mutex::new(None);
 static PANICKED: AtomicBool = AtomicBool::new(false);
+/// A fault signal sent by another process, turned into a stop request (named in the
+/// journal instead of the SIGTERM that carries it).
+static FORWARDED: AtomicI32 = AtomicI32::new(0);
 static INSTALLED: OnceLock<()> = OnceLock::new();
 
 /// Every catchable signal whose default action terminates the process (without a
@@ -199,6 +202,8 @@ impl Signals {
                 } else {
                     None
                 };
+                let forwarded = FORWARDED.swap(0, AcqRel);
+                let n = if n == libc::SIGTERM && forwarded != 0 { forwarded } else { n };
                 let cause = cause.unwrap_or_else(|| StopCause::Signal(signal_name(n)));
                 if r.swap(true, AcqRel) {
                     tracing::warn!(signal = signal_name(n), "already stopping");
@@ -301,6 +306,7 @@ extern "C" fn on_fault(sig: libc::c_int, info: *mut libc::siginfo_t, _ctx: *mut 
         (code == libc::SI_USER || code == libc::SI_QUEUE) && pid != unsafe { libc::getpid() };
     if from_elsewhere {
         // `kill -SEGV` and friends from another process: a stop request.
+        FORWARDED.store(sig, Release);
         request_stop();
         return;
     }
