@@ -5,6 +5,7 @@
 //! (finished or not) chunk by chunk, and [`recover::recover`] completes a crashed file.
 
 pub mod info;
+pub mod journal;
 pub mod reader;
 pub mod recorder;
 mod records;

@@ -6,6 +6,7 @@
 //! error (disk full, …) only stops recording — the thread keeps draining and counts
 //! what is lost until a `record start` opens a new file.
 
+use super::journal::Journal;
 use super::schema::Level;
 use super::writer::McapLog;
 use super::{LogError, LogMeta, RecordAction, RecorderControl, RecorderStatus};
@@ -143,6 +144,7 @@ pub fn spawn(
         error: None,
         last_sample: None,
         ctl: ctl.clone(),
+        journal: Journal::default(),
     };
     if let Some(log) = w.log.as_mut() {
         let msg = format!(
@@ -153,6 +155,7 @@ pub fn spawn(
         if let Err(e) = log.write_note(Level::Info, &msg, now_ns()) {
             return Err(std::io::Error::other(e.to_string()));
         }
+        w.journal.file_opened(log.path(), None);
     }
     w.publish();
     let thread = std::thread::Builder::new()
@@ -252,6 +255,8 @@ struct Worker {
     /// (seq, log_time) of the latest sample, to stamp events.
     last_sample: Option<(u64, u64)>,
     ctl: Arc<Ctl>,
+    /// What reaches the operator's journal.
+    journal: Journal,
 }
 
 impl Worker {
@@ -338,6 +343,7 @@ impl Worker {
     }
 
     fn event(&mut self, ev: &LoopEvent) {
+        self.journal.event(ev);
         let Some(log) = self.log.as_mut() else { return };
         let seq = crate::log::schema::event_seq(ev);
         let t = match self.last_sample {
@@ -360,7 +366,9 @@ impl Worker {
 
     /// A write failed: stop recording, count the samples not known to be on disk.
     fn fail(&mut self, e: LogError) {
-        self.error = Some(format!("recording stopped: {e}"));
+        let msg = format!("recording stopped: {e}");
+        self.journal.recorder_failed(&msg);
+        self.error = Some(msg);
         self.dirty = false;
         if let Some(log) = self.log.take() {
             let a = log.abandon();
@@ -379,15 +387,18 @@ impl Worker {
         self.last_flush = Instant::now();
     }
 
-    fn open(&mut self, note: String) -> Reply {
+    fn open(&mut self, note: String, previous: Option<&std::path::Path>) -> Reply {
         match create_in(&self.dir, &self.meta) {
             Ok(mut log) => {
                 let path = log.path().to_path_buf();
                 if let Err(e) = log.write_note(Level::Info, &note, now_ns()) {
                     let msg = e.to_string();
                     self.error = Some(format!("recording stopped: {msg}"));
+                    self.journal
+                        .recorder_failed(&format!("recording stopped: {msg}"));
                     return Err(msg);
                 }
+                self.journal.file_opened(&path, previous);
                 self.log = Some(log);
                 self.dirty = true;
                 self.error = None;
@@ -397,6 +408,8 @@ impl Worker {
             Err(e) => {
                 let msg = e.to_string();
                 self.error = Some(format!("recording stopped: {msg}"));
+                self.journal
+                    .recorder_failed(&format!("recording stopped: {msg}"));
                 Err(msg)
             }
         }
@@ -421,6 +434,8 @@ impl Worker {
                 self.dropped += samples - durable;
                 let msg = e.to_string();
                 self.error = Some(format!("recording stopped: {msg}"));
+                self.journal
+                    .recorder_failed(&format!("recording stopped: {msg}"));
                 Err(msg)
             }
         }
@@ -432,7 +447,7 @@ impl Worker {
             Some(p) => format!("recording continues from {}", p.display()),
             None => "recording".into(),
         };
-        self.open(note)
+        self.open(note, prev.as_deref())
     }
 
     fn request(&mut self, action: RecordAction) -> Reply {
@@ -446,12 +461,15 @@ impl Worker {
                         None => "recording started".into(),
                     };
                     self.want = true;
-                    self.open(note)
+                    self.open(note, None)
                 }
             }
             RecordAction::Stop => {
                 self.want = false;
-                self.close().map(|_| None)
+                self.close().map(|closed| {
+                    self.journal.stopped_recording(closed.as_deref());
+                    None
+                })
             }
             RecordAction::Rotate => {
                 if self.log.is_some() {

@@ -203,7 +203,11 @@ impl Signals {
                     None
                 };
                 let forwarded = FORWARDED.swap(0, AcqRel);
-                let n = if n == libc::SIGTERM && forwarded != 0 { forwarded } else { n };
+                let n = if n == libc::SIGTERM && forwarded != 0 {
+                    forwarded
+                } else {
+                    n
+                };
                 let cause = cause.unwrap_or_else(|| StopCause::Signal(signal_name(n)));
                 if r.swap(true, AcqRel) {
                     tracing::warn!(signal = signal_name(n), "already stopping");
