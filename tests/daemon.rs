@@ -223,3 +223,22 @@ fn bad_config_is_refused_with_the_key_named() {
         assert!(err.contains(key), "{key}: {err}");
     }
 }
+
+#[test]
+fn status_says_the_own_timer_drives_the_loop_and_measures_its_rate() {
+    let d = Daemon::start("");
+    let t = Instant::now();
+    let lp = loop {
+        let s = d.req(r#"{"cmd":"status"}"#);
+        if s["loop"]["measured_rate_hz"].is_f64() {
+            break s["loop"].clone();
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "{s}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(lp["clock"], "timer", "{lp}");
+    let r = lp["measured_rate_hz"].as_f64().unwrap();
+    // Overruns skip periods; a loaded machine loses a few, never gains.
+    assert!(r > 1800.0 && r < 2001.0, "{lp}");
+    assert!(lp["wake_latency_us"]["p99"].is_f64(), "{lp}");
+}

@@ -289,3 +289,37 @@ fn thirty_percent_corrupt_frames_end_in_the_safe_state_within_10_ms() {
         .iter()
         .all(|s| s.current == 0.0 && s.mode == 0));
 }
+
+#[test]
+fn status_says_the_device_drives_the_loop_in_lockstep_and_has_no_wake_latency() {
+    let dir = tempfile::tempdir().unwrap();
+    let link: PathBuf = dir.path().join("tty");
+    let _emu = emulator(&link, &[]);
+    let mut d = Daemon::start(&config(&link));
+    // A whole second of cycles before the rate is measured.
+    let t = Instant::now();
+    let status = loop {
+        let s = d.req(r#"{"cmd":"status"}"#);
+        if s["loop"]["measured_rate_hz"].is_f64() {
+            break s;
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "{s}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let lp = &status["loop"];
+    let measured = lp["measured_rate_hz"].as_f64().unwrap();
+    assert!(measured > 2500.0, "lockstep runs faster than 2 kHz: {lp}");
+    assert_eq!(lp["clock"], "lockstep", "{lp}");
+    assert!(lp["wake_latency_us"].is_null(), "no wake latency: {lp}");
+    assert_eq!(lp["rate_hz"], 2000.0, "the nominal rate stays: {lp}");
+    let out = msmctl(&["--socket", d.socket.to_str().unwrap(), "status"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("lockstep") && text.contains("Hz measured"),
+        "{text}"
+    );
+    assert!(text.contains("wake      n/a"), "{text}");
+    let (code, err) = d.terminate();
+    assert_eq!(code, Some(0), "{err}");
+}

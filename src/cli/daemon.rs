@@ -434,16 +434,13 @@ fn format_stats(s: &Value) -> String {
         ));
     }
     line(format!(
-        "loop        {} Hz, {} cycles, {} overruns, {} missed periods",
-        num(lp, &["rate_hz"]),
+        "loop        {}, {} cycles, {} overruns, {} missed periods",
+        clock_text(lp),
         lp["cycles"],
         lp["overruns"],
         lp["missed_periods"]
     ));
-    line(format!(
-        "  wake      {}",
-        percentiles(&lp["wake_latency_us"])
-    ));
+    line(format!("  wake      {}", wake_text(lp)));
     line(format!("  cycle     {}", percentiles(&lp["cycle_time_us"])));
     let file = log["file"].as_str().unwrap_or("-");
     line(format!(
@@ -543,16 +540,49 @@ fn flag_text(flags: u8) -> String {
 
 fn loop_text(s: &Value) -> String {
     let lp = &s["loop"];
+    let wake = if lp["wake_latency_us"].is_object() {
+        format!(
+            "wake p99 {:.1} us max {:.1} us",
+            num(lp, &["wake_latency_us", "p99"]),
+            num(lp, &["wake_latency_us", "max"])
+        )
+    } else {
+        "wake n/a".to_string()
+    };
     format!(
-        "loop {} cycles, {} overruns | wake p99 {:.1} us max {:.1} us | cycle p99 {:.1} us | log {} samples, {} dropped",
+        "loop {} | {} cycles, {} overruns | {wake} | cycle p99 {:.1} us | log {} samples, {} dropped",
+        clock_text(lp),
         lp["cycles"],
         lp["overruns"],
-        num(lp, &["wake_latency_us", "p99"]),
-        num(lp, &["wake_latency_us", "max"]),
         num(lp, &["cycle_time_us", "p99"]),
         s["log"]["samples"],
         s["log"]["dropped"],
     )
+}
+
+/// Which clock drives the loop and the rate it really runs at.
+fn clock_text(lp: &Value) -> String {
+    let nominal = num(lp, &["rate_hz"]);
+    let measured = match lp["measured_rate_hz"].as_f64() {
+        Some(r) => format!("{r:.0} Hz measured"),
+        None => "rate not measured yet".to_string(),
+    };
+    match lp["clock"].as_str() {
+        Some("device") => format!("device-clocked ({nominal} Hz nominal, {measured})"),
+        Some("lockstep") => format!(
+            "lockstep with the device: as fast as it answers, {measured} ({nominal} Hz nominal)"
+        ),
+        _ => format!("own timer at {nominal} Hz ({measured})"),
+    }
+}
+
+/// Wake latency, or why there is none: a device-clocked loop waits on the device.
+fn wake_text(lp: &Value) -> String {
+    if lp["wake_latency_us"].is_object() {
+        percentiles(&lp["wake_latency_us"])
+    } else {
+        "n/a (device-clocked: the loop waits for the device's sample, not a timer)".to_string()
+    }
 }
 
 enum Event {

@@ -9,7 +9,7 @@ use super::protocol::{
 use crate::config::{Config, SocketConfig};
 use crate::control::{validate, Command, Limits, Mode, Reference};
 use crate::log::{RecordAction, RecorderControl};
-use crate::rt::shared::{CommandSender, LoopShared};
+use crate::rt::shared::{CommandSender, LoopClock, LoopShared};
 use crate::sample::Sample;
 use anyhow::{bail, Context as _};
 use serde_json::{json, Map, Value};
@@ -709,10 +709,13 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         },
         "loop": {
             "rate_hz": sh.rate_hz,
+            "clock": sh.clock().as_str(),
+            "measured_rate_hz": sh.measured_rate_hz(),
             "cycles": sh.cycles.load(Acquire),
             "overruns": sh.overruns.load(Relaxed),
             "missed_periods": sh.missed_periods.load(Relaxed),
-            "wake_latency_us": sh.wake_latency.percentiles_us(),
+            // A device-clocked loop does not sleep to a deadline: no wake latency.
+            "wake_latency_us": (sh.clock() == LoopClock::Timer).then(|| sh.wake_latency.percentiles_us()),
             "cycle_time_us": sh.cycle_time.percentiles_us(),
             "running": sh.running.load(Relaxed),
         },

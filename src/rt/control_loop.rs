@@ -38,6 +38,8 @@ pub struct ControlLoop {
     last_overrun_report: u64,
     /// Readings refused as not finite (published with the backend's counters).
     non_finite: u64,
+    /// (seq, monotonic ns) at the start of the current rate-measuring window.
+    rate_window: (u64, u64),
     /// Simulation: log times are `epoch + seq·Ts` and cycle times 0, so the samples
     /// depend on nothing but the config, the seed and the commands.
     virtual_epoch_ns: Option<u64>,
@@ -72,6 +74,9 @@ impl ControlLoop {
         rate_hz: f64,
     ) -> Self {
         let safe_after = daq.safe_after_faults().max(1);
+        shared
+            .device_clocked
+            .store(daq.clocking() == Clocking::Device, Relaxed);
         Self {
             controller,
             daq,
@@ -89,6 +94,7 @@ impl ControlLoop {
             missed_unreported: 0,
             last_overrun_report: 0,
             non_finite: 0,
+            rate_window: (0, 0),
             virtual_epoch_ns: None,
         }
     }
@@ -216,7 +222,26 @@ impl ControlLoop {
             log_time_ns,
         };
         self.publish(&sample, timing.wake_latency_ns, cycle_ns);
+        if self.virtual_epoch_ns.is_none() {
+            self.measure_rate(seq, wake_ns);
+        }
         sample
+    }
+
+    /// Publish the cycles per second over each whole second of cycles.
+    #[inline]
+    fn measure_rate(&mut self, seq: u64, now_ns: u64) {
+        let (seq0, t0) = self.rate_window;
+        if t0 == 0 {
+            self.rate_window = (seq, now_ns);
+            return;
+        }
+        let dt = now_ns.saturating_sub(t0);
+        if dt >= 1_000_000_000 {
+            let hz = (seq - seq0) as f64 * 1e9 / dt as f64;
+            self.shared.set_measured_rate_hz(hz);
+            self.rate_window = (seq, now_ns);
+        }
     }
 
     fn publish(&mut self, s: &Sample, wake_latency_ns: u64, cycle_ns: u64) {

@@ -248,10 +248,62 @@ pub struct LoopShared {
     pub daq: DaqCells,
     /// The reference the controller runs.
     pub reference: ReferenceCell,
+    /// Whether the device paces the loop (set once, before the first cycle).
+    pub device_clocked: AtomicBool,
+    /// Cycles per second over the last whole second of cycles (f64 bits; 0 until
+    /// the first second is complete).
+    measured_rate_hz: AtomicU64,
     pub realtime: OnceLock<RealtimeInfo>,
 }
 
+/// What drives the loop's pace, as `status` reports it (docs/protocol.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoopClock {
+    /// The loop's own absolute-time sleep.
+    Timer,
+    /// The device's samples, at about the nominal rate.
+    Device,
+    /// The device answers each command at once (an emulator in lockstep): the loop
+    /// runs as fast as the pair can, not at a rate.
+    Lockstep,
+}
+
+impl LoopClock {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LoopClock::Timer => "timer",
+            LoopClock::Device => "device",
+            LoopClock::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// A device-clocked loop measured this much faster than its nominal rate is lockstep.
+const LOCKSTEP_RATIO: f64 = 1.25;
+
 impl LoopShared {
+    /// The measured rate, Hz (`None` before a whole second of cycles).
+    pub fn measured_rate_hz(&self) -> Option<f64> {
+        let r = f64::from_bits(self.measured_rate_hz.load(Relaxed));
+        (r > 0.0).then_some(r)
+    }
+
+    #[inline]
+    pub fn set_measured_rate_hz(&self, hz: f64) {
+        self.measured_rate_hz.store(hz.to_bits(), Relaxed);
+    }
+
+    /// Which clock drives the loop.
+    pub fn clock(&self) -> LoopClock {
+        if !self.device_clocked.load(Relaxed) {
+            return LoopClock::Timer;
+        }
+        match self.measured_rate_hz() {
+            Some(r) if r > self.rate_hz * LOCKSTEP_RATIO => LoopClock::Lockstep,
+            _ => LoopClock::Device,
+        }
+    }
+
     pub fn new(rate_hz: f64, backend: &'static str, mode: Mode) -> Self {
         Self {
             rate_hz,
@@ -269,6 +321,8 @@ impl LoopShared {
             cycle_time: Histogram::new(),
             daq: DaqCells::default(),
             reference: ReferenceCell::default(),
+            device_clocked: AtomicBool::new(false),
+            measured_rate_hz: AtomicU64::new(0),
             realtime: OnceLock::new(),
         }
     }
