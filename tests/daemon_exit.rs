@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::Daemon;
+use common::{dac, iio_tree, write_config, Daemon};
 use msmd::log::reader::LogReader;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -16,21 +16,6 @@ use std::time::{Duration, Instant};
 /// The DAC code of 2 A in the test tree: scale 1 mV/LSB, amplifier 5e-4 A/mV.
 const CODE_2A: i64 = 4000;
 
-fn iio_tree(dir: &Path) -> PathBuf {
-    let dev = dir.join("iio:device0");
-    std::fs::create_dir_all(&dev).unwrap();
-    for (f, v) in [
-        ("name", "msm-test\n"),
-        ("in_voltage0_raw", "1000\n"),
-        ("in_voltage0_scale", "1.0\n"),
-        ("out_voltage0_raw", "0\n"),
-        ("out_voltage0_scale", "1.0\n"),
-    ] {
-        std::fs::write(dev.join(f), v).unwrap();
-    }
-    dev
-}
-
 /// IIO backend, mode current, 2 A from the start.
 fn energized(dev: &Path) -> String {
     format!(
@@ -38,13 +23,6 @@ fn energized(dev: &Path) -> String {
          [control]\nmode = \"current\"\nreference = \"step:value=2A\"\n",
         dev.display()
     )
-}
-
-fn dac(dev: &Path) -> i64 {
-    let text = std::fs::read_to_string(dev.join("out_voltage0_raw")).unwrap();
-    text.trim()
-        .parse()
-        .unwrap_or_else(|_| panic!("DAC holds {text:?}"))
 }
 
 fn wait_for_dac(dev: &Path, code: i64) {
@@ -57,41 +35,6 @@ fn wait_for_dac(dev: &Path, code: i64) {
         );
         std::thread::sleep(Duration::from_millis(10));
     }
-}
-
-/// A test config with `extra` (sections merged as `Daemon` does it).
-fn write_config(dir: &Path, extra: &str) -> PathBuf {
-    let socket = dir.join("msmd.sock");
-    let logs = dir.join("logs");
-    let text = format!(
-        "[socket]\npath = \"{}\"\n[log]\ndir = \"{}\"\nflush_ms = 200\n{extra}",
-        socket.display(),
-        logs.display()
-    );
-    let path = dir.join("msmd.toml");
-    std::fs::write(&path, merge(&text)).unwrap();
-    path
-}
-
-/// Join repeated section headers (a later `[control]` continues the first).
-fn merge(text: &str) -> String {
-    let mut sections: Vec<(String, Vec<String>)> = vec![(String::new(), vec![])];
-    for line in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
-        if line.starts_with('[') {
-            if !sections.iter().any(|(h, _)| h == line) {
-                sections.push((line.to_string(), vec![]));
-            }
-            let i = sections.iter().position(|(h, _)| h == line).unwrap();
-            let s = sections.remove(i);
-            sections.push(s);
-        } else {
-            sections.last_mut().unwrap().1.push(line.to_string());
-        }
-    }
-    sections
-        .into_iter()
-        .map(|(h, l)| format!("{h}\n{}\n", l.join("\n")))
-        .collect()
 }
 
 fn msmd(args: &[&str]) -> Command {

@@ -3,40 +3,17 @@
 
 mod common;
 
-use common::{msmctl, Daemon};
+use common::{dac, iio_tree, msmctl, Daemon};
 use msmd::log::reader::LogReader;
 use msmd::model::rng::Rng;
 use std::path::Path;
 use std::time::{Duration, Instant};
-
-fn iio_tree(dir: &Path) -> std::path::PathBuf {
-    let dev = dir.join("iio:device0");
-    std::fs::create_dir_all(&dev).unwrap();
-    for (f, v) in [
-        ("name", "msm-test\n"),
-        ("in_voltage0_raw", "1000\n"),
-        ("in_voltage0_scale", "1.0\n"),
-        ("out_voltage0_raw", "0\n"),
-        ("out_voltage0_scale", "1.0\n"),
-    ] {
-        std::fs::write(dev.join(f), v).unwrap();
-    }
-    dev
-}
 
 fn iio_config(dev: &Path) -> String {
     format!(
         "[daq]\nbackend = \"iio\"\n[daq.iio]\ndevice = \"{}\"\nname = \"msm-test\"\n",
         dev.display()
     )
-}
-
-fn dac(dev: &Path) -> i64 {
-    std::fs::read_to_string(dev.join("out_voltage0_raw"))
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap()
 }
 
 #[test]

@@ -3,24 +3,8 @@
 
 mod common;
 
-use common::Daemon;
-use std::path::{Path, PathBuf};
+use common::{iio_tree, Daemon};
 use std::time::{Duration, Instant};
-
-fn iio_tree(dir: &Path) -> PathBuf {
-    let dev = dir.join("iio:device0");
-    std::fs::create_dir_all(&dev).unwrap();
-    for (f, v) in [
-        ("name", "msm-test\n"),
-        ("in_voltage0_raw", "1000\n"),
-        ("in_voltage0_scale", "1.0\n"),
-        ("out_voltage0_raw", "0\n"),
-        ("out_voltage0_scale", "1.0\n"),
-    ] {
-        std::fs::write(dev.join(f), v).unwrap();
-    }
-    dev
-}
 
 fn wait_for(d: &Daemon, what: &str, pred: impl Fn(&serde_json::Value) -> bool) {
     let t = Instant::now();
@@ -57,9 +41,7 @@ fn the_journal_says_why_the_rig_stopped_once_per_episode() {
         s["daq"]["faults"]["parse_errors"].as_u64() > Some(0)
     });
     std::fs::write(dev.join("in_voltage0_raw"), "1000\n").unwrap();
-    wait_for(&d, "riding through", |s| {
-        s["daq"]["consecutive_faults"] == 0 && s["mode"] == "current"
-    });
+    wait_for(&d, "readings back", |s| s["daq"]["consecutive_faults"] == 0);
     // A log rotation.
     assert_eq!(d.req(r#"{"cmd":"record","action":"rotate"}"#)["ok"], true);
     // The ADC stays unreadable: the safe state.

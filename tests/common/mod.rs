@@ -27,14 +27,7 @@ impl Daemon {
     pub fn start_in(dir: tempfile::TempDir, extra: &str) -> Daemon {
         let socket = dir.path().join("msmd.sock");
         let log_dir = dir.path().join("logs");
-        let config = dir.path().join("msmd.toml");
-        let mut text = format!(
-            "[socket]\npath = \"{}\"\n[log]\ndir = \"{}\"\nflush_ms = 200\n",
-            socket.display(),
-            log_dir.display()
-        );
-        text.push_str(extra);
-        std::fs::write(&config, merge_sections(&text)).unwrap();
+        let config = write_config(dir.path(), extra);
         let child = Command::new(env!("CARGO_BIN_EXE_msmd"))
             .arg("--config")
             .arg(&config)
@@ -131,6 +124,45 @@ impl Drop for Daemon {
             let _ = c.wait();
         }
     }
+}
+
+/// The test config in `dir` (socket `msmd.sock`, logs in `logs/`, 200 ms flushes) with
+/// `extra` TOML merged in; returns its path.
+pub fn write_config(dir: &Path, extra: &str) -> PathBuf {
+    let config = dir.join("msmd.toml");
+    let mut text = format!(
+        "[socket]\npath = \"{}\"\n[log]\ndir = \"{}\"\nflush_ms = 200\n",
+        dir.join("msmd.sock").display(),
+        dir.join("logs").display()
+    );
+    text.push_str(extra);
+    std::fs::write(&config, merge_sections(&text)).unwrap();
+    config
+}
+
+/// An IIO device tree in `dir` like the kernel's sysfs: ADC `in_voltage0_raw` (1000,
+/// scale 1 mV/LSB), DAC `out_voltage0_raw` (0, scale 1 mV/LSB), name `msm-test`.
+pub fn iio_tree(dir: &Path) -> PathBuf {
+    let dev = dir.join("iio:device0");
+    std::fs::create_dir_all(&dev).unwrap();
+    for (f, v) in [
+        ("name", "msm-test\n"),
+        ("in_voltage0_raw", "1000\n"),
+        ("in_voltage0_scale", "1.0\n"),
+        ("out_voltage0_raw", "0\n"),
+        ("out_voltage0_scale", "1.0\n"),
+    ] {
+        std::fs::write(dev.join(f), v).unwrap();
+    }
+    dev
+}
+
+/// The DAC code in the tree's `out_voltage0_raw`.
+pub fn dac(dev: &Path) -> i64 {
+    let text = std::fs::read_to_string(dev.join("out_voltage0_raw")).unwrap();
+    text.trim()
+        .parse()
+        .unwrap_or_else(|_| panic!("the DAC file holds {text:?}"))
 }
 
 /// Join repeated `[section]` headers and keys so tests can append overrides.
