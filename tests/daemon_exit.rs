@@ -118,52 +118,70 @@ fn every_catchable_terminating_signal_takes_the_sigterm_path() {
     }
 }
 
-#[test]
-fn a_panic_in_the_control_thread_ends_at_zero_amps_and_exits_non_zero() {
+/// Run an energized daemon with `MSMD_FAULT_INJECT=inject` to its end, watching the
+/// DAC: (stderr, the largest DAC code seen while it ran, the log file).
+fn run_until_the_injected_panic(inject: &str) -> (String, i64, PathBuf) {
     let root = tempfile::tempdir().unwrap();
     let dev = iio_tree(root.path());
     let cfg = write_config(root.path(), &energized(&dev));
-    // 2000 reads: one second at 2 A, then the control thread panics.
     let mut c = msmd(&["--config", cfg.to_str().unwrap()]);
-    c.env("MSMD_FAULT_INJECT", "panic-control:2000");
+    c.env("MSMD_FAULT_INJECT", inject);
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let watcher = {
+        let (dev, done) = (dev.clone(), done.clone());
+        std::thread::spawn(move || {
+            let mut max = 0;
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                max = max.max(dac(&dev));
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            max
+        })
+    };
     let (code, err) = run_to_end(c);
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let max = watcher.join().unwrap();
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("panicked"), "{err}");
-    assert!(err.contains("msmd-control"), "names the thread: {err}");
     assert_eq!(dac(&dev), 0, "{err}");
     assert!(!root.path().join("msmd.sock").exists());
-    // The log of the run is complete up to the panic and readable.
     let logs: Vec<_> = std::fs::read_dir(root.path().join("logs"))
         .unwrap()
         .map(|e| e.unwrap().path())
         .collect();
     assert_eq!(logs.len(), 1);
-    let n = LogReader::open(&logs[0]).unwrap().samples().count();
+    let kept = std::env::temp_dir().join(format!(
+        "msmd-panic-{}-{}.mcap",
+        std::process::id(),
+        inject.replace(':', "-")
+    ));
+    std::fs::copy(&logs[0], &kept).unwrap();
+    (err, max, kept)
+}
+
+#[test]
+fn a_panic_in_the_control_thread_ends_at_zero_amps_and_exits_non_zero() {
+    // 2000 reads: one second at 2 A, then the control thread panics.
+    let (err, max, log) = run_until_the_injected_panic("panic-control:2000");
+    assert_eq!(max, CODE_2A, "the output was energized before the panic");
+    assert!(err.contains("msmd-control"), "names the thread: {err}");
+    // The log of the run is complete up to the panic and readable.
+    let n = LogReader::open(&log).unwrap().samples().count();
+    let _ = std::fs::remove_file(&log);
     assert!(n > 1000, "{n} samples");
 }
 
 #[test]
 fn a_panic_in_a_server_task_stops_the_loop_at_zero_amps_and_exits_non_zero() {
-    let root = tempfile::tempdir().unwrap();
-    let dev = iio_tree(root.path());
-    let cfg = write_config(root.path(), &energized(&dev));
-    let mut c = msmd(&["--config", cfg.to_str().unwrap()]);
-    c.env("MSMD_FAULT_INJECT", "panic-server:800");
-    let (code, err) = run_to_end(c);
-    assert_eq!(code, Some(1), "{err}");
-    assert!(err.contains("panicked"), "{err}");
-    assert_eq!(dac(&dev), 0, "{err}");
-    assert!(!root.path().join("msmd.sock").exists());
-    let logs: Vec<_> = std::fs::read_dir(root.path().join("logs"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    let last = LogReader::open(&logs[0])
+    let (_, max, log) = run_until_the_injected_panic("panic-server:800");
+    assert_eq!(max, CODE_2A, "the output was energized before the panic");
+    let last = LogReader::open(&log)
         .unwrap()
         .samples()
         .last()
         .unwrap()
         .unwrap();
+    let _ = std::fs::remove_file(&log);
     assert_eq!(last.current, 0.0, "the orderly last cycle ran");
 }
 
