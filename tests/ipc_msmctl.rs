@@ -55,6 +55,7 @@ fn motion_verbs_in_lab_units() {
     assert_eq!(status(&h)["mode"], "2dof");
     let out = ok(&h, &["step", "200um"]);
     assert!(out.contains("mode 2dof"), "{out}");
+    assert!(out.contains("step value=200.0 um"), "lab units: {out}");
     assert_eq!(status(&h)["reference"], "step value=2e-4");
     ok(&h, &["step", "0.25mm"]);
     assert_eq!(status(&h)["reference"], "step value=2.5e-4");
@@ -83,7 +84,7 @@ fn motion_verbs_in_lab_units() {
         ],
     );
     assert!(
-        s.contains("sine offset=2e-4 amplitude=1.5e-4 frequency=1 cycles=2"),
+        s.contains("sine offset=200.0 um amplitude=150.0 um frequency=1 Hz cycles=2"),
         "{s}"
     );
     let tri = [
@@ -268,5 +269,20 @@ fn watch_on_a_pty(h: &Harness, key: &[u8]) {
     assert!(
         text.contains("\u{1b}[?1049l"),
         "leaves the alternate screen"
+    );
+}
+
+#[test]
+fn hold_and_gains_say_what_is_in_force() {
+    let h = Harness::start();
+    ok(&h, &["mode", "current"]);
+    ok(&h, &["step", "1.5A"]);
+    let out = ok(&h, &["hold"]);
+    assert!(out.contains("holding 1.500 A"), "{out}");
+    ok(&h, &["mode", "pi"]);
+    let out = ok(&h, &["gains", "--kp", "2e4", "--ki", "1e5"]);
+    assert!(
+        out.contains("kp 2e4 A/m") && out.contains("ki 1e5 A/(m s)"),
+        "{out}"
     );
 }

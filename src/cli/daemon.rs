@@ -207,10 +207,32 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
             });
             confirm(c.request(&req)?)
         }
-        DaemonVerb::Hold { conn } => send(&conn, json!({"cmd": "hold"})),
+        DaemonVerb::Hold { conn } => {
+            let mut c = conn.connect()?;
+            let r = c.request(&json!({"cmd": "hold"}))?;
+            // What is held is the reference's present value.
+            let s = c.request(&json!({"cmd": "status"}))?;
+            let mode = r.get("mode").and_then(Value::as_str).unwrap_or("?");
+            let v = num(&s, &["reference_value"]);
+            let held = if mode == "current" {
+                units::fmt_current(v)
+            } else {
+                units::fmt_position(v)
+            };
+            println!("ok: mode {mode}, holding {held}");
+            Ok(())
+        }
         DaemonVerb::Stop { conn } => send(&conn, json!({"cmd": "stop"})),
         DaemonVerb::Gains { kp, ki, conn } => {
-            send(&conn, json!({"cmd": "gains", "kp": kp, "ki": ki}))
+            let mut c = conn.connect()?;
+            c.request(&json!({"cmd": "gains", "kp": kp, "ki": ki}))?;
+            let s = c.request(&json!({"cmd": "status"}))?;
+            println!(
+                "ok: gains in force: kp {:e} A/m, ki {:e} A/(m s)",
+                num(&s, &["gains", "kp"]),
+                num(&s, &["gains", "ki"])
+            );
+            Ok(())
         }
         DaemonVerb::Record { action, conn } => {
             let action = match action {
@@ -242,12 +264,45 @@ fn send(conn: &Connection, req: Value) -> anyhow::Result<()> {
     confirm(c.request(&req)?)
 }
 
-/// Print what the daemon now runs.
+/// Print what the daemon now runs, in lab units.
 fn confirm(r: Value) -> anyhow::Result<()> {
     let mode = r.get("mode").and_then(Value::as_str).unwrap_or("?");
     let reference = r.get("reference").and_then(Value::as_str).unwrap_or("?");
-    println!("ok: mode {mode}, reference {reference}");
+    println!(
+        "ok: mode {mode}, reference {}",
+        lab_description(reference, mode == "current")
+    );
     Ok(())
+}
+
+/// A reference description of the socket (`step value=2e-4`, SI) in lab units
+/// (`step value=200.0 um`): positions in um, currents in A, rates per second,
+/// frequencies in Hz, durations in s. Unknown forms are returned as they are.
+pub fn lab_description(desc: &str, current_mode: bool) -> String {
+    let mut words = desc.split_whitespace();
+    let Some(kind) = words.next() else {
+        return desc.to_string();
+    };
+    let mut out = vec![kind.to_string()];
+    for w in words {
+        let Some((key, value)) = w.split_once('=') else {
+            return desc.to_string();
+        };
+        let Ok(v) = value.parse::<f64>() else {
+            return desc.to_string();
+        };
+        let text = match key {
+            "value" | "offset" | "amplitude" if current_mode => units::fmt_current(v),
+            "value" | "offset" | "amplitude" => units::fmt_position(v),
+            "rate" if current_mode => format!("{v} A/s"),
+            "rate" => format!("{:.1} um/s", v * 1e6),
+            "frequency" | "f0" | "f1" => format!("{v} Hz"),
+            "duration" => format!("{v} s"),
+            _ => value.to_string(),
+        };
+        out.push(format!("{key}={text}"));
+    }
+    out.join(" ")
 }
 
 fn periodic(kind: &str, w: &Periodic, conn: &Connection) -> anyhow::Result<()> {
@@ -386,7 +441,7 @@ pub fn format_status(s: &Value) -> String {
     ));
     line(format!(
         "reference   {}",
-        s["reference"].as_str().unwrap_or("?")
+        lab_description(s["reference"].as_str().unwrap_or("?"), current_mode)
     ));
     let r = num(s, &["reference_value"]);
     if !r.is_nan() {
@@ -817,6 +872,24 @@ fn watch_terminal(
 mod tests {
     use super::*;
     use crate::control::Mode;
+
+    #[test]
+    fn replies_are_printed_in_lab_units() {
+        assert_eq!(
+            lab_description("step value=2e-4", false),
+            "step value=200.0 um"
+        );
+        assert_eq!(
+            lab_description("sine offset=2.5e0 amplitude=1e0 frequency=0.5", true),
+            "sine offset=2.500 A amplitude=1.000 A frequency=0.5 Hz"
+        );
+        assert_eq!(
+            lab_description("ramp value=1e-4 rate=5e-5", false),
+            "ramp value=100.0 um rate=50.0 um/s"
+        );
+        assert_eq!(lab_description("hold", false), "hold");
+        assert_eq!(lab_description("off", false), "off");
+    }
 
     #[test]
     fn units_decide_position_or_current() {
