@@ -197,7 +197,8 @@ fn watch_prints_lines_when_not_a_terminal() {
         assert_eq!(words[3], "current", "{l}");
         assert_eq!(after("ref"), "2.000 A", "{l}");
         assert_eq!(after("cur"), "2.000 A", "{l}");
-        assert!(after("err").starts_with("- "), "{l}");
+        assert!(after("err(filt)").starts_with("- "), "{l}");
+        assert!(after("err(meas)").starts_with("- "), "{l}");
     }
     let times: Vec<f64> = samples
         .iter()
@@ -212,7 +213,7 @@ fn watch_prints_lines_when_not_a_terminal() {
     let out = ok(&h, &["watch", "--count", "3"]);
     let l = out.lines().find(|l| l.starts_with("t ")).unwrap();
     let words: Vec<&str> = l.split_whitespace().collect();
-    let e = words.iter().position(|x| *x == "err").unwrap();
+    let e = words.iter().position(|x| *x == "err(filt)").unwrap();
     assert_eq!(words[e + 2], "um", "{l}");
     let err = refused(&h, &["watch", "--rate", "0Hz"]);
     assert!(err.contains("out_of_range"), "{err}");
@@ -232,8 +233,9 @@ fn watch_on_a_terminal_quits_on_q_and_ctrl_c() {
 fn watch_on_a_pty(h: &Harness, key: &[u8]) {
     use std::io::Write;
     use std::time::{Duration, Instant};
+    // `script`'s pty has no size of its own: give it a terminal's.
     let cmd = format!(
-        "{} watch --socket {}",
+        "stty cols 120 rows 40; {} watch --socket {}",
         env!("CARGO_BIN_EXE_msmctl"),
         h.path.display()
     );
@@ -260,8 +262,11 @@ fn watch_on_a_pty(h: &Harness, key: &[u8]) {
     let out = child.wait_with_output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(status.success(), "{text}");
-    assert!(text.contains("msmctl watch"), "{text}");
-    assert!(text.contains("reference   200.0 um"), "{text}");
+    // The screen is drawn with cursor moves between words (tests/watch_tmux.rs reads
+    // the rendered screen); here the words are there and the terminal is given back.
+    for word in ["msmctl", "watch", "reference", "200.0", "um"] {
+        assert!(text.contains(word), "{word}: {text}");
+    }
     assert!(
         text.contains("\u{1b}[?1049h"),
         "enters the alternate screen"

@@ -4,11 +4,9 @@
 
 use crate::cli::units::{self, Quantity};
 use crate::ipc::client::{socket_path, Client};
-use crate::sample::Sample;
 use anyhow::{bail, Context as _};
 use serde_json::{json, Value};
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
 
 /// How to reach the daemon.
 #[derive(Debug, Clone, clap::Args)]
@@ -131,8 +129,11 @@ pub enum DaemonVerb {
     /// (q or Ctrl-C quits; prints lines when stdout is not a terminal).
     Watch {
         /// Samples per second to show.
-        #[arg(long, default_value = "20Hz")]
+        #[arg(long, default_value = "50Hz")]
         rate: String,
+        /// Seconds of history in the plots.
+        #[arg(long, default_value = "10s")]
+        window: String,
         /// Stop after this many samples (default: until quit).
         #[arg(long)]
         count: Option<u64>,
@@ -248,9 +249,18 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        DaemonVerb::Watch { rate, count, conn } => {
+        DaemonVerb::Watch {
+            rate,
+            window,
+            count,
+            conn,
+        } => {
             let rate = arg("--rate", &rate, Quantity::Frequency)?;
-            watch(&conn, rate, count)
+            let window = arg("--window", &window, Quantity::Duration)?;
+            if !(window > 0.0 && window <= 3600.0) {
+                bail!("--window {window} s: give 0 < window ≤ 1 h");
+            }
+            super::watch::watch(&conn, rate, window, count)
         }
     }
 }
@@ -471,7 +481,7 @@ pub fn format_status(s: &Value) -> String {
 }
 
 /// The loop, log, DAQ and real-time lines of `status`.
-fn format_stats(s: &Value) -> String {
+pub(super) fn format_stats(s: &Value) -> String {
     let lp = &s["loop"];
     let log = &s["log"];
     let rt = &s["realtime"];
@@ -548,52 +558,7 @@ fn format_stats(s: &Value) -> String {
     out
 }
 
-/// One sample as a line of the live view.
-fn sample_text(s: &Sample) -> String {
-    let mode = s.mode().map(|m| m.as_str()).unwrap_or("?");
-    let r = s.reference as f64;
-    let reference = if mode == "current" {
-        units::fmt_current(r)
-    } else {
-        units::fmt_position(r)
-    };
-    format!(
-        "t {:>10.3} s  {:<7} ref {:>12}  pos {:>10}  err {:>10}  cur {:>9}{}",
-        s.t,
-        mode,
-        reference,
-        units::fmt_position(s.position as f64),
-        position_error(s),
-        units::fmt_current(s.current as f64),
-        flag_text(s.flags)
-    )
-}
-
-/// The PI's error in lab units; only position modes have one.
-fn position_error(s: &Sample) -> String {
-    match s.mode() {
-        Some(m) if m.is_position() => units::fmt_position(s.error as f64),
-        _ => "-".into(),
-    }
-}
-
-fn flag_text(flags: u8) -> String {
-    use crate::control::flags::*;
-    let mut out = String::new();
-    for (bit, name) in [
-        (SATURATED, " SAT"),
-        (OVERRUN, " OVR"),
-        (DAQ_FAULT, " DAQ"),
-        (SAFE_STATE, " SAFE"),
-    ] {
-        if flags & bit != 0 {
-            out.push_str(name);
-        }
-    }
-    out
-}
-
-fn loop_text(s: &Value) -> String {
+pub(super) fn loop_text(s: &Value) -> String {
     let lp = &s["loop"];
     let wake = if lp["wake_latency_us"].is_object() {
         format!(
@@ -637,234 +602,6 @@ fn wake_text(lp: &Value) -> String {
         percentiles(&lp["wake_latency_us"])
     } else {
         "n/a (device-clocked: the loop waits for the device's sample, not a timer)".to_string()
-    }
-}
-
-enum Event {
-    Sample(Sample),
-    Failed(String),
-    Ended,
-}
-
-/// `watch`: samples from `subscribe`, loop statistics from `status` once a second.
-fn watch(conn: &Connection, rate: f64, count: Option<u64>) -> anyhow::Result<()> {
-    use std::io::IsTerminal;
-    let mut status_client = conn.connect()?;
-    let first = status_client.request(&json!({"cmd": "status"}))?;
-    let sub = conn.connect()?.subscribe(rate)?;
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Event>(256);
-    std::thread::spawn(move || {
-        for item in sub {
-            let ev = match item {
-                Ok(s) => Event::Sample(s),
-                Err(e) => Event::Failed(e.to_string()),
-            };
-            let stop = matches!(ev, Event::Failed(_));
-            if tx.send(ev).is_err() || stop {
-                return;
-            }
-        }
-        let _ = tx.send(Event::Ended);
-    });
-    if std::io::stdout().is_terminal() {
-        watch_terminal(&mut status_client, first, &rx, count)
-    } else {
-        watch_lines(&mut status_client, first, &rx, count)
-    }
-}
-
-fn watch_lines(
-    status: &mut Client,
-    first: Value,
-    rx: &std::sync::mpsc::Receiver<Event>,
-    count: Option<u64>,
-) -> anyhow::Result<()> {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let mut seen = 0u64;
-    let mut last_status = Instant::now();
-    writeln!(out, "{}", loop_text(&first))?;
-    loop {
-        match rx.recv_timeout(Duration::from_secs(1)) {
-            Ok(Event::Sample(s)) => {
-                if writeln!(out, "{}", sample_text(&s)).is_err() {
-                    // The reader went away (a closed pipe): done.
-                    return Ok(());
-                }
-                seen += 1;
-                if count.is_some_and(|n| seen >= n) {
-                    return Ok(());
-                }
-            }
-            Ok(Event::Failed(e)) => bail!("subscription failed: {e}"),
-            Ok(Event::Ended) => bail!("msmd closed the subscription"),
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                bail!("msmd closed the subscription")
-            }
-        }
-        if last_status.elapsed() >= Duration::from_secs(1) {
-            last_status = Instant::now();
-            let s = status.request(&json!({"cmd": "status"}))?;
-            if writeln!(out, "{}", loop_text(&s)).is_err() {
-                return Ok(());
-            }
-        }
-    }
-}
-
-/// Restores the terminal however `watch` ends.
-struct TerminalGuard;
-
-impl TerminalGuard {
-    fn enter() -> anyhow::Result<Self> {
-        crossterm::terminal::enable_raw_mode().context("cannot switch the terminal to raw mode")?;
-        let guard = TerminalGuard;
-        crossterm::execute!(
-            std::io::stdout(),
-            crossterm::terminal::EnterAlternateScreen,
-            crossterm::cursor::Hide
-        )?;
-        Ok(guard)
-    }
-}
-
-impl Drop for TerminalGuard {
-    fn drop(&mut self) {
-        let _ = crossterm::execute!(
-            std::io::stdout(),
-            crossterm::cursor::Show,
-            crossterm::terminal::LeaveAlternateScreen
-        );
-        let _ = crossterm::terminal::disable_raw_mode();
-    }
-}
-
-fn watch_terminal(
-    status: &mut Client,
-    first: Value,
-    rx: &std::sync::mpsc::Receiver<Event>,
-    count: Option<u64>,
-) -> anyhow::Result<()> {
-    use crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind, KeyModifiers};
-    use crossterm::{cursor, queue, style, terminal};
-    use std::io::Write;
-    let _guard = TerminalGuard::enter()?;
-    let mut stat = first;
-    let mut last_status = Instant::now();
-    let mut latest: Option<Sample> = None;
-    let mut seen = 0u64;
-    let mut worst_error: f64 = 0.0;
-    loop {
-        loop {
-            match rx.try_recv() {
-                Ok(Event::Sample(s)) => {
-                    if s.mode().is_some_and(|m| m.is_position()) {
-                        worst_error = worst_error.max((s.error as f64).abs());
-                    }
-                    latest = Some(s);
-                    seen += 1;
-                }
-                Ok(Event::Failed(e)) => bail!("subscription failed: {e}"),
-                Ok(Event::Ended) | Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                    bail!("msmd closed the subscription")
-                }
-                Err(std::sync::mpsc::TryRecvError::Empty) => break,
-            }
-        }
-        if last_status.elapsed() >= Duration::from_secs(1) {
-            last_status = Instant::now();
-            stat = status.request(&json!({"cmd": "status"}))?;
-        }
-        let mut out = std::io::stdout().lock();
-        queue!(
-            out,
-            cursor::MoveTo(0, 0),
-            terminal::Clear(terminal::ClearType::All)
-        )?;
-        let mut row = 0u16;
-        let mut put = |out: &mut std::io::StdoutLock, text: &str| -> std::io::Result<()> {
-            queue!(out, cursor::MoveTo(0, row), style::Print(text))?;
-            row += 1;
-            Ok(())
-        };
-        put(&mut out, "msmctl watch — q or Ctrl-C quits")?;
-        put(&mut out, "")?;
-        match &latest {
-            Some(s) => {
-                let mode = s.mode().map(|m| m.as_str()).unwrap_or("?");
-                let r = s.reference as f64;
-                put(
-                    &mut out,
-                    &format!("mode        {mode}{}", flag_text(s.flags)),
-                )?;
-                put(
-                    &mut out,
-                    &format!(
-                        "reference   {}   ({})",
-                        if mode == "current" {
-                            units::fmt_current(r)
-                        } else {
-                            units::fmt_position(r)
-                        },
-                        stat["reference"].as_str().unwrap_or("?")
-                    ),
-                )?;
-                put(
-                    &mut out,
-                    &format!("position    {}", units::fmt_position(s.position as f64)),
-                )?;
-                put(
-                    &mut out,
-                    &format!(
-                        "  filtered  {}",
-                        units::fmt_position(s.position_filtered as f64)
-                    ),
-                )?;
-                put(
-                    &mut out,
-                    &format!(
-                        "error       {}   (largest seen {})",
-                        position_error(s),
-                        units::fmt_position(worst_error)
-                    ),
-                )?;
-                put(
-                    &mut out,
-                    &format!(
-                        "current     {}   (ff {}, pi {})",
-                        units::fmt_current(s.current as f64),
-                        units::fmt_current(s.u_ff as f64),
-                        units::fmt_current(s.u_pi as f64)
-                    ),
-                )?;
-                put(
-                    &mut out,
-                    &format!("time        {:.3} s (seq {})", s.t, s.seq),
-                )?;
-            }
-            None => put(&mut out, "waiting for samples…")?,
-        }
-        put(&mut out, "")?;
-        for l in format_stats(&stat).lines() {
-            put(&mut out, l)?;
-        }
-        out.flush()?;
-        drop(out);
-        if count.is_some_and(|n| seen >= n) {
-            return Ok(());
-        }
-        if event::poll(Duration::from_millis(100))? {
-            if let TermEvent::Key(k) = event::read()? {
-                let quit = k.kind != KeyEventKind::Release
-                    && (matches!(k.code, KeyCode::Char('q') | KeyCode::Esc)
-                        || (k.code == KeyCode::Char('c')
-                            && k.modifiers.contains(KeyModifiers::CONTROL)));
-                if quit {
-                    return Ok(());
-                }
-            }
-        }
     }
 }
 

@@ -11,3 +11,4 @@ pub mod replay;
 pub mod simulate;
 pub mod tune;
 pub mod units;
+pub mod watch;
