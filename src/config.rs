@@ -15,6 +15,42 @@ pub const SYSTEM_CONFIG: &str = "/etc/msmd/msmd.toml";
 /// Largest current the amplifier may ever be commanded (MODEL §4), A.
 pub const CURRENT_LIMIT_A: f64 = 5.0;
 
+/// Default `control.kp_max`, A/m. With `control.ki_max` and `control.ki_over_kp_max`
+/// it bounds the gains to a region that keeps the default loop stable at the default
+/// model's steepest KP slope (g = 3.47): its worst point, (kp_max, ki_max), has a
+/// 2.3 dB gain margin and a 9.6° phase margin there (`msmctl margins`); the seed's
+/// gains (1.13e4, 3.06e5) and `msmctl tune`'s default proposal (1.36e4, 5.21e5) are
+/// inside. See docs/config-limits.md.
+pub const KP_MAX_DEFAULT: f64 = 2.0e4;
+/// Default `control.ki_max`, A/(m·s); see [`KP_MAX_DEFAULT`].
+pub const KI_MAX_DEFAULT: f64 = 5.5e5;
+/// Default `control.ki_over_kp_max`, 1/s: without it a nearly pure integral
+/// controller (kp ≈ 0, ki ≥ 3e5) would be unstable at the steepest slope; the seed's
+/// ratio is 27 1/s, `msmctl tune`'s default 38 1/s.
+pub const KI_OVER_KP_MAX_DEFAULT: f64 = 100.0;
+/// Default `control.slew_a_per_s`, A/s: a full 0 → 5 A swing takes 5 ms (10 cycles
+/// at 2 kHz), 0.5 A per cycle, never the whole range in one cycle.
+pub const SLEW_A_PER_S_DEFAULT: f64 = 1000.0;
+/// Default `control.max_reference_hz`, Hz: a tenth of the Nyquist rate at 2 kHz,
+/// below the plant's resonance (117 Hz).
+pub const MAX_REFERENCE_HZ_DEFAULT: f64 = 100.0;
+/// Largest `daq.serial.timeout_ms`, ms.
+pub const SERIAL_TIMEOUT_MAX_MS: f64 = 1000.0;
+/// Largest `loop.queue_samples`: 2^24 samples (1 GiB of 64-byte samples, locked).
+pub const QUEUE_SAMPLES_MAX: usize = 1 << 24;
+/// Longest `socket.path` in bytes: `sun_path` holds 108 bytes with the final NUL.
+pub const SOCKET_PATH_MAX_BYTES: usize = 107;
+/// Largest `log.rotate_mb`, MiB (16 GiB).
+pub const ROTATE_MB_MAX: f64 = 16384.0;
+/// Largest `log.flush_ms`, ms (a crash loses at most a minute).
+pub const FLUSH_MS_MAX: u64 = 60_000;
+/// Largest `daq.serial.baud`.
+pub const BAUD_MAX: u32 = 12_000_000;
+/// `loop.cpu` must be below this (`CPU_SETSIZE`, the affinity mask's size).
+pub const CPU_SETSIZE: usize = 1024;
+/// `control.ff_gain` times the period, K·Ts, is at most this.
+pub const FF_GAIN_TS_MAX: f64 = 10.0;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config {path}: {source}")]
@@ -84,6 +120,13 @@ pub struct ControlConfig {
     pub kp: f64,
     /// Integral gain, A/(m·s) (MODEL §4).
     pub ki: f64,
+    /// Highest `kp` accepted, in the config and by the `gains` command, A/m.
+    pub kp_max: f64,
+    /// Highest `ki` accepted, in the config and by the `gains` command, A/(m·s).
+    pub ki_max: f64,
+    /// Highest ratio ki/kp accepted (the PI's zero, the integral corner), 1/s: the
+    /// integral action may not dominate the proportional one (`ki ≤ ki_over_kp_max·kp`).
+    pub ki_over_kp_max: f64,
     /// Corner of the second-order measurement low-pass F(s), Hz.
     pub filter_hz: f64,
     /// `true`: e = F·x* − F·x; `false` (the seed): e = x* − F·x.
@@ -94,6 +137,9 @@ pub struct ControlConfig {
     pub current_max: f64,
     /// Slew limit of the commanded current, A/s; 0 disables it.
     pub slew_a_per_s: f64,
+    /// Highest frequency of a sine, triangle or chirp reference, Hz (below the
+    /// Nyquist rate); ramps are bounded by the steepest full-range sine at it.
+    pub max_reference_hz: f64,
     /// Lowest position reference accepted, m.
     pub position_min: f64,
     /// Highest position reference accepted, m.
@@ -110,11 +156,15 @@ impl Default for ControlConfig {
             mode: Mode::Off,
             kp: 1.13e4,
             ki: 3.06e5,
+            kp_max: KP_MAX_DEFAULT,
+            ki_max: KI_MAX_DEFAULT,
+            ki_over_kp_max: KI_OVER_KP_MAX_DEFAULT,
             filter_hz: 10.0,
             filter_reference: true,
             ff_gain: 2000.0,
             current_max: 5.0,
-            slew_a_per_s: 0.0,
+            slew_a_per_s: SLEW_A_PER_S_DEFAULT,
+            max_reference_hz: MAX_REFERENCE_HZ_DEFAULT,
             position_min: 0.0,
             position_max: 450e-6,
             reference: None,
@@ -321,6 +371,9 @@ pub struct SocketConfig {
     pub group: String,
     /// Members of this group get `status` and `subscribe` only; empty = none.
     pub readonly_group: String,
+    /// Accept a `mode` that lets others write (0o002): anyone on the machine could
+    /// then move the actuator. Off by default.
+    pub allow_world_writable: bool,
 }
 
 impl Default for SocketConfig {
@@ -330,6 +383,7 @@ impl Default for SocketConfig {
             mode: "0660".into(),
             group: String::new(),
             readonly_group: String::new(),
+            allow_world_writable: false,
         }
     }
 }
@@ -417,12 +471,49 @@ impl Config {
         if !(1..=99).contains(&l.priority) {
             return Err(invalid("loop.priority", "must be 1..=99 (SCHED_FIFO)"));
         }
-        if l.queue_samples < 16 {
-            return Err(invalid("loop.queue_samples", "must be at least 16"));
+        if !(16..=QUEUE_SAMPLES_MAX).contains(&l.queue_samples) {
+            return Err(invalid(
+                "loop.queue_samples",
+                format!(
+                    "{} is outside 16..={QUEUE_SAMPLES_MAX} samples (the queue is allocated \
+                     and locked at start: {} bytes per sample, {} MiB at the upper bound)",
+                    l.queue_samples,
+                    std::mem::size_of::<crate::sample::Sample>(),
+                    (QUEUE_SAMPLES_MAX * std::mem::size_of::<crate::sample::Sample>()) >> 20
+                ),
+            ));
+        }
+        if let Some(cpu) = l.cpu {
+            if cpu >= CPU_SETSIZE {
+                return Err(invalid(
+                    "loop.cpu",
+                    format!("{cpu} is outside 0..{CPU_SETSIZE} (CPU_SETSIZE)"),
+                ));
+            }
         }
         let c = &self.control;
-        finite_nonneg("control.kp", c.kp)?;
-        finite_nonneg("control.ki", c.ki)?;
+        positive("control.kp_max", c.kp_max)?;
+        positive("control.ki_max", c.ki_max)?;
+        bounded("control.kp", c.kp, 0.0, c.kp_max, "A/m", "control.kp_max")?;
+        bounded(
+            "control.ki",
+            c.ki,
+            0.0,
+            c.ki_max,
+            "A/(m·s)",
+            "control.ki_max",
+        )?;
+        positive("control.ki_over_kp_max", c.ki_over_kp_max)?;
+        if c.ki > c.ki_over_kp_max * c.kp {
+            return Err(invalid(
+                "control.ki",
+                format!(
+                    "{} A/(m·s) is above control.ki_over_kp_max × control.kp = {} × {} \
+                     (the integral action may not dominate the proportional one)",
+                    c.ki, c.ki_over_kp_max, c.kp
+                ),
+            ));
+        }
         positive("control.filter_hz", c.filter_hz)?;
         if c.filter_hz >= l.rate_hz / 2.0 {
             return Err(invalid(
@@ -431,6 +522,17 @@ impl Config {
             ));
         }
         positive("control.ff_gain", c.ff_gain)?;
+        let ff_gain_max = FF_GAIN_TS_MAX * l.rate_hz;
+        if c.ff_gain > ff_gain_max {
+            return Err(invalid(
+                "control.ff_gain",
+                format!(
+                    "{} 1/s is above {ff_gain_max} 1/s: K·Ts must be at most {FF_GAIN_TS_MAX} \
+                     (K at most {FF_GAIN_TS_MAX} × loop.rate_hz)",
+                    c.ff_gain
+                ),
+            ));
+        }
         positive("control.current_max", c.current_max)?;
         if c.current_max > CURRENT_LIMIT_A {
             return Err(invalid(
@@ -442,6 +544,17 @@ impl Config {
             ));
         }
         finite_nonneg("control.slew_a_per_s", c.slew_a_per_s)?;
+        positive("control.max_reference_hz", c.max_reference_hz)?;
+        if c.max_reference_hz >= l.rate_hz / 2.0 {
+            return Err(invalid(
+                "control.max_reference_hz",
+                format!(
+                    "{} Hz must be below the Nyquist rate {} Hz",
+                    c.max_reference_hz,
+                    l.rate_hz / 2.0
+                ),
+            ));
+        }
         finite("control.position_min", c.position_min)?;
         finite("control.position_max", c.position_max)?;
         if c.position_max <= c.position_min {
@@ -523,10 +636,23 @@ impl Config {
             }
         }
         let s = &self.daq.serial;
-        if s.baud == 0 {
-            return Err(invalid("daq.serial.baud", "must be positive"));
+        if s.baud == 0 || s.baud > BAUD_MAX {
+            return Err(invalid(
+                "daq.serial.baud",
+                format!("{} is outside 1..={BAUD_MAX}", s.baud),
+            ));
         }
         positive("daq.serial.timeout_ms", s.timeout_ms)?;
+        if s.timeout_ms > SERIAL_TIMEOUT_MAX_MS {
+            return Err(invalid(
+                "daq.serial.timeout_ms",
+                format!(
+                    "{} ms is above {SERIAL_TIMEOUT_MAX_MS} ms (a cycle waits this long for \
+                     a sample)",
+                    s.timeout_ms
+                ),
+            ));
+        }
         if s.safe_after_timeouts == 0 {
             return Err(invalid(
                 "daq.serial.safe_after_timeouts",
@@ -546,11 +672,52 @@ impl Config {
         finite("daq.serial.position_offset", s.position_offset)?;
         positive("daq.serial.current_scale", s.current_scale)?;
         finite("daq.serial.current_offset", s.current_offset)?;
-        self.socket_mode()?;
+        let path_len = self.socket.path.as_os_str().len();
+        if path_len == 0 {
+            return Err(invalid("socket.path", "must not be empty"));
+        }
+        if path_len > SOCKET_PATH_MAX_BYTES {
+            return Err(invalid(
+                "socket.path",
+                format!(
+                    "`{}` is {path_len} bytes, longer than the {SOCKET_PATH_MAX_BYTES} bytes a \
+                     Unix socket address holds",
+                    self.socket.path.display()
+                ),
+            ));
+        }
+        let mode = self.socket_mode()?;
+        if mode & 0o002 != 0 && !self.socket.allow_world_writable {
+            return Err(invalid(
+                "socket.mode",
+                format!(
+                    "\"{}\" lets every user on the machine write to the socket (and move the \
+                     actuator); use a group (e.g. \"0660\" with socket.group), or set \
+                     socket.allow_world_writable = true",
+                    self.socket.mode
+                ),
+            ));
+        }
         let g = &self.log;
+        if g.dir.as_os_str().is_empty() {
+            return Err(invalid("log.dir", "must not be empty"));
+        }
         finite_nonneg("log.rotate_mb", g.rotate_mb)?;
-        if g.flush_ms == 0 {
-            return Err(invalid("log.flush_ms", "must be at least 1 ms"));
+        if g.rotate_mb > ROTATE_MB_MAX {
+            return Err(invalid(
+                "log.rotate_mb",
+                format!(
+                    "{} MiB is above {ROTATE_MB_MAX} MiB (the open file's chunk index is \
+                     held in memory until it rotates)",
+                    g.rotate_mb
+                ),
+            ));
+        }
+        if !(1..=FLUSH_MS_MAX).contains(&g.flush_ms) {
+            return Err(invalid(
+                "log.flush_ms",
+                format!("{} is outside 1..={FLUSH_MS_MAX} ms", g.flush_ms),
+            ));
         }
         Ok(())
     }
@@ -623,6 +790,25 @@ fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
     Ok(())
 }
 
+/// `lo ≤ v ≤ hi`, `hi` being the config key `bound_key`.
+fn bounded(
+    key: &str,
+    v: f64,
+    lo: f64,
+    hi: f64,
+    unit: &str,
+    bound_key: &str,
+) -> Result<(), ConfigError> {
+    finite_nonneg(key, v)?;
+    if v < lo || v > hi {
+        return Err(invalid(
+            key,
+            format!("{v} {unit} is outside {lo} ..= {hi} {unit} ({bound_key} = {hi})"),
+        ));
+    }
+    Ok(())
+}
+
 fn nonzero_finite(key: &str, v: f64) -> Result<(), ConfigError> {
     finite(key, v)?;
     if v == 0.0 {
@@ -654,6 +840,108 @@ mod tests {
     fn round_trips_through_toml() {
         let c = Config::default();
         assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c);
+    }
+
+    #[test]
+    fn the_default_gain_bounds_keep_the_loop_stable_at_the_steepest_slope() {
+        // Every (kp, ki) the defaults accept — kp ≤ kp_max, ki ≤ ki_max and
+        // ki ≤ ki_over_kp_max·kp — on a grid over that region including its corners,
+        // keeps positive margins at the default model's steepest KP slope.
+        use crate::analysis::margins::{slope_range, LoopModel};
+        let cfg = Config::default();
+        let c = &cfg.control;
+        let (_, steep) = slope_range(&crate::model::KpHysteresis::from_config(&cfg.model));
+        let lm = LoopModel::from_config(&cfg);
+        let mut worst = (f64::INFINITY, f64::INFINITY, 0.0, 0.0);
+        let n = 8;
+        for i in 1..=n {
+            let kp = c.kp_max * i as f64 / n as f64;
+            let ki_top = c.ki_max.min(c.ki_over_kp_max * kp);
+            for j in 0..=n {
+                let ki = ki_top * j as f64 / n as f64;
+                let m = lm.with_gains(kp, ki).margins(steep);
+                let gm = m.gain_margin_db.unwrap_or(f64::INFINITY);
+                let pm = m.phase_margin_deg.unwrap_or(f64::INFINITY);
+                assert!(gm > 1.5 && pm > 5.0, "kp {kp} ki {ki}: {m:?}");
+                if gm < worst.0 {
+                    worst = (gm, pm, kp, ki);
+                }
+            }
+        }
+        // The worst case is the corner (kp_max, ki_max), and only just stable: a
+        // bound, not a tuning.
+        assert_eq!((worst.2, worst.3), (c.kp_max, c.ki_max));
+        assert!(worst.0 < 4.0 && worst.1 < 15.0, "{worst:?}");
+        // Without the ratio bound, a nearly pure integral controller in the box is
+        // unstable there.
+        let m = lm.with_gains(0.01 * c.kp_max, c.ki_max).margins(steep);
+        assert!(m.gain_margin_db.unwrap() < 0.0, "{m:?}");
+        // The seed's gains and what `msmctl tune` proposes by default are inside.
+        for (kp, ki) in [(c.kp, c.ki), (1.36e4, 5.21e5)] {
+            assert!(kp <= c.kp_max && ki <= c.ki_max && ki <= c.ki_over_kp_max * kp);
+        }
+    }
+
+    #[test]
+    fn values_that_would_be_unsafe_or_fail_at_start_are_refused() {
+        let long_path = format!("/tmp/{}", "s".repeat(SOCKET_PATH_MAX_BYTES - 5));
+        assert_eq!(long_path.len(), SOCKET_PATH_MAX_BYTES);
+        let too_long = format!("{long_path}x");
+        for (text, needles) in [
+            ("[control]\nkp = 1e308\n", &["control.kp", "control.kp_max = 20000"][..]),
+            ("[control]\nki = 1e308\n", &["control.ki", "control.ki_max = 550000"]),
+            ("[control]\nkp_max = 0\n", &["control.kp_max", "positive"]),
+            ("[control]\nkp = 0\n", &["control.ki", "control.ki_over_kp_max"]),
+            ("[control]\nkp = 2000\nki = 3e5\n", &["control.ki", "100 × 2000"]),
+            ("[control]\nki_max = inf\n", &["control.ki_max", "finite"]),
+            ("[control]\nff_gain = 1e9\n", &["control.ff_gain", "20000 1/s"]),
+            ("[control]\nmax_reference_hz = 1000\n", &["control.max_reference_hz", "Nyquist"]),
+            ("[control]\nmax_reference_hz = 0\n", &["control.max_reference_hz", "positive"]),
+            (
+                "[control]\nmode = \"current\"\nreference = \"sine:offset=2.5A,amplitude=2.5A,frequency=999.9Hz\"\n",
+                &["control.reference", "control.max_reference_hz = 1e2 Hz"],
+            ),
+            (
+                "[control]\nmode = \"current\"\nreference = \"ramp:value=5A,rate=1e6A/s\"\n",
+                &["control.reference", "steepest slope"],
+            ),
+            ("[daq.serial]\ntimeout_ms = 1e300\n", &["daq.serial.timeout_ms", "1000 ms"]),
+            ("[daq.serial]\nbaud = 0\n", &["daq.serial.baud", "1..=12000000"]),
+            ("[daq.serial]\nbaud = 4000000000\n", &["daq.serial.baud", "1..=12000000"]),
+            ("[loop]\nqueue_samples = 100000000000\n", &["loop.queue_samples", "16777216", "MiB"]),
+            ("[loop]\ncpu = 5000\n", &["loop.cpu", "0..1024"]),
+            ("[log]\ndir = \"\"\n", &["log.dir", "empty"]),
+            ("[log]\nrotate_mb = 1e300\n", &["log.rotate_mb", "16384 MiB"]),
+            ("[log]\nflush_ms = 0\n", &["log.flush_ms", "1..=60000"]),
+            ("[log]\nflush_ms = 100000000\n", &["log.flush_ms", "1..=60000"]),
+            ("[socket]\npath = \"\"\n", &["socket.path", "empty"]),
+            (&format!("[socket]\npath = \"{too_long}\"\n"), &["socket.path", "108 bytes", "107"]),
+            ("[socket]\nmode = \"0666\"\n", &["socket.mode", "0666", "allow_world_writable"]),
+            ("[socket]\nmode = \"0662\"\n", &["socket.mode", "0662", "allow_world_writable"]),
+        ] {
+            let e = err(text);
+            for n in needles {
+                assert!(e.contains(n), "{text:?}: {e:?} lacks {n:?}");
+            }
+        }
+        for ok in [
+            format!("[socket]\npath = \"{long_path}\"\n"),
+            "[socket]\nmode = \"0666\"\nallow_world_writable = true\n".into(),
+            "[socket]\nmode = \"0664\"\n".into(),
+            "[control]\nkp = 20000\nki = 550000\n".into(),
+            "[control]\nkp_max = 1e5\nkp = 5e4\n".into(),
+            "[control]\nff_gain = 20000\n".into(),
+            "[control]\nmax_reference_hz = 999\n".into(),
+            "[loop]\nqueue_samples = 16777216\ncpu = 1023\n".into(),
+            "[daq.serial]\ntimeout_ms = 1000\n".into(),
+            "[log]\nflush_ms = 60000\nrotate_mb = 16384\n".into(),
+        ] {
+            assert!(
+                Config::from_toml(&ok).is_ok(),
+                "{ok}: {:?}",
+                Config::from_toml(&ok)
+            );
+        }
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use super::feedforward::Feedforward;
 use super::filter::LowPass;
 use super::pi::Pi;
-use super::reference::{Reference, ReferenceError, ReferenceGenerator};
+use super::reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerator, Violation};
 use super::{Command, Mode};
 use crate::config::Config;
 use crate::model::KpHysteresis;
@@ -32,6 +32,14 @@ pub struct Limits {
     pub position_max: f64,
     pub current_max: f64,
     pub rate_hz: f64,
+    /// Highest proportional gain accepted, A/m (`control.kp_max`).
+    pub kp_max: f64,
+    /// Highest integral gain accepted, A/(m·s) (`control.ki_max`).
+    pub ki_max: f64,
+    /// Highest ki/kp accepted, 1/s (`control.ki_over_kp_max`).
+    pub ki_over_kp_max: f64,
+    /// Highest reference frequency accepted, Hz (`control.max_reference_hz`).
+    pub max_reference_hz: f64,
 }
 
 impl Limits {
@@ -41,7 +49,28 @@ impl Limits {
             position_max: cfg.control.position_max,
             current_max: cfg.control.current_max,
             rate_hz: cfg.loop_.rate_hz,
+            kp_max: cfg.control.kp_max,
+            ki_max: cfg.control.ki_max,
+            ki_over_kp_max: cfg.control.ki_over_kp_max,
+            max_reference_hz: cfg.control.max_reference_hz,
         }
+    }
+
+    /// What a reference is checked against in `mode`: amperes in `current`, metres in
+    /// the position modes; `None` in `off`, which takes no reference.
+    pub fn reference_bounds(&self, mode: Mode) -> Option<ReferenceBounds> {
+        let (min, max, unit) = match mode {
+            Mode::Off => return None,
+            Mode::Current => (0.0, self.current_max, "A"),
+            Mode::Pi | Mode::Ff | Mode::TwoDof => (self.position_min, self.position_max, "m"),
+        };
+        Some(ReferenceBounds::new(
+            min,
+            max,
+            unit,
+            self.rate_hz,
+            self.max_reference_hz,
+        ))
     }
 }
 
@@ -65,39 +94,63 @@ impl From<ReferenceError> for CommandError {
     }
 }
 
-/// Check a command against the mode it will be applied in. The only gate between
-/// outside input and the loop: what passes here is always safe to apply.
-pub fn validate(cmd: &Command, mode: Mode, limits: &Limits) -> Result<(), CommandError> {
-    match cmd {
+impl From<Violation> for CommandError {
+    fn from(v: Violation) -> Self {
+        match v {
+            Violation::ModeOff => CommandError::NotAllowed(v.to_string()),
+            v if v.is_invalid() => CommandError::Invalid(v.to_string()),
+            v => CommandError::OutOfRange(v.to_string()),
+        }
+    }
+}
+
+/// The one check of a command against the mode it will be applied in and the
+/// limits: the socket, `control.reference` at start, the simulator and
+/// [`Controller::apply`] on the control thread all run it. What passes is always
+/// safe to apply. Never allocates.
+pub fn check(cmd: &Command, mode: Mode, limits: &Limits) -> Result<(), Violation> {
+    match *cmd {
         Command::Mode(_) | Command::Stop => Ok(()),
         Command::Gains { kp, ki } => {
-            for (name, v) in [("kp", kp), ("ki", ki)] {
-                if !v.is_finite() {
-                    return Err(CommandError::Invalid(format!(
-                        "{name} must be a finite number, got {v}"
-                    )));
+            for (field, value, unit, bound, key) in [
+                ("kp", kp, "A/m", limits.kp_max, "control.kp_max"),
+                ("ki", ki, "A/(m·s)", limits.ki_max, "control.ki_max"),
+            ] {
+                if !value.is_finite() {
+                    return Err(Violation::NotFinite { field, value });
                 }
-                if *v < 0.0 {
-                    return Err(CommandError::OutOfRange(format!(
-                        "{name} must not be negative, got {v}"
-                    )));
+                if value < 0.0 {
+                    return Err(Violation::Negative { field, value });
                 }
+                if value > bound {
+                    return Err(Violation::AboveBound {
+                        field,
+                        value,
+                        unit,
+                        bound,
+                        key,
+                    });
+                }
+            }
+            if ki > limits.ki_over_kp_max * kp {
+                return Err(Violation::IntegralDominates {
+                    kp,
+                    ki,
+                    bound: limits.ki_over_kp_max,
+                });
             }
             Ok(())
         }
-        Command::Reference(r) => match mode {
-            Mode::Off => Err(CommandError::NotAllowed(
-                "mode is off: choose a mode (current, pi, ff, 2dof) before a reference".into(),
-            )),
-            Mode::Current => Ok(r.validate(0.0, limits.current_max, "A", limits.rate_hz)?),
-            _ => Ok(r.validate(
-                limits.position_min,
-                limits.position_max,
-                "m",
-                limits.rate_hz,
-            )?),
+        Command::Reference(r) => match limits.reference_bounds(mode) {
+            None => Err(Violation::ModeOff),
+            Some(b) => r.check(&b),
         },
     }
+}
+
+/// [`check`] with the refusal as a message (off the control thread).
+pub fn validate(cmd: &Command, mode: Mode, limits: &Limits) -> Result<(), CommandError> {
+    Ok(check(cmd, mode, limits)?)
 }
 
 #[derive(Debug, Clone)]
@@ -142,7 +195,7 @@ impl Controller {
             filter: LowPass::new(c.filter_hz, ts),
             reference_filter: LowPass::new(c.filter_hz, ts),
             filter_reference: c.filter_reference,
-            pi: Pi::new(c.kp, c.ki, ts),
+            pi: Pi::new(c.kp, c.ki, ts, c.current_max),
             ff: Feedforward::new(
                 KpHysteresis::from_config(&cfg.model),
                 c.ff_gain,
@@ -203,7 +256,7 @@ impl Controller {
     /// [`validate`]); one that no longer fits the mode (a reference queued before a
     /// fault switched the loop off) is dropped and `false` returned.
     pub fn apply(&mut self, cmd: Command) -> bool {
-        if validate_quiet(&cmd, self.mode, &self.limits).is_err() {
+        if check(&cmd, self.mode, &self.limits).is_err() {
             return false;
         }
         match cmd {
@@ -248,15 +301,26 @@ impl Controller {
     }
 
     /// One control cycle on the measured position `x` (m); returns what to command.
+    ///
+    /// A non-finite `x` is not used: the measurement filter holds its last value and
+    /// the PI does not integrate this cycle, so such a reading cannot poison the
+    /// controller's state. The command is always
+    /// finite and inside the limits: the limits ignore a NaN bound or input.
     #[inline]
     pub fn step(&mut self, x: f64) -> Output {
         let r = self.reference.value(self.seq);
-        let xf = self.filter.filter(x);
+        let measured = x.is_finite();
+        let xf = if measured {
+            self.filter.filter(x)
+        } else {
+            self.filter.value()
+        };
         let rf = self.reference_filter.filter(r);
         let e = if self.filter_reference { rf } else { r } - xf;
         let previous = self.last.current;
         let (lo, hi, slew) = (0.0, self.limits.current_max, self.slew_per_cycle);
-        let limit = move |u: f64| u.clamp(lo, hi).clamp(previous - slew, previous + slew);
+        // `max`/`min` rather than `clamp`: they ignore a NaN operand and never panic.
+        let limit = move |u: f64| u.max(lo).min(hi).max(previous - slew).min(previous + slew);
         let (u_ff, u_pi, current, saturated) = match self.mode {
             Mode::Off => (0.0, 0.0, 0.0, false),
             Mode::Current => {
@@ -284,7 +348,11 @@ impl Controller {
                     self.pi.track(previous, u_ff, e);
                     self.track_pending = false;
                 }
-                let (u_pi, saturated) = self.pi.step(e, u_ff, limit);
+                let (u_pi, saturated) = if measured {
+                    self.pi.step(e, u_ff, limit)
+                } else {
+                    self.pi.step_held(e, u_ff, limit)
+                };
                 (u_ff, u_pi, limit(u_ff + u_pi), saturated)
             }
         };
@@ -300,28 +368,6 @@ impl Controller {
         };
         self.seq += 1;
         self.last
-    }
-}
-
-/// [`validate`] without building messages (for the control thread).
-fn validate_quiet(cmd: &Command, mode: Mode, limits: &Limits) -> Result<(), ()> {
-    let finite_span = |r: &Reference, lo: f64, hi: f64| match r.span() {
-        Some((a, b)) => a.is_finite() && b.is_finite() && a >= lo - 1e-15 && b <= hi + 1e-15,
-        None => true,
-    };
-    let ok = match cmd {
-        Command::Mode(_) | Command::Stop => true,
-        Command::Gains { kp, ki } => kp.is_finite() && ki.is_finite() && *kp >= 0.0 && *ki >= 0.0,
-        Command::Reference(r) => match mode {
-            Mode::Off => false,
-            Mode::Current => finite_span(r, 0.0, limits.current_max),
-            _ => finite_span(r, limits.position_min, limits.position_max),
-        },
-    };
-    if ok {
-        Ok(())
-    } else {
-        Err(())
     }
 }
 
@@ -352,9 +398,225 @@ mod tests {
     fn current_mode_follows_and_clamps() {
         let mut c = controller(Mode::Current);
         assert!(c.apply(Command::Reference(Reference::Step { value: 2.0 })));
-        assert_eq!(c.step(0.0).current, 2.0);
+        // The default slew limit: 1000 A/s, 0.5 A per cycle at 2 kHz.
+        let currents: Vec<f64> = (0..5).map(|_| c.step(0.0).current).collect();
+        assert_eq!(currents, [0.5, 1.0, 1.5, 2.0, 2.0]);
         assert!(!c.apply(Command::Reference(Reference::Step { value: 6.0 })));
         assert_eq!(c.step(0.0).current, 2.0);
+    }
+
+    #[test]
+    fn the_default_slew_takes_ten_cycles_for_the_whole_range() {
+        let mut c = controller(Mode::Current);
+        assert!(c.apply(Command::Reference(Reference::Step { value: 5.0 })));
+        let mut first_at_5 = None;
+        for k in 1..=20 {
+            let o = c.step(0.0);
+            assert!(
+                o.current <= 0.5 * k as f64 + 1e-12,
+                "cycle {k}: {}",
+                o.current
+            );
+            if o.current == 5.0 && first_at_5.is_none() {
+                first_at_5 = Some(k);
+            }
+        }
+        assert_eq!(first_at_5, Some(10));
+    }
+
+    #[test]
+    fn gains_above_their_bounds_are_refused_on_every_path() {
+        let mut c = controller(Mode::TwoDof);
+        let limits = *c.limits();
+        for (kp, ki, key) in [
+            (1e308, 0.0, "control.kp_max"),
+            (limits.kp_max * 1.001, 0.0, "control.kp_max"),
+            (1.13e4, 1e308, "control.ki_max"),
+            (1.13e4, limits.ki_max * 1.001, "control.ki_max"),
+        ] {
+            let cmd = Command::Gains { kp, ki };
+            let v = check(&cmd, Mode::TwoDof, &limits).unwrap_err();
+            assert!(
+                matches!(v, Violation::AboveBound { key: k, .. } if k == key),
+                "{v:?}"
+            );
+            match validate(&cmd, Mode::TwoDof, &limits) {
+                Err(CommandError::OutOfRange(m)) => assert!(m.contains(key), "{m}"),
+                other => panic!("{other:?}"),
+            }
+            assert!(!c.apply(cmd));
+            assert_eq!(c.gains(), (1.13e4, 3.06e5));
+        }
+        // An integral action that dominates: refused, naming the ratio bound.
+        let dominating = Command::Gains {
+            kp: 1000.0,
+            ki: 3e5,
+        };
+        assert!(matches!(
+            check(&dominating, Mode::TwoDof, &limits),
+            Err(Violation::IntegralDominates { .. })
+        ));
+        match validate(&dominating, Mode::TwoDof, &limits) {
+            Err(CommandError::OutOfRange(m)) => assert!(m.contains("control.ki_over_kp_max")),
+            other => panic!("{other:?}"),
+        }
+        assert!(!c.apply(dominating));
+        assert!(c.apply(Command::Gains { kp: 0.0, ki: 0.0 }));
+        let at_bounds = Command::Gains {
+            kp: limits.kp_max,
+            ki: limits.ki_max,
+        };
+        assert!(check(&at_bounds, Mode::TwoDof, &limits).is_ok());
+        assert!(c.apply(at_bounds));
+        assert_eq!(c.gains(), (limits.kp_max, limits.ki_max));
+    }
+
+    /// A closed loop on the default mock rig, noise-free.
+    fn rig() -> crate::model::MockRig {
+        let cfg = Config::default();
+        let mock = crate::config::MockConfig {
+            noise_m: 0.0,
+            ..Default::default()
+        };
+        crate::model::MockRig::new(&cfg.model, &mock, cfg.loop_.rate_hz)
+    }
+
+    #[test]
+    fn aggressive_gains_then_nominal_return_to_tracking_with_the_integral_bounded() {
+        let mut rig = rig();
+        let mut c = controller(Mode::Current);
+        c.apply(Command::Reference(Reference::Step { value: 2.0 }));
+        let current_max = c.limits().current_max;
+        let position_max = c.limits().position_max;
+        // Runs `n` cycles; returns the mean |error| of the last quarter.
+        let mut run = |c: &mut Controller, n: usize| {
+            let mut tail = 0.0;
+            for k in 0..n {
+                let o = c.step(rig.read().unwrap());
+                rig.apply(o.current);
+                assert!(c.pi.integral().abs() <= current_max, "{}", c.pi.integral());
+                assert!((0.0..=current_max).contains(&o.current));
+                if k >= 3 * n / 4 {
+                    tail += (2e-4 - o.position).abs();
+                }
+            }
+            tail / (n / 4) as f64
+        };
+        run(&mut c, 1000);
+        assert!(c.apply(Command::Mode(Mode::TwoDof)));
+        assert!(c.apply(Command::Reference(Reference::Step { value: 2e-4 })));
+        let settled = run(&mut c, 6000);
+        assert!(settled < 2e-6, "nominal gains track: {settled}");
+        // The unbounded gain is refused; the largest accepted one is applied.
+        assert!(!c.apply(Command::Gains { kp: 1e308, ki: 0.0 }));
+        let kp_max = c.limits().kp_max;
+        assert!(c.apply(Command::Gains {
+            kp: kp_max,
+            ki: 3.06e5
+        }));
+        run(&mut c, 4000);
+        assert!(c.apply(Command::Gains {
+            kp: 1.13e4,
+            ki: 3.06e5
+        }));
+        let back = run(&mut c, 8000);
+        assert!(back < 2e-6, "back at nominal gains, tracking again: {back}");
+        assert!(c.last().position < position_max);
+        assert!(!c.last().saturated);
+    }
+
+    #[test]
+    fn a_non_finite_position_never_panics_nor_poisons_the_state() {
+        for mode in [Mode::Pi, Mode::TwoDof, Mode::Ff, Mode::Current] {
+            let mut cfg = Config::default();
+            cfg.control.mode = mode;
+            let mut c = Controller::new(&cfg);
+            let r = if mode == Mode::Current { 2.0 } else { 2e-4 };
+            assert!(c.apply(Command::Reference(Reference::Step { value: r })));
+            for _ in 0..200 {
+                c.step(1.5e-4);
+            }
+            let before = c.last().position_filtered;
+            for x in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, f64::NAN] {
+                let integral = c.pi.integral();
+                let o = c.step(x);
+                assert!(o.current.is_finite() && (0.0..=5.0).contains(&o.current));
+                assert!(o.u_ff.is_finite() && o.u_pi.is_finite(), "{mode}: {o:?}");
+                assert!(o.error.is_finite(), "{mode}: {o:?}");
+                assert_eq!(o.position_filtered, before, "{mode}: the filter holds");
+                assert_eq!(c.pi.integral(), integral, "{mode}: no integration");
+            }
+            // Good readings again: on from where it was.
+            for _ in 0..200 {
+                let o = c.step(1.5e-4);
+                assert!(o.current.is_finite() && o.u_pi.is_finite() && o.error.is_finite());
+            }
+            assert!((c.last().position_filtered - 1.5e-4).abs() < 1e-6, "{mode}");
+        }
+    }
+
+    #[test]
+    fn references_beyond_the_frequency_and_ramp_bounds_are_refused_on_every_path() {
+        let mut c = controller(Mode::Current);
+        let limits = *c.limits();
+        assert_eq!(limits.max_reference_hz, 100.0);
+        let sine = |f: f64| Reference::Sine {
+            offset: 2.5,
+            amplitude: 2.5,
+            frequency: f,
+            cycles: None,
+        };
+        let triangle = |f: f64| Reference::Triangle {
+            offset: 2.5,
+            amplitude: 2.5,
+            frequency: f,
+            cycles: Some(3.0),
+        };
+        let chirp = |f0: f64, f1: f64| Reference::Chirp {
+            offset: 2.5,
+            amplitude: 1.0,
+            f0,
+            f1,
+            duration: 1.0,
+        };
+        let ramp = |rate: f64| Reference::Ramp { value: 5.0, rate };
+        // π · 5 A · 100 Hz: the steepest full-range sine at the frequency bound.
+        let steepest = std::f64::consts::PI * 5.0 * 100.0;
+        for (r, needle) in [
+            (sine(999.9), "control.max_reference_hz"),
+            (sine(100.5), "control.max_reference_hz"),
+            (sine(1000.0), "Nyquist"),
+            (triangle(150.0), "control.max_reference_hz"),
+            (chirp(1.0, 300.0), "f1 = 3e2 Hz"),
+            (chirp(101.0, 10.0), "f0 = 1.01e2 Hz"),
+            (ramp(1e300), "control.max_reference_hz"),
+            (ramp(steepest * 1.01), "steepest slope"),
+        ] {
+            let cmd = Command::Reference(r);
+            match validate(&cmd, Mode::Current, &limits) {
+                Err(CommandError::OutOfRange(m)) => assert!(m.contains(needle), "{m}"),
+                other => panic!("{r:?}: {other:?}"),
+            }
+            assert!(!c.apply(cmd), "{r:?} applied on the control thread");
+        }
+        for r in [
+            sine(100.0),
+            triangle(0.1),
+            chirp(1.0, 100.0),
+            ramp(steepest),
+        ] {
+            assert!(check(&Command::Reference(r), Mode::Current, &limits).is_ok());
+            assert!(c.apply(Command::Reference(r)), "{r:?}");
+        }
+        // Position modes: the same frequency bound, the ramp bound in m/s.
+        let pos = Reference::Ramp {
+            value: 2e-4,
+            rate: 1.0,
+        };
+        match validate(&Command::Reference(pos), Mode::Pi, &limits) {
+            Err(CommandError::OutOfRange(m)) => assert!(m.contains("m/s"), "{m}"),
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

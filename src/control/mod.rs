@@ -9,11 +9,11 @@ pub mod filter;
 pub mod pi;
 pub mod reference;
 
-pub use controller::{validate, CommandError, Controller, Limits, Output};
+pub use controller::{check, validate, CommandError, Controller, Limits, Output};
 pub use feedforward::Feedforward;
 pub use filter::LowPass;
 pub use pi::Pi;
-pub use reference::{Reference, ReferenceError, ReferenceGenerator};
+pub use reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerator, Violation};
 
 use serde::{Deserialize, Serialize};
 

@@ -52,24 +52,182 @@ pub enum ReferenceError {
     OutOfRange(String),
 }
 
-fn check_finite(name: &str, v: f64) -> Result<(), ReferenceError> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(ReferenceError::Invalid(format!(
-            "{name} must be a finite number, got {v}"
-        )))
+/// Why a command was refused, as plain data: found without allocating (the control
+/// thread checks every command with it) and turned into a message only off the
+/// control thread, by `Display`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Violation {
+    /// A field that must be a finite number.
+    NotFinite { field: &'static str, value: f64 },
+    /// A field that must be positive.
+    NotPositive { field: &'static str, value: f64 },
+    /// A field that must not be negative.
+    Negative { field: &'static str, value: f64 },
+    /// A field above the bound the config key `key` sets.
+    AboveBound {
+        field: &'static str,
+        value: f64,
+        unit: &'static str,
+        bound: f64,
+        key: &'static str,
+    },
+    /// Gains whose integral action dominates: ki above `bound`·kp.
+    IntegralDominates { kp: f64, ki: f64, bound: f64 },
+    /// A frequency at or above the Nyquist rate of the loop.
+    AtNyquist {
+        field: &'static str,
+        value: f64,
+        nyquist_hz: f64,
+    },
+    /// A ramp steeper than the steepest sine the frequency bound accepts.
+    RampTooSteep {
+        value: f64,
+        unit: &'static str,
+        bound: f64,
+        max_reference_hz: f64,
+    },
+    /// Part of the reference outside the accepted range.
+    Span {
+        kind: &'static str,
+        lo: f64,
+        hi: f64,
+        min: f64,
+        max: f64,
+        unit: &'static str,
+    },
+    /// A reference while the mode is off.
+    ModeOff,
+}
+
+impl Violation {
+    /// The socket's error class: `invalid_argument` for non-numbers, `not_allowed` in
+    /// mode off, `out_of_range` for everything else.
+    pub fn is_invalid(&self) -> bool {
+        matches!(self, Violation::NotFinite { .. })
     }
 }
 
-fn check_positive(name: &str, v: f64) -> Result<(), ReferenceError> {
-    check_finite(name, v)?;
-    if v > 0.0 {
+impl std::fmt::Display for Violation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Violation::NotFinite { field, value } => {
+                write!(f, "{field} must be a finite number, got {value}")
+            }
+            Violation::NotPositive { field, value } => {
+                write!(f, "{field} must be positive, got {value}")
+            }
+            Violation::Negative { field, value } => {
+                write!(f, "{field} must not be negative, got {value}")
+            }
+            Violation::AboveBound {
+                field,
+                value,
+                unit,
+                bound,
+                key,
+            } => write!(
+                f,
+                "{field} = {value:e} {unit} is above the bound {key} = {bound:e} {unit}"
+            ),
+            Violation::IntegralDominates { kp, ki, bound } => write!(
+                f,
+                "ki = {ki:e} A/(m·s) is above control.ki_over_kp_max × kp = {bound} 1/s × \
+                 {kp:e} A/m: the integral action may not dominate the proportional one"
+            ),
+            Violation::AtNyquist {
+                field,
+                value,
+                nyquist_hz,
+            } => write!(
+                f,
+                "{field} = {value} Hz must be below the Nyquist rate {nyquist_hz} Hz"
+            ),
+            Violation::RampTooSteep {
+                value,
+                unit,
+                bound,
+                max_reference_hz,
+            } => write!(
+                f,
+                "rate = {value:e} {unit}/s is above {bound:e} {unit}/s, the steepest slope of a \
+                 full-range sine at control.max_reference_hz = {max_reference_hz} Hz"
+            ),
+            Violation::Span {
+                kind,
+                lo,
+                hi,
+                min,
+                max,
+                unit,
+            } => write!(
+                f,
+                "{kind} reference spans {lo:e} .. {hi:e} {unit}, outside the limits \
+                 {min:e} .. {max:e} {unit}"
+            ),
+            Violation::ModeOff => {
+                f.write_str("mode is off: choose a mode (current, pi, ff, 2dof) before a reference")
+            }
+        }
+    }
+}
+
+impl From<Violation> for ReferenceError {
+    fn from(v: Violation) -> Self {
+        if v.is_invalid() {
+            ReferenceError::Invalid(v.to_string())
+        } else {
+            ReferenceError::OutOfRange(v.to_string())
+        }
+    }
+}
+
+/// What a reference is checked against: the accepted range in its unit, the
+/// highest frequency and the steepest ramp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceBounds {
+    /// Lowest and highest accepted value.
+    pub min: f64,
+    pub max: f64,
+    /// "m" or "A".
+    pub unit: &'static str,
+    /// Frequencies must be below this (the loop's Nyquist rate), Hz.
+    pub nyquist_hz: f64,
+    /// Frequencies must be at most this (`control.max_reference_hz`), Hz.
+    pub max_hz: f64,
+    /// Ramps must be at most this steep, unit/s.
+    pub max_rate: f64,
+}
+
+impl ReferenceBounds {
+    /// The range `[min, max]` at a loop rate, with the frequency bound `max_hz`; ramps
+    /// are bounded by the steepest sine that bound accepts, a full-range sine at
+    /// `max_hz`: π·(max − min)·max_hz.
+    pub fn new(min: f64, max: f64, unit: &'static str, rate_hz: f64, max_hz: f64) -> Self {
+        Self {
+            min,
+            max,
+            unit,
+            nyquist_hz: rate_hz / 2.0,
+            max_hz,
+            max_rate: PI * (max - min) * max_hz,
+        }
+    }
+}
+
+fn check_finite(field: &'static str, value: f64) -> Result<(), Violation> {
+    if value.is_finite() {
         Ok(())
     } else {
-        Err(ReferenceError::OutOfRange(format!(
-            "{name} must be positive, got {v}"
-        )))
+        Err(Violation::NotFinite { field, value })
+    }
+}
+
+fn check_positive(field: &'static str, value: f64) -> Result<(), Violation> {
+    check_finite(field, value)?;
+    if value > 0.0 {
+        Ok(())
+    } else {
+        Err(Violation::NotPositive { field, value })
     }
 }
 
@@ -103,22 +261,48 @@ impl Reference {
     }
 
     /// Finite numbers, positive rates and frequencies, and the whole span inside
-    /// `[lo, hi]` (`unit` names the unit in messages). `rate_hz` bounds frequencies
-    /// below Nyquist.
+    /// `[lo, hi]` (`unit` names the unit in messages), frequencies below the Nyquist
+    /// rate of `rate_hz`. A client's pre-check: the daemon's own bounds (frequency,
+    /// ramp rate) are [`Self::check`]'s.
     pub fn validate(
         &self,
         lo: f64,
         hi: f64,
-        unit: &str,
+        unit: &'static str,
         rate_hz: f64,
     ) -> Result<(), ReferenceError> {
-        let nyquist = rate_hz / 2.0;
-        let below_nyquist = |name: &str, f: f64| {
-            check_positive(name, f)?;
-            if f >= nyquist {
-                return Err(ReferenceError::OutOfRange(format!(
-                    "{name} = {f} Hz must be below the Nyquist rate {nyquist} Hz"
-                )));
+        let bounds = ReferenceBounds {
+            min: lo,
+            max: hi,
+            unit,
+            nyquist_hz: rate_hz / 2.0,
+            max_hz: f64::INFINITY,
+            max_rate: f64::INFINITY,
+        };
+        Ok(self.check(&bounds)?)
+    }
+
+    /// The one check of a reference: finite numbers, positive rates, frequencies,
+    /// cycles and durations, frequencies at most `max_hz` and below Nyquist, ramps at
+    /// most `max_rate`, and the whole span inside `[min, max]`. Never allocates.
+    pub fn check(&self, b: &ReferenceBounds) -> Result<(), Violation> {
+        let frequency = |field: &'static str, f: f64| {
+            check_positive(field, f)?;
+            if f >= b.nyquist_hz {
+                return Err(Violation::AtNyquist {
+                    field,
+                    value: f,
+                    nyquist_hz: b.nyquist_hz,
+                });
+            }
+            if f > b.max_hz {
+                return Err(Violation::AboveBound {
+                    field,
+                    value: f,
+                    unit: "Hz",
+                    bound: b.max_hz,
+                    key: "control.max_reference_hz",
+                });
             }
             Ok(())
         };
@@ -127,22 +311,30 @@ impl Reference {
             Reference::Ramp { value, rate } => {
                 check_finite("value", value)?;
                 check_positive("rate", rate)?;
+                if rate > b.max_rate {
+                    return Err(Violation::RampTooSteep {
+                        value: rate,
+                        unit: b.unit,
+                        bound: b.max_rate,
+                        max_reference_hz: b.max_hz,
+                    });
+                }
             }
             Reference::Sine {
                 offset,
                 amplitude,
-                frequency,
+                frequency: f,
                 cycles,
             }
             | Reference::Triangle {
                 offset,
                 amplitude,
-                frequency,
+                frequency: f,
                 cycles,
             } => {
                 check_finite("offset", offset)?;
                 check_finite("amplitude", amplitude)?;
-                below_nyquist("frequency", frequency)?;
+                frequency("frequency", f)?;
                 if let Some(c) = cycles {
                     check_positive("cycles", c)?;
                 }
@@ -156,18 +348,23 @@ impl Reference {
             } => {
                 check_finite("offset", offset)?;
                 check_finite("amplitude", amplitude)?;
-                below_nyquist("f0", f0)?;
-                below_nyquist("f1", f1)?;
+                frequency("f0", f0)?;
+                frequency("f1", f1)?;
                 check_positive("duration", duration)?;
             }
             Reference::Hold => {}
         }
-        if let Some((a, b)) = self.span() {
-            if a < lo - 1e-15 || b > hi + 1e-15 {
-                return Err(ReferenceError::OutOfRange(format!(
-                    "{} reference spans {a:e} .. {b:e} {unit}, outside the limits {lo:e} .. {hi:e} {unit}",
-                    self.kind()
-                )));
+        if let Some((lo, hi)) = self.span() {
+            // A span of finite parts can still overflow (offset ± amplitude).
+            if !(lo.is_finite() && hi.is_finite()) || lo < b.min - 1e-15 || hi > b.max + 1e-15 {
+                return Err(Violation::Span {
+                    kind: self.kind(),
+                    lo,
+                    hi,
+                    min: b.min,
+                    max: b.max,
+                    unit: b.unit,
+                });
             }
         }
         Ok(())
