@@ -234,6 +234,31 @@ mod tests {
         assert!((150e-6 / 8.378e-5 - ff.model_output()).abs() < 1e-9);
     }
 
+    /// Worst Newton iterations over 10 s of a 5 Hz sine at K·Ts = `k_ts`.
+    fn worst_iterations(k_ts: f64) -> usize {
+        let model = KpHysteresis::from_config(&ModelConfig::default());
+        let mut ff = Feedforward::new(model, k_ts / TS, TS, 8.378e-5, 5.0);
+        (0..20_000)
+            .map(|k| {
+                let t = k as f64 * TS;
+                ff.step(2e-4 + 1.5e-4 * (2.0 * std::f64::consts::PI * 5.0 * t).sin());
+                ff.last_iterations()
+            })
+            .max()
+            .unwrap()
+    }
+
+    #[test]
+    fn the_solve_stays_short_up_to_the_ff_gain_bound() {
+        // control.ff_gain ≤ 10 × rate_hz, K·Ts ≤ 10: a few iterations per cycle. Far
+        // beyond it the residual's rounding (≈ K·Ts·5 A·1e-16) nears the tolerance and
+        // the solve runs toward its iteration cap every cycle.
+        let at_bound = worst_iterations(crate::config::FF_GAIN_TS_MAX);
+        assert!(at_bound <= 10, "{at_bound}");
+        let far_beyond = worst_iterations(1e4);
+        assert!(far_beyond > 3 * at_bound, "{far_beyond} vs {at_bound}");
+    }
+
     #[test]
     fn a_candidate_evaluation_never_moves_the_committed_memory() {
         let mut ff = seed_ff();
