@@ -112,14 +112,14 @@ fn motion_verbs_in_lab_units() {
             "--f0",
             "1Hz",
             "--f1",
-            "300Hz",
+            "100Hz",
             "--duration",
             "10s",
         ],
     );
     assert_eq!(
         status(&h)["reference"],
-        "chirp offset=2e-4 amplitude=1e-5 f0=1 f1=300 duration=10"
+        "chirp offset=2e-4 amplitude=1e-5 f0=1 f1=100 duration=10"
     );
     ok(&h, &["hold"]);
     assert_eq!(status(&h)["reference"], "hold");

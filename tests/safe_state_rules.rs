@@ -123,7 +123,9 @@ fn three_failed_cycles_in_a_row_end_in_the_safe_state_two_do_not() {
     script.extend([Err(DaqFault::Timeout); 3]);
     let mut rig = Rig::new(script);
     let s = rig.run(40);
-    assert!(s[..24].iter().all(|s| s.current == 1.0), "{:?}", &s[..24]);
+    // The default slew limit (0.5 A per cycle) takes two cycles to 1 A.
+    assert_eq!(s[0].current, 0.5);
+    assert!(s[1..24].iter().all(|s| s.current == 1.0), "{:?}", &s[..24]);
     assert!(s[24].flags & flags::DAQ_FAULT != 0);
     assert!(in_safe_state(&s[24]), "{:?}", s[24]);
     assert!(s[24..].iter().all(in_safe_state));

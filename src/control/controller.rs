@@ -304,8 +304,8 @@ impl Controller {
     ///
     /// A non-finite `x` is not used: the measurement filter holds its last value and
     /// the PI does not integrate this cycle, so such a reading cannot poison the
-    /// controller's state. The command is always
-    /// finite and inside the limits: the limits ignore a NaN bound or input.
+    /// controller's state. The command is always finite and inside the limits: the
+    /// limits ignore a NaN bound or input.
     #[inline]
     pub fn step(&mut self, x: f64) -> Output {
         let r = self.reference.value(self.seq);
