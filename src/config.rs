@@ -48,6 +48,8 @@ pub const FLUSH_MS_MAX: u64 = 60_000;
 pub const BAUD_MAX: u32 = 12_000_000;
 /// `loop.cpu` must be below this (`CPU_SETSIZE`, the affinity mask's size).
 pub const CPU_SETSIZE: usize = 1024;
+/// Largest `model.delay_s`, s.
+pub const DELAY_MAX_S: f64 = 1.0;
 /// `control.ff_gain` times the period, K·Ts, is at most this.
 pub const FF_GAIN_TS_MAX: f64 = 10.0;
 
@@ -570,6 +572,16 @@ impl Config {
         positive("model.plant_a1", m.plant_a1)?;
         positive("model.plant_a0", m.plant_a0)?;
         finite_nonneg("model.delay_s", m.delay_s)?;
+        if m.delay_s > DELAY_MAX_S {
+            return Err(invalid(
+                "model.delay_s",
+                format!(
+                    "{} s is above {DELAY_MAX_S} s (the mock rig and the simulator hold the \
+                     dead time as a line of delay_s × loop.rate_hz samples)",
+                    m.delay_s
+                ),
+            ));
+        }
         let n = m.alpha.len();
         if n == 0 {
             return Err(invalid("model.alpha", "needs at least one operator"));
@@ -915,6 +927,7 @@ mod tests {
             ("[log]\nflush_ms = 0\n", &["log.flush_ms", "1..=60000"]),
             ("[log]\nflush_ms = 100000000\n", &["log.flush_ms", "1..=60000"]),
             ("[socket]\npath = \"\"\n", &["socket.path", "empty"]),
+            ("[model]\ndelay_s = 1e300\n", &["model.delay_s", "1 s"]),
             (&format!("[socket]\npath = \"{too_long}\"\n"), &["socket.path", "108 bytes", "107"]),
             ("[socket]\nmode = \"0666\"\n", &["socket.mode", "0666", "allow_world_writable"]),
             ("[socket]\nmode = \"0662\"\n", &["socket.mode", "0662", "allow_world_writable"]),
@@ -935,6 +948,7 @@ mod tests {
             "[loop]\nqueue_samples = 16777216\ncpu = 1023\n".into(),
             "[daq.serial]\ntimeout_ms = 1000\n".into(),
             "[log]\nflush_ms = 60000\nrotate_mb = 16384\n".into(),
+            "[model]\ndelay_s = 1\n".into(),
         ] {
             assert!(
                 Config::from_toml(&ok).is_ok(),

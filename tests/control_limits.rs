@@ -178,6 +178,7 @@ fn unsafe_config_values_are_refused_at_start_naming_the_key() {
         ("[daq]\nbackend = \"serial\"\n[daq.serial]\ntimeout_ms = 1e300\n", &["daq.serial.timeout_ms", "1000 ms"][..]),
         ("[loop]\nqueue_samples = 100000000000\n", &["loop.queue_samples", "16777216"]),
         ("[log]\ndir = \"\"\n", &["log.dir", "empty"]),
+        ("[model]\ndelay_s = 1e300\n", &["model.delay_s", "1 s"]),
         (&format!("[socket]\npath = \"{long}\"\n"), &["socket.path", "130 bytes", "107"]),
         ("[socket]\nmode = \"0666\"\n", &["socket.mode", "allow_world_writable"]),
         ("[control]\nkp = 1e308\n", &["control.kp", "control.kp_max"]),
