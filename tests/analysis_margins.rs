@@ -136,3 +136,25 @@ fn robust_tuning_meets_the_margins_at_every_slope() {
     };
     assert!(report(&cfg2).warnings.is_empty());
 }
+
+#[test]
+fn the_nyquist_count_turns_unstable_exactly_past_the_gain_margin() {
+    // Scaling the loop by its gain margin puts L on −1 at the phase crossover: just
+    // below it the loop is stable, just above it two poles cross into the right
+    // half-plane.
+    let grid = LoopModel::from_config(&Config::default()).sample();
+    let gm = grid.margins(1.0).gain_margin_db.unwrap();
+    let edge = 10f64.powf(gm / 20.0);
+    let below = grid.margins(0.99 * edge);
+    let above = grid.margins(1.01 * edge);
+    assert!(below.stable && below.unstable_poles == 0, "{below:?}");
+    assert!(!above.stable && above.unstable_poles == 2, "{above:?}");
+    // Unstable, the phase margin is negative (unwrapped), and `meets` refuses it.
+    assert!(above.phase_margin_deg.unwrap() < 0.0, "{above:?}");
+    assert!(!above.meets(-1000.0, -1000.0));
+    // Far past it, the crossover sits where the phase is below −360°: the margin is
+    // below −180° and still called unstable.
+    let far = grid.margins(3000.0);
+    assert!(far.phase_margin_deg.unwrap() < -180.0, "{far:?}");
+    assert!(!far.stable, "{far:?}");
+}

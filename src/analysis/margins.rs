@@ -7,6 +7,16 @@
 //! every phase crossover (arg L = −180° − k·360°) refined by bisection. With several
 //! crossings the worst one is reported: the smallest phase margin and the smallest
 //! gain margin.
+//!
+//! The phase margin is 180° + arg L(jωc) with the phase *unwrapped* from low
+//! frequency, never wrapped into (−180°, 180°]: a steep slope that pushes the
+//! crossover to where the dead time has cost −491° has a margin of −311°, not 49°.
+//! Stability is judged by the Nyquist criterion, not by the margins' signs: L has
+//! no open-loop pole in the right half-plane (G and F are stable, the PI's pole is
+//! at the origin and the indentation around it passes L through +∞), so the closed
+//! loop has 2·n poles in the right half-plane, n the net count of crossings of the
+//! real axis left of −1 for ω from 0 to Nyquist — +1 where the phase falls through
+//! −180° − k·360° with |L| > 1 (clockwise around −1), −1 where it rises.
 
 use std::f64::consts::PI;
 use std::fmt;
@@ -17,6 +27,13 @@ use crate::model::{KpHysteresis, PlantModel};
 
 /// Phase margin under which `msmctl margins` and `msmd --check-config` warn, degrees.
 pub const WARN_PHASE_MARGIN_DEG: f64 = 45.0;
+
+/// Gain margin under which `msmctl margins` and `msmd --check-config` warn, dB.
+pub const WARN_GAIN_MARGIN_DB: f64 = 6.0;
+
+/// Slopes of the sweep over the configured model's slope range (log-spaced, ends
+/// included) in [`report`].
+pub const SWEEP_SLOPES: usize = 97;
 
 /// Points of the logarithmic frequency grid.
 const GRID_POINTS: usize = 4000;
@@ -146,7 +163,8 @@ impl LoopGrid {
         (0.5 * (lo + hi)).exp()
     }
 
-    /// Every gain crossover of g·|L| = 1: (ω, phase margin in degrees).
+    /// Every gain crossover of g·|L| = 1: (ω, phase margin in degrees, from the
+    /// unwrapped phase: below −180° − 180° is possible and means what it says).
     pub fn gain_crossovers(&self, g: f64) -> Vec<(f64, f64)> {
         let f = |w: f64| {
             let (re, im) = self.model.response(w);
@@ -157,8 +175,7 @@ impl LoopGrid {
             let (a, b) = ((g * self.mag[i]).ln(), (g * self.mag[i + 1]).ln());
             if (a > 0.0) != (b > 0.0) {
                 let w = Self::bisect(self.omega[i], self.omega[i + 1], f);
-                let pm = wrap_deg(180.0 + self.phase_at(i, w).to_degrees());
-                out.push((w, pm));
+                out.push((w, 180.0 + self.phase_at(i, w).to_degrees()));
             }
         }
         out
@@ -166,6 +183,24 @@ impl LoopGrid {
 
     /// Every phase crossover of arg L = −180° − k·360°: (ω, gain margin in dB for g).
     pub fn phase_crossovers(&self, g: f64) -> Vec<(f64, f64)> {
+        self.phase_crossings(g)
+            .into_iter()
+            .map(|c| (c.omega, c.gain_margin_db))
+            .collect()
+    }
+
+    /// Net clockwise crossings of the real axis left of −1 by g·L(jω), ω from the
+    /// grid's start to Nyquist: the closed loop has twice this many poles in the
+    /// right half-plane (see the module doc).
+    pub fn nyquist_count(&self, g: f64) -> i32 {
+        self.phase_crossings(g)
+            .iter()
+            .filter(|c| c.gain_margin_db < 0.0)
+            .map(|c| if c.falling { 1 } else { -1 })
+            .sum()
+    }
+
+    fn phase_crossings(&self, g: f64) -> Vec<PhaseCrossing> {
         let mut out = Vec::new();
         for i in 0..self.omega.len() - 1 {
             let (a, b) = (self.phase[i], self.phase[i + 1]);
@@ -181,7 +216,11 @@ impl LoopGrid {
                 self.phase_at(i, w) - target
             });
             let (re, im) = self.model.response(w);
-            out.push((w, -20.0 * (g * re.hypot(im)).log10()));
+            out.push(PhaseCrossing {
+                omega: w,
+                gain_margin_db: -20.0 * (g * re.hypot(im)).log10(),
+                falling: b < a,
+            });
         }
         out
     }
@@ -195,6 +234,7 @@ impl LoopGrid {
         };
         let (crossover_rad_s, phase_margin_deg) = worst(self.gain_crossovers(g));
         let (phase_crossover_rad_s, gain_margin_db) = worst(self.phase_crossovers(g));
+        let n = self.nyquist_count(g);
         Margins {
             slope: g,
             crossover_rad_s,
@@ -203,18 +243,19 @@ impl LoopGrid {
             phase_crossover_rad_s,
             phase_crossover_hz: phase_crossover_rad_s.map(|w| w / (2.0 * PI)),
             gain_margin_db,
+            stable: n == 0,
+            unstable_poles: 2 * n.max(0) as u32,
         }
     }
 }
 
-/// An angle in degrees wrapped to (−180°, 180°].
-fn wrap_deg(d: f64) -> f64 {
-    let w = d - 360.0 * ((d + 180.0) / 360.0).ceil() + 360.0;
-    if w <= -180.0 {
-        w + 360.0
-    } else {
-        w
-    }
+/// A crossing of arg L = −180° − k·360° between two grid points.
+struct PhaseCrossing {
+    omega: f64,
+    /// −20·log10(g·|L|) there: negative where the crossing lies left of −1.
+    gain_margin_db: f64,
+    /// The phase falls through the crossing (L turns clockwise).
+    falling: bool,
 }
 
 /// The margins of MODEL §6 for one slope. `None`: no such crossing up to Nyquist
@@ -231,13 +272,100 @@ pub struct Margins {
     pub phase_crossover_rad_s: Option<f64>,
     pub phase_crossover_hz: Option<f64>,
     pub gain_margin_db: Option<f64>,
+    /// The closed loop is stable (Nyquist criterion, see the module doc).
+    pub stable: bool,
+    /// Closed-loop poles in the right half-plane (0 when stable).
+    pub unstable_poles: u32,
 }
 
 impl Margins {
-    /// Meets a phase margin (degrees) and a gain margin (dB); a missing crossing is
-    /// an infinite margin.
+    /// A stable loop that meets a phase margin (degrees) and a gain margin (dB); a
+    /// missing crossing is an infinite margin.
     pub fn meets(&self, phase_margin_deg: f64, gain_margin_db: f64) -> bool {
-        self.phase_margin_deg.is_none_or(|p| p >= phase_margin_deg)
+        self.stable
+            && self.phase_margin_deg.is_none_or(|p| p >= phase_margin_deg)
+            && self.gain_margin_db.is_none_or(|g| g >= gain_margin_db)
+    }
+}
+
+/// `n` slopes log-spaced from `lo` to `hi`, both included (`lo` alone if they agree).
+pub fn slope_sweep(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    if hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater) || n < 2 {
+        return vec![lo];
+    }
+    (0..n)
+        .map(|i| lo * (hi / lo).powf(i as f64 / (n - 1) as f64))
+        .collect()
+}
+
+/// The worst margins over a set of slopes.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct WorstCase {
+    /// The slope range swept, A-eq/A, and how many slopes.
+    pub slope_min: f64,
+    pub slope_max: f64,
+    pub slopes: usize,
+    /// The smallest phase margin and its slope (`None`: no crossover at any slope).
+    pub phase_margin_deg: Option<f64>,
+    pub phase_margin_slope: f64,
+    /// The smallest gain margin and its slope (`None`: no phase crossover).
+    pub gain_margin_db: Option<f64>,
+    pub gain_margin_slope: f64,
+    /// Slopes of the sweep at which the closed loop is unstable: the range they
+    /// span (`None`: stable at every slope).
+    pub unstable_from: Option<f64>,
+    pub unstable_to: Option<f64>,
+}
+
+impl WorstCase {
+    /// The worst of `grid`'s margins over `slopes` (not empty).
+    pub fn over(grid: &LoopGrid, slopes: &[f64]) -> Self {
+        let mut w = WorstCase {
+            slope_min: slopes.iter().cloned().fold(f64::INFINITY, f64::min),
+            slope_max: slopes.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+            slopes: slopes.len(),
+            phase_margin_deg: None,
+            phase_margin_slope: slopes[0],
+            gain_margin_db: None,
+            gain_margin_slope: slopes[0],
+            unstable_from: None,
+            unstable_to: None,
+        };
+        for &g in slopes {
+            w.add(g, &grid.margins(g));
+        }
+        w
+    }
+
+    /// Take the margins `m` at slope `g` into account.
+    pub fn add(&mut self, g: f64, m: &Margins) {
+        let lower = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(x), Some(y)) => x < y,
+            (Some(_), None) => true,
+            _ => false,
+        };
+        if lower(m.phase_margin_deg, self.phase_margin_deg) {
+            self.phase_margin_deg = m.phase_margin_deg;
+            self.phase_margin_slope = g;
+        }
+        if lower(m.gain_margin_db, self.gain_margin_db) {
+            self.gain_margin_db = m.gain_margin_db;
+            self.gain_margin_slope = g;
+        }
+        if !m.stable {
+            self.unstable_from = Some(self.unstable_from.map_or(g, |v| v.min(g)));
+            self.unstable_to = Some(self.unstable_to.map_or(g, |v| v.max(g)));
+        }
+    }
+
+    pub fn stable(&self) -> bool {
+        self.unstable_from.is_none()
+    }
+
+    /// Stable at every slope and meeting both margins at every slope.
+    pub fn meets(&self, phase_margin_deg: f64, gain_margin_db: f64) -> bool {
+        self.stable()
+            && self.phase_margin_deg.is_none_or(|p| p >= phase_margin_deg)
             && self.gain_margin_db.is_none_or(|g| g >= gain_margin_db)
     }
 }
@@ -292,7 +420,13 @@ pub struct MarginsReport {
     pub steepest: Margins,
     /// The flattest nonzero slope of the configured `[model]`.
     pub flattest: Margins,
-    /// One line per case under [`WARN_PHASE_MARGIN_DEG`] (or without any crossover).
+    /// The worst margins over [`SWEEP_SLOPES`] slopes from the flattest to the
+    /// steepest (the margins need not be monotone in the slope).
+    pub sweep: WorstCase,
+    /// Stable at g = 1 and at every slope of the sweep.
+    pub stable: bool,
+    /// One line per case under [`WARN_PHASE_MARGIN_DEG`] or [`WARN_GAIN_MARGIN_DB`],
+    /// and one for an unstable loop.
     pub warnings: Vec<String>,
 }
 
@@ -305,19 +439,65 @@ pub fn report(cfg: &Config) -> MarginsReport {
     let nominal = grid.margins(1.0);
     let steepest = grid.margins(steep);
     let flattest = grid.margins(flat);
+    let mut sweep = WorstCase::over(&grid, &slope_sweep(flat, steep, SWEEP_SLOPES));
+    for (g, m) in [(steep, &steepest), (flat, &flattest)] {
+        sweep.add(g, m);
+    }
     let mut warnings = Vec::new();
+    if !nominal.stable || !sweep.stable() {
+        let mut at = Vec::new();
+        if !nominal.stable {
+            at.push(format!(
+                "g = 1 ({} closed-loop poles in the right half-plane)",
+                nominal.unstable_poles
+            ));
+        }
+        if let (Some(a), Some(b)) = (sweep.unstable_from, sweep.unstable_to) {
+            at.push(format!("slopes g = {a:.3}..{b:.3} of [model]"));
+        }
+        warnings.push(format!(
+            "UNSTABLE: the closed loop is unstable at {}",
+            at.join(" and ")
+        ));
+    }
     for (name, m) in [
         ("g = 1", &nominal),
         ("steepest slope", &steepest),
         ("flattest slope", &flattest),
     ] {
-        match m.phase_margin_deg {
-            Some(p) if p < WARN_PHASE_MARGIN_DEG => warnings.push(format!(
+        if let Some(p) = m.phase_margin_deg.filter(|&p| p < WARN_PHASE_MARGIN_DEG) {
+            warnings.push(format!(
                 "phase margin {p:.1}° at {name} (g = {:.3}) is under {WARN_PHASE_MARGIN_DEG}°",
                 m.slope
-            )),
-            _ => {}
+            ));
         }
+        if let Some(d) = m.gain_margin_db.filter(|&d| d < WARN_GAIN_MARGIN_DB) {
+            warnings.push(format!(
+                "gain margin {d:.2} dB at {name} (g = {:.3}) is under {WARN_GAIN_MARGIN_DB} dB",
+                m.slope
+            ));
+        }
+    }
+    // Between the flattest and the steepest slope the margins can be lower still.
+    let ends = [&steepest, &flattest];
+    if let Some(p) = sweep.phase_margin_deg.filter(|&p| {
+        p < WARN_PHASE_MARGIN_DEG
+            && ends
+                .iter()
+                .all(|m| m.phase_margin_deg.is_none_or(|q| q > p))
+    }) {
+        warnings.push(format!(
+            "phase margin {p:.1}° at g = {:.3} inside the slope range is under {WARN_PHASE_MARGIN_DEG}°",
+            sweep.phase_margin_slope
+        ));
+    }
+    if let Some(d) = sweep.gain_margin_db.filter(|&d| {
+        d < WARN_GAIN_MARGIN_DB && ends.iter().all(|m| m.gain_margin_db.is_none_or(|q| q > d))
+    }) {
+        warnings.push(format!(
+            "gain margin {d:.2} dB at g = {:.3} inside the slope range is under {WARN_GAIN_MARGIN_DB} dB",
+            sweep.gain_margin_slope
+        ));
     }
     MarginsReport {
         kp: cfg.control.kp,
@@ -327,6 +507,8 @@ pub fn report(cfg: &Config) -> MarginsReport {
         nominal,
         steepest,
         flattest,
+        stable: nominal.stable && sweep.stable(),
+        sweep,
         warnings,
     }
 }
@@ -361,7 +543,16 @@ impl fmt::Display for Margins {
             f,
             "  gain margin      {}",
             opt(self.gain_margin_db, 2, "dB")
-        )
+        )?;
+        if self.stable {
+            writeln!(f, "  closed loop      stable")
+        } else {
+            writeln!(
+                f,
+                "  closed loop      UNSTABLE: {} poles in the right half-plane",
+                self.unstable_poles
+            )
+        }
     }
 }
 
@@ -389,6 +580,19 @@ impl fmt::Display for MarginsReport {
             self.flattest.slope
         )?;
         write!(f, "{}", self.flattest)?;
+        let show = |v: Option<f64>, d: usize, u: &str| opt(v, d, u);
+        writeln!(
+            f,
+            "worst over {} slopes g = {:.3}..{:.3}: phase margin {} at g = {:.3}, gain margin {} at g = {:.3}; {}",
+            self.sweep.slopes,
+            self.sweep.slope_min,
+            self.sweep.slope_max,
+            show(self.sweep.phase_margin_deg, 1, "°"),
+            self.sweep.phase_margin_slope,
+            show(self.sweep.gain_margin_db, 2, "dB"),
+            self.sweep.gain_margin_slope,
+            if self.sweep.stable() { "stable at every slope" } else { "UNSTABLE" }
+        )?;
         for w in &self.warnings {
             writeln!(f, "warning: {w}")?;
         }
@@ -399,15 +603,6 @@ impl fmt::Display for MarginsReport {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn wraps_angles() {
-        assert_eq!(wrap_deg(80.0), 80.0);
-        assert_eq!(wrap_deg(-200.0), 160.0);
-        assert_eq!(wrap_deg(180.0), 180.0);
-        assert_eq!(wrap_deg(540.0), 180.0);
-        assert!((wrap_deg(-181.0) - 179.0).abs() < 1e-12);
-    }
 
     #[test]
     fn slope_range_of_the_default_table() {
@@ -427,7 +622,10 @@ mod tests {
         let wc = m.crossover_rad_s.unwrap();
         let (re, im) = lm.plant_and_filter(wc);
         assert!((3.0e4 * re.hypot(im) - 1.0).abs() < 1e-9);
-        let expect = wrap_deg(180.0 + im.atan2(re).to_degrees());
+        // arg(G F) of this loop lies in (−180°, 0°) at its crossover, so atan2's
+        // principal value is the unwrapped phase there.
+        let expect = 180.0 + im.atan2(re).to_degrees();
         assert!((m.phase_margin_deg.unwrap() - expect).abs() < 1e-6);
+        assert!(m.stable && m.unstable_poles == 0);
     }
 }

@@ -1,13 +1,16 @@
-//! PI gains for target margins (issue 6 item 4) on the loop of MODEL §6.
+//! PI gains for target margins on the loop of MODEL §6.
 //!
 //! The PI C(s) = Kp (1 + ωi/s) (MODEL §4) is parametrized by its crossover ωc at a
-//! reference slope g_ref (1, or with `robust` the model's steepest slope, where the
-//! phase margin is smallest) and the ratio ρ = ωi/ωc of its integral corner to that
-//! crossover: Kp = 1 / (g_ref·√(1 + ρ²)·|G(jωc) F(jωc)|), Ki = ρ·ωc·Kp, so that
-//! g_ref·|L(jωc)| = 1. With ρ fixed the phase margin falls monotonically as ωc rises,
-//! and the search finds the largest ωc whose worst margins meet the targets — at
-//! g = 1, or with `robust` at every slope from the configured model's flattest to its
-//! steepest (MODEL §2, [`super::margins::slope_range`]).
+//! reference slope g_ref (the model's steepest slope, where the phase margin is
+//! smallest; 1 for a `nominal` tuning) and the ratio ρ = ωi/ωc of its integral
+//! corner to that crossover: Kp = 1 / (g_ref·√(1 + ρ²)·|G(jωc) F(jωc)|),
+//! Ki = ρ·ωc·Kp, so that g_ref·|L(jωc)| = 1. With ρ fixed the phase margin falls
+//! monotonically as ωc rises, and the search finds the largest ωc whose worst margins
+//! meet the targets, with a stable closed loop — by default (`robust`) at every slope
+//! the model can take, from the configured model's flattest nonzero slope to its
+//! steepest (MODEL §2, [`super::margins::slope_range`]); `nominal` at g = 1 only.
+//! A robust result is checked again on a denser set of slopes than the search used
+//! ([`VERIFY_SLOPES`]); gains that fail it are never returned.
 //!
 //! ρ keeps the PI's shape: by default it is taken from the configured gains,
 //! ρ = (ki/kp)/ωc(configured, at g_ref). Without the ratio the problem would be
@@ -15,12 +18,18 @@
 
 use std::fmt;
 
-use super::margins::{slope_range, LoopModel, Margins};
+use super::margins::{slope_range, slope_sweep, LoopModel, Margins, WorstCase};
 use crate::config::Config;
 use crate::model::KpHysteresis;
 
 /// Slopes examined across the range in the robust search (log-spaced, ends included).
 const ROBUST_SLOPES: usize = 24;
+/// Slopes of the final check of a robust result (log-spaced, ends and g = 1 included).
+pub const VERIFY_SLOPES: usize = 193;
+/// The robust result is backed off by this factor of its crossover until the final
+/// check passes, at most [`BACKOFF_STEPS`] times.
+const BACKOFF: f64 = 0.998;
+const BACKOFF_STEPS: usize = 200;
 /// Crossover candidates of the coarse scan (log-spaced).
 const SCAN_POINTS: usize = 240;
 
@@ -33,7 +42,8 @@ pub struct TuneTarget {
     pub gain_margin_db: f64,
     /// ωi/ωc; `None` = from the configured gains.
     pub integral_ratio: Option<f64>,
-    /// Meet the margins at every slope of the configured model, not only g = 1.
+    /// Meet the margins at every slope of the configured model (the default of
+    /// `msmctl tune`); `false`: at g = 1 only.
     pub robust: bool,
 }
 
@@ -60,9 +70,12 @@ pub struct Tuning {
     pub target_phase_margin_deg: f64,
     pub target_gain_margin_db: f64,
     pub robust: bool,
+    /// The margins over the configured model's whole slope range (the final check of
+    /// a robust tuning; for a nominal one what it gives away at the other slopes).
+    pub slope_range: WorstCase,
 }
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum TuneError {
     #[error("{0}")]
     BadTarget(String),
@@ -81,8 +94,7 @@ struct Evaluation {
     kp: f64,
     ki: f64,
     nominal: Margins,
-    worst_pm: (Option<f64>, f64),
-    worst_gm: (Option<f64>, f64),
+    worst: WorstCase,
     ok: bool,
 }
 
@@ -97,32 +109,17 @@ fn evaluate(
     let (kp, ki) = gains_for(lm, wc, rho, g_ref);
     let grid = lm.with_gains(kp, ki).sample();
     let nominal = grid.margins(1.0);
-    let mut worst_pm = (nominal.phase_margin_deg, 1.0);
-    let mut worst_gm = (nominal.gain_margin_db, 1.0);
-    let mut ok = true;
-    for &g in slopes {
-        let m = if g == 1.0 { nominal } else { grid.margins(g) };
-        ok &= m.meets(target.phase_margin_deg, target.gain_margin_db);
-        let lower = |a: Option<f64>, b: Option<f64>| match (a, b) {
-            (Some(x), Some(y)) => x < y,
-            (Some(_), None) => true,
-            _ => false,
-        };
-        if lower(m.phase_margin_deg, worst_pm.0) {
-            worst_pm = (m.phase_margin_deg, g);
-        }
-        if lower(m.gain_margin_db, worst_gm.0) {
-            worst_gm = (m.gain_margin_db, g);
-        }
-    }
-    // A loop without any gain crossover at a required slope is not a design.
-    ok &= nominal.crossover_rad_s.is_some();
+    let mut worst = WorstCase::over(&grid, slopes);
+    worst.add(1.0, &nominal);
+    // A loop without any gain crossover at g = 1 is not a design.
+    let ok = worst.meets(target.phase_margin_deg, target.gain_margin_db)
+        && nominal.meets(target.phase_margin_deg, target.gain_margin_db)
+        && nominal.crossover_rad_s.is_some();
     Evaluation {
         kp,
         ki,
         nominal,
-        worst_pm,
-        worst_gm,
+        worst,
         ok,
     }
 }
@@ -169,24 +166,30 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
         }
     };
     let slopes: Vec<f64> = if target.robust {
-        (0..ROBUST_SLOPES)
-            .map(|i| flat * (steep / flat).powf(i as f64 / (ROBUST_SLOPES - 1) as f64))
-            .collect()
+        slope_sweep(flat, steep, ROBUST_SLOPES)
     } else {
         vec![1.0]
     };
+    // The whole slope range, denser than the search, g = 1 included.
+    let mut range = if flat > 0.0 && steep > 0.0 {
+        slope_sweep(flat, steep, VERIFY_SLOPES)
+    } else {
+        vec![1.0]
+    };
+    range.push(1.0);
     let lo = 1e-2_f64;
     let hi = lm.omega_max / 2.0;
+    let infeasible = TuneError::Infeasible {
+        lo,
+        hi,
+        pm: target.phase_margin_deg,
+        gm: target.gain_margin_db,
+    };
     let at = |i: usize| lo * (hi / lo).powf(i as f64 / (SCAN_POINTS - 1) as f64);
     let best = (0..SCAN_POINTS)
         .rev()
         .find(|&i| evaluate(&lm, at(i), rho, g_ref, &slopes, target).ok)
-        .ok_or(TuneError::Infeasible {
-            lo,
-            hi,
-            pm: target.phase_margin_deg,
-            gm: target.gain_margin_db,
-        })?;
+        .ok_or(infeasible.clone())?;
     let (mut good, mut bad) = (at(best), at((best + 1).min(SCAN_POINTS - 1)));
     if best + 1 < SCAN_POINTS {
         for _ in 0..50 {
@@ -198,7 +201,31 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
             }
         }
     }
-    let e = evaluate(&lm, good, rho, g_ref, &slopes, target);
+    // The final check over the whole range: a robust result must pass it (backed off
+    // where a slope between the search's dips lower); a nominal one reports it.
+    let mut e = evaluate(&lm, good, rho, g_ref, &range, target);
+    if target.robust {
+        let mut steps = 0;
+        while !e.ok {
+            steps += 1;
+            if steps > BACKOFF_STEPS {
+                return Err(infeasible);
+            }
+            good *= BACKOFF;
+            e = evaluate(&lm, good, rho, g_ref, &range, target);
+        }
+    }
+    let (worst_pm, worst_gm) = if target.robust {
+        (
+            (e.worst.phase_margin_deg, e.worst.phase_margin_slope),
+            (e.worst.gain_margin_db, e.worst.gain_margin_slope),
+        )
+    } else {
+        (
+            (e.nominal.phase_margin_deg, 1.0),
+            (e.nominal.gain_margin_db, 1.0),
+        )
+    };
     Ok(Tuning {
         kp: e.kp,
         ki: e.ki,
@@ -206,14 +233,15 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
         reference_slope: g_ref,
         reference_crossover_rad_s: good,
         nominal: e.nominal,
-        slopes,
-        worst_phase_margin_deg: e.worst_pm.0,
-        worst_phase_margin_slope: e.worst_pm.1,
-        worst_gain_margin_db: e.worst_gm.0,
-        worst_gain_margin_slope: e.worst_gm.1,
+        slopes: if target.robust { range } else { slopes },
+        worst_phase_margin_deg: worst_pm.0,
+        worst_phase_margin_slope: worst_pm.1,
+        worst_gain_margin_db: worst_gm.0,
+        worst_gain_margin_slope: worst_gm.1,
         target_phase_margin_deg: target.phase_margin_deg,
         target_gain_margin_db: target.gain_margin_db,
         robust: target.robust,
+        slope_range: e.worst,
     })
 }
 
@@ -224,21 +252,29 @@ impl Tuning {
     }
 }
 
+impl Tuning {
+    /// The gains meet the targets at every slope of the configured model.
+    pub fn robust_ok(&self) -> bool {
+        self.slope_range
+            .meets(self.target_phase_margin_deg, self.target_gain_margin_db)
+    }
+}
+
 impl fmt::Display for Tuning {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let r = &self.slope_range;
         writeln!(
             f,
-            "PI tuned for phase margin ≥ {}°, gain margin ≥ {} dB{} (ωi/ωc = {:.4})",
+            "PI tuned for phase margin ≥ {}°, gain margin ≥ {} dB {} (ωi/ωc = {:.4})",
             self.target_phase_margin_deg,
             self.target_gain_margin_db,
             if self.robust {
                 format!(
-                    ", over slopes {:.3}..{:.3}",
-                    self.slopes[0],
-                    self.slopes[self.slopes.len() - 1]
+                    "at every slope g = {:.3}..{:.3} of [model] (checked at {} slopes)",
+                    r.slope_min, r.slope_max, r.slopes
                 )
             } else {
-                String::new()
+                "at g = 1 only (--nominal)".to_string()
             },
             self.integral_ratio
         )?;
@@ -256,12 +292,23 @@ impl fmt::Display for Tuning {
             |v: Option<f64>, u: &str| v.map_or("none (∞)".to_string(), |x| format!("{x:.2} {u}"));
         writeln!(
             f,
-            "worst phase margin {} at g = {:.3}; worst gain margin {} at g = {:.3}",
-            show(self.worst_phase_margin_deg, "°"),
-            self.worst_phase_margin_slope,
-            show(self.worst_gain_margin_db, "dB"),
-            self.worst_gain_margin_slope
+            "over slopes g = {:.3}..{:.3}: worst phase margin {} at g = {:.3}, worst gain margin {} at g = {:.3}{}",
+            r.slope_min,
+            r.slope_max,
+            show(r.phase_margin_deg, "°"),
+            r.phase_margin_slope,
+            show(r.gain_margin_db, "dB"),
+            r.gain_margin_slope,
+            if r.stable() { "" } else { "; UNSTABLE at some slopes" }
         )?;
+        if !self.robust && !self.robust_ok() {
+            writeln!(
+                f,
+                "warning: these gains meet the targets at g = 1 only; the model's other slopes get {} and {} (without --nominal, tune meets them at every slope)",
+                show(r.phase_margin_deg, "°"),
+                show(r.gain_margin_db, "dB")
+            )?;
+        }
         write!(f, "{}", self.toml())
     }
 }

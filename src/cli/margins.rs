@@ -1,5 +1,7 @@
-//! `msmctl margins`: loop margins of MODEL §6 from the config (SPEC §4), for g = 1
-//! and for the steepest and flattest nonzero slopes of the configured `[model]`.
+//! `msmctl margins`: loop margins of MODEL §6 from the config (SPEC §4), for g = 1,
+//! for the steepest and flattest nonzero slopes of the configured `[model]` and the
+//! worst over the slopes between them. An unstable loop is reported on stdout and
+//! ends the command with an error (non-zero exit).
 
 use std::path::PathBuf;
 
@@ -24,6 +26,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
         print!("{r}");
+    }
+    if !r.stable {
+        anyhow::bail!(
+            "the configured loop (kp = {}, ki = {}) is unstable: {}",
+            r.kp,
+            r.ki,
+            r.warnings.first().map_or("", String::as_str)
+        );
     }
     Ok(())
 }

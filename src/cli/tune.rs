@@ -1,5 +1,6 @@
-//! `msmctl tune`: PI gains for target phase and gain margins (issue 6 item 4) on the
-//! configured G, F and delay; `--robust` over the configured model's slope range.
+//! `msmctl tune`: PI gains for target phase and gain margins on the configured G, F
+//! and delay, by default at every slope of the configured model's KP hysteresis;
+//! `--nominal` at the unit slope only.
 
 use std::path::PathBuf;
 
@@ -18,8 +19,13 @@ pub struct Args {
     /// Required gain margin, dB.
     #[arg(long, default_value_t = 6.0, value_name = "DB")]
     pub gain_margin: f64,
-    /// Meet the margins at every slope from the model's flattest to its steepest.
-    #[arg(long)]
+    /// Meet the margins at the unit slope g = 1 only, not at every slope of the model
+    /// (the default); the result says what the other slopes get.
+    #[arg(long, conflicts_with = "robust")]
+    pub nominal: bool,
+    /// Meet the margins at every slope from the model's flattest to its steepest
+    /// (the default; kept for scripts written before it was).
+    #[arg(long, hide = true)]
     pub robust: bool,
     /// Integral corner over crossover, ωi/ωc = (ki/kp)/ωc (default: the configured gains').
     #[arg(long, value_name = "RATIO")]
@@ -37,7 +43,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             phase_margin_deg: args.phase_margin,
             gain_margin_db: args.gain_margin,
             integral_ratio: args.integral_ratio,
-            robust: args.robust,
+            robust: !args.nominal,
         },
     )?;
     if args.json {
