@@ -161,21 +161,30 @@ pub struct Plan {
 }
 
 impl Plan {
-    /// Length of segment `i`, s: `for=`, else the reference's own finite duration,
-    /// else [`DEFAULT_SEGMENT_S`].
-    pub fn segment_length(&self, i: usize) -> f64 {
-        let s = &self.segments[i];
-        s.duration
-            .unwrap_or_else(|| match s.reference.duration(0.0) {
-                Some(d) if d > 0.0 => d,
-                _ => DEFAULT_SEGMENT_S,
+    /// Cycles of each segment at `rate_hz`: `for=`, else the reference's own finite
+    /// duration, else [`DEFAULT_SEGMENT_S`]. The reference's own duration is measured
+    /// from where the previous segment left the reference (the loop starts at 0), as
+    /// the controller runs it: a `ramp` to 0 A after a ramp to 5 A lasts 5 s at 1 A/s,
+    /// not the 0 s of a ramp from 0. Such a segment gets one cycle past its duration,
+    /// so its last sample shows the reference's end value (a ramp reaches its target).
+    pub fn segment_cycles(&self, rate_hz: f64) -> Vec<u64> {
+        let ts = 1.0 / rate_hz;
+        let mut from = 0.0;
+        self.segments
+            .iter()
+            .map(|s| {
+                let cycles = match (s.duration, s.reference.duration(from)) {
+                    (Some(d), _) => (d * rate_hz).round() as u64,
+                    (None, Some(d)) if d > 0.0 => (d * rate_hz - 1e-9).ceil() as u64 + 1,
+                    _ => (DEFAULT_SEGMENT_S * rate_hz).round() as u64,
+                };
+                // The generator's last value of this segment starts the next one.
+                if cycles > 0 {
+                    from = s.reference.value_at((cycles - 1) as f64 * ts, from);
+                }
+                cycles
             })
-    }
-
-    pub fn total_s(&self) -> f64 {
-        (0..self.segments.len())
-            .map(|i| self.segment_length(i))
-            .sum()
+            .collect()
     }
 
     /// Every segment checked against the mode and the config's limits.
@@ -222,9 +231,8 @@ pub fn run(
     let mut metrics = Metrics::new(rate, settle_s);
     let mut vl = VirtualLoop::new(cfg);
     vl.command(Command::Mode(plan.mode))?;
-    for i in 0..plan.segments.len() {
-        let cycles = (plan.segment_length(i) * rate).round() as u64;
-        vl.command(Command::Reference(plan.segments[i].reference))?;
+    for (segment, cycles) in plan.segments.iter().zip(plan.segment_cycles(rate)) {
+        vl.command(Command::Reference(segment.reference))?;
         for _ in 0..cycles {
             vl.cycle(&mut metrics, sink)?;
         }

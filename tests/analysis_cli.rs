@@ -147,3 +147,212 @@ fn identify_frf_from_an_mcap_log() {
     assert!(ok, "{err}");
     assert!(out.contains("[model]\nplant_b0 = "), "{out}");
 }
+
+/// A model with one very steep operator: its steepest slope g ≈ 2002 puts the gain
+/// crossover of the seed's gains where the dead time and the filter have cost about
+/// −489° of phase.
+const STEEP_TABLE: &str = "[model]\nalpha = [1.8, 2.6, 3.4]\nbeta = [0.8, 1.4, 2.0]\n\
+                           gamma = [1.0, 2000.0, 1.07]\nm = [0.72, 0.72, 0.72]\n";
+
+/// arg L(jω) of the configured loop, unwrapped, from its factors (degrees): the PI's
+/// −90° + atan(ω·kp/ki), the filter's −2·atan(ω/ωf), the plant's −atan2(a1·ω, a0 − ω²)
+/// (in (−180°, 0°)) and the delay's −ω·T.
+fn loop_phase_deg(cfg: &msmd::config::Config, w: f64) -> f64 {
+    let (c, m) = (&cfg.control, &cfg.model);
+    let wf = 2.0 * std::f64::consts::PI * c.filter_hz;
+    let rad = -std::f64::consts::FRAC_PI_2 + (w * c.kp / c.ki).atan()
+        - 2.0 * (w / wf).atan()
+        - (m.plant_a1 * w).atan2(m.plant_a0 - w * w)
+        - w * m.delay_s;
+    rad.to_degrees()
+}
+
+#[test]
+fn margins_of_a_steep_table_are_unwrapped_and_the_loop_is_called_unstable() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("steep.toml");
+    std::fs::write(&path, STEEP_TABLE).unwrap();
+    let p = path.to_str().unwrap();
+    let (ok, out, err) = msmctl(&["margins", "--config", p]);
+    println!("{out}{err}");
+    assert!(!ok, "an unstable loop must exit non-zero");
+    assert!(err.contains("unstable"), "{err}");
+    assert!(out.contains("UNSTABLE"), "{out}");
+    // The wrapped value an earlier version printed (about 51°) must not appear as
+    // the steepest slope's margin.
+    let (ok, json, _) = msmctl(&["margins", "--config", p, "--json"]);
+    assert!(!ok);
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let s = &v["steepest"];
+    let g = s["slope"].as_f64().unwrap();
+    assert!(g > 2000.0, "{s}");
+    let wc = s["crossover_rad_s"].as_f64().unwrap();
+    let pm = s["phase_margin_deg"].as_f64().unwrap();
+    let (cfg, _) = msmd::config::Config::resolve(Some(&path)).unwrap();
+    let expect = 180.0 + loop_phase_deg(&cfg, wc);
+    assert!(expect < -180.0, "the test's premise: {expect}");
+    assert!((pm - expect).abs() < 0.1, "phase margin {pm}° vs {expect}°");
+    assert_eq!(s["stable"], false, "{s}");
+    assert!(s["unstable_poles"].as_u64().unwrap() >= 2, "{s}");
+    assert!(s["gain_margin_db"].as_f64().unwrap() < 0.0, "{s}");
+    // At g = 1 the seed's loop is as stable as ever.
+    assert_eq!(v["nominal"]["stable"], true);
+    assert_eq!(v["stable"], false);
+    assert!(
+        v["warnings"][0].as_str().unwrap().starts_with("UNSTABLE"),
+        "{}",
+        v["warnings"]
+    );
+}
+
+/// Independent check of tuned gains: the margins at `n` slopes across the default
+/// model's range 1..3.47, none of them the tuner's own.
+fn worst_over_the_default_range(kp: f64, ki: f64, n: usize) -> (f64, f64, bool) {
+    let cfg = msmd::config::Config::default();
+    let grid = msmd::analysis::margins::LoopModel::from_config(&cfg)
+        .with_gains(kp, ki)
+        .sample();
+    let (mut pm, mut gm, mut stable) = (f64::INFINITY, f64::INFINITY, true);
+    for i in 0..n {
+        let g = 3.47f64.powf((i as f64 + 0.37) / n as f64);
+        let m = grid.margins(g);
+        pm = pm.min(m.phase_margin_deg.unwrap_or(f64::INFINITY));
+        gm = gm.min(m.gain_margin_db.unwrap_or(f64::INFINITY));
+        stable &= m.stable;
+    }
+    (pm, gm, stable)
+}
+
+#[test]
+fn tune_meets_the_margins_at_every_slope_by_default() {
+    let (ok, out, err) = msmctl(&["tune", "--phase-margin", "60", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let (kp, ki) = (v["kp"].as_f64().unwrap(), v["ki"].as_f64().unwrap());
+    assert_eq!(v["robust"], true, "{v}");
+    let (pm, gm, stable) = worst_over_the_default_range(kp, ki, 301);
+    println!("default tune: kp {kp:.1}, ki {ki:.1}: worst {pm:.3}°, {gm:.3} dB");
+    assert!(stable && pm >= 60.0 - 0.02 && gm >= 6.0 - 0.02, "{pm} {gm}");
+    // The text form: a paste-ready block, no warning.
+    let (ok, text, _) = msmctl(&["tune", "--phase-margin", "60"]);
+    assert!(ok);
+    assert!(text.contains("at every slope") && text.contains("[control]\nkp = "));
+    assert!(!text.contains("warning"), "{text}");
+
+    // --nominal keeps the unit-slope tuning and says what it gives away.
+    let (ok, out, err) = msmctl(&["tune", "--phase-margin", "60", "--nominal", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let (nkp, nki) = (v["kp"].as_f64().unwrap(), v["ki"].as_f64().unwrap());
+    assert!(nkp > 1.5 * kp, "nominal {nkp} vs robust {kp}");
+    let (pm, gm, _) = worst_over_the_default_range(nkp, nki, 301);
+    assert!(pm < 30.0 && gm < 6.0, "{pm} {gm}");
+    let (ok, text, _) = msmctl(&["tune", "--phase-margin", "60", "--nominal"]);
+    assert!(ok);
+    assert!(
+        text.contains("g = 1 only") && text.contains("warning:"),
+        "{text}"
+    );
+}
+
+#[test]
+fn tune_that_cannot_meet_the_margins_prints_no_control_block() {
+    let (ok, out, err) = msmctl(&["tune", "--phase-margin", "170"]);
+    assert!(!ok, "{out}");
+    assert!(!out.contains("[control]"), "{out}");
+    assert!(err.contains("meets a phase margin of 170"), "{err}");
+}
+
+/// Run msmctl with its stdout on a pipe whose read end is already closed: every
+/// write it makes fails with EPIPE.
+fn msmctl_into_a_closed_pipe(args: &[&str]) -> (std::process::ExitStatus, String) {
+    use std::os::fd::OwnedFd;
+    let (read, write): (OwnedFd, OwnedFd) = nix::unistd::pipe().unwrap();
+    drop(read);
+    let out = Command::new(env!("CARGO_BIN_EXE_msmctl"))
+        .args(args)
+        .env_remove("MSMD_SOCKET")
+        .stdout(std::process::Stdio::from(write))
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn offline_verbs_end_quietly_when_the_reader_goes_away() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("run.mcap");
+    let (ok, _, err) = msmctl(&[
+        "simulate",
+        "-r",
+        "step:value=100um,for=0.5s",
+        "--out",
+        log.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let cases: Vec<Vec<&str>> = vec![
+        vec!["tune", "--phase-margin", "60"],
+        vec!["margins"],
+        vec!["simulate", "-r", "step:value=100um,for=0.2s"],
+        vec!["replay", log.to_str().unwrap()],
+        vec!["log", "info", log.to_str().unwrap()],
+    ];
+    for args in cases {
+        let (status, err) = msmctl_into_a_closed_pipe(&args);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert!(!err.contains("Broken pipe"), "{args:?}: {err}");
+        // Ended by SIGPIPE, as `cat` into a closed pipe.
+        assert_eq!(
+            status.signal(),
+            Some(libc::SIGPIPE),
+            "{args:?}: {status:?} {err}"
+        );
+    }
+}
+
+#[test]
+fn a_ramp_after_a_ramp_runs_from_where_the_first_one_left_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("ramps.mcap");
+    let (ok, out, err) = msmctl(&[
+        "simulate",
+        "--mode",
+        "current",
+        "-r",
+        "ramp:value=5A,rate=1A/s",
+        "-r",
+        "ramp:value=0A,rate=1A/s",
+        "--json",
+        "--out",
+        log.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let segs = v["segments"].as_array().unwrap();
+    assert_eq!(segs.len(), 2, "{v}");
+    for s in segs {
+        let d = s["duration_s"].as_f64().unwrap();
+        assert!((d - 5.0).abs() < 0.01, "each ramp takes 5 s: {s}");
+    }
+    // The reference of the log: up to 5 A, then all the way down to 0 A.
+    let reader = msmd::log::reader::LogReader::open(&log).unwrap();
+    let refs: Vec<(f64, f64)> = reader
+        .samples()
+        .map(|s| s.unwrap())
+        .filter(|s| s.mode == msmd::control::Mode::Current as u8)
+        .map(|s| (s.t, s.reference as f64))
+        .collect();
+    let peak = refs.iter().map(|r| r.1).fold(0.0, f64::max);
+    assert!((peak - 5.0).abs() < 1e-6, "{peak}");
+    let (t_end, last) = *refs.last().unwrap();
+    assert!(
+        last.abs() < 1e-6,
+        "the second ramp ends at {last} A, not 0 A"
+    );
+    assert!((t_end - 10.0).abs() < 0.01, "{t_end}");
+}

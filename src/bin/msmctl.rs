@@ -60,8 +60,34 @@ fn arguments() -> Vec<std::ffi::OsString> {
     args
 }
 
+/// The offline verbs write reports, tables and CSV to stdout, often into a pager or
+/// `head`: like any Unix filter they end quietly when the reader goes away. Rust
+/// ignores SIGPIPE, which turns that into a panic on the next `println!`; the
+/// default disposition restores the conventional ending. The verbs that talk to the
+/// daemon keep SIGPIPE ignored, so a connection the daemon closes stays an error
+/// with a message instead of a silent death.
+fn end_quietly_on_a_closed_stdout() {
+    // SAFETY: called first in main, before any other thread exists; SIG_DFL is a
+    // valid disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse_from(arguments());
+    if matches!(
+        cli.verb,
+        Verb::Simulate(_)
+            | Verb::Margins(_)
+            | Verb::Demo(_)
+            | Verb::Replay(_)
+            | Verb::Identify(_)
+            | Verb::Tune(_)
+            | Verb::Log(_)
+    ) {
+        end_quietly_on_a_closed_stdout();
+    }
     let result = match cli.verb {
         Verb::Daemon(v) => cli::daemon::run(v),
         Verb::Simulate(a) => cli::simulate::run(a),
