@@ -110,12 +110,10 @@ fn margins_and_tune_print_lab_units_and_toml() {
     assert!(!ok && err.contains("phase margin"), "{err}");
 }
 
-#[test]
-fn identify_frf_from_an_mcap_log() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("sines.mcap");
+/// A current-mode sine sequence (2..300 Hz around 2.6 A) through the default KP
+/// table and `plant`, written as a log at `path`.
+fn sine_sequence_log(path: &Path, plant: &PlantModel) {
     let cfg = ModelConfig::default();
-    let plant = PlantModel::from_config(&cfg);
     let mut u = Vec::new();
     for f in [2.0f64, 5.0, 10.0, 20.0, 50.0, 100.0, 150.0, 200.0, 300.0] {
         let n = ((10.0f64).max((0.5 * f).ceil()) / f * RATE).round() as usize;
@@ -125,13 +123,21 @@ fn identify_frf_from_an_mcap_log() {
     }
     let x = synthetic_run(
         &mut KpHysteresis::from_config(&cfg),
-        &plant,
+        plant,
         &u,
         RATE,
         0.0,
         1,
     );
-    write_log(&path, &u, &x, 1);
+    write_log(path, &u, &x, 1);
+}
+
+#[test]
+fn identify_frf_from_an_mcap_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sines.mcap");
+    let plant = PlantModel::from_config(&ModelConfig::default());
+    sine_sequence_log(&path, &plant);
     let (ok, out, err) = msmctl(&["identify", "frf", path.to_str().unwrap(), "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
@@ -145,7 +151,10 @@ fn identify_frf_from_an_mcap_log() {
     assert_eq!(v["points"].as_array().unwrap().len(), 9);
     let (ok, out, err) = msmctl(&["identify", "frf", path.to_str().unwrap()]);
     assert!(ok, "{err}");
-    assert!(out.contains("[model]\nplant_b0 = "), "{out}");
+    assert!(
+        out.contains("[model]\ndc_gain = ") && out.contains("\nplant_b0 = "),
+        "{out}"
+    );
 }
 
 /// A model with one very steep operator: its steepest slope g ≈ 2002 puts the gain
@@ -355,4 +364,71 @@ fn a_ramp_after_a_ramp_runs_from_where_the_first_one_left_off() {
         "the second ramp ends at {last} A, not 0 A"
     );
     assert!((t_end - 10.0).abs() < 0.01, "{t_end}");
+}
+
+#[test]
+fn identify_frf_prints_the_feedforward_dc_gain_with_the_plant() {
+    // The rig's plant has 6 % more gain than the config's: the pasted [model] must
+    // move the feedforward's κ with it, κ = b0/a0 for the equivalent current H(i).
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sines.mcap");
+    let mut plant = PlantModel::from_config(&ModelConfig::default());
+    plant.g.b0 *= 1.06;
+    sine_sequence_log(&path, &plant);
+    let (ok, out, err) = msmctl(&["identify", "frf", path.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    println!("{out}");
+    let toml_path = dir.path().join("pasted.toml");
+    std::fs::write(&toml_path, &out).unwrap();
+    let (cfg, _) = msmd::config::Config::resolve(Some(&toml_path)).expect("paste-ready TOML");
+    let m = &cfg.model;
+    assert!(
+        (m.dc_gain / (m.plant_b0 / m.plant_a0) - 1.0).abs() < 1e-5,
+        "dc_gain {} vs b0/a0 {}",
+        m.dc_gain,
+        m.plant_b0 / m.plant_a0
+    );
+    let truth = 1.06 * ModelConfig::default().dc_gain;
+    assert!(
+        (m.dc_gain / truth - 1.0).abs() < 0.03,
+        "{} vs {truth}",
+        m.dc_gain
+    );
+    assert_ne!(m.dc_gain, ModelConfig::default().dc_gain);
+}
+
+#[test]
+fn fits_that_explain_nothing_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sines.mcap");
+    sine_sequence_log(&path, &PlantModel::from_config(&ModelConfig::default()));
+    let p = path.to_str().unwrap();
+    // The commanded current as G's input: the hysteresis' lag is no second-order plant.
+    let (ok, out, err) = msmctl(&["identify", "frf", p, "--raw-current"]);
+    assert!(!ok, "{out}");
+    assert!(out.is_empty(), "nothing printed on a refusal: {out}");
+    assert!(
+        err.contains("explains too little") && err.contains("RMS relative error"),
+        "{err}"
+    );
+    let (ok, out, err) = msmctl(&["identify", "frf", p, "--raw-current", "--accept-poor-fit"]);
+    assert!(ok, "{err}");
+    assert!(err.contains("warning"), "{err}");
+    assert!(out.contains("# warning: a poor fit"), "{out}");
+    // Never paste-ready: every line is a comment.
+    assert!(out.lines().all(|l| l.starts_with('#')), "{out}");
+
+    // A position that does not follow the current at all.
+    let noise = dir.path().join("noise.mcap");
+    let u = triangle_sequence(0.0, &[5.0, 4.2, 3.4, 2.6], 10.0, RATE);
+    let mut rng = msmd::model::rng::Rng::new(9);
+    let x: Vec<f64> = u.iter().map(|_| 2e-4 + 5e-5 * rng.gaussian()).collect();
+    write_log(&noise, &u, &x, 1);
+    let (ok, out, err) = msmctl(&["identify", "hysteresis", noise.to_str().unwrap()]);
+    assert!(!ok, "{out}");
+    assert!(!out.contains("[model]"), "{out}");
+    assert!(
+        err.contains("explains too little") && err.contains("R²"),
+        "{err}"
+    );
 }

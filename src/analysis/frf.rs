@@ -14,6 +14,11 @@
 use std::f64::consts::PI;
 use std::fmt;
 
+/// A fit whose RMS relative error |H − Ĝ|/|H| over the points exceeds this explains
+/// too little of the measured response to be used: `msmctl identify frf` refuses it
+/// (unless told to accept it), %.
+pub const MAX_RMS_ERROR_PCT: f64 = 50.0;
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum FrfError {
     #[error("{what}: {why}")]
@@ -252,10 +257,21 @@ impl FrfFit {
         model(self.b0, self.a1, self.a0, self.delay_s, omega)
     }
 
-    /// The `[model]` lines (SPEC §2) with the fit as a comment.
+    /// Whether the fit explains the points well enough to be used
+    /// ([`MAX_RMS_ERROR_PCT`]).
+    pub fn is_usable(&self) -> bool {
+        self.rms_error_pct <= MAX_RMS_ERROR_PCT
+    }
+
+    /// The `[model]` lines (SPEC §2) with the fit as a comment. `dc_gain` is κ = G(0)
+    /// = b0/a0 of the fitted G: the feedforward's y*_H = x*/κ compares with H(u) in
+    /// A-eq, and G maps A-eq to metres, so with the equivalent current H(i) as the
+    /// FRF's input (the default of `msmctl identify frf`) κ is b0/a0 with no further
+    /// factor — for the `[model]` KP table that computed H(i). Pasting the plant
+    /// without it would leave the feedforward's κ at its old value.
     pub fn toml(&self) -> String {
         format!(
-            "# G(s) fit on {} points: ωn = {:.2} rad/s ({:.2} Hz), ζ = {:.4}, DC gain {:.4e} m/A, delay {:.3} ms; error RMS {:.2} %, max {:.2} %\n[model]\nplant_b0 = {:.6e}\nplant_a1 = {:.6e}\nplant_a0 = {:.6e}\ndelay_s = {:.6e}\n",
+            "# G(s) fit on {} points: ωn = {:.2} rad/s ({:.2} Hz), ζ = {:.4}, DC gain {:.4e} m/A, delay {:.3} ms; error RMS {:.2} %, max {:.2} %\n[model]\ndc_gain = {:.6e}\nplant_b0 = {:.6e}\nplant_a1 = {:.6e}\nplant_a0 = {:.6e}\ndelay_s = {:.6e}\n",
             self.points,
             self.natural_frequency,
             self.natural_frequency / (2.0 * PI),
@@ -264,6 +280,7 @@ impl FrfFit {
             self.delay_s * 1e3,
             self.rms_error_pct,
             self.max_error_pct,
+            self.dc_gain,
             self.b0,
             self.a1,
             self.a0,

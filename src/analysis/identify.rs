@@ -25,6 +25,11 @@ use super::nnls::NormalEquations;
 use crate::model::kp::grid_operators;
 use crate::model::{KpHysteresis, KpOperator, PlantModel};
 
+/// A fit whose RMS error exceeds this share of the measured positions' own RMS
+/// deviation from their mean (R² below 0.75) explains too little of the run to be
+/// used: `msmctl identify hysteresis` refuses it (unless told to accept it), %.
+pub const MAX_RELATIVE_RMS_PCT: f64 = 50.0;
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum IdentifyError {
     #[error("{what}: {why}")]
@@ -251,12 +256,24 @@ impl QuasiStatic {
         }
         let stroke = (hi - lo).max(f64::MIN_POSITIVE);
         let rms = (se2 / sw).sqrt();
+        let mean = self.groups.iter().map(|g| g.count * g.x_mean).sum::<f64>() / sw;
+        let spread = (self
+            .groups
+            .iter()
+            .map(|g| g.count * (g.x_mean - mean).powi(2))
+            .sum::<f64>()
+            / sw)
+            .sqrt()
+            .max(f64::MIN_POSITIVE);
+        let relative = rms / spread;
         FitError {
             rms_m: rms,
             max_m: emax,
             stroke_m: stroke,
             rms_pct: 100.0 * rms / stroke,
             max_pct: 100.0 * emax / stroke,
+            relative_rms_pct: 100.0 * relative,
+            r_squared: 1.0 - relative * relative,
         }
     }
 }
@@ -270,6 +287,18 @@ pub struct FitError {
     pub stroke_m: f64,
     pub rms_pct: f64,
     pub max_pct: f64,
+    /// RMS error over the RMS deviation of the measured positions from their mean, %.
+    pub relative_rms_pct: f64,
+    /// 1 − (relative RMS)²: the share of the positions' variance the fit explains.
+    pub r_squared: f64,
+}
+
+impl FitError {
+    /// Whether the fit explains the run well enough to be used
+    /// ([`MAX_RELATIVE_RMS_PCT`]).
+    pub fn is_usable(&self) -> bool {
+        self.relative_rms_pct <= MAX_RELATIVE_RMS_PCT
+    }
 }
 
 /// An identified KP model, printable as the `[model]` TOML (SPEC §2).
@@ -319,13 +348,14 @@ impl HysteresisFit {
                 .join(", ")
         };
         format!(
-            "# KP fit ({}, {} operators) on {} rows from {} samples: error RMS {:.2} um ({:.2} % of stroke), max {:.2} um ({:.2} %), stroke {:.1} um\n[model]\ndc_gain = {:.6e}\nalpha = [{}]\nbeta = [{}]\ngamma = [{}]\nm = [{}]\n",
+            "# KP fit ({}, {} operators) on {} rows from {} samples: error RMS {:.2} um ({:.2} % of stroke, R² {:.4}), max {:.2} um ({:.2} %), stroke {:.1} um\n[model]\ndc_gain = {:.6e}\nalpha = [{}]\nbeta = [{}]\ngamma = [{}]\nm = [{}]\n",
             self.kind,
             self.alpha.len(),
             self.rows,
             self.samples,
             self.error.rms_m * 1e6,
             self.error.rms_pct,
+            self.error.r_squared,
             self.error.max_m * 1e6,
             self.error.max_pct,
             self.error.stroke_m * 1e6,
@@ -474,6 +504,8 @@ fn finish(
             stroke_m: 0.0,
             rms_pct: 0.0,
             max_pct: 0.0,
+            relative_rms_pct: 0.0,
+            r_squared: 0.0,
         },
         rows: qs.rows(),
         samples: qs.samples,

@@ -10,6 +10,7 @@ use anyhow::bail;
 use crate::analysis::frf;
 use crate::analysis::identify::{
     fit_grid, fit_operators, quasi_static, quasi_static_delay, QuasiStaticOptions,
+    MAX_RELATIVE_RMS_PCT,
 };
 use crate::cli::units::{parse, Quantity};
 use crate::config::Config;
@@ -68,6 +69,10 @@ pub struct HysteresisArgs {
     /// About this many quasi-static rows are fitted.
     #[arg(long, default_value_t = 3000)]
     pub rows: usize,
+    /// Print a fit that explains too little of the run (RMS error above 50 % of the
+    /// positions' RMS deviation) instead of refusing it, with a warning.
+    #[arg(long)]
+    pub accept_poor_fit: bool,
     /// Print the result as JSON.
     #[arg(long)]
     pub json: bool,
@@ -81,9 +86,14 @@ pub struct FrfArgs {
     /// Config file: its [model] KP maps the current to the equivalent current G sees.
     #[arg(long, value_name = "PATH")]
     pub config: Option<PathBuf>,
-    /// Use the commanded current itself as G's input (the FRF then includes H's gain).
+    /// Use the commanded current itself as G's input (the FRF then includes H's gain
+    /// and phase, so the fit is printed for reference only, not as `[model]` lines).
     #[arg(long)]
     pub raw_current: bool,
+    /// Print a fit that explains too little of the response (RMS relative error above
+    /// 50 %) instead of refusing it, with a warning.
+    #[arg(long)]
+    pub accept_poor_fit: bool,
     /// Skip this long at the start of each frequency (and at least two periods).
     #[arg(long, default_value = "100ms")]
     pub settle: String,
@@ -145,6 +155,21 @@ fn hysteresis(a: HysteresisArgs) -> anyhow::Result<()> {
             fit_operators(&qs, a.operators, m, a.fit_m, &[start])?
         }
     };
+    let poor = !fit.error.is_usable();
+    if poor {
+        let what = format!(
+            "{}: the KP fit explains too little of the run: RMS error {:.2} um is {:.1} % of the positions' RMS deviation (R² {:.3}; the limit is {} %)",
+            a.file.display(),
+            fit.error.rms_m * 1e6,
+            fit.error.relative_rms_pct,
+            fit.error.r_squared,
+            MAX_RELATIVE_RMS_PCT
+        );
+        if !a.accept_poor_fit {
+            bail!("{what}; is this a quasi-static current-mode run of the actuator, with the right --delay-samples? (--accept-poor-fit prints it anyway)");
+        }
+        eprintln!("msmctl: warning: {what}");
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&fit)?);
     } else {
@@ -156,6 +181,12 @@ fn hysteresis(a: HysteresisArgs) -> anyhow::Result<()> {
             delay,
             dc_gain
         );
+        if poor {
+            println!(
+                "# warning: a poor fit (R² {:.3}), printed because of --accept-poor-fit",
+                fit.error.r_squared
+            );
+        }
         print!("{}", fit.toml());
     }
     Ok(())
@@ -178,6 +209,28 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
     let segs = frf::detect_segments(&run.current, run.rate_hz)?;
     let pts = frf::estimate(&input, &run.position, run.rate_hz, &segs, settle)?;
     let fit = frf::fit(&pts, max_delay)?;
+    let poor = !fit.is_usable();
+    if poor {
+        let what = format!(
+            "{}: the G(s) fit explains too little of the frequency response: RMS relative error {:.1} % (max {:.1} %) over {} points, the limit is {} %",
+            a.file.display(),
+            fit.rms_error_pct,
+            fit.max_error_pct,
+            fit.points,
+            frf::MAX_RMS_ERROR_PCT
+        );
+        if !a.accept_poor_fit {
+            bail!(
+                "{what}{}; --accept-poor-fit prints it anyway",
+                if a.raw_current {
+                    " (with --raw-current the response includes the hysteresis, which a second-order plant cannot follow)"
+                } else {
+                    ""
+                }
+            );
+        }
+        eprintln!("msmctl: warning: {what}");
+    }
     if a.json {
         println!(
             "{}",
@@ -205,7 +258,26 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
                 p.periods
             );
         }
-        print!("{}", fit.toml());
+        if poor {
+            println!(
+                "# warning: a poor fit (RMS error {:.1} %), printed because of --accept-poor-fit",
+                fit.rms_error_pct
+            );
+        }
+        if a.raw_current {
+            // G fitted from the commanded current carries H's gain and lag: pasting it
+            // behind the [model]'s own H would count the hysteresis twice.
+            println!("# for reference only, not [model] lines: with --raw-current this G(s) includes the hysteresis H");
+            for line in fit.toml().lines() {
+                if line.starts_with('#') {
+                    println!("{line}");
+                } else {
+                    println!("# {line}");
+                }
+            }
+        } else {
+            print!("{}", fit.toml());
+        }
     }
     Ok(())
 }
