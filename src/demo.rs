@@ -107,29 +107,34 @@ pub fn table(results: &[CaseResult]) -> String {
         "mode-structure", "steady um", "rms um", "settle ms", "over %", "rms um", "max um"
     );
     let _ = writeln!(s, "{}", "-".repeat(82));
+    let mut notes = String::new();
     for r in results {
+        let (st, si) = (r.step.cells(), r.sine.cells());
         let _ = writeln!(
             s,
-            "{:<15} | {:>10.2} {:>9.2} {:>9} {:>8} | {:>9.2} {:>9.2}",
+            "{:<15} | {:>10} {:>9} {:>9} {:>8} | {:>9} {:>9}",
             r.case.name(),
-            r.step.steady_state_m * 1e6,
-            r.step.rms_m * 1e6,
-            r.step
-                .settling_s
-                .map_or("-".into(), |v| format!("{:.0}", v * 1e3)),
-            r.step
-                .overshoot_pct
-                .map_or("-".into(), |v| format!("{v:.1}")),
-            r.sine.rms_m * 1e6,
-            r.sine.max_m * 1e6,
+            st.steady,
+            st.rms,
+            st.settle,
+            st.over,
+            si.rms,
+            si.max,
         );
+        for (what, seg) in [("step", &r.step), ("sine", &r.sine)] {
+            for n in seg.notes() {
+                notes += &format!("  {} {what}: {n}\n", r.case.name());
+            }
+        }
     }
+    s += &notes;
     s
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::analysis::metrics::Settling;
     use crate::sim::NullSink;
 
     #[test]
@@ -141,16 +146,32 @@ mod tests {
             .collect();
         println!("{}", table(&results));
         let get = |name: &str| results.iter().find(|r| r.case.name() == name).unwrap();
-        let two = get("2dof-filtered");
-        assert!(two.sine.rms_m < get("pi-filtered").sine.rms_m);
-        assert!(two.sine.rms_m < get("pi-seed").sine.rms_m);
-        assert!(two.sine.rms_m < get("ff-seed").sine.rms_m);
+        let rms = |name: &str| get(name).sine.rms.unwrap();
+        let two = rms("2dof-filtered");
+        assert!(two < rms("pi-filtered"));
+        assert!(two < rms("pi-seed"));
+        assert!(two < rms("ff-seed"));
         // The feedforward alone keeps the model-error bias; the PI modes remove it.
-        let ff_bias = get("ff-seed").step.steady_state_m.abs();
+        let steady = |name: &str| get(name).step.steady_state.unwrap().abs();
+        let ff_bias = steady("ff-seed");
         for name in ["pi-seed", "pi-filtered", "2dof-seed", "2dof-filtered"] {
-            let b = get(name).step.steady_state_m.abs();
+            let b = steady(name);
             assert!(b < ff_bias / 3.0, "{name}: {b} vs ff {ff_bias}");
+            // ... and settle into the band.
+            assert!(
+                matches!(get(name).step.settling, Some(Settling::After(t)) if t < 1.0),
+                "{name}: {:?}",
+                get(name).step.settling
+            );
         }
         assert!(ff_bias > 3e-6, "ff bias {ff_bias}");
+        // Its bias is more than the 5 µm band: it never settles, and the table says so.
+        assert_eq!(get("ff-seed").step.settling, Some(Settling::Never));
+        let t = table(&results);
+        assert!(!t.contains("NaN"), "{t}");
+        assert!(
+            t.contains("never") && t.contains("ff-seed step: never settled"),
+            "{t}"
+        );
     }
 }

@@ -432,3 +432,64 @@ fn fits_that_explain_nothing_are_refused() {
         "{err}"
     );
 }
+
+#[test]
+fn metric_tables_show_no_nan_and_say_never_settled() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("ff.mcap");
+    // The feedforward alone keeps the model's bias (about −11 µm, outside the 5 µm
+    // band): its step never settles. The 0.5 s hold ends inside the 1 s settle window.
+    let refs = [
+        "simulate",
+        "--mode",
+        "ff",
+        "-r",
+        "step:value=200um,for=3s",
+        "-r",
+        "hold:for=0.5s",
+    ];
+    let mut args = refs.to_vec();
+    args.extend(["--out", log.to_str().unwrap()]);
+    let (ok, out, err) = msmctl(&args);
+    assert!(ok, "{err}");
+    println!("{out}");
+    for text in [&out, &msmctl(&["replay", log.to_str().unwrap()]).1] {
+        assert!(!text.contains("NaN"), "{text}");
+        assert!(text.contains("measured position"), "{text}");
+        let step = text.lines().find(|l| l.starts_with("1 ")).unwrap();
+        assert!(step.contains("never"), "{step}");
+        let hold = text.lines().find(|l| l.starts_with("2 ")).unwrap();
+        assert!(hold.contains('—'), "{hold}");
+        assert!(
+            text.contains("1: never settled: outside the ±5.0 um band"),
+            "{text}"
+        );
+        assert!(
+            text.contains("2: —: no sample after the 1.00 s settle window"),
+            "{text}"
+        );
+    }
+    let mut args = refs.to_vec();
+    args.push("--json");
+    let (ok, out, _) = msmctl(&args);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let segs = &v["segments"];
+    assert_eq!(segs[0]["settling"], "never", "{segs}");
+    assert!(
+        segs[1]["rms"].is_null() && segs[1]["steady_state"].is_null(),
+        "{segs}"
+    );
+    assert_eq!(segs[0]["tracks"], "position");
+    // Mode current tracks the current, in A.
+    let (ok, out, err) = msmctl(&[
+        "simulate",
+        "--mode",
+        "current",
+        "-r",
+        "step:value=2A,for=2s",
+    ]);
+    assert!(ok, "{err}");
+    let row = out.lines().find(|l| l.starts_with("1 ")).unwrap();
+    assert!(row.contains("0.0000 A"), "{out}");
+}

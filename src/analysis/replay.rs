@@ -268,18 +268,18 @@ pub fn comparison_table(runs: &[(&str, &[SegmentMetrics])]) -> String {
     );
     for (name, segments) in runs {
         for (i, s) in segments.iter().enumerate() {
+            let c = s.cells();
             let _ = writeln!(
                 out,
-                "{:<width$} {:>3} {:<6} {:>9.2} {:>9.2} {:>9.2} {:>8} {:>7}  {}",
+                "{:<width$} {:>3} {:<6} {:>9} {:>9} {:>9} {:>8} {:>7}  {}",
                 name,
                 i + 1,
                 s.mode,
-                s.rms_m * 1e6,
-                s.max_m * 1e6,
-                s.steady_state_m * 1e6,
-                s.settling_s
-                    .map_or("-".into(), |v| format!("{:.0}", v * 1e3)),
-                s.overshoot_pct.map_or("-".into(), |v| format!("{v:.1}")),
+                c.rms,
+                c.max,
+                c.steady,
+                c.settle,
+                c.over,
                 s.label
             );
         }
@@ -296,15 +296,10 @@ pub fn side_by_side(
     b: &[SegmentMetrics],
 ) -> String {
     use std::fmt::Write;
-    let cells = |s: Option<&SegmentMetrics>| match s {
-        Some(s) => format!(
-            "{:>8.2} {:>8.2} {:>8.2} {:>7} {:>6}",
-            s.rms_m * 1e6,
-            s.max_m * 1e6,
-            s.steady_state_m * 1e6,
-            s.settling_s
-                .map_or("-".into(), |v| format!("{:.0}", v * 1e3)),
-            s.overshoot_pct.map_or("-".into(), |v| format!("{v:.1}"))
+    let cells = |s: Option<&SegmentMetrics>| match s.map(SegmentMetrics::cells) {
+        Some(c) => format!(
+            "{:>8} {:>8} {:>8} {:>7} {:>6}",
+            c.rms, c.max, c.steady, c.settle, c.over
         ),
         None => format!("{:>8} {:>8} {:>8} {:>7} {:>6}", "-", "-", "-", "-", "-"),
     };
@@ -579,7 +574,7 @@ mod tests {
         assert_eq!((t.commands_applied, t.commands_dropped), (1, 1));
         assert_eq!(rep.segments.len(), 1);
         assert_eq!(rep.segments[0].samples, 7);
-        assert!((rep.segments[0].rms_m - 1e-5).abs() < 1e-9);
+        assert!((rep.segments[0].rms.unwrap() - 1e-5).abs() < 1e-9);
     }
 
     #[test]

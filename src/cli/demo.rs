@@ -56,7 +56,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(
         "\nseed = filter_reference off (e = x* − F·x, the paper); filtered = e = F·x* − F·x.\n\
          steady: mean error over the last 0.5 s of the step (ff alone keeps the model-error bias);\n\
-         rms/max: reference − measured position (includes the sensor noise)."
+         steady, rms, max: reference − measured position (includes the sensor noise);\n\
+         settle, over: the filtered position (band 2 % of the step, at least 5 um; never: not inside it for the step's last 0.5 s)."
     );
     println!("\nlogs (open in Foxglove, or `msmctl replay FILE...`):");
     for f in &files {

@@ -278,6 +278,7 @@ pub fn text(r: &FileReport) -> String {
             o.config, o.rerun.dropped_commands, o.rerun.gains_skipped
         );
         s += &replay::side_by_side("logged", &r.replay.segments, &o.config, &o.rerun.metrics);
+        s += &metrics::notes(&o.rerun.metrics);
     }
     if let Some(p) = &r.csv {
         s += &format!("csv: {}\n", p.display());
