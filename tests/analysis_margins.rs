@@ -1,6 +1,6 @@
 //! MODEL §6: the seed's loop margins, and `tune` against them (issue 6 item 4).
 
-use msmd::analysis::margins::{report, LoopModel};
+use msmd::analysis::margins::{report, slope_sweep, LoopModel, WorstCase};
 use msmd::analysis::tune::{tune, TuneTarget};
 use msmd::config::Config;
 
@@ -157,4 +157,10 @@ fn the_nyquist_count_turns_unstable_exactly_past_the_gain_margin() {
     let far = grid.margins(3000.0);
     assert!(far.phase_margin_deg.unwrap() < -180.0, "{far:?}");
     assert!(!far.stable, "{far:?}");
+    // A sweep over the slopes finds that edge, not merely its nearest sweep point.
+    let w = WorstCase::over(&grid, &slope_sweep(1.0, 20.0, 40));
+    let from = w.unstable_from.unwrap();
+    assert!((from / edge - 1.0).abs() < 1e-6, "{from} vs {edge}");
+    assert_eq!(w.unstable_to, Some(20.0));
+    assert!(!w.stable() && !w.meets(-1000.0, -1000.0));
 }

@@ -331,10 +331,34 @@ impl WorstCase {
             unstable_from: None,
             unstable_to: None,
         };
+        let mut previous: Option<(f64, bool)> = None;
         for &g in slopes {
-            w.add(g, &grid.margins(g));
+            let m = grid.margins(g);
+            w.add(g, &m);
+            // Where stability changes between two neighbouring slopes, find the edge.
+            if let Some((p, was)) = previous.filter(|&(_, was)| was != m.stable) {
+                let edge = Self::stability_edge(grid, p, g, was);
+                let m = grid.margins(edge);
+                w.add(edge, &m);
+            }
+            previous = Some((g, m.stable));
         }
         w
+    }
+
+    /// The slope between `a` (stable iff `a_stable`) and `b` where the closed loop's
+    /// stability changes, to 1e-9 relative: the unstable side of it.
+    fn stability_edge(grid: &LoopGrid, a: f64, b: f64, a_stable: bool) -> f64 {
+        let (mut lo, mut hi) = (a, b);
+        while (hi - lo).abs() > 1e-9 * lo.abs().max(hi.abs()) {
+            let mid = 0.5 * (lo + hi);
+            if grid.margins(mid).stable == a_stable {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        hi
     }
 
     /// Take the margins `m` at slope `g` into account.
@@ -370,11 +394,13 @@ impl WorstCase {
     }
 }
 
-/// Range of the nonzero local slopes ∂H/∂u of a KP model along its major branches
-/// (MODEL §2): (flattest, steepest), A-eq/A. The steepest is
-/// [`KpHysteresis::max_slope`]; the flattest is the smallest nonzero sum of γ over
-/// the operators whose rising (or falling) flank [α − m, α + m] ([β − m, β + m])
-/// contains the input, over every interval between flank ends.
+/// Range of the nonzero local slopes ∂H/∂u a KP model can take (MODEL §2):
+/// (flattest, steepest), A-eq/A. The steepest is [`KpHysteresis::max_slope`]; the
+/// flattest is the smallest nonzero sum of γ over the operators whose rising (or
+/// falling) flank [α − m, α + m] ([β − m, β + m]) contains the input, over every
+/// interval between flank ends of the major branches — and no more than the smallest
+/// nonzero γ, since after a reversal the operators leave their play-slots one by one
+/// and a minor loop can have any one of them alone on its flank.
 pub fn slope_range(h: &KpHysteresis) -> (f64, f64) {
     let mut flattest = f64::INFINITY;
     for rising in [true, false] {
@@ -400,6 +426,11 @@ pub fn slope_range(h: &KpHysteresis) -> (f64, f64) {
         }
     }
     let steepest = h.max_slope();
+    for o in h.operators() {
+        if o.gamma > 0.0 {
+            flattest = flattest.min(o.gamma);
+        }
+    }
     if flattest.is_finite() {
         (flattest, steepest)
     } else {
@@ -515,6 +546,7 @@ pub fn report(cfg: &Config) -> MarginsReport {
 
 fn opt(v: Option<f64>, digits: usize, unit: &str) -> String {
     match v {
+        Some(x) if x != 0.0 && x.abs() < 0.01 => format!("{x:.3e} {unit}"),
         Some(x) => format!("{x:.digits$} {unit}"),
         None => "none (∞)".to_string(),
     }
