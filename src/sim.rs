@@ -310,4 +310,39 @@ mod tests {
         .unwrap_err();
         assert!(e.to_string().contains("outside the limits"), "{e}");
     }
+
+    #[test]
+    fn a_mode_change_from_current_to_a_position_mode_starts_a_position_segment() {
+        // The daemon's way: mode current, a current step, then mode 2dof without a
+        // new reference — the loop holds where the actuator is.
+        let cfg = Config::default();
+        let mut vl = VirtualLoop::new(&cfg);
+        let mut m = Metrics::new(cfg.loop_.rate_hz, 0.5);
+        vl.command(Command::Mode(Mode::Current)).unwrap();
+        let step = parse_reference("step:value=2.5A").unwrap().reference;
+        vl.command(Command::Reference(step)).unwrap();
+        for _ in 0..4000 {
+            vl.cycle(&mut m, &mut NullSink).unwrap();
+        }
+        vl.command(Command::Mode(Mode::TwoDof)).unwrap();
+        for _ in 0..4000 {
+            vl.cycle(&mut m, &mut NullSink).unwrap();
+        }
+        vl.finish(&mut m, &mut NullSink).unwrap();
+        let segs = m.finish();
+        assert_eq!(segs.len(), 2, "{segs:?}");
+        let (c, p) = (&segs[0], &segs[1]);
+        assert_eq!((c.mode.as_str(), c.unit), ("current", "A"));
+        assert_eq!(
+            c.rms,
+            Some(0.0),
+            "the command follows a current step exactly"
+        );
+        assert_eq!((p.mode.as_str(), p.unit), ("2dof", "m"));
+        assert!((c.duration_s - 2.0).abs() < 1e-9 && (p.duration_s - 2.0).abs() < 1e-9);
+        // Holding near where the actuator was: errors of the sensor noise's size
+        // (σ = 8 µm), not of a current read as metres.
+        let rms = p.rms.unwrap();
+        assert!(rms > 1e-6 && rms < 3e-5, "{rms}");
+    }
 }
