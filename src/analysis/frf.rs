@@ -263,7 +263,7 @@ impl FrfFit {
         self.rms_error_pct <= MAX_RMS_ERROR_PCT
     }
 
-    /// The `[model]` lines (SPEC §2) with the fit as a comment. `dc_gain` is κ = G(0)
+    /// The `[model]` lines with the fit as a comment. `dc_gain` is κ = G(0)
     /// = b0/a0 of the fitted G: the feedforward's y*_H = x*/κ compares with H(u) in
     /// A-eq, and G maps A-eq to metres, so with the equivalent current H(i) as the
     /// FRF's input (the default of `msmctl identify frf`) κ is b0/a0 with no further

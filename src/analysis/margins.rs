@@ -394,7 +394,7 @@ impl WorstCase {
     }
 }
 
-/// Range of the nonzero local slopes ∂H/∂u a KP model can take (MODEL §2):
+/// Range of the nonzero local slopes ∂H/∂u a KP model can take:
 /// (flattest, steepest), A-eq/A. The steepest is [`KpHysteresis::max_slope`]; the
 /// flattest is the smallest nonzero sum of γ over the operators whose rising (or
 /// falling) flank [α − m, α + m] ([β − m, β + m]) contains the input, over every

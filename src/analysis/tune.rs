@@ -1,4 +1,4 @@
-//! PI gains for target margins on the loop of MODEL §6.
+//! PI gains for target margins on the loop L(s) = g·C(s)·G(s)·F(s) of [`super::margins`].
 //!
 //! The PI C(s) = Kp (1 + ωi/s) (MODEL §4) is parametrized by its crossover ωc at a
 //! reference slope g_ref (the model's steepest slope, where the phase margin is
@@ -8,7 +8,7 @@
 //! monotonically as ωc rises, and the search finds the largest ωc whose worst margins
 //! meet the targets, with a stable closed loop — by default (`robust`) at every slope
 //! the model can take, from the configured model's flattest nonzero slope to its
-//! steepest (MODEL §2, [`super::margins::slope_range`]); `nominal` at g = 1 only.
+//! steepest ([`super::margins::slope_range`]); `nominal` at g = 1 only.
 //! A robust result is checked again on a denser set of slopes than the search used
 //! ([`VERIFY_SLOPES`]); gains that fail it are never returned.
 //!

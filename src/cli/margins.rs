@@ -1,4 +1,4 @@
-//! `msmctl margins`: loop margins of MODEL §6 from the config (SPEC §4), for g = 1,
+//! `msmctl margins`: the loop margins of the config, for g = 1,
 //! for the steepest and flattest nonzero slopes of the configured `[model]` and the
 //! worst over the slopes between them. An unstable loop is reported on stdout and
 //! ends the command with an error (non-zero exit).
