@@ -405,6 +405,7 @@ fn fits_that_explain_nothing_are_refused() {
     let p = path.to_str().unwrap();
     // The commanded current as G's input: the hysteresis' lag is no second-order plant.
     let (ok, out, err) = msmctl(&["identify", "frf", p, "--raw-current"]);
+    println!("{err}");
     assert!(!ok, "{out}");
     assert!(out.is_empty(), "nothing printed on a refusal: {out}");
     assert!(
@@ -425,6 +426,7 @@ fn fits_that_explain_nothing_are_refused() {
     let x: Vec<f64> = u.iter().map(|_| 2e-4 + 5e-5 * rng.gaussian()).collect();
     write_log(&noise, &u, &x, 1);
     let (ok, out, err) = msmctl(&["identify", "hysteresis", noise.to_str().unwrap()]);
+    println!("{err}");
     assert!(!ok, "{out}");
     assert!(!out.contains("[model]"), "{out}");
     assert!(
