@@ -188,9 +188,14 @@ fn unsafe_config_values_are_refused_at_start_naming_the_key() {
             &["control.reference", "control.max_reference_hz"],
         ),
     ] {
-        // `--zero-output` (ExecStopPost) used to panic on the timeout; the daemon
-        // itself and `--check-config` refuse the same way.
-        for args in [&["--zero-output"][..], &["--check-config"], &[]] {
+        // `--zero-output` (ExecStopPost) used to panic on the timeout. Now it reads
+        // only the keys that locate the output and reports the rest of the config's
+        // errors as a warning naming the key; it never panics.
+        let (_, stderr) = run_msmd(toml, &["--zero-output"]);
+        assert!(!stderr.contains("panicked"), "--zero-output {toml:?}: {stderr}");
+        assert!(stderr.contains(needles[0]), "--zero-output {toml:?}: {stderr}");
+        // The daemon itself and `--check-config` refuse it.
+        for args in [&["--check-config"][..], &[]] {
             let (success, stderr) = run_msmd(toml, args);
             assert!(!success, "{args:?} accepted {toml:?}");
             assert!(!stderr.contains("panicked"), "{args:?} {toml:?}: {stderr}");
