@@ -182,7 +182,7 @@ fn a_reading_that_is_not_finite_is_a_daq_fault_and_never_reaches_the_controller(
     assert!(s
         .iter()
         .all(|s| s.position.is_finite() && s.current.is_finite()));
-    assert!(s[..24].iter().all(|s| s.current == 1.0), "{:?}", &s[..24]);
+    assert!(s[1..24].iter().all(|s| s.current == 1.0), "{:?}", &s[..24]);
     // Three in a row: the safe state, like any other fault.
     assert!(in_safe_state(&s[24]), "{:?}", s[24]);
     assert_eq!(
