@@ -87,8 +87,9 @@ pub struct FrfArgs {
     /// Lowest frequency.
     #[arg(long, default_value = "1Hz")]
     pub from: String,
-    /// Highest frequency.
-    #[arg(long, default_value = "300Hz")]
+    /// Highest frequency (at most the daemon's `control.max_reference_hz`, 100 Hz by
+    /// default: raise it in the daemon's config to identify higher).
+    #[arg(long, default_value = "100Hz")]
     pub to: String,
     /// Number of log-spaced frequencies from --from to --to.
     #[arg(long, default_value = "20", allow_hyphen_values = true)]
@@ -147,6 +148,9 @@ pub struct DaemonLimits {
     pub current_max: f64,
     /// Where `current_max` came from, for messages.
     pub current_max_source: &'static str,
+    /// Highest reference frequency the daemon accepts, Hz (`control.max_reference_hz`),
+    /// if it reports one.
+    pub max_reference_hz: Option<f64>,
 }
 
 impl DaemonLimits {
@@ -173,10 +177,14 @@ impl DaemonLimits {
                 "the amplifier limit (the daemon's status reports no lower current_max)",
             ),
         };
+        let max_reference_hz = status["limits"]["max_reference_hz"]
+            .as_f64()
+            .filter(|f| f.is_finite() && *f > 0.0);
         Ok(DaemonLimits {
             rate_hz,
             current_max,
             current_max_source,
+            max_reference_hz,
         })
     }
 
@@ -277,6 +285,12 @@ impl Hysteresis {
                 "--frequency {} Hz must be below the daemon's Nyquist rate {} Hz",
                 self.frequency,
                 lim.nyquist()
+            );
+        }
+        if let Some(f) = lim.max_reference_hz.filter(|&f| self.frequency > f) {
+            bail!(
+                "--frequency {} Hz is above the daemon's control.max_reference_hz = {f} Hz",
+                self.frequency
             );
         }
         Ok(())
@@ -383,6 +397,14 @@ impl Frf {
                 "--to {} Hz must be below the daemon's Nyquist rate {} Hz",
                 self.to,
                 lim.nyquist()
+            );
+        }
+        if let Some(f) = lim.max_reference_hz.filter(|&f| self.to > f) {
+            bail!(
+                "--to {} Hz is above the daemon's control.max_reference_hz = {f} Hz: \
+                 lower --to, or raise control.max_reference_hz in the daemon's config \
+                 for the identification run",
+                self.to
             );
         }
         Ok(())
@@ -884,7 +906,21 @@ mod tests {
             rate_hz: 2000.0,
             current_max,
             current_max_source: "test",
+            max_reference_hz: Some(100.0),
         }
+    }
+
+    #[test]
+    fn a_frequency_above_the_daemon_s_bound_is_refused_before_anything_moves() {
+        let e = frf("1A", "0.5A", "1Hz", "150Hz", "5")
+            .unwrap()
+            .check(&lim(5.0))
+            .unwrap_err();
+        assert!(e.to_string().contains("control.max_reference_hz"), "{e}");
+        frf("1A", "0.5A", "1Hz", "100Hz", "5")
+            .unwrap()
+            .check(&lim(5.0))
+            .unwrap();
     }
 
     #[test]

@@ -706,6 +706,11 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
             "current_max": ctx.limits.current_max,
             "position_min": ctx.limits.position_min,
             "position_max": ctx.limits.position_max,
+            "kp_max": ctx.limits.kp_max,
+            "ki_max": ctx.limits.ki_max,
+            "ki_over_kp_max": ctx.limits.ki_over_kp_max,
+            "max_reference_hz": ctx.limits.max_reference_hz,
+            "slew_a_per_s": ctx.config.control.slew_a_per_s,
         },
         "loop": {
             "rate_hz": sh.rate_hz,
