@@ -326,3 +326,21 @@ fn status_shows_the_reference_the_loop_runs_also_from_the_config() {
     let r = s["reference"].as_str().unwrap();
     assert!(r.starts_with("sine"), "{s}");
 }
+
+#[test]
+fn a_config_whose_loop_is_unstable_is_refused_and_leaves_zero_amps() {
+    let root = tempfile::tempdir().unwrap();
+    let dev = iio_tree(root.path());
+    std::fs::write(dev.join("out_voltage0_raw"), format!("{CODE_2A}\n")).unwrap();
+    // A KP table with a very steep flank: at the seed's gains the loop is unstable there.
+    let steep = "[model]\nalpha = [1.8, 2.6, 3.4]\nbeta = [0.8, 1.4, 2.0]\n\
+                 gamma = [1.0, 2000.0, 1.07]\nm = [0.72, 0.72, 0.72]\n";
+    let cfg = write_config(root.path(), &format!("{}{steep}", energized(&dev)));
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap(), "--check-config"]));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("unstable"), "{err}");
+    let (code, err) = run_to_end(msmd(&["--config", cfg.to_str().unwrap()]));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("unstable"), "{err}");
+    assert_eq!(dac(&dev), 0, "{err}");
+}

@@ -121,7 +121,23 @@ fn check_config(args: &Args) -> anyhow::Result<()> {
     );
     println!("{}", cfg.to_toml());
     println!("{}", msmd::analysis::margins::report(&cfg));
-    Ok(())
+    loop_is_stable(&cfg)
+}
+
+/// Refuse a config whose closed loop is unstable at a slope its own model can take
+/// (docs/control.md §6): the daemon would drive the rig into oscillation there.
+fn loop_is_stable(cfg: &Config) -> anyhow::Result<()> {
+    let r = msmd::analysis::margins::report(cfg);
+    if r.stable {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "the loop is unstable with kp = {:e}, ki = {:e} for this [model]: {} \
+         (see `msmctl margins --config ...`; lower the gains or check the model)",
+        r.kp,
+        r.ki,
+        r.warnings.join("; ")
+    )
 }
 
 /// Everything the config names that can fail, checked before the device is opened:
@@ -287,6 +303,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         env!("CARGO_PKG_VERSION")
     );
     preflight(&cfg, true).map_err(|e| refuse(&cfg, e))?;
+    loop_is_stable(&cfg).map_err(|e| refuse(&cfg, e))?;
 
     // The socket first: refuse early if another daemon owns it.
     let listener = server::bind(&cfg.socket)
