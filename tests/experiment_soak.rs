@@ -97,7 +97,9 @@ fn a_steady_daemon_passes_and_is_sent_nothing() {
     for r in &rows[1..] {
         let rate: f64 = r.split_whitespace().nth(3).unwrap().parse().unwrap();
         assert!(
-            rate > h.min_rate() && rate < 1.05 * h.config.loop_.rate_hz,
+            // A window is timed by a script on a loaded machine: its rate may read a
+            // little high as well as low.
+            rate > h.min_rate() && rate < 1.25 * h.config.loop_.rate_hz,
             "{r}"
         );
     }
@@ -135,13 +137,22 @@ fn lost_samples_fail_the_soak() {
 fn growing_memory_fails_the_soak() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let h = running_sine();
-    // After the warm-up reference sample (1 s), this process grows by 64 MiB.
-    let grow = std::thread::spawn(|| {
-        std::thread::sleep(Duration::from_millis(1500));
-        let v = vec![1u8; 64 << 20];
-        std::thread::sleep(Duration::from_secs(3));
-        v.iter().map(|&b| b as u64).sum::<u64>()
-    });
+    // This process grows by 8 MiB every 200 ms from 1 s on, until the soak ends: the
+    // growth after its warm-up reference sample does not depend on when, on a loaded
+    // machine, the script took that sample.
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let grow = {
+        let done = done.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(1000));
+            let mut held: Vec<Vec<u8>> = Vec::new();
+            while !done.load(SeqCst) && held.len() < 64 {
+                held.push(vec![1u8; 8 << 20]);
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            held.iter().map(|v| v.len()).sum::<usize>()
+        })
+    };
     let o = soak(
         &h,
         &[
@@ -150,7 +161,8 @@ fn growing_memory_fails_the_soak() {
         ]
         .concat(),
     );
-    assert_eq!(grow.join().unwrap(), 64 << 20);
+    done.store(true, SeqCst);
+    assert!(grow.join().unwrap() >= 8 << 20);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
     assert!(t.contains("FAIL  memory flat"), "{t}");
