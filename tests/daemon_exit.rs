@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{dac, iio_tree, write_config, Daemon};
+use common::{dac, iio_tree, try_dac, write_config, Daemon};
 use msmd::log::reader::LogReader;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -27,11 +27,11 @@ fn energized(dev: &Path) -> String {
 
 fn wait_for_dac(dev: &Path, code: i64) {
     let t = Instant::now();
-    while dac(dev) != code {
+    while try_dac(dev) != Some(code) {
         assert!(
             t.elapsed() < Duration::from_secs(10),
-            "the DAC never reached {code}: {}",
-            dac(dev)
+            "the DAC never reached {code}: {:?}",
+            try_dac(dev)
         );
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -132,7 +132,7 @@ fn run_until_the_injected_panic(inject: &str) -> (String, i64, PathBuf) {
         std::thread::spawn(move || {
             let mut max = 0;
             while !done.load(std::sync::atomic::Ordering::Relaxed) {
-                max = max.max(dac(&dev));
+                max = max.max(try_dac(&dev).unwrap_or(0));
                 std::thread::sleep(Duration::from_millis(5));
             }
             max

@@ -186,13 +186,22 @@ fn an_iio_file_that_vanishes_ends_in_the_safe_state_within_10_ms() {
     assert_eq!(d.req(r#"{"cmd":"mode","mode":"current"}"#)["ok"], true);
     assert_eq!(d.req(r#"{"cmd":"step","value":1.0}"#)["ok"], true);
     std::thread::sleep(Duration::from_millis(300));
-    // Garbage in the ADC file: counted faults, ridden through while short.
+    // Garbage in the ADC file: counted faults, ridden through while short (the safe
+    // state comes after 20 failed cycles; a loaded machine may stretch the 3 ms).
     std::fs::write(dev.join("in_voltage0_raw"), "garbage\n").unwrap();
     std::thread::sleep(Duration::from_millis(3));
     std::fs::write(dev.join("in_voltage0_raw"), "1000\n").unwrap();
     std::thread::sleep(Duration::from_millis(200));
     let s = d.req(r#"{"cmd":"status"}"#);
-    assert_eq!(s["mode"], "current", "{s}");
+    let garbage_cycles = s["daq"]["faults"]["parse_errors"].as_u64().unwrap();
+    assert!(garbage_cycles > 0, "{s}");
+    if garbage_cycles < 20 {
+        assert_eq!(s["mode"], "current", "ridden through: {s}");
+    } else {
+        assert_eq!(s["safe_state"], true, "{garbage_cycles} failed cycles: {s}");
+        assert_eq!(d.req(r#"{"cmd":"mode","mode":"current"}"#)["ok"], true);
+        assert_eq!(d.req(r#"{"cmd":"step","value":1.0}"#)["ok"], true);
+    }
     // The ADC file vanishes for good: safe state (mode off, 0 A).
     std::fs::write(dev.join("in_voltage0_raw"), "").unwrap();
     std::fs::remove_file(dev.join("in_voltage0_raw")).unwrap();

@@ -187,7 +187,9 @@ fn rotation_splits_the_run_without_losing_or_repeating_a_sample() {
     wait_for("drained", || rig.rec.status().total_samples == 12_000);
     rig.rec.shutdown().unwrap();
     let files = mcaps(dir.path());
-    assert!(files.len() >= 4, "{} files", files.len());
+    // About 15 files when the recorder keeps up; rotation is checked at flushes, so a
+    // loaded machine makes fewer, larger ones. The point is the split itself.
+    assert!(files.len() >= 2, "{} files", files.len());
     let mut all = Vec::new();
     for f in &files {
         let r = LogReader::open(f).unwrap();

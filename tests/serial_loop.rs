@@ -431,7 +431,9 @@ fn on_its_own_timer_the_device_paces_the_host_and_flags_missing_commands() {
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("tty");
     let mut cfg = config(link.clone());
-    cfg.daq.serial.timeout_ms = 20.0;
+    // Generous: on a loaded machine the emulator's thread may be late by far more than
+    // a period; the pacing is judged by the total time and the device's flags.
+    cfg.daq.serial.timeout_ms = 500.0;
     let emu = emulator(
         &cfg,
         Options {

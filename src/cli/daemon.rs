@@ -41,6 +41,10 @@ pub enum DaemonVerb {
     Status {
         #[arg(long)]
         json: bool,
+        /// Wait up to this long for a daemon to answer (e.g. `--wait 10s` right after
+        /// starting one); without it, fail at once when none does.
+        #[arg(long)]
+        wait: Option<String>,
         #[command(flatten)]
         conn: Connection,
     },
@@ -161,9 +165,27 @@ pub struct Periodic {
 
 pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
     match verb {
-        DaemonVerb::Status { json, conn } => {
-            let mut c = conn.connect()?;
-            let s = c.request(&json!({"cmd": "status"}))?;
+        DaemonVerb::Status { json, wait, conn } => {
+            let wait = match wait {
+                Some(w) => arg("--wait", &w, Quantity::Duration)?,
+                None => 0.0,
+            };
+            if !(0.0..=3600.0).contains(&wait) {
+                bail!("--wait {wait} s: give 0 to 1 h");
+            }
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(wait);
+            let s = loop {
+                let attempt = conn
+                    .connect()
+                    .and_then(|mut c| Ok(c.request(&json!({"cmd": "status"}))?));
+                match attempt {
+                    Ok(s) => break s,
+                    Err(_) if std::time::Instant::now() < deadline => {
+                        std::thread::sleep(std::time::Duration::from_millis(50))
+                    }
+                    Err(e) => return Err(e),
+                }
+            };
             if json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {

@@ -160,9 +160,19 @@ pub fn iio_tree(dir: &Path) -> PathBuf {
 /// The DAC code in the tree's `out_voltage0_raw`.
 pub fn dac(dev: &Path) -> i64 {
     let text = std::fs::read_to_string(dev.join("out_voltage0_raw")).unwrap();
-    text.trim()
-        .parse()
-        .unwrap_or_else(|_| panic!("the DAC file holds {text:?}"))
+    dac_code(&text).unwrap_or_else(|| panic!("the DAC file holds {text:?}"))
+}
+
+/// The code in a DAC file's text. On sysfs a write replaces the value at once; the
+/// test tree is a regular file, written at offset 0 and then truncated, so a read
+/// between the two sees the new code on the first line and the old tail after it.
+pub fn dac_code(text: &str) -> Option<i64> {
+    text.lines().next()?.trim().parse().ok()
+}
+
+/// [`dac`] for a reader racing the daemon's writes: `None` for a torn read.
+pub fn try_dac(dev: &Path) -> Option<i64> {
+    dac_code(&std::fs::read_to_string(dev.join("out_voltage0_raw")).ok()?)
 }
 
 /// Join repeated `[section]` headers and keys so tests can append overrides.
