@@ -78,6 +78,10 @@ fn every_refusal_has_its_code_and_changes_nothing() {
         (r#"{"cmd":"record","action":"pause"}"#, "invalid_argument"),
         (r#"{"cmd":"record"}"#, "invalid_argument"),
         (r#"{"cmd":"subscribe","rate_hz":0}"#, "out_of_range"),
+        (r#"{"cmd":"subscribe","rate_hz":1e-300}"#, "out_of_range"),
+        (r#"{"cmd":"subscribe","rate_hz":0.005}"#, "out_of_range"),
+        (r#"{"cmd":"status","cmd":"stop"}"#, "parse_error"),
+        (r#"{"cmd":"step","value":1e-4,"value":1.0}"#, "parse_error"),
         (r#"{"cmd":"subscribe","rate_hz":1e6}"#, "out_of_range"),
         (
             r#"{"cmd":"subscribe","rate_hz":"fast"}"#,
@@ -287,16 +291,87 @@ fn fifty_clients_at_once() {
 }
 
 #[test]
-fn clients_beyond_the_limit_get_busy_and_are_closed() {
+fn a_full_access_client_beyond_the_limit_takes_the_longest_idle_place() {
     let h = Harness::with(|_| {}, |ctx| ctx.max_clients = 3, Options::default());
     let mut open: Vec<Conn> = (0..3).map(|_| h.conn()).collect();
+    for c in &mut open {
+        c.status();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    open[0].status();
+    std::thread::sleep(Duration::from_millis(20));
+    open[2].status();
+    open[0].status();
+    // open[1] has been idle longest: its place goes to the newcomer.
+    let mut extra = h.conn();
+    assert_eq!(extra.status()["clients"], 3);
+    let r = open[1].read().expect("the evicted client is told why");
+    assert_eq!(code(&r), "busy");
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("make room"),
+        "{r}"
+    );
+    assert!(open[1].read().is_none(), "the evicted client is closed");
+    open[0].status();
+    open[2].status();
+    // A client whose command is being applied is not evicted, even when it has
+    // been idle longest: with the loop paused, open[0]'s command waits for it
+    // while the others ask for something and two more clients come.
+    h.control.paused.store(true, SeqCst);
+    open[0].send_raw(r#"{"cmd":"gains","kp":1.0,"ki":1.0,"id":"applying"}"#);
+    std::thread::sleep(Duration::from_millis(100));
+    open[2].status();
+    extra.status();
+    let mut more: Vec<Conn> = (0..2).map(|_| h.conn()).collect();
+    std::thread::sleep(Duration::from_millis(50));
+    h.control.paused.store(false, SeqCst);
+    let r = open[0].read().unwrap();
+    assert_eq!(r["id"], "applying", "{r}");
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(code(&open[2].read().unwrap()), "busy");
+    assert_eq!(code(&extra.read().unwrap()), "busy");
+    for c in &mut more {
+        assert_eq!(c.status()["clients"], 3);
+    }
+}
+
+#[test]
+fn read_only_clients_beyond_their_share_get_busy_and_the_client_shows_it() {
+    let me_gid = nix::unistd::getegid().as_raw();
+    let h = Harness::with(
+        |_| {},
+        |ctx| {
+            ctx.max_clients = 4;
+            ctx.reserved_full = 2;
+            ctx.access = AccessPolicy {
+                readonly_gid: Some(me_gid),
+                exempt_privileged: false,
+                ..AccessPolicy::open()
+            };
+        },
+        Options::default(),
+    );
+    let mut open: Vec<Conn> = (0..2).map(|_| h.conn()).collect();
     for c in &mut open {
         c.status();
     }
     let mut extra = h.conn();
     let r = extra.read().expect("a refusal line");
     assert_eq!(code(&r), "busy");
+    let m = r["error"]["message"].as_str().unwrap();
+    assert!(m.contains("read-only") && m.contains("2 of the 4"), "{m}");
     assert!(extra.read().is_none(), "the extra client is closed");
+    // The library client, its request written after the daemon closed: the
+    // refusal, not a broken pipe.
+    let mut c = Client::connect(&h.path).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let e = c.request(&json!({"cmd": "status"})).unwrap_err();
+    assert_eq!(e.code(), Some(ErrorCode::Busy), "{e}");
+    assert!(e.to_string().contains("read-only"), "{e}");
+    // A freed place is taken again.
     drop(open.pop());
     let t0 = Instant::now();
     loop {
@@ -307,7 +382,7 @@ fn clients_beyond_the_limit_get_busy_and_are_closed() {
         }
         assert!(
             t0.elapsed() < Duration::from_secs(5),
-            "the slot never freed"
+            "the place never freed"
         );
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -529,6 +604,141 @@ fn bind_refuses_bad_groups_modes_and_foreign_files() {
     let e = bind(&cfg).unwrap_err().to_string();
     assert!(e.contains("not a socket"), "{e}");
     assert_eq!(std::fs::read_to_string(&cfg.path).unwrap(), "keep me");
+}
+
+/// The `name` events inotify reported for `dir` since `fd` began watching it.
+fn inotify_events(fd: i32, name: &str) -> Vec<u32> {
+    let mut buf = [0u8; 64 * 1024];
+    let mut masks = Vec::new();
+    loop {
+        // SAFETY: reading into a buffer of the given length.
+        let n = unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) };
+        if n <= 0 {
+            return masks;
+        }
+        let mut at = 0;
+        while at + 16 <= n as usize {
+            let word = |i: usize| u32::from_ne_bytes(buf[at + i..at + i + 4].try_into().unwrap());
+            let (mask, len) = (word(4), word(12) as usize);
+            let raw = &buf[at + 16..at + 16 + len];
+            let end = raw.iter().position(|&b| b == 0).unwrap_or(len);
+            if &raw[..end] == name.as_bytes() {
+                masks.push(mask);
+            }
+            at += 16 + len;
+        }
+    }
+}
+
+#[test]
+fn the_socket_appears_at_its_path_only_once_its_mode_and_group_are_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = socket_cfg(dir.path());
+    cfg.mode = "0640".into();
+    cfg.group = "daemon".into();
+    let parent = cfg.path.parent().unwrap();
+    std::fs::create_dir_all(parent).unwrap();
+    let cpath = std::ffi::CString::new(parent.as_os_str().as_encoded_bytes()).unwrap();
+    // SAFETY: plain inotify calls on a descriptor this test owns.
+    let fd = unsafe { libc::inotify_init1(libc::IN_NONBLOCK | libc::IN_CLOEXEC) };
+    assert!(fd >= 0);
+    let wd = unsafe {
+        libc::inotify_add_watch(
+            fd,
+            cpath.as_ptr(),
+            libc::IN_CREATE | libc::IN_MOVED_TO | libc::IN_ATTRIB,
+        )
+    };
+    assert!(wd >= 0);
+    let _l = bind(&cfg).unwrap();
+    let masks = inotify_events(fd, "msmd.sock");
+    unsafe { libc::close(fd) };
+    // It arrives whole (renamed into place, or linked where renameat2 cannot
+    // refuse to replace) and is never changed after: nobody could reach it with
+    // the mode the umask gave it.
+    assert!(
+        matches!(masks.first(), Some(m) if m & (libc::IN_MOVED_TO | libc::IN_CREATE) != 0),
+        "{masks:x?}"
+    );
+    assert!(
+        masks.iter().all(|m| m & libc::IN_ATTRIB == 0),
+        "mode or group changed after the socket appeared: {masks:x?}"
+    );
+    let meta = std::fs::metadata(&cfg.path).unwrap();
+    assert_eq!(meta.permissions().mode() & 0o7777, 0o640);
+    let daemon = nix::unistd::Group::from_name("daemon").unwrap().unwrap();
+    assert_eq!(meta.gid(), daemon.gid.as_raw());
+    let names: Vec<_> = std::fs::read_dir(parent)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names, ["msmd.sock"], "the private directory is left behind");
+}
+
+#[test]
+fn bind_never_follows_a_symlink_swapped_in_at_the_path() {
+    use std::sync::atomic::AtomicBool;
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim");
+    std::fs::write(&victim, "keep me").unwrap();
+    std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let gid0 = std::fs::metadata(&victim).unwrap().gid();
+    let mut cfg = socket_cfg(dir.path());
+    cfg.mode = "0666".into();
+    cfg.group = "daemon".into();
+    let parent = cfg.path.parent().unwrap().to_path_buf();
+    std::fs::create_dir_all(&parent).unwrap();
+    // Planted before: refused, named, left as it is.
+    std::os::unix::fs::symlink(&victim, &cfg.path).unwrap();
+    let e = bind(&cfg).unwrap_err().to_string();
+    assert!(e.contains("symbolic link") && e.contains("victim"), "{e}");
+    assert_eq!(std::fs::read_link(&cfg.path).unwrap(), victim);
+    std::fs::remove_file(&cfg.path).unwrap();
+    // Swapped in while binding: an attacker that keeps renaming a symlink onto
+    // the path and removing it again.
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let attacker = {
+        let (stop, victim, path) = (stop.clone(), victim.clone(), cfg.path.clone());
+        let tmp = parent.join("planted");
+        std::thread::spawn(move || {
+            let mut swaps = 0u64;
+            while !stop.load(SeqCst) {
+                let _ = std::os::unix::fs::symlink(&victim, &tmp);
+                if std::fs::rename(&tmp, &path).is_ok() {
+                    swaps += 1;
+                }
+                let _ = std::fs::remove_file(&path);
+            }
+            swaps
+        })
+    };
+    let (mut bound, mut refused) = (0, 0);
+    for _ in 0..300 {
+        match bind(&cfg) {
+            Ok(l) => {
+                bound += 1;
+                drop(l);
+            }
+            Err(_) => refused += 1,
+        }
+    }
+    stop.store(true, SeqCst);
+    let swaps = attacker.join().unwrap();
+    println!("{bound} bound, {refused} refused, {swaps} symlinks swapped in");
+    let meta = std::fs::metadata(&victim).unwrap();
+    assert_eq!(
+        meta.permissions().mode() & 0o7777,
+        0o600,
+        "the victim was chmodded"
+    );
+    assert_eq!(meta.gid(), gid0, "the victim was chowned");
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep me");
+    let left: Vec<_> = std::fs::read_dir(&parent)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".msmd-"))
+        .collect();
+    assert!(left.is_empty(), "private directories left behind: {left:?}");
 }
 
 #[test]

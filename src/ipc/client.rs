@@ -108,7 +108,9 @@ impl Client {
             .clone();
         let mut line = Value::Object(obj).to_string();
         line.push('\n');
-        self.writer.write_all(line.as_bytes())?;
+        if let Err(e) = self.writer.write_all(line.as_bytes()) {
+            return Err(self.refusal_behind(e));
+        }
         loop {
             let v = self.read_value()?;
             if parse_sample(&v).is_some() {
@@ -122,6 +124,33 @@ impl Client {
             }
             return into_result(v);
         }
+    }
+
+    /// A write failed: a daemon that refused the connection (`busy`: no place for
+    /// it) writes why and closes without reading, so the write fails with a broken
+    /// pipe or a reset while the reason waits to be read. That reason, if it is
+    /// there; else the write's error.
+    fn refusal_behind(&mut self, write_error: std::io::Error) -> ClientError {
+        use std::io::ErrorKind::{BrokenPipe, ConnectionAborted, ConnectionReset};
+        if matches!(
+            write_error.kind(),
+            BrokenPipe | ConnectionReset | ConnectionAborted
+        ) {
+            // The peer is gone: this read returns what it sent, or EOF, at once
+            // (bounded all the same, the caller's own bound restored after).
+            let before = self.writer.read_timeout().ok().flatten();
+            let _ = self.writer.set_read_timeout(Some(Duration::from_secs(1)));
+            let pending = self.read_value();
+            let _ = self.writer.set_read_timeout(before);
+            if let Ok(v) = pending {
+                if v.get("ok") == Some(&Value::Bool(false)) {
+                    if let Err(e @ ClientError::Refused { .. }) = into_result(v) {
+                        return e;
+                    }
+                }
+            }
+        }
+        ClientError::Io(write_error)
     }
 
     fn read_value(&mut self) -> Result<Value, ClientError> {

@@ -3,8 +3,9 @@
 
 use crate::control::{CommandError, Mode};
 use crate::sample::Sample;
+use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Map, Value};
+use serde_json::{json, Map, Number, Value};
 use tokio::io::{AsyncBufRead, AsyncBufReadExt};
 
 /// Longest request line accepted, bytes without the newline (SPEC §3: at most 64 KiB).
@@ -82,6 +83,106 @@ impl From<CommandError> for Refusal {
             CommandError::OutOfRange(m) => Refusal::new(ErrorCode::OutOfRange, m),
             CommandError::NotAllowed(m) => Refusal::new(ErrorCode::NotAllowed, m),
         }
+    }
+}
+
+/// One request line parsed into its object. Refused as `parse_error`: text that is
+/// not JSON, JSON that is not an object, and an object — at any depth, `id`
+/// included — that names a key twice (`{"cmd":"status","cmd":"stop"}`): a generic
+/// JSON parser keeps the last value, so the request would mean something other than
+/// what a reader of its first key sees. The message names the key and where the
+/// second one ends (line and column, in bytes).
+pub fn parse_request(line: &[u8]) -> Result<Map<String, Value>, Refusal> {
+    let value = match serde_json::from_slice::<Unique>(line) {
+        Ok(Unique(v)) => v,
+        Err(e) if e.to_string().starts_with("duplicate key") => {
+            return Err(Refusal::new(
+                ErrorCode::ParseError,
+                format!("{e}; a request names each key once"),
+            ))
+        }
+        Err(e) => {
+            return Err(Refusal::new(
+                ErrorCode::ParseError,
+                format!("not valid JSON: {e}"),
+            ))
+        }
+    };
+    match value {
+        Value::Object(obj) => Ok(obj),
+        _ => Err(Refusal::new(
+            ErrorCode::ParseError,
+            "a request is one JSON object, like {\"cmd\":\"status\"}",
+        )),
+    }
+}
+
+/// A JSON value whose objects name each key once.
+struct Unique(Value);
+
+impl<'de> Deserialize<'de> for Unique {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        d.deserialize_any(UniqueVisitor).map(Unique)
+    }
+}
+
+struct UniqueVisitor;
+
+impl<'de> Visitor<'de> for UniqueVisitor {
+    type Value = Value;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("a JSON value")
+    }
+
+    fn visit_bool<E>(self, v: bool) -> Result<Value, E> {
+        Ok(Value::Bool(v))
+    }
+
+    fn visit_i64<E>(self, v: i64) -> Result<Value, E> {
+        Ok(Value::from(v))
+    }
+
+    fn visit_u64<E>(self, v: u64) -> Result<Value, E> {
+        Ok(Value::from(v))
+    }
+
+    fn visit_f64<E: de::Error>(self, v: f64) -> Result<Value, E> {
+        Number::from_f64(v)
+            .map(Value::Number)
+            .ok_or_else(|| E::custom(format!("{v} is not a finite number")))
+    }
+
+    fn visit_str<E>(self, v: &str) -> Result<Value, E> {
+        Ok(Value::String(v.to_owned()))
+    }
+
+    fn visit_string<E>(self, v: String) -> Result<Value, E> {
+        Ok(Value::String(v))
+    }
+
+    fn visit_unit<E>(self) -> Result<Value, E> {
+        Ok(Value::Null)
+    }
+
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Value, A::Error> {
+        let mut items = Vec::new();
+        while let Some(Unique(v)) = seq.next_element()? {
+            items.push(v);
+        }
+        Ok(Value::Array(items))
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Value, A::Error> {
+        let mut obj = Map::new();
+        while let Some(key) = map.next_key::<String>()? {
+            if obj.contains_key(&key) {
+                return Err(de::Error::custom(format!("duplicate key `{key}`")));
+            }
+            let Unique(v) = map.next_value()?;
+            obj.insert(key, v);
+        }
+        Ok(Value::Object(obj))
     }
 }
 
@@ -303,6 +404,44 @@ mod tests {
         );
         assert_eq!(parse_sample(&v).unwrap().unwrap(), s);
         assert!(parse_sample(&json!({"ok":true})).is_none());
+    }
+
+    #[test]
+    fn requests_with_a_repeated_key_are_refused_naming_it() {
+        let line = br#"{"cmd":"status","cmd":"stop"}"#;
+        let r = parse_request(line).unwrap_err();
+        assert_eq!(r.code, ErrorCode::ParseError);
+        assert!(
+            r.message
+                .contains("duplicate key `cmd` at line 1 column 21"),
+            "{}",
+            r.message
+        );
+        // Nested objects too (an `id` is echoed whole).
+        let r = parse_request(br#"{"cmd":"status","id":[{"a":1,"b":{"x":1,"x":2}}]}"#).unwrap_err();
+        assert!(r.message.contains("duplicate key `x`"), "{}", r.message);
+        // Escapes do not hide a repeat: "c\u006dd" is "cmd".
+        let r = parse_request(br#"{"cmd":"status","c\u006dd":"stop"}"#).unwrap_err();
+        assert!(r.message.contains("duplicate key `cmd`"), "{}", r.message);
+        // Everything else parses as serde_json would.
+        let ok = br#"{"cmd":"step","value":-2.5e-4,"id":{"n":[1,-2,null,true,"s"]},"x":{}}"#;
+        assert_eq!(
+            Value::Object(parse_request(ok).unwrap()),
+            serde_json::from_slice::<Value>(ok).unwrap()
+        );
+        for (bad, what) in [
+            (&b"[1]"[..], "one JSON object"),
+            (b"{\"cmd\":", "not valid JSON"),
+            (b"{\"v\":1e999}", "not valid JSON"),
+            (b"{\"v\":NaN}", "not valid JSON"),
+        ] {
+            let r = parse_request(bad).unwrap_err();
+            assert_eq!(r.code, ErrorCode::ParseError);
+            assert!(r.message.contains(what), "{}", r.message);
+        }
+        let deep = format!("{}{}", "[".repeat(5000), "]".repeat(5000));
+        let r = parse_request(deep.as_bytes()).unwrap_err();
+        assert!(r.message.contains("recursion limit"), "{}", r.message);
     }
 
     #[tokio::test]

@@ -1,10 +1,13 @@
-//! The control socket's server (SPEC §3; issue 3 item 4, issue 5 item 2): binding
-//! the socket, one task per client, requests answered in order, motion commands
-//! queued to the control thread and confirmed once applied, `subscribe` streams.
+//! The control socket's server: binding the socket, one task per client, requests
+//! answered in order, motion commands queued to the control thread and confirmed
+//! once applied, `subscribe` streams. The limits a client meets (places, the
+//! reservation for full-access peers, eviction, the line timeout, subscribe rates,
+//! the record rate limit, duplicate keys) are in `docs/protocol-limits.md`.
 
 use super::peer::{lookup_group, Access, AccessPolicy, Peer};
 use super::protocol::{
-    error_response, ok_response, read_line_bounded, sample_line, ErrorCode, Line, Refusal, MAX_LINE,
+    error_response, ok_response, parse_request, read_line_bounded, sample_line, ErrorCode, Line,
+    Refusal, MAX_LINE,
 };
 use crate::config::{Config, SocketConfig};
 use crate::control::{validate, Command, Limits, Mode, Reference};
@@ -15,21 +18,53 @@ use anyhow::{bail, Context as _};
 use serde_json::{json, Map, Value};
 use std::future::Future;
 use std::io;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering::*};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncWriteExt, BufReader};
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+use tokio::net::unix::OwnedReadHalf;
 use tokio::net::{UnixListener, UnixStream};
-use tokio::sync::{broadcast, mpsc};
+use tokio::sync::{broadcast, mpsc, oneshot};
 use tokio::task::{JoinHandle, JoinSet};
 
-/// Clients served at once; one more gets `busy` and is closed.
+/// Clients served at once. When every place is taken, a full-access peer takes the
+/// place of the longest-idle connection (a read-only one first); anyone else gets
+/// `busy` and is closed.
 pub const DEFAULT_MAX_CLIENTS: usize = 64;
+
+/// Of [`DEFAULT_MAX_CLIENTS`], the places read-only peers may never take: however
+/// many read-only connections there are, a full-access peer finds a free place
+/// without evicting anyone.
+pub const DEFAULT_RESERVED_FULL: usize = 8;
+
+/// How long a client may hold an incomplete request line (bytes without their
+/// newline), counted from the line's first byte; then it gets `invalid_argument`
+/// and is closed. Idle time between lines is not limited.
+pub const DEFAULT_LINE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// The lowest `subscribe` rate, Hz (one sample every 100 s). Below it the decimation
+/// would be meaningless and its arithmetic would overflow.
+pub const MIN_SUBSCRIBE_HZ: f64 = 0.01;
+
+/// `record` actions (start, stop, rotate) allowed at once before the rate limit…
+pub const DEFAULT_RECORD_BURST: u32 = 5;
+
+/// …and then one per this interval: each start or rotation is a new file.
+pub const DEFAULT_RECORD_INTERVAL: Duration = Duration::from_secs(1);
 
 /// Response and sample lines queued per client. A client that does not read loses
 /// samples beyond this (never memory, never anyone else's time).
 pub const CLIENT_QUEUE_LINES: usize = 64;
+
+/// Refusals (`busy` to a client that found no place) being written at once; beyond
+/// this a refused connection is closed without its message, so a flood of
+/// connections cannot pile up file descriptors.
+const MAX_REFUSING: usize = 64;
+
+/// How long an evicted client's last lines (its `busy` included) may take to be
+/// written before its socket is closed anyway.
+const EVICTED_WRITE_TIMEOUT: Duration = Duration::from_millis(250);
 
 /// Everything the server needs from the daemon.
 pub struct ServerContext {
@@ -42,7 +77,16 @@ pub struct ServerContext {
     pub live: broadcast::Sender<Sample>,
     /// Who gets read-only access (from `socket.readonly_group`).
     pub access: AccessPolicy,
+    /// Clients served at once ([`DEFAULT_MAX_CLIENTS`]).
     pub max_clients: usize,
+    /// Places only full-access peers may take ([`DEFAULT_RESERVED_FULL`]).
+    pub reserved_full: usize,
+    /// How long an incomplete request line may be held ([`DEFAULT_LINE_TIMEOUT`]).
+    pub line_timeout: Duration,
+    /// `record` actions allowed at once ([`DEFAULT_RECORD_BURST`]) and then one per
+    /// `record_interval` ([`DEFAULT_RECORD_INTERVAL`]).
+    pub record_burst: u32,
+    pub record_interval: Duration,
     /// How long a motion command may take to be applied before `internal`.
     pub apply_timeout: Duration,
     state: State,
@@ -55,7 +99,11 @@ struct State {
     reference: Mutex<String>,
     /// The gains last applied (the config's until a `gains` command).
     gains: Mutex<(f64, f64)>,
-    clients: AtomicUsize,
+    clients: Mutex<Clients>,
+    /// `record` actions left in the burst, refilled at one per `record_interval`.
+    record_budget: Mutex<Budget>,
+    /// Refusals being written right now (at most [`MAX_REFUSING`]).
+    refusing: AtomicUsize,
 }
 
 impl ServerContext {
@@ -85,19 +133,30 @@ impl ServerContext {
             live,
             access,
             max_clients: DEFAULT_MAX_CLIENTS,
+            reserved_full: DEFAULT_RESERVED_FULL,
+            line_timeout: DEFAULT_LINE_TIMEOUT,
+            record_burst: DEFAULT_RECORD_BURST,
+            record_interval: DEFAULT_RECORD_INTERVAL,
             apply_timeout: timeout,
             state: State {
                 motion: tokio::sync::Mutex::new(()),
                 reference: Mutex::new(start.to_string()),
                 gains: Mutex::new(gains),
-                clients: AtomicUsize::new(0),
+                clients: Mutex::new(Clients::default()),
+                record_budget: Mutex::new(Budget::default()),
+                refusing: AtomicUsize::new(0),
             },
         })
     }
 
     /// Clients connected right now.
     pub fn clients(&self) -> usize {
-        self.state.clients.load(Relaxed)
+        self.state
+            .clients
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entries
+            .len()
     }
 
     fn reference_description(&self) -> String {
@@ -112,6 +171,29 @@ impl ServerContext {
         r.clone()
     }
 
+    /// One `record` action from the shared budget, or `busy` saying when the next
+    /// one will be allowed.
+    fn take_record_budget(&self, now: Instant) -> Result<(), Refusal> {
+        let mut b = self
+            .state
+            .record_budget
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        b.take(now, self.record_burst, self.record_interval)
+            .map_err(|wait| {
+                Refusal::new(
+                    ErrorCode::Busy,
+                    format!(
+                        "too many record actions: {} at once, then one per {} s; \
+                         try again in {:.1} s",
+                        self.record_burst,
+                        self.record_interval.as_secs_f64(),
+                        wait.as_secs_f64()
+                    ),
+                )
+            })
+    }
+
     fn set_reference_description(&self, text: String) {
         *self
             .state
@@ -121,34 +203,80 @@ impl ServerContext {
     }
 }
 
-fn socket_mode(cfg: &SocketConfig) -> anyhow::Result<u32> {
-    let txt = cfg.mode.trim_start_matches("0o");
-    match u32::from_str_radix(txt, 8) {
-        Ok(m) if m <= 0o777 => Ok(m),
-        _ => bail!(
-            "socket.mode: `{}` is not an octal file mode like \"0660\"",
-            cfg.mode
-        ),
+/// A token bucket: `burst` actions at once, refilled at one per `interval`.
+#[derive(Debug, Default)]
+struct Budget {
+    /// Actions used, in units of actions, at `at` (0 = the full burst is there).
+    used: f64,
+    at: Option<Instant>,
+}
+
+impl Budget {
+    /// Take one action at `now`, or say how long until one is available.
+    fn take(&mut self, now: Instant, burst: u32, interval: Duration) -> Result<(), Duration> {
+        let per_s = 1.0 / interval.as_secs_f64().max(1e-9);
+        let refilled = self.at.map_or(0.0, |t| {
+            now.saturating_duration_since(t).as_secs_f64() * per_s
+        });
+        let used = (self.used - refilled).max(0.0);
+        if used + 1.0 <= f64::from(burst) {
+            self.used = used + 1.0;
+            self.at = Some(now);
+            Ok(())
+        } else {
+            self.used = used;
+            self.at = Some(now);
+            Err(Duration::from_secs_f64(
+                (used + 1.0 - f64::from(burst)) / per_s,
+            ))
+        }
     }
 }
 
-/// Bind the socket of `[socket]` (SPEC §2, issue 5 item 2): create the parent
-/// directory if missing, refuse if a live daemon answers on the path, remove a stale
-/// socket, then apply `socket.mode` and `socket.group`. The listener is returned in
-/// non-blocking mode, ready for [`tokio::net::UnixListener::from_std`].
+/// Bind the socket of `[socket]`: create the parent directory if missing, refuse if
+/// a live daemon answers on the path or if the path is anything but a socket (a
+/// symbolic link included: it is neither followed nor replaced), and put the socket
+/// in place with `socket.mode` and `socket.group` already applied. The listener is
+/// returned in non-blocking mode, ready for [`tokio::net::UnixListener::from_std`].
+///
+/// Why not `bind` then `chmod`/`chown` by path: between the two the socket would be
+/// reachable with the mode the umask gave it, and a path-based `chmod` follows a
+/// symbolic link planted there meanwhile, to a file of the attacker's choosing.
+/// `fchmod`/`fchown` on the socket's descriptor do not help: on Linux they change
+/// the socket's own inode, not the file `bind` created. So the socket is bound as
+/// `s` inside a fresh private directory (`mkdtemp`, mode 0700, in the same parent
+/// directory, so on the same file system); its mode and group are set there
+/// relative to a descriptor of that directory, where nobody but this user can
+/// create or swap anything; then it is renamed onto the configured path in one
+/// step that never replaces anything (`RENAME_NOREPLACE`, or `link` where the file
+/// system lacks it). A stale socket is removed first; anything that appears at the
+/// path between the checks and the rename makes the bind fail instead of being
+/// overwritten — a second daemon starting at the same time included.
 pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListener> {
-    use std::os::unix::fs::{FileTypeExt, PermissionsExt};
+    use std::os::unix::fs::FileTypeExt;
     let path = cfg.path.as_path();
-    let mode = socket_mode(cfg)?;
+    // The one parser of `socket.mode` is the config's.
+    let mode = Config {
+        socket: cfg.clone(),
+        ..Config::default()
+    }
+    .socket_mode()?;
     let gid = if cfg.group.is_empty() {
         None
     } else {
         Some(lookup_group(&cfg.group, "socket.group").map_err(anyhow::Error::msg)?)
     };
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create the socket directory {}", dir.display()))?;
+    if path.file_name().is_none() {
+        bail!("socket.path `{}` names no file", path.display());
     }
+    let dir = match path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create the socket directory {}", dir.display()))?;
+            dir
+        }
+        None => Path::new("."),
+    };
     match std::fs::symlink_metadata(path) {
         Ok(meta) if meta.file_type().is_socket() => {
             match std::os::unix::net::UnixStream::connect(path) {
@@ -157,13 +285,27 @@ pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListen
                     path.display()
                 ),
                 Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => {
-                    std::fs::remove_file(path).with_context(|| {
-                        format!("cannot remove the stale socket {}", path.display())
-                    })?;
+                    match std::fs::remove_file(path) {
+                        Ok(()) => {}
+                        Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+                        Err(e) => {
+                            return Err(e).with_context(|| {
+                                format!("cannot remove the stale socket {}", path.display())
+                            })
+                        }
+                    }
                     tracing::info!(path = %path.display(), "removed a stale socket");
                 }
                 Err(e) => bail!("cannot probe the existing socket {}: {e}", path.display()),
             }
+        }
+        Ok(meta) if meta.file_type().is_symlink() => {
+            let target = std::fs::read_link(path)
+                .map_or_else(|e| format!("unreadable: {e}"), |t| t.display().to_string());
+            bail!(
+                "{} is a symbolic link (to {target}); refusing to follow or replace it",
+                path.display()
+            )
         }
         Ok(_) => bail!(
             "{} exists and is not a socket; refusing to replace it",
@@ -172,31 +314,113 @@ pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListen
         Err(e) if e.kind() == io::ErrorKind::NotFound => {}
         Err(e) => bail!("cannot inspect {}: {e}", path.display()),
     }
-    let listener = std::os::unix::net::UnixListener::bind(path)
-        .with_context(|| format!("cannot bind the socket {}", path.display()))?;
-    let cleanup = |e: anyhow::Error| {
-        let _ = std::fs::remove_file(path);
-        e
-    };
-    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
-        .with_context(|| format!("cannot set mode {:o} on {}", mode, path.display()))
-        .map_err(cleanup)?;
-    if let Some(gid) = gid {
-        nix::unistd::chown(path, None, Some(nix::unistd::Gid::from_raw(gid)))
+    let private = PrivateDir::create(dir)?;
+    let staged = private.0.join("s");
+    let listener = std::os::unix::net::UnixListener::bind(&staged).with_context(|| {
+        format!(
+            "cannot bind the socket {} (staged as {})",
+            path.display(),
+            staged.display()
+        )
+    })?;
+    listener
+        .set_nonblocking(true)
+        .context("cannot make the socket non-blocking")?;
+    {
+        use nix::fcntl::{open, AtFlags, OFlag};
+        use nix::sys::stat::{fchmodat, FchmodatFlags, Mode as FileMode};
+        let dirfd = open(
+            &private.0,
+            OFlag::O_DIRECTORY | OFlag::O_NOFOLLOW | OFlag::O_CLOEXEC | OFlag::O_RDONLY,
+            FileMode::empty(),
+        )
+        .with_context(|| format!("cannot open {}", private.0.display()))?;
+        let dirfd = unsafe_owned(dirfd);
+        use std::os::fd::AsRawFd;
+        if let Some(gid) = gid {
+            nix::unistd::fchownat(
+                Some(dirfd.as_raw_fd()),
+                "s",
+                None,
+                Some(nix::unistd::Gid::from_raw(gid)),
+                AtFlags::AT_SYMLINK_NOFOLLOW,
+            )
             .with_context(|| {
                 format!(
                     "cannot give {} to group `{}` (gid {gid})",
                     path.display(),
                     cfg.group
                 )
-            })
-            .map_err(cleanup)?;
+            })?;
+        }
+        fchmodat(
+            Some(dirfd.as_raw_fd()),
+            "s",
+            FileMode::from_bits_truncate(mode),
+            FchmodatFlags::FollowSymlink,
+        )
+        .with_context(|| format!("cannot set mode {mode:o} on {}", path.display()))?;
     }
-    listener
-        .set_nonblocking(true)
-        .context("cannot make the socket non-blocking")
-        .map_err(cleanup)?;
+    place_without_replacing(&staged, path)?;
     Ok(listener)
+}
+
+/// Take ownership of a raw descriptor `nix::fcntl::open` returned.
+fn unsafe_owned(fd: std::os::fd::RawFd) -> std::os::fd::OwnedFd {
+    use std::os::fd::FromRawFd;
+    // SAFETY: `fd` was just opened by this thread and is owned by nothing else.
+    unsafe { std::os::fd::OwnedFd::from_raw_fd(fd) }
+}
+
+/// Rename `from` onto `to` unless something is at `to` already.
+fn place_without_replacing(from: &Path, to: &Path) -> anyhow::Result<()> {
+    use nix::fcntl::{renameat2, RenameFlags};
+    let taken = || {
+        format!(
+            "{} appeared while the socket was being bound (another daemon starting?); \
+             refusing to replace it",
+            to.display()
+        )
+    };
+    match renameat2(None, from, None, to, RenameFlags::RENAME_NOREPLACE) {
+        Ok(()) => Ok(()),
+        Err(nix::errno::Errno::EEXIST) => bail!(taken()),
+        Err(nix::errno::Errno::EINVAL) | Err(nix::errno::Errno::ENOSYS) => {
+            // A file system without RENAME_NOREPLACE: a hard link never replaces.
+            match std::fs::hard_link(from, to) {
+                Ok(()) => Ok(()),
+                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => bail!(taken()),
+                Err(e) => Err(e)
+                    .with_context(|| format!("cannot put the socket in place at {}", to.display())),
+            }
+        }
+        Err(e) => {
+            Err(e).with_context(|| format!("cannot put the socket in place at {}", to.display()))
+        }
+    }
+}
+
+/// A `mkdtemp` directory next to the socket, removed with whatever is left in it.
+struct PrivateDir(PathBuf);
+
+impl PrivateDir {
+    fn create(parent: &Path) -> anyhow::Result<PrivateDir> {
+        let template = parent.join(".msmd-XXXXXX");
+        let dir = nix::unistd::mkdtemp(&template).with_context(|| {
+            format!(
+                "cannot create a private directory in {} to bind the socket",
+                parent.display()
+            )
+        })?;
+        Ok(PrivateDir(dir))
+    }
+}
+
+impl Drop for PrivateDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(self.0.join("s"));
+        let _ = std::fs::remove_dir(&self.0);
+    }
 }
 
 /// Aborts a task when dropped, so a connection's helpers end with it.
@@ -209,16 +433,13 @@ impl Drop for AbortOnDrop {
 }
 
 /// Serve clients on `listener` until `shutdown` resolves; then every connection is
-/// closed, the socket file is removed and the function returns.
+/// closed, the socket file (`socket.path`) is removed and the function returns.
 pub async fn serve(
     ctx: Arc<ServerContext>,
     listener: UnixListener,
     shutdown: impl Future,
 ) -> io::Result<()> {
-    let path = listener
-        .local_addr()?
-        .as_pathname()
-        .map(|p| p.to_path_buf());
+    let path = ctx.config.socket.path.clone();
     let mut tasks = JoinSet::new();
     tokio::pin!(shutdown);
     loop {
@@ -235,90 +456,316 @@ pub async fn serve(
                         continue;
                     }
                 };
-                let ctx = ctx.clone();
-                let Some(slot) = ClientSlot::take(&ctx) else {
-                    tasks.spawn(refuse_busy(stream, ctx.max_clients));
-                    continue;
+                let peer = match Peer::from_stream(&stream) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        tracing::warn!("cannot read the peer's credentials (SO_PEERCRED): {e}");
+                        continue;
+                    }
                 };
-                tasks.spawn(async move {
-                    let _slot = slot;
-                    connection(&ctx, stream).await;
-                });
+                let access = ctx.access.access(peer.uid, &peer.groups);
+                match admit(&ctx, &peer, access) {
+                    Ok((slot, evicted)) => {
+                        let ctx = ctx.clone();
+                        tasks.spawn(async move {
+                            connection(&ctx, stream, peer, access, slot, evicted).await;
+                        });
+                    }
+                    Err(r) => {
+                        tracing::info!(uid = peer.uid, pid = ?peer.pid, "refused a client: {}", r.message);
+                        if let Some(guard) = RefusingGuard::take(&ctx) {
+                            tasks.spawn(refuse(stream, r, guard));
+                        }
+                    }
+                }
             }
         }
     }
     tasks.shutdown().await;
     drop(listener);
-    if let Some(p) = path {
-        if let Err(e) = std::fs::remove_file(&p) {
-            tracing::warn!(path = %p.display(), "cannot remove the socket: {e}");
-        }
+    if let Err(e) = std::fs::remove_file(&path) {
+        tracing::warn!(path = %path.display(), "cannot remove the socket: {e}");
     }
     Ok(())
 }
 
-/// One of the `max_clients` places, given back however the connection ends.
-struct ClientSlot(Arc<ServerContext>);
+/// The connections holding a place.
+#[derive(Default)]
+struct Clients {
+    next_id: u64,
+    entries: Vec<Entry>,
+}
+
+struct Entry {
+    id: u64,
+    access: Access,
+    uid: u32,
+    pid: Option<i32>,
+    /// When its last complete request line arrived (or it connected).
+    last_request: Instant,
+    /// Between queueing a motion command and its confirmation: never evicted then,
+    /// so what `status` reports stays what the loop applied.
+    applying: bool,
+    /// Tells the connection it was evicted.
+    evict: Option<oneshot::Sender<()>>,
+}
+
+/// A place for a new connection, or the `busy` refusal that says why not: a
+/// read-only peer may use `max_clients - reserved_full` places; a full-access peer
+/// any, and when all are taken it takes the place of the longest-idle connection
+/// that is not applying a command, read-only ones first.
+fn admit(
+    ctx: &Arc<ServerContext>,
+    peer: &Peer,
+    access: Access,
+) -> Result<(ClientSlot, oneshot::Receiver<()>), Refusal> {
+    let max = ctx.max_clients;
+    let mut clients = ctx.state.clients.lock().unwrap_or_else(|e| e.into_inner());
+    let taken = clients.entries.len();
+    if access == Access::ReadOnly {
+        let cap = max.saturating_sub(ctx.reserved_full);
+        let readonly = clients
+            .entries
+            .iter()
+            .filter(|e| e.access == Access::ReadOnly)
+            .count();
+        if taken >= max || readonly >= cap {
+            return Err(Refusal::new(
+                ErrorCode::Busy,
+                format!(
+                    "no place for another read-only client ({readonly} of the {cap} places \
+                     read-only clients may use are taken; {} of the {max} are kept for \
+                     full-access clients); try again later",
+                    ctx.reserved_full.min(max)
+                ),
+            ));
+        }
+    } else if taken >= max {
+        let now = Instant::now();
+        let victim = clients
+            .entries
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| !e.applying)
+            .min_by_key(|(_, e)| (e.access == Access::Full, e.last_request))
+            .map(|(i, _)| i);
+        let Some(i) = victim else {
+            return Err(Refusal::new(
+                ErrorCode::Busy,
+                format!("all {max} places are applying commands; try again"),
+            ));
+        };
+        let mut e = clients.entries.swap_remove(i);
+        tracing::info!(
+            uid = e.uid,
+            pid = ?e.pid,
+            idle_s = now.duration_since(e.last_request).as_secs_f64(),
+            "evicted the longest-idle client to make room for a full-access one"
+        );
+        if let Some(tx) = e.evict.take() {
+            let _ = tx.send(());
+        }
+    }
+    let id = clients.next_id;
+    clients.next_id += 1;
+    let (tx, rx) = oneshot::channel();
+    clients.entries.push(Entry {
+        id,
+        access,
+        uid: peer.uid,
+        pid: peer.pid,
+        last_request: Instant::now(),
+        applying: false,
+        evict: Some(tx),
+    });
+    Ok((
+        ClientSlot {
+            ctx: ctx.clone(),
+            id,
+        },
+        rx,
+    ))
+}
+
+/// A connection's place, given back however the connection ends (unless it was
+/// evicted: then it is already someone else's).
+struct ClientSlot {
+    ctx: Arc<ServerContext>,
+    id: u64,
+}
 
 impl ClientSlot {
-    fn take(ctx: &Arc<ServerContext>) -> Option<ClientSlot> {
-        let n = &ctx.state.clients;
+    fn with<T>(&self, f: impl FnOnce(&mut Entry) -> T) -> Option<T> {
+        let mut clients = self
+            .ctx
+            .state
+            .clients
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        clients.entries.iter_mut().find(|e| e.id == self.id).map(f)
+    }
+
+    /// A complete request line arrived.
+    fn touch(&self) {
+        self.with(|e| e.last_request = Instant::now());
+    }
+
+    /// Not to be evicted until the guard drops.
+    fn applying(&self) -> Applying<'_> {
+        self.with(|e| e.applying = true);
+        Applying(self)
+    }
+}
+
+struct Applying<'a>(&'a ClientSlot);
+
+impl Drop for Applying<'_> {
+    fn drop(&mut self) {
+        self.0.with(|e| e.applying = false);
+    }
+}
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        let mut clients = self
+            .ctx
+            .state
+            .clients
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        clients.entries.retain(|e| e.id != self.id);
+    }
+}
+
+/// One of the [`MAX_REFUSING`] refusals in flight.
+struct RefusingGuard(Arc<ServerContext>);
+
+impl RefusingGuard {
+    fn take(ctx: &Arc<ServerContext>) -> Option<RefusingGuard> {
+        let n = &ctx.state.refusing;
         let mut cur = n.load(Acquire);
         loop {
-            if cur >= ctx.max_clients {
+            if cur >= MAX_REFUSING {
                 return None;
             }
             match n.compare_exchange_weak(cur, cur + 1, AcqRel, Acquire) {
-                Ok(_) => return Some(ClientSlot(ctx.clone())),
+                Ok(_) => return Some(RefusingGuard(ctx.clone())),
                 Err(now) => cur = now,
             }
         }
     }
 }
 
-impl Drop for ClientSlot {
+impl Drop for RefusingGuard {
     fn drop(&mut self) {
-        self.0.state.clients.fetch_sub(1, AcqRel);
+        self.0.state.refusing.fetch_sub(1, AcqRel);
     }
 }
 
-async fn refuse_busy(mut stream: UnixStream, max: usize) {
-    let r = Refusal::new(
-        ErrorCode::Busy,
-        format!("too many clients (at most {max}); try again later"),
-    );
-    let mut line = error_response(None, &r).to_string();
-    line.push('\n');
-    let _ = tokio::time::timeout(Duration::from_secs(1), stream.write_all(line.as_bytes())).await;
+/// Tell a client it found no place, then close. Its request, if it sent one, is
+/// left unread: it was not served.
+async fn refuse(mut stream: UnixStream, r: Refusal, _guard: RefusingGuard) {
+    let line = line_of(&error_response(None, &r));
+    let _ = tokio::time::timeout(Duration::from_secs(1), async {
+        stream.write_all(line.as_bytes()).await?;
+        stream.shutdown().await
+    })
+    .await;
 }
 
-async fn connection(ctx: &Arc<ServerContext>, stream: UnixStream) {
-    let peer = match Peer::from_stream(&stream) {
-        Ok(p) => p,
-        Err(e) => {
-            tracing::warn!("cannot read the peer's credentials (SO_PEERCRED): {e}");
-            return;
-        }
-    };
-    let access = ctx.access.access(peer.uid, &peer.groups);
+/// How a connection's request loop ended.
+enum End {
+    /// The client closed, or the socket failed.
+    Closed,
+    /// A line over [`MAX_LINE`]: refused, the rest is drained.
+    TooLong,
+    /// An incomplete line held past the line timeout: refused.
+    Stalled,
+}
+
+async fn connection(
+    ctx: &Arc<ServerContext>,
+    stream: UnixStream,
+    peer: Peer,
+    access: Access,
+    slot: ClientSlot,
+    evicted: oneshot::Receiver<()>,
+) {
     let (read, mut write) = stream.into_split();
     let (tx, mut rx) = mpsc::channel::<String>(CLIENT_QUEUE_LINES);
-    let writer = tokio::spawn(async move {
+    let mut writer = AbortOnDrop(tokio::spawn(async move {
         while let Some(line) = rx.recv().await {
             if write.write_all(line.as_bytes()).await.is_err() {
                 return;
             }
         }
         let _ = write.shutdown().await;
-    });
+    }));
     let mut reader = BufReader::new(read);
+    let started = Instant::now();
+    let end = tokio::select! {
+        end = requests(ctx, &peer, access, &slot, &mut reader, &tx) => Some(end),
+        Ok(()) = evicted => None,
+    };
+    let Some(end) = end else {
+        let r = Refusal::new(
+            ErrorCode::Busy,
+            format!(
+                "closed to make room for a full-access client: every place was taken and \
+                 this connection (open {:.1} s) was the longest idle; reconnect later",
+                started.elapsed().as_secs_f64()
+            ),
+        );
+        let _ = tx.try_send(line_of(&error_response(None, &r)));
+        drop(tx);
+        let _ = tokio::time::timeout(EVICTED_WRITE_TIMEOUT, &mut writer.0).await;
+        return;
+    };
+    drop(tx);
+    let _ = tokio::time::timeout(Duration::from_secs(2), &mut writer.0).await;
+    drop(writer);
+    if matches!(end, End::TooLong) {
+        // Closing with unread input would reset the connection before the client
+        // read the refusal: discard what is in flight (bounded), then close.
+        let _ = tokio::time::timeout(Duration::from_secs(1), drain(&mut reader, 4 << 20)).await;
+    }
+}
+
+/// Read and answer request lines until the client closes or breaks a limit.
+async fn requests(
+    ctx: &Arc<ServerContext>,
+    peer: &Peer,
+    access: Access,
+    slot: &ClientSlot,
+    reader: &mut BufReader<OwnedReadHalf>,
+    tx: &mpsc::Sender<String>,
+) -> End {
     let mut buf = Vec::new();
-    let mut subscription: Option<AbortOnDrop> = None;
-    let mut too_long = false;
+    let mut _subscription: Option<AbortOnDrop> = None;
     loop {
-        let line = match read_line_bounded(&mut reader, &mut buf, MAX_LINE).await {
-            Ok(l) => l,
-            Err(_) => break,
+        // Idle between lines for as long as the client likes…
+        match reader.fill_buf().await {
+            Ok([]) | Err(_) => return End::Closed,
+            Ok(_) => {}
+        }
+        // …but a line, once begun, must end within the line timeout.
+        let read = read_line_bounded(reader, &mut buf, MAX_LINE);
+        let line = match tokio::time::timeout(ctx.line_timeout, read).await {
+            Ok(Ok(line)) => line,
+            Ok(Err(_)) => return End::Closed,
+            Err(_) => {
+                let r = Refusal::new(
+                    ErrorCode::InvalidArgument,
+                    format!(
+                        "incomplete request line: no newline within {} s of its first byte \
+                         ({} bytes received); closing the connection",
+                        ctx.line_timeout.as_secs_f64(),
+                        buf.len()
+                    ),
+                );
+                let _ = tx.try_send(line_of(&error_response(None, &r)));
+                return End::Stalled;
+            }
         };
         match line {
             Line::TooLong => {
@@ -326,20 +773,20 @@ async fn connection(ctx: &Arc<ServerContext>, stream: UnixStream) {
                     ErrorCode::InvalidArgument,
                     format!("request line longer than {MAX_LINE} bytes; closing the connection"),
                 );
-                let _ = tx.send(line_of(&error_response(None, &r))).await;
-                too_long = true;
-                break;
+                let _ = tx.try_send(line_of(&error_response(None, &r)));
+                return End::TooLong;
             }
-            Line::Eof if buf.iter().all(u8::is_ascii_whitespace) => break,
+            Line::Eof if buf.iter().all(u8::is_ascii_whitespace) => return End::Closed,
             Line::Eof | Line::Complete => {
                 let eof = line == Line::Eof;
+                slot.touch();
                 if !buf.iter().all(u8::is_ascii_whitespace) {
-                    let (response, sub) = handle(ctx, &peer, access, &buf).await;
+                    let (response, sub) = handle(ctx, peer, access, slot, &buf).await;
                     if tx.send(line_of(&response)).await.is_err() {
-                        break;
+                        return End::Closed;
                     }
                     if let Some(rate) = sub {
-                        subscription = Some(AbortOnDrop(tokio::spawn(stream_samples(
+                        _subscription = Some(AbortOnDrop(tokio::spawn(stream_samples(
                             ctx.live.subscribe(),
                             ctx.limits.rate_hz,
                             rate,
@@ -348,18 +795,10 @@ async fn connection(ctx: &Arc<ServerContext>, stream: UnixStream) {
                     }
                 }
                 if eof {
-                    break;
+                    return End::Closed;
                 }
             }
         }
-    }
-    drop(subscription);
-    drop(tx);
-    let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
-    if too_long {
-        // Closing with unread input would reset the connection before the client
-        // read the refusal: discard what is in flight (bounded), then close.
-        let _ = tokio::time::timeout(Duration::from_secs(1), drain(&mut reader, 4 << 20)).await;
     }
 }
 
@@ -381,15 +820,39 @@ fn line_of(v: &Value) -> String {
     s
 }
 
-/// Forward every `n`-th sample (n = loop rate / subscribed rate) without ever
-/// waiting for the client: a full queue drops the sample.
+/// Loop cycles per streamed sample for a subscription at `rate_hz`: loop rate /
+/// rate, rounded, at least 1, and finite whatever the inputs.
+fn decimation(loop_hz: f64, rate_hz: f64) -> u64 {
+    let every = (loop_hz / rate_hz).round();
+    if every.is_nan() || every < 1.0 {
+        1
+    } else if every >= u64::MAX as f64 {
+        u64::MAX
+    } else {
+        every as u64
+    }
+}
+
+/// The sequence number the next streamed sample is due at, after streaming the
+/// one at `seq` that was due at `due` (`None`: the first). On time, the grid of
+/// `due + every` is kept; after a gap (a lagging receiver) it restarts at `seq`.
+/// Saturates instead of overflowing.
+fn next_due(due: Option<u64>, seq: u64, every: u64) -> u64 {
+    match due {
+        Some(n) if seq.saturating_sub(n) < every => n.saturating_add(every),
+        _ => seq.saturating_add(every),
+    }
+}
+
+/// Forward every `n`-th sample (n = [`decimation`]) without ever waiting for the
+/// client: a full queue drops the sample.
 async fn stream_samples(
     mut rx: broadcast::Receiver<Sample>,
     loop_hz: f64,
     rate_hz: f64,
     tx: mpsc::Sender<String>,
 ) {
-    let every = ((loop_hz / rate_hz).round() as u64).max(1);
+    let every = decimation(loop_hz, rate_hz);
     let mut next: Option<u64> = None;
     loop {
         let s = match rx.recv().await {
@@ -401,10 +864,7 @@ async fn stream_samples(
         if !due {
             continue;
         }
-        next = Some(match next {
-            Some(n) if s.seq - n < every => n + every,
-            _ => s.seq + every,
-        });
+        next = Some(next_due(next, s.seq, every));
         if tx.capacity() == 0 {
             // The client is not reading: drop without the cost of serializing.
             if tx.is_closed() {
@@ -424,24 +884,15 @@ async fn handle(
     ctx: &ServerContext,
     peer: &Peer,
     access: Access,
+    slot: &ClientSlot,
     line: &[u8],
 ) -> (Value, Option<f64>) {
-    let value: Value = match serde_json::from_slice(line) {
-        Ok(v) => v,
-        Err(e) => {
-            let r = Refusal::new(ErrorCode::ParseError, format!("not valid JSON: {e}"));
-            return (error_response(None, &r), None);
-        }
-    };
-    let Value::Object(obj) = value else {
-        let r = Refusal::new(
-            ErrorCode::ParseError,
-            "a request is one JSON object, like {\"cmd\":\"status\"}",
-        );
-        return (error_response(None, &r), None);
+    let obj = match parse_request(line) {
+        Ok(obj) => obj,
+        Err(r) => return (error_response(None, &r), None),
     };
     let id = obj.get("id").cloned();
-    match dispatch(ctx, peer, access, &obj).await {
+    match dispatch(ctx, peer, access, slot, &obj).await {
         Ok((fields, sub)) => (ok_response(id.as_ref(), fields), sub),
         Err(r) => (error_response(id.as_ref(), &r), None),
     }
@@ -453,6 +904,7 @@ async fn dispatch(
     ctx: &ServerContext,
     peer: &Peer,
     access: Access,
+    slot: &ClientSlot,
     obj: &Map<String, Value>,
 ) -> Handled {
     let cmd = match obj.get("cmd") {
@@ -474,7 +926,7 @@ async fn dispatch(
     if let Some(parsed) = Command::from_request(obj, &["id"]) {
         let command = parsed?;
         refuse_read_only(access, cmd, peer)?;
-        return motion(ctx, peer, command).await.map(|m| (m, None));
+        return motion(ctx, peer, slot, command).await.map(|m| (m, None));
     }
     if !read_only && matches!(cmd, "record") {
         refuse_read_only(access, cmd, peer)?;
@@ -549,10 +1001,13 @@ fn subscribe_rate(obj: &Map<String, Value>, loop_hz: f64) -> Result<f64, Refusal
             ))
         }
     };
-    if rate <= 0.0 || rate > loop_hz {
+    if !(MIN_SUBSCRIBE_HZ..=loop_hz).contains(&rate) {
         return Err(Refusal::new(
             ErrorCode::OutOfRange,
-            format!("rate_hz = {rate} must be in (0, {loop_hz}] Hz (the loop rate)"),
+            format!(
+                "rate_hz = {rate} must be in [{MIN_SUBSCRIBE_HZ}, {loop_hz}] Hz \
+                 (one sample per 100 s up to the loop rate)"
+            ),
         ));
     }
     Ok(rate)
@@ -588,6 +1043,7 @@ fn record(
             ))
         }
     };
+    ctx.take_record_budget(Instant::now())?;
     tracing::info!(uid = peer.uid, pid = ?peer.pid, ?action, "record");
     match ctx.recorder.request(action) {
         Ok(file) => {
@@ -604,9 +1060,13 @@ fn record(
 async fn motion(
     ctx: &ServerContext,
     peer: &Peer,
+    slot: &ClientSlot,
     cmd: Command,
 ) -> Result<Map<String, Value>, Refusal> {
     let _one_at_a_time = ctx.state.motion.lock().await;
+    // From here to the answer this connection is not evicted (waiting for the
+    // lock above it may be: nothing has happened yet).
+    let _applying = slot.applying();
     let mode = ctx.shared.mode();
     validate(&cmd, mode, &ctx.limits)?;
     let queued_at = ctx.shared.cycles.load(Acquire);
@@ -743,7 +1203,57 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
     }
 }
 
-/// `true` when something answers on `path` (a live daemon).
-pub fn is_live(path: &Path) -> bool {
-    std::os::unix::net::UnixStream::connect(path).is_ok()
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decimation_is_finite_and_at_least_one() {
+        assert_eq!(decimation(2000.0, 100.0), 20);
+        assert_eq!(decimation(2000.0, 2000.0), 1);
+        assert_eq!(decimation(2000.0, MIN_SUBSCRIBE_HZ), 200_000);
+        assert_eq!(decimation(2000.0, 3000.0), 1);
+        // What the bounds keep out still gives a usable answer.
+        assert_eq!(decimation(2000.0, 1e-300), u64::MAX);
+        assert_eq!(decimation(2000.0, 0.0), u64::MAX);
+        assert_eq!(decimation(2000.0, f64::NAN), 1);
+        assert_eq!(decimation(2000.0, f64::INFINITY), 1);
+    }
+
+    #[test]
+    fn the_next_due_sample_never_overflows() {
+        assert_eq!(next_due(None, 7, 20), 27);
+        assert_eq!(next_due(Some(27), 27, 20), 47);
+        // Late by less than a period: the grid is kept.
+        assert_eq!(next_due(Some(27), 30, 20), 47);
+        // After a gap it restarts at the sample streamed.
+        assert_eq!(next_due(Some(27), 100, 20), 120);
+        // Far out: saturates instead of wrapping to a due sample in the past.
+        assert_eq!(next_due(None, 5, u64::MAX), u64::MAX);
+        assert_eq!(next_due(Some(u64::MAX - 1), u64::MAX, 10), u64::MAX);
+        assert_eq!(next_due(Some(3), u64::MAX, u64::MAX), u64::MAX);
+    }
+
+    #[test]
+    fn the_record_budget_allows_a_burst_then_one_per_interval() {
+        let mut b = Budget::default();
+        let t0 = Instant::now();
+        let s = Duration::from_secs(1);
+        for _ in 0..5 {
+            b.take(t0, 5, s).unwrap();
+        }
+        let wait = b.take(t0, 5, s).unwrap_err();
+        assert!((wait.as_secs_f64() - 1.0).abs() < 1e-9, "{wait:?}");
+        let wait = b.take(t0 + Duration::from_millis(400), 5, s).unwrap_err();
+        assert!((wait.as_secs_f64() - 0.6).abs() < 1e-6, "{wait:?}");
+        b.take(t0 + Duration::from_millis(1000), 5, s).unwrap();
+        assert!(b.take(t0 + Duration::from_millis(1500), 5, s).is_err());
+        b.take(t0 + Duration::from_millis(2000), 5, s).unwrap();
+        // A long pause refills the burst, not more.
+        let later = t0 + Duration::from_secs(100);
+        for _ in 0..5 {
+            b.take(later, 5, s).unwrap();
+        }
+        assert!(b.take(later, 5, s).is_err());
+    }
 }
