@@ -96,7 +96,8 @@ impl Hoarder {
     fn result(&mut self) -> Value {
         for line in self.lines.by_ref() {
             let line = line.unwrap();
-            if let Some(r) = line.strip_prefix("RESULT ") {
+            // libtest prints the test name first, on the same line.
+            if let Some((_, r)) = line.split_once("RESULT ") {
                 return serde_json::from_str(r).unwrap();
             }
         }
@@ -188,7 +189,12 @@ fn child_readonly_hoarder() {
                     }
                     let v: Value = serde_json::from_str(&line).unwrap();
                     if v["ok"] == false {
-                        *seen = Some(format!("{}: {}", v["error"]["code"], v["error"]["message"]));
+                        let e = &v["error"];
+                        *seen = Some(format!(
+                            "{}: {}",
+                            e["code"].as_str().unwrap_or("?"),
+                            e["message"].as_str().unwrap_or("?")
+                        ));
                     }
                     line.clear();
                 }
@@ -384,17 +390,34 @@ fn full_access_hoarders_cannot_lock_out_stop() {
     assert!(took < Duration::from_secs(3), "msmctl stop took {took:?}");
     let s = d.req(r#"{"cmd":"status"}"#);
     assert_eq!(s["mode"], "off", "{s}");
-    // The first 16 hoarders were evicted, each told why.
-    for s in &mut hoard[..16] {
-        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-        let mut text = String::new();
-        let _ = s.read_to_string(&mut text);
-        assert!(
-            text.lines()
-                .any(|l| l.contains("\"busy\"") && l.contains("make room")),
-            "{text}"
-        );
-    }
+    // 16 hoarders made room for the last 16, one more for `msmctl stop` (unless
+    // a half line's timeout had freed a place by then); each was told why.
+    let t0 = Instant::now();
+    let mut told = vec![String::new(); hoard.len()];
+    let evicted = loop {
+        for (s, text) in hoard.iter_mut().zip(told.iter_mut()) {
+            s.set_nonblocking(true).unwrap();
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = s.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                text.push_str(&String::from_utf8_lossy(&buf[..n]));
+            }
+        }
+        let n = told
+            .iter()
+            .filter(|t| {
+                t.lines()
+                    .any(|l| l.contains(r#""busy""#) && l.contains("make room"))
+            })
+            .count();
+        if n >= 16 || t0.elapsed() > Duration::from_secs(10) {
+            break n;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!((16..=17).contains(&evicted), "{evicted} evicted");
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! Issue 7, case 1: hostile socket traffic against the real daemon. At least 10 000
 //! hostile requests — random bytes, truncated and huge lines, deep nesting, wrong
-//! types, NaN/∞ as text, unknown commands, 50 clients at once, subscribers that never
-//! read — while the loop runs. The daemon stays up, every well-formed request gets
+//! types, NaN/∞ as text, repeated keys, unknown commands, 50 clients at once,
+//! subscribers that never read — while the loop runs. The daemon stays up, every well-formed request gets
 //! its answer, the mode and reference change only through valid commands, the
 //! loop's overruns do not rise, memory stays bounded.
 
@@ -26,7 +26,7 @@ fn rss_kib(pid: i32) -> u64 {
 
 fn hostile_line(rng: &mut Rng, i: u64) -> Vec<u8> {
     let pick = |rng: &mut Rng, n: u64| (rng.next_u64() % n) as usize;
-    match i % 12 {
+    match i % 13 {
         0 => (0..pick(rng, 200) + 1)
             .map(|_| (rng.next_u64() % 255 + 1) as u8)
             .filter(|&b| b != b'\n')
@@ -49,6 +49,8 @@ fn hostile_line(rng: &mut Rng, i: u64) -> Vec<u8> {
         8 => br#"{"cmd":"gains","kp":{"a":1},"ki":null}"#.to_vec(),
         9 => br#"{"cmd":"step","value":1.0}"#.to_vec(), // out of range: 1 m
         10 => br#"{"cmd":"record","action":7}"#.to_vec(),
+        // A repeated key: the last one must not be what runs.
+        12 => br#"{"cmd":"status","cmd":"stop"}"#.to_vec(),
         _ => br#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":1,"cycles":-3}"#.to_vec(),
     }
 }
