@@ -213,6 +213,18 @@ fn child_readonly_hoarder() {
     }
 }
 
+/// A connection kept open, returned once the daemon has let go of every earlier
+/// one (its `status` counts only itself), so the places are counted from here.
+fn sole_client(d: &Daemon) -> Conn {
+    let mut c = Conn::connect(&d.socket);
+    let t0 = Instant::now();
+    while c.req(r#"{"cmd":"status"}"#)["clients"] != 1 {
+        assert!(t0.elapsed() < Duration::from_secs(10), "connections linger");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    c
+}
+
 /// A connection that connects and sends nothing.
 fn idle(d: &Daemon) -> UnixStream {
     UnixStream::connect(&d.socket).unwrap()
@@ -267,6 +279,8 @@ fn stop_is_served_while_hoarders_hold_every_place() {
     let d = readonly_daemon();
     assert_eq!(d.req(r#"{"cmd":"mode","mode":"pi"}"#)["ok"], true);
     assert_eq!(d.req(r#"{"cmd":"step","value":1.5e-4}"#)["ok"], true);
+    // Full access, the first to make room below.
+    let _ctl = sole_client(&d);
 
     // 70 idle subscriptions from a read-only peer: it gets the places not kept for
     // full-access peers, the rest are refused with `busy`.
@@ -302,9 +316,10 @@ fn stop_is_served_while_hoarders_hold_every_place() {
     }
 
     // Full-access hoarders: 20 that connect and send nothing, 30 idle
-    // subscriptions, 20 holding half a line. The first 8 take the reserved places,
-    // the next 56 evict every read-only connection, the last 6 the 6 longest-idle
-    // full-access ones.
+    // subscriptions, 20 holding half a line. The first 7 take the free reserved
+    // places (`_ctl` holds the eighth), the next 56 evict every read-only
+    // connection, the last 7 the longest-idle full-access ones: `_ctl`, then the
+    // first 6 silent ones.
     let mut silent: Vec<Conn> = (0..20).map(|_| Conn::from(idle(&d))).collect();
     // Let the daemon take them in before the next ones (their order is their
     // idleness).
@@ -362,6 +377,8 @@ fn stop_is_served_while_hoarders_hold_every_place() {
 fn full_access_hoarders_cannot_lock_out_stop() {
     let d = Daemon::start("");
     assert_eq!(d.req(r#"{"cmd":"mode","mode":"2dof"}"#)["ok"], true);
+    // The longest idle once the hoarders come: the first to make room.
+    let _ctl = sole_client(&d);
     let mut hoard = Vec::new();
     for i in 0..MAX_CLIENTS + 16 {
         let mut s = idle(&d);
@@ -390,8 +407,9 @@ fn full_access_hoarders_cannot_lock_out_stop() {
     assert!(took < Duration::from_secs(3), "msmctl stop took {took:?}");
     let s = d.req(r#"{"cmd":"status"}"#);
     assert_eq!(s["mode"], "off", "{s}");
-    // 16 hoarders made room for the last 16, one more for `msmctl stop` (unless
-    // a half line's timeout had freed a place by then); each was told why.
+    // `_ctl` and 16 hoarders made room for the last 17, one more hoarder for
+    // `msmctl stop` (unless a half line's timeout had freed a place by then); each
+    // was told why.
     let t0 = Instant::now();
     let mut told = vec![String::new(); hoard.len()];
     let evicted = loop {
