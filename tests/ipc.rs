@@ -292,7 +292,14 @@ fn fifty_clients_at_once() {
 
 #[test]
 fn a_full_access_client_beyond_the_limit_takes_the_longest_idle_place() {
-    let h = Harness::with(|_| {}, |ctx| ctx.max_clients = 3, Options::default());
+    let h = Harness::with(
+        |_| {},
+        |ctx| {
+            ctx.max_clients = 3;
+            ctx.apply_timeout = Duration::from_secs(20);
+        },
+        Options::default(),
+    );
     let mut open: Vec<Conn> = (0..3).map(|_| h.conn()).collect();
     for c in &mut open {
         c.status();
@@ -322,7 +329,8 @@ fn a_full_access_client_beyond_the_limit_takes_the_longest_idle_place() {
     // while the others ask for something and two more clients come.
     h.control.paused.store(true, SeqCst);
     open[0].send_raw(r#"{"cmd":"gains","kp":1.0,"ki":1.0,"id":"applying"}"#);
-    std::thread::sleep(Duration::from_millis(100));
+    // Time for the server to read it and queue it (the loop cannot apply it).
+    std::thread::sleep(Duration::from_millis(500));
     open[2].status();
     extra.status();
     let mut more: Vec<Conn> = (0..2).map(|_| h.conn()).collect();
