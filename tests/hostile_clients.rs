@@ -35,16 +35,16 @@ fn group_daemon() -> u32 {
         .as_raw()
 }
 
-/// Whether this process may run others as another user.
-fn can_switch_users() -> bool {
+/// Whether this process is root, as `what` needs.
+fn root_for(what: &str) -> bool {
     if nix::unistd::geteuid().is_root() {
         return true;
     }
     assert!(
         std::env::var_os("CI").is_none(),
-        "CI: this test needs root to run read-only peers as another user"
+        "CI: this test needs root {what}"
     );
-    eprintln!("skipped: needs root to run read-only peers as another user");
+    eprintln!("skipped: needs root {what}");
     false
 }
 
@@ -273,7 +273,7 @@ impl Conn {
 
 #[test]
 fn stop_is_served_while_hoarders_hold_every_place() {
-    if !can_switch_users() {
+    if !root_for("to run read-only peers as another user") {
         return;
     }
     let d = readonly_daemon();
@@ -598,6 +598,9 @@ fn config_file(dir: &Path, socket: &Path, extra: &str) -> std::path::PathBuf {
 
 #[test]
 fn the_socket_gets_its_mode_and_group_and_a_planted_symlink_is_not_followed() {
+    if !root_for("to give the socket to group `daemon`") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let daemon_gid = group_daemon();
     let d = Daemon::start_in(dir, "[socket]\nmode = \"0640\"\ngroup = \"daemon\"\n");

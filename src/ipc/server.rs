@@ -1056,7 +1056,7 @@ fn record(
 }
 
 /// Validate against the loop's mode, queue, and wait until the control thread
-/// has applied it (SPEC §3: a confirmed command is in force).
+/// has applied it: a confirmed command is in force.
 async fn motion(
     ctx: &ServerContext,
     peer: &Peer,
@@ -1143,7 +1143,7 @@ async fn motion(
     Ok(m)
 }
 
-/// The `status` object of SPEC §3.
+/// The `status` object.
 fn status(ctx: &ServerContext) -> Map<String, Value> {
     let sh = &ctx.shared;
     let last = sh.last.load();
