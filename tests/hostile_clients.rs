@@ -624,7 +624,11 @@ fn the_socket_gets_its_mode_and_group_and_a_planted_symlink_is_not_followed() {
     let socket = dir.path().join("run/msmd.sock");
     std::fs::create_dir_all(socket.parent().unwrap()).unwrap();
     std::os::unix::fs::symlink(&victim, &socket).unwrap();
-    let cfg = config_file(dir.path(), &socket, "mode = \"0666\"\ngroup = \"daemon\"");
+    let cfg = config_file(
+        dir.path(),
+        &socket,
+        "mode = \"0666\"\nallow_world_writable = true\ngroup = \"daemon\"",
+    );
     let out = Command::new(env!("CARGO_BIN_EXE_msmd"))
         .arg("--config")
         .arg(&cfg)

@@ -10,7 +10,7 @@ use super::protocol::{
     Refusal, MAX_LINE,
 };
 use crate::config::{Config, SocketConfig};
-use crate::control::{validate, Command, Limits, Mode, Reference};
+use crate::control::{validate, Command, Limits, Mode};
 use crate::log::{RecordAction, RecorderControl};
 use crate::rt::shared::{CommandSender, LoopClock, LoopShared};
 use crate::sample::Sample;
@@ -95,8 +95,6 @@ pub struct ServerContext {
 struct State {
     /// Motion commands one at a time, validate → queue → applied.
     motion: tokio::sync::Mutex<()>,
-    /// `describe()` of the last applied reference, or "off"/"hold".
-    reference: Mutex<String>,
     /// The gains last applied (the config's until a `gains` command).
     gains: Mutex<(f64, f64)>,
     clients: Mutex<Clients>,
@@ -117,11 +115,6 @@ impl ServerContext {
         live: broadcast::Sender<Sample>,
     ) -> anyhow::Result<Self> {
         let access = AccessPolicy::from_config(&config.socket).map_err(anyhow::Error::msg)?;
-        let start = if config.control.mode == Mode::Off {
-            "off"
-        } else {
-            "hold"
-        };
         let gains = (config.control.kp, config.control.ki);
         let timeout = Duration::from_secs_f64((200.0 / config.loop_.rate_hz).max(1.0));
         Ok(Self {
@@ -140,7 +133,6 @@ impl ServerContext {
             apply_timeout: timeout,
             state: State {
                 motion: tokio::sync::Mutex::new(()),
-                reference: Mutex::new(start.to_string()),
                 gains: Mutex::new(gains),
                 clients: Mutex::new(Clients::default()),
                 record_budget: Mutex::new(Budget::default()),
@@ -188,14 +180,6 @@ impl ServerContext {
                     ),
                 )
             })
-    }
-
-    fn set_reference_description(&self, text: String) {
-        *self
-            .state
-            .reference
-            .lock()
-            .unwrap_or_else(|e| e.into_inner()) = text;
     }
 }
 
@@ -1112,26 +1096,16 @@ async fn motion(
     }
     let now = ctx.shared.mode();
     match cmd {
-        Command::Reference(r) => {
-            if now == Mode::Off {
-                return Err(Refusal::new(
-                    ErrorCode::NotAllowed,
-                    "the loop went to its safe state (mode off) before the reference took effect",
-                ));
-            }
-            ctx.set_reference_description(r.describe());
+        Command::Reference(_) if now == Mode::Off => {
+            return Err(Refusal::new(
+                ErrorCode::NotAllowed,
+                "the loop went to its safe state (mode off) before the reference took effect",
+            ));
         }
-        Command::Mode(m) => {
-            if m == Mode::Off {
-                ctx.set_reference_description("off".into());
-            } else if !(mode.is_position() && m.is_position()) && m != mode {
-                ctx.set_reference_description(Reference::Hold.describe());
-            }
-        }
-        Command::Stop => ctx.set_reference_description("off".into()),
         Command::Gains { kp, ki } => {
             *ctx.state.gains.lock().unwrap_or_else(|e| e.into_inner()) = (kp, ki);
         }
+        _ => {}
     }
     let mut m = Map::new();
     m.insert("mode".into(), now.to_json());
