@@ -53,9 +53,14 @@ pub const DEFAULT_RECORD_BURST: u32 = 5;
 /// …and then one per this interval: each start or rotation is a new file.
 pub const DEFAULT_RECORD_INTERVAL: Duration = Duration::from_secs(1);
 
-/// Response and sample lines queued per client. A client that does not read loses
-/// samples beyond this (never memory, never anyone else's time).
-pub const CLIENT_QUEUE_LINES: usize = 64;
+/// Response and sample lines queued per client: half a second of a 2 kHz
+/// subscription, so a reader (or the daemon's own tokio threads) stalled for a moment
+/// loses nothing. A client that does not read loses samples beyond this (never
+/// memory beyond the bound — about 250 KiB a client — never anyone else's time).
+pub const CLIENT_QUEUE_LINES: usize = 1024;
+
+/// The writer sends what is queued in one write of at most this many bytes.
+const WRITE_BATCH_BYTES: usize = 64 * 1024;
 
 /// Refusals (`busy` to a client that found no place) being written at once; beyond
 /// this a refused connection is closed without its message, so a flood of
@@ -674,8 +679,19 @@ async fn connection(
     let (read, mut write) = stream.into_split();
     let (tx, mut rx) = mpsc::channel::<String>(CLIENT_QUEUE_LINES);
     let mut writer = AbortOnDrop(tokio::spawn(async move {
+        // Whatever is queued goes out in one write: a 2 kHz stream is a few writes a
+        // millisecond apart, not one system call per sample.
+        let mut batch = String::new();
         while let Some(line) = rx.recv().await {
-            if write.write_all(line.as_bytes()).await.is_err() {
+            batch.clear();
+            batch.push_str(&line);
+            while batch.len() < WRITE_BATCH_BYTES {
+                match rx.try_recv() {
+                    Ok(more) => batch.push_str(&more),
+                    Err(_) => break,
+                }
+            }
+            if write.write_all(batch.as_bytes()).await.is_err() {
                 return;
             }
         }
