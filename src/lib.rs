@@ -5,6 +5,7 @@
 //! I/O lives at the edges: [`daq`] backends, the [`ipc`] socket, the [`log`] recorder.
 
 pub mod analysis;
+pub mod bridge;
 pub mod cli;
 pub mod config;
 pub mod control;

@@ -36,6 +36,8 @@ enum Verb {
     Log(cli::log::Args),
     /// Device emulators for tests and users without hardware.
     Emulate(cli::emulate::Args),
+    /// Live view in Foxglove or Lichtblick: a WebSocket bridge to the daemon's socket.
+    Foxglove(cli::foxglove::Args),
 }
 
 /// `msmctl --socket P VERB ...` is accepted as well as `msmctl VERB --socket P ...`
@@ -73,6 +75,7 @@ fn main() -> std::process::ExitCode {
         Verb::Experiment(a) => cli::experiment::run(a),
         Verb::Log(a) => cli::log::run(a),
         Verb::Emulate(a) => cli::emulate::run(a),
+        Verb::Foxglove(a) => cli::foxglove::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -4,6 +4,7 @@ pub mod daemon;
 pub mod demo;
 pub mod emulate;
 pub mod experiment;
+pub mod foxglove;
 pub mod identify;
 pub mod log;
 pub mod margins;
