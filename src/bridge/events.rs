@@ -18,6 +18,8 @@ pub struct Event {
     pub message: String,
     /// Cycles concerned (lost samples, overruns, fault cycles), else 0.
     pub count: u64,
+    /// First and last cycle concerned, for lost samples and overruns.
+    pub cycles: Option<(u64, u64)>,
 }
 
 /// Follows the samples one by one.
@@ -60,6 +62,7 @@ impl EventDeriver {
             seq: s.seq,
             message,
             count,
+            cycles: None,
         };
         if s.flags & flags::OVERRUN != 0 {
             let o = self.overruns.get_or_insert((0, s.seq, s.seq));
@@ -90,16 +93,19 @@ impl EventDeriver {
             ));
         } else if s.seq - prev.seq > self.every {
             let lost = (s.seq - prev.seq) / self.every - 1;
-            out.push(ev(
-                Level::Warning,
-                "samples_lost",
-                format!(
-                    "the bridge lost {lost} samples between msmd and the bridge (cycles {}..{})",
-                    prev.seq + self.every,
-                    s.seq - self.every
-                ),
-                lost,
-            ));
+            let (first, last) = (prev.seq + self.every, s.seq - self.every);
+            out.push(Event {
+                cycles: Some((first, last)),
+                ..ev(
+                    Level::Warning,
+                    "samples_lost",
+                    format!(
+                        "msmd's socket stream lost {lost} samples before the bridge (cycles \
+                         {first}..{last}; the daemon drops for a subscriber that falls behind)"
+                    ),
+                    lost,
+                )
+            });
         }
         if s.mode != prev.mode {
             out.push(ev(
@@ -171,6 +177,7 @@ impl EventDeriver {
             seq: last,
             message: format!("{n} overruns in cycles {first}..{last}"),
             count: n,
+            cycles: Some((first, last)),
         })
     }
 }
@@ -200,6 +207,7 @@ mod tests {
         let e = d.observe(&s(15, Mode::TwoDof, flags::DAQ_FAULT));
         assert_eq!(e[0].kind, "samples_lost");
         assert_eq!(e[0].count, 2);
+        assert_eq!(e[0].cycles, Some((13, 14)));
         assert_eq!(e[1].kind, "daq_fault");
         let e = d.observe(&s(16, Mode::Off, flags::SAFE_STATE));
         let kinds: Vec<_> = e.iter().map(|e| e.kind).collect();

@@ -208,12 +208,26 @@ impl Hub {
     }
 
     fn publish_event(&self, level: Level, kind: &str, seq: Option<u64>, message: &str, t: u64) {
+        self.publish_event_with(level, kind, seq, message, t, vec![]);
+    }
+
+    /// An event as `foxglove.Log` JSON like the MCAP's, with `extra` fields after `event`.
+    fn publish_event_with(
+        &self,
+        level: Level,
+        kind: &str,
+        seq: Option<u64>,
+        message: &str,
+        t: u64,
+        extra: schema::Fields,
+    ) {
         let mut fields = schema::note_fields(level, message, t);
         fields.retain(|(k, _)| *k != "event");
         if let Some(seq) = seq {
             fields.push(("seq", json!(seq)));
         }
         fields.push(("event", json!(kind)));
+        fields.extend(extra);
         let mut out = Vec::new();
         schema::write_fields(&fields, &mut out);
         let v: Value = serde_json::from_slice(&out).expect("the event is JSON");
@@ -376,7 +390,7 @@ async fn batcher(hub: Arc<Hub>, mut rx: mpsc::Receiver<Upstream>) {
                                 if ev.kind == "samples_lost" {
                                     hub.lost_upstream.fetch_add(ev.count, Relaxed);
                                 }
-                                hub.publish_event(ev.level, ev.kind, Some(ev.seq), &ev.message, s.log_time_ns);
+                                publish_derived(&hub, &ev, s.log_time_ns);
                             }
                             push(&mut batch, &s);
                             if batch.len() >= max_batch {
@@ -405,11 +419,22 @@ async fn batcher(hub: Arc<Hub>, mut rx: mpsc::Receiver<Upstream>) {
             _ = tick.tick() => {
                 flush(&mut batch);
                 if let Some(ev) = events.flush_overruns() {
-                    hub.publish_event(ev.level, ev.kind, Some(ev.seq), &ev.message, wall_ns());
+                    publish_derived(&hub, &ev, wall_ns());
                 }
             }
         }
     }
+}
+
+fn publish_derived(hub: &Hub, ev: &super::events::Event, t: u64) {
+    let mut extra: schema::Fields = Vec::new();
+    if ev.count > 0 {
+        extra.push(("count", json!(ev.count)));
+    }
+    if let Some((a, b)) = ev.cycles {
+        extra.push(("cycles", json!([a, b])));
+    }
+    hub.publish_event_with(ev.level, ev.kind, Some(ev.seq), &ev.message, t, extra);
 }
 
 fn push(batch: &mut SampleBatch, s: &Sample) {
