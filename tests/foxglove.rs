@@ -658,3 +658,104 @@ fn rate_decimates_and_an_impossible_rate_is_refused_naming_the_flag() {
     assert!(!o.status.success());
     assert!(err.contains("--rate 5000") && err.contains("2000"), "{err}");
 }
+
+/// `systemd-analyze`, or `None` (skip, with a notice) when it is missing outside CI.
+fn systemd_analyze() -> Option<PathBuf> {
+    let found = ["/usr/bin/systemd-analyze", "/bin/systemd-analyze"]
+        .into_iter()
+        .map(PathBuf::from)
+        .find(|p| p.is_file());
+    if found.is_none() {
+        assert!(
+            !std::env::var("CI").is_ok_and(|v| v == "true"),
+            "systemd-analyze not found; install Debian's `systemd` package (.ci/run does)"
+        );
+        eprintln!("skipped: systemd-analyze not found (apt-get install systemd)");
+    }
+    found
+}
+
+#[test]
+fn the_bridge_unit_verifies_listens_on_loopback_only_and_has_no_real_time_rights() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(repo.join("systemd/msmd-foxglove.service")).unwrap();
+    let has = |line: &str| text.lines().any(|l| l.trim() == line);
+    for line in [
+        "IPAddressDeny=any",
+        "IPAddressAllow=localhost",
+        "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6",
+        "RestrictRealtime=yes",
+        "LimitRTPRIO=0",
+        "CapabilityBoundingSet=",
+        "AmbientCapabilities=",
+        "NoNewPrivileges=yes",
+        "DynamicUser=yes",
+        "SupplementaryGroups=msmd",
+        "ExecStart=/usr/bin/msmctl foxglove --socket /run/msmd/msmd.sock --listen 127.0.0.1:8765",
+    ] {
+        assert!(has(line), "systemd/msmd-foxglove.service lacks `{line}`");
+    }
+    for forbidden in [
+        "CAP_SYS_NICE",
+        "CAP_IPC_LOCK",
+        "LimitMEMLOCK",
+        "PrivateNetwork=yes",
+    ] {
+        assert!(
+            !text.contains(forbidden),
+            "systemd/msmd-foxglove.service has {forbidden}"
+        );
+    }
+    let Some(tool) = systemd_analyze() else {
+        return;
+    };
+    // `verify` checks that the binary exists: point ExecStart at the one just built.
+    let dir = tempfile::tempdir().unwrap();
+    let unit = dir.path().join("msmd-foxglove.service");
+    std::fs::write(
+        &unit,
+        text.replace(
+            "ExecStart=/usr/bin/msmctl ",
+            &format!("ExecStart={} ", env!("CARGO_BIN_EXE_msmctl")),
+        ),
+    )
+    .unwrap();
+    let o = Command::new(&tool)
+        .arg("verify")
+        .arg(&unit)
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    let relevant: Vec<&str> = err
+        .lines()
+        .filter(|l| l.contains("msmd-foxglove"))
+        .collect();
+    assert!(
+        o.status.success() && relevant.is_empty(),
+        "systemd-analyze verify: {err}"
+    );
+    let o = Command::new(&tool)
+        .args(["security", "--offline=true"])
+        .arg(&unit)
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    let exposure: f64 = out
+        .lines()
+        .find_map(|l| {
+            l.split("Overall exposure level for msmd-foxglove.service:")
+                .nth(1)
+        })
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| {
+            panic!(
+                "no exposure in:\n{out}\n{}",
+                String::from_utf8_lossy(&o.stderr)
+            )
+        });
+    println!("msmd-foxglove.service: exposure {exposure}");
+    assert!(exposure <= 2.0, "exposure {exposure}:\n{out}");
+}
