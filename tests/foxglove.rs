@@ -759,3 +759,85 @@ fn the_bridge_unit_verifies_listens_on_loopback_only_and_has_no_real_time_rights
     println!("msmd-foxglove.service: exposure {exposure}");
     assert!(exposure <= 2.0, "exposure {exposure}:\n{out}");
 }
+
+fn layout_leaves(node: &Value, out: &mut Vec<String>) {
+    match node {
+        Value::String(s) => out.push(s.clone()),
+        Value::Object(o) => {
+            layout_leaves(&o["first"], out);
+            layout_leaves(&o["second"], out);
+        }
+        other => panic!("a layout node is a panel id or a split, got {other}"),
+    }
+}
+
+#[test]
+fn the_layout_plots_fields_the_sample_schema_has_and_shows_the_events() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(repo.join("docs/foxglove-layout.json")).unwrap();
+    let layout: Value = serde_json::from_str(&text).unwrap();
+    let configs = layout["configById"].as_object().unwrap();
+    let mut leaves = Vec::new();
+    layout_leaves(&layout["layout"], &mut leaves);
+    let mut ids: Vec<&String> = configs.keys().collect();
+    ids.sort();
+    let mut placed: Vec<&String> = leaves.iter().collect();
+    placed.sort();
+    assert_eq!(ids, placed, "every configured panel is placed, once");
+    let fields: BTreeSet<String> = msmd::log::schema::SAMPLE_SCHEMA
+        .lines()
+        .map(|l| l.split('#').next().unwrap().trim())
+        .filter(|l| !l.is_empty() && !l.contains('='))
+        .map(|l| l.split_whitespace().nth(1).unwrap().to_string())
+        .collect();
+    let script_output = layout["userNodes"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|n| {
+            let src = n["sourceCode"].as_str().unwrap();
+            let line = src
+                .lines()
+                .find(|l| l.starts_with("export const output"))
+                .unwrap();
+            line.split('"').nth(1).unwrap().to_string()
+        })
+        .collect::<Vec<_>>();
+    let mut plotted = BTreeSet::new();
+    for (id, cfg) in configs.iter().filter(|(id, _)| id.starts_with("Plot!")) {
+        for p in cfg["paths"].as_array().unwrap() {
+            let path = p["value"].as_str().unwrap();
+            if let Some(f) = path.strip_prefix("/msm/sample.") {
+                assert!(
+                    fields.contains(f),
+                    "{id} plots {path}: msmd/Sample has no {f}"
+                );
+                plotted.insert(f.to_string());
+            } else {
+                let topic = path.split('.').next().unwrap();
+                assert!(
+                    script_output.iter().any(|o| o == topic),
+                    "{id} plots {path}, a topic neither the bridge nor a layout script has"
+                );
+            }
+        }
+    }
+    for f in [
+        "reference",
+        "position",
+        "error",
+        "current",
+        "u_ff",
+        "u_pi",
+        "wake_latency_us",
+        "cycle_time_us",
+    ] {
+        assert!(plotted.contains(f), "the layout plots no {f}");
+    }
+    assert!(
+        configs
+            .iter()
+            .any(|(id, c)| id.starts_with("RawMessages!") && c["topicPath"] == "/msm/event"),
+        "no raw-messages panel on /msm/event"
+    );
+}
