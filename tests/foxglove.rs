@@ -841,3 +841,167 @@ fn the_layout_plots_fields_the_sample_schema_has_and_shows_the_events() {
         "no raw-messages panel on /msm/event"
     );
 }
+
+impl Ws {
+    fn send_json(&mut self, v: Value) {
+        self.ws.send(Message::Text(v.to_string().into())).unwrap();
+    }
+
+    /// The next text message with `op` == `op`, or panic after 30 s.
+    fn next_op(&mut self, op: &str) -> Value {
+        if let Some(i) = self.texts.iter().position(|t| t["op"] == op) {
+            return self.texts.remove(i);
+        }
+        let t = Instant::now();
+        loop {
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "no {op} within 30 s; got {:?}",
+                self.texts
+            );
+            if let Message::Text(t) = self.ws.read().unwrap() {
+                let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["op"] == op {
+                    return v;
+                }
+                self.texts.push(v);
+            }
+        }
+    }
+
+    /// A service call to /msm/command; the response JSON or the failure message.
+    fn call(&mut self, call_id: u32, req: &Value) -> Result<Value, String> {
+        let mut b = vec![2u8];
+        b.extend_from_slice(&1u32.to_le_bytes());
+        b.extend_from_slice(&call_id.to_le_bytes());
+        b.extend_from_slice(&4u32.to_le_bytes());
+        b.extend_from_slice(b"json");
+        b.extend_from_slice(req.to_string().as_bytes());
+        self.ws.send(Message::Binary(b.into())).unwrap();
+        let t = Instant::now();
+        loop {
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "no answer to call {call_id}"
+            );
+            match self.ws.read().unwrap() {
+                Message::Binary(b) if b[0] == 3 => {
+                    assert_eq!(u32::from_le_bytes(b[5..9].try_into().unwrap()), call_id);
+                    let n = u32::from_le_bytes(b[9..13].try_into().unwrap()) as usize;
+                    assert_eq!(&b[13..13 + n], b"json");
+                    return Ok(serde_json::from_slice(&b[13 + n..]).unwrap());
+                }
+                Message::Text(t) => {
+                    let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                    if v["op"] == "serviceCallFailure" && v["callId"] == call_id {
+                        return Err(v["message"].as_str().unwrap().to_string());
+                    }
+                    self.texts.push(v);
+                }
+                _ => {}
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_client_messages_get_an_error_status_naming_the_field_and_the_connection_goes_on() {
+    let d = Daemon::start("");
+    let bridge = Bridge::start(&d.socket, &[]);
+    let mut ws = Ws::connect(bridge.addr, "foxglove.websocket.v1");
+    ws.send_json(json!({"op": "subscribe", "subscriptions": [{"id": 1}]}));
+    let s = ws.next_op("status");
+    assert_eq!(s["level"], 2);
+    assert!(s["message"].as_str().unwrap().contains("channelId"), "{s}");
+    ws.ws.send(Message::Text("{not json".into())).unwrap();
+    let s = ws.next_op("status");
+    assert!(
+        s["message"].as_str().unwrap().contains("not valid JSON"),
+        "{s}"
+    );
+    ws.ws
+        .send(Message::Binary(vec![2u8, 1, 0, 0, 0, 9].into()))
+        .unwrap();
+    let s = ws.next_op("status");
+    let m = s["message"].as_str().unwrap();
+    assert!(m.contains("byte 6") && m.contains("call id"), "{s}");
+    ws.send_json(json!({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": 9}]}));
+    let s = ws.next_op("status");
+    assert!(
+        s["message"].as_str().unwrap().contains("no channel 9"),
+        "{s}"
+    );
+    // Commands are refused without --allow-commands, the service too.
+    let e = ws
+        .call(5, &json!({"cmd": "mode", "mode": "pi"}))
+        .unwrap_err();
+    assert!(e.contains("--allow-commands"), "{e}");
+    assert_eq!(d.req(r#"{"cmd":"status"}"#)["mode"], "off");
+    // The connection still works.
+    ws.subscribe(2, "/msm/sample");
+    let (sub, _, payload) = ws.next_data();
+    assert_eq!(sub, 2);
+    assert_eq!(payload.len(), msmd::log::schema::SAMPLE_LEN);
+}
+
+#[test]
+fn commands_through_the_bridge_are_checked_whole_and_the_daemons_refusals_come_back() {
+    let d = Daemon::start("");
+    let bridge = Bridge::start(&d.socket, &["--allow-commands"]);
+    let mut ws = Ws::connect(bridge.addr, "foxglove.sdk.v1");
+    let before = d.req(r#"{"cmd":"status"}"#);
+    ws.send_json(json!({"op": "getParameters", "parameterNames": [], "id": "all"}));
+    let p = ws.next_op("parameterValues");
+    assert_eq!(p["id"], "all");
+    let names: Vec<&str> = p["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["name"].as_str().unwrap())
+        .collect();
+    for n in ["/gains/kp", "/gains/ki", "/mode", "/limits/current_max"] {
+        assert!(names.contains(&n), "{names:?}");
+    }
+    // Read-only, unknown, and the mode with a gain: refused naming it, nothing sent.
+    for (params, word) in [
+        (
+            json!([{"name": "/limits/current_max", "value": 9.0}]),
+            "read-only",
+        ),
+        (json!([{"name": "/gains/kd", "value": 1.0}]), "/gains/kd"),
+        (
+            json!([{"name": "/mode", "value": "pi"}, {"name": "/gains/kp", "value": 1.0}]),
+            "apart",
+        ),
+        (json!([{"name": "/mode", "value": "turbo"}]), "turbo"),
+    ] {
+        ws.send_json(json!({"op": "setParameters", "parameters": params, "id": "x"}));
+        let s = ws.next_op("status");
+        assert_eq!(s["level"], 2, "{s}");
+        assert!(s["message"].as_str().unwrap().contains(word), "{s}");
+        ws.next_op("parameterValues");
+    }
+    let after = d.req(r#"{"cmd":"status"}"#);
+    assert_eq!(after["gains"], before["gains"]);
+    assert_eq!(after["mode"], before["mode"]);
+    // A mode through the parameters, then motion through the service.
+    ws.send_json(json!({"op": "setParameters", "parameters": [{"name": "/mode", "value": "2dof"}], "id": "m"}));
+    let p = ws.next_op("parameterValues");
+    assert_eq!(p["parameters"][0]["value"], "2dof", "{p}");
+    assert_eq!(d.req(r#"{"cmd":"status"}"#)["mode"], "2dof");
+    let r = ws.call(7, &json!({"cmd": "step", "value": 2e-4})).unwrap();
+    assert_eq!(r["ok"], true, "{r}");
+    assert!(d.req(r#"{"cmd":"status"}"#)["reference"]
+        .as_str()
+        .unwrap()
+        .contains("step"));
+    // The daemon's refusal, with its code, comes back as the call's failure.
+    let e = ws
+        .call(8, &json!({"cmd": "step", "value": 1.0}))
+        .unwrap_err();
+    assert!(e.contains("out_of_range"), "{e}");
+    let e = ws
+        .call(9, &json!({"cmd": "record", "action": "stop"}))
+        .unwrap_err();
+    assert!(e.contains("`cmd` one of"), "{e}");
+}

@@ -581,8 +581,8 @@ async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> anyhow::R
         .lock()
         .unwrap_or_else(|e| e.into_inner())
         .push(shared.clone());
-    let writer = tokio::spawn(writer(sink, rx, shared.clone()));
-    let result = async {
+    let mut writer = tokio::spawn(writer(sink, rx, shared.clone()));
+    let reader = async {
         while let Some(msg) = source.next().await {
             match msg? {
                 Message::Text(t) => handle_text(&hub, &shared, t.as_str()).await,
@@ -592,8 +592,12 @@ async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> anyhow::R
             }
         }
         Ok::<(), anyhow::Error>(())
-    }
-    .await;
+    };
+    // A writer that gave up on a stuck client ends the connection too.
+    let result = tokio::select! {
+        r = reader => r,
+        _ = &mut writer => Ok(()),
+    };
     hub.clients
         .lock()
         .unwrap_or_else(|e| e.into_inner())
