@@ -39,7 +39,12 @@ struct Bridge {
 
 impl Bridge {
     fn start(socket: &Path, args: &[&str]) -> Bridge {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_msmctl"))
+        Bridge::spawn(Command::new(env!("CARGO_BIN_EXE_msmctl")), socket, args)
+    }
+
+    /// `cmd` runs `msmctl` (itself or through a wrapper like setpriv).
+    fn spawn(mut cmd: Command, socket: &Path, args: &[&str]) -> Bridge {
+        let mut child = cmd
             .arg("foxglove")
             .arg("--socket")
             .arg(socket)
@@ -1004,4 +1009,50 @@ fn commands_through_the_bridge_are_checked_whole_and_the_daemons_refusals_come_b
         .call(9, &json!({"cmd": "record", "action": "stop"}))
         .unwrap_err();
     assert!(e.contains("`cmd` one of"), "{e}");
+}
+
+#[test]
+fn a_bridge_in_the_read_only_group_cannot_command_whatever_its_flags_say() {
+    // The bridge as user and group nobody, without supplementary groups; the daemon (root)
+    // gives group nogroup read-only access.
+    let ok = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", "true"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            !std::env::var("CI").is_ok_and(|v| v == "true"),
+            "CI: setpriv cannot change the user (not root, or no util-linux)"
+        );
+        eprintln!("skipped: setpriv cannot change the user here (needs root)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let d = Daemon::start_in(
+        dir,
+        "[socket]\nmode = \"0666\"\nreadonly_group = \"nogroup\"\n",
+    );
+    let mut setpriv = Command::new("setpriv");
+    setpriv
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+        .arg(env!("CARGO_BIN_EXE_msmctl"));
+    let bridge = Bridge::spawn(setpriv, &d.socket, &["--allow-commands"]);
+    let mut ws = Ws::connect(bridge.addr, "foxglove.websocket.v1");
+    ws.send_json(
+        json!({"op": "setParameters", "parameters": [{"name": "/mode", "value": "pi"}], "id": "m"}),
+    );
+    let s = ws.next_op("status");
+    assert_eq!(s["level"], 2, "{s}");
+    assert!(
+        s["message"].as_str().unwrap().contains("not_allowed"),
+        "the daemon's refusal: {s}"
+    );
+    let e = ws.call(3, &json!({"cmd": "stop"})).unwrap_err();
+    assert!(e.contains("not_allowed"), "{e}");
+    assert_eq!(d.req(r#"{"cmd":"status"}"#)["mode"], "off");
+    // Reading is what the group may do: samples flow.
+    ws.subscribe(4, "/msm/sample");
+    assert_eq!(ws.next_data().0, 4);
 }
