@@ -311,8 +311,13 @@ fn run_node_case(subprotocol: &str, allow_commands: bool) {
     };
     let _one = one_at_a_time();
     let mut d = Daemon::start("");
-    d.req(r#"{"cmd":"mode","mode":"2dof"}"#);
-    d.req(r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":1.0}"#);
+    for req in [
+        r#"{"cmd":"mode","mode":"2dof"}"#,
+        r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":1.0}"#,
+    ] {
+        let r = d.req(req);
+        assert_eq!(r["ok"], true, "{req}: {r}");
+    }
     let kp0 = kp_of(&d);
     let args: &[&str] = if allow_commands {
         &["--allow-commands"]
