@@ -1061,3 +1061,104 @@ fn a_bridge_in_the_read_only_group_cannot_command_whatever_its_flags_say() {
     ws.subscribe(4, "/msm/sample");
     assert_eq!(ws.next_data().0, 4);
 }
+
+/// The clients in a `/msm/status`, by subprotocol.
+fn status_clients(status: &Value, subprotocol: &str) -> Vec<Value> {
+    status["bridge"]["clients"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no bridge.clients in {status}"))
+        .iter()
+        .filter(|c| c["subprotocol"] == subprotocol)
+        .cloned()
+        .collect()
+}
+
+#[test]
+fn a_client_that_takes_nothing_for_the_stuck_timeout_is_disconnected() {
+    let _one = one_at_a_time();
+    let d = Daemon::start("");
+    let bridge = Bridge::start(
+        &d.socket,
+        &["--client-queue", "100", "--stuck-timeout", "2"],
+    );
+    let mut stuck = Ws::over(
+        small_window_stream(bridge.addr),
+        bridge.addr,
+        "foxglove.sdk.v1",
+    );
+    stuck.subscribe(1, "/msm/sample");
+    let mut watch = Ws::connect(bridge.addr, "foxglove.websocket.v1");
+    watch.subscribe(2, "/msm/status");
+    let t0 = Instant::now();
+    let mut seen_dropping = false;
+    loop {
+        let (_, _, payload) = watch.next_data();
+        let status: Value = serde_json::from_slice(&payload).unwrap();
+        let stuck_now = status_clients(&status, "foxglove.sdk.v1");
+        if let Some(c) = stuck_now.first() {
+            seen_dropping |= c["dropped_samples"].as_u64().unwrap() > 0;
+        } else {
+            assert!(
+                seen_dropping,
+                "the stuck client left before it lost anything: {status}"
+            );
+            println!("stuck client disconnected after {:?}", t0.elapsed());
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the stuck client is still connected after 60 s: {status}"
+        );
+    }
+    drop(stuck);
+}
+
+#[test]
+fn the_bridge_survives_a_daemon_restart_and_says_so_on_the_event_topic() {
+    let _one = one_at_a_time();
+    let mut d1 = Daemon::start("");
+    let bridge = Bridge::start(&d1.socket, &[]);
+    let mut ws = Ws::connect(bridge.addr, "foxglove.websocket.v1");
+    ws.subscribe(1, "/msm/sample");
+    ws.subscribe(2, "/msm/event");
+    let mut got = 0;
+    while got < 200 {
+        if ws.next_data().0 == 1 {
+            got += 1;
+        }
+    }
+    let (code, err) = d1.terminate();
+    assert_eq!(code, Some(0), "{err}");
+    // The same socket path, a new daemon.
+    let dir = std::mem::replace(&mut d1.dir, tempfile::tempdir().unwrap());
+    let d2 = Daemon::start_in(dir, "");
+    let t0 = Instant::now();
+    let mut events = Vec::new();
+    let mut after: Vec<u64> = Vec::new();
+    while after.len() < 200 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "{} samples after the reconnection within 60 s; events {events:?}",
+            after.len()
+        );
+        let (sub, _, p) = ws.next_data();
+        match sub {
+            1 if events.iter().any(|e| e == "bridge_connected") => {
+                after.push(msmd::log::schema::decode(&p).unwrap().seq);
+            }
+            2 => {
+                let e: Value = serde_json::from_slice(&p).unwrap();
+                events.push(e["event"].as_str().unwrap().to_string());
+            }
+            _ => {}
+        }
+    }
+    assert!(after.windows(2).all(|w| w[1] > w[0]), "{after:?}");
+    let lost = events.iter().position(|e| e == "bridge_disconnected");
+    let back = events.iter().position(|e| e == "bridge_connected");
+    assert!(
+        lost.is_some() && back.is_some() && lost < back,
+        "events: {events:?}"
+    );
+    assert_eq!(d2.req(r#"{"cmd":"status"}"#)["ok"], true);
+}

@@ -34,7 +34,8 @@ pub const DEFAULT_BATCH_MS: u64 = 10;
 pub const DEFAULT_MAX_CLIENTS: usize = 16;
 /// How often `/msm/status` is published (and the parameters refreshed).
 pub const STATUS_PERIOD: Duration = Duration::from_millis(250);
-/// A client whose socket takes no data for this long is disconnected.
+/// Default `--stuck-timeout`: a client whose socket takes no data for this long is
+/// disconnected.
 pub const STUCK_TIMEOUT: Duration = Duration::from_secs(30);
 /// Kernel send buffer per client: with the queue, it bounds what a stuck client holds.
 const CLIENT_SNDBUF: usize = 256 * 1024;
@@ -64,6 +65,8 @@ pub struct BridgeConfig {
     /// Samples are gathered this long before one write per client.
     pub batch_ms: u64,
     pub max_clients: usize,
+    /// A client whose socket takes no data for this long is disconnected.
+    pub stuck_timeout: Duration,
 }
 
 /// Samples gathered for one write: their log times and packed payloads.
@@ -95,6 +98,7 @@ struct ClientShared {
     peer: SocketAddr,
     subprotocol: &'static str,
     tx: mpsc::Sender<Out>,
+    stuck_timeout: Duration,
     /// Subscription id per channel (index channel − 1), [`NONE`] when unsubscribed.
     subs: [AtomicU64; 3],
     /// Parameter names subscribed to (`None`: none; empty: all).
@@ -289,8 +293,17 @@ pub async fn run(cfg: BridgeConfig, ready: impl FnOnce(SocketAddr)) -> anyhow::R
             bail!("--rate {r} Hz must be in (0, {loop_rate_hz}] Hz (the daemon's loop rate)")
         }
     };
+    if cfg.max_clients == 0 {
+        bail!("--max-clients must be at least 1");
+    }
     if cfg.client_queue == 0 {
         bail!("--client-queue must be at least 1 sample");
+    }
+    if cfg.stuck_timeout < Duration::from_secs(1) || cfg.stuck_timeout > Duration::from_secs(3600) {
+        bail!(
+            "--stuck-timeout {} s must be in 1..=3600 s",
+            cfg.stuck_timeout.as_secs_f64()
+        );
     }
     if cfg.batch_ms == 0 || cfg.batch_ms > 1000 {
         bail!("--batch-ms {} must be in 1..=1000 ms", cfg.batch_ms);
@@ -558,6 +571,7 @@ async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> anyhow::R
         peer,
         subprotocol,
         tx,
+        stuck_timeout: hub.cfg.stuck_timeout,
         subs: [
             AtomicU64::new(NONE),
             AtomicU64::new(NONE),
@@ -622,12 +636,9 @@ async fn writer(mut sink: Sink, mut rx: mpsc::Receiver<Out>, c: Arc<ClientShared
                     next = rx.try_recv().ok();
                 }
             }
-            match tokio::time::timeout(STUCK_TIMEOUT, sink.flush()).await {
+            match tokio::time::timeout(c.stuck_timeout, sink.flush()).await {
                 Ok(r) => r?,
-                Err(_) => anyhow::bail!(
-                    "took no data for {} s; disconnected",
-                    STUCK_TIMEOUT.as_secs()
-                ),
+                Err(_) => anyhow::bail!("took no data for {:?}; disconnected", c.stuck_timeout),
             }
         }
         Ok(())
@@ -636,16 +647,14 @@ async fn writer(mut sink: Sink, mut rx: mpsc::Receiver<Out>, c: Arc<ClientShared
     if let Err(e) = result {
         tracing::info!(peer = %c.peer, id = c.id, "client writer: {e}");
     }
-    let _ = sink.close().await;
+    // A stuck client would not take the close frame either.
+    let _ = tokio::time::timeout(Duration::from_secs(1), sink.close()).await;
 }
 
-async fn feed_one(sink: &mut Sink, m: Message) -> anyhow::Result<()> {
-    match tokio::time::timeout(STUCK_TIMEOUT, sink.feed(m)).await {
+async fn feed_one(sink: &mut Sink, m: Message, c: &ClientShared) -> anyhow::Result<()> {
+    match tokio::time::timeout(c.stuck_timeout, sink.feed(m)).await {
         Ok(r) => Ok(r?),
-        Err(_) => anyhow::bail!(
-            "took no data for {} s; disconnected",
-            STUCK_TIMEOUT.as_secs()
-        ),
+        Err(_) => anyhow::bail!("took no data for {:?}; disconnected", c.stuck_timeout),
     }
 }
 
@@ -660,7 +669,7 @@ async fn feed(sink: &mut Sink, out: Out, c: &ClientShared) -> anyhow::Result<()>
                 let mut frame = Vec::with_capacity(fx::MESSAGE_DATA_HEADER + SAMPLE_LEN);
                 let payload = &batch.payloads[i * SAMPLE_LEN..(i + 1) * SAMPLE_LEN];
                 fx::message_data(sub, t, payload, &mut frame);
-                feed_one(sink, Message::Binary(Bytes::from(frame))).await?;
+                feed_one(sink, Message::Binary(Bytes::from(frame)), c).await?;
             }
             c.sent_samples.fetch_add(batch.len() as u64, Relaxed);
         }
@@ -672,11 +681,11 @@ async fn feed(sink: &mut Sink, out: Out, c: &ClientShared) -> anyhow::Result<()>
             if let Some(sub) = c.sub(channel) {
                 let mut frame = Vec::with_capacity(fx::MESSAGE_DATA_HEADER + payload.len());
                 fx::message_data(sub, timestamp_ns, &payload, &mut frame);
-                feed_one(sink, Message::Binary(Bytes::from(frame))).await?;
+                feed_one(sink, Message::Binary(Bytes::from(frame)), c).await?;
             }
         }
-        Out::Text(t) => feed_one(sink, Message::Text(t.into())).await?,
-        Out::Binary(b) => feed_one(sink, Message::Binary(Bytes::from(b))).await?,
+        Out::Text(t) => feed_one(sink, Message::Text(t.into()), c).await?,
+        Out::Binary(b) => feed_one(sink, Message::Binary(Bytes::from(b)), c).await?,
     }
     Ok(())
 }

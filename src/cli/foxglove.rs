@@ -31,6 +31,9 @@ pub struct Args {
     /// WebSocket clients served at once; one more gets HTTP 503.
     #[arg(long, value_name = "N", default_value_t = bridge::DEFAULT_MAX_CLIENTS)]
     pub max_clients: usize,
+    /// A client whose socket takes no data for this long is disconnected.
+    #[arg(long, value_name = "SECONDS", default_value_t = bridge::STUCK_TIMEOUT.as_secs())]
+    pub stuck_timeout: u64,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -63,6 +66,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         client_queue: a.client_queue,
         batch_ms: a.batch_ms,
         max_clients: a.max_clients,
+        stuck_timeout: std::time::Duration::from_secs(a.stuck_timeout),
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
