@@ -1,7 +1,7 @@
 //! The bridge's two connections to the daemon's socket, as a client like `msmctl`: one
 //! `subscribe` stream of samples, one for requests (`status`, forwarded commands).
 
-use crate::ipc::protocol::{parse_sample, read_line_bounded, Line, MAX_LINE};
+use crate::ipc::protocol::{parse_sample, read_line_bounded, Line, SampleJson, MAX_LINE};
 use crate::sample::Sample;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -36,17 +36,24 @@ impl Conn {
         })
     }
 
-    async fn read_value(&mut self) -> Result<Value, String> {
+    async fn read_line(&mut self) -> Result<(), String> {
         match read_line_bounded(&mut self.reader, &mut self.buf, MAX_LINE)
             .await
             .map_err(|e| format!("reading from msmd: {e}"))?
         {
-            Line::Complete => {
-                serde_json::from_slice(&self.buf).map_err(|e| format!("bad line from msmd: {e}"))
-            }
+            Line::Complete => Ok(()),
             Line::Eof => Err("msmd closed the connection".into()),
             Line::TooLong => Err(format!("a line from msmd is longer than {MAX_LINE} bytes")),
         }
+    }
+
+    fn line_value(&self) -> Result<Value, String> {
+        serde_json::from_slice(&self.buf).map_err(|e| format!("bad line from msmd: {e}"))
+    }
+
+    async fn read_value(&mut self) -> Result<Value, String> {
+        self.read_line().await?;
+        self.line_value()
     }
 
     async fn request(&mut self, req: &Value) -> Result<Value, String> {
@@ -142,15 +149,57 @@ pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> R
         return Ok(());
     }
     loop {
-        let v = conn.read_value().await?;
-        match parse_sample(&v) {
-            Some(Ok(s)) => {
-                if tx.send(Upstream::Sample(s)).await.is_err() {
-                    return Ok(());
-                }
-            }
-            Some(Err(e)) => return Err(e),
-            None => continue,
+        conn.read_line().await?;
+        // The stream's lines straight into a sample (2000 a second); anything else through
+        // the protocol's own parser, for its error.
+        let s = match serde_json::from_slice::<SampleLine>(&conn.buf) {
+            Ok(line) => Sample::from(&line.sample),
+            Err(_) => match parse_sample(&conn.line_value()?) {
+                Some(Ok(s)) => s,
+                Some(Err(e)) => return Err(e),
+                None => continue,
+            },
+        };
+        if tx.send(Upstream::Sample(s)).await.is_err() {
+            return Ok(());
         }
+    }
+}
+
+#[derive(serde::Deserialize)]
+struct SampleLine {
+    sample: SampleJson,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ipc::protocol::sample_line;
+
+    #[test]
+    fn stream_lines_parse_straight_into_the_same_sample() {
+        let s = Sample {
+            seq: 7,
+            t: 0.0035,
+            mode: 4,
+            reference: 2e-4,
+            position: 1.9e-4,
+            position_filtered: 1.95e-4,
+            error: 5e-6,
+            u_ff: 2.5,
+            u_pi: 0.1,
+            current: 2.6,
+            flags: 1,
+            wake_latency_us: 12.5,
+            cycle_time_us: 3.25,
+            log_time_ns: 1_700_000_000_000_000_000,
+        };
+        let line = sample_line(&s);
+        let fast: SampleLine = serde_json::from_str(&line).unwrap();
+        assert_eq!(Sample::from(&fast.sample), s);
+        let slow = parse_sample(&serde_json::from_str(&line).unwrap())
+            .unwrap()
+            .unwrap();
+        assert_eq!(slow, s);
     }
 }
