@@ -14,15 +14,25 @@
 #   -h, --help        this text
 #
 # Files (below $DESTDIR):
-#   $PREFIX/bin/msmd                       0755
-#   $PREFIX/bin/msmctl                     0755
-#   $UNIT_DIR/msmd.service                 0644  ExecStart rewritten to $PREFIX/bin/msmd
-#   $UNIT_DIR/msmd@.service                0644  ExecStart rewritten to $PREFIX/bin/msmd
-#   /etc/udev/rules.d/60-msmd.rules        0644
+#   $PREFIX/bin/msmd                       0755  stripped (strip(1)): no debug info
+#   $PREFIX/bin/msmctl                     0755  stripped
+#   $PREFIX/sbin/msmd-udev-rules           0755  writes the udev rules from the configs
+#   $UNIT_DIR/msmd.service                 0644  ExecStart, ExecStopPost and Documentation
+#   $UNIT_DIR/msmd@.service                0644    rewritten to $PREFIX (below)
+#   /etc/udev/rules.d/70-msmd.rules        0644  generated from /etc/msmd/*.toml: device group
+#                                                msmd-dev on the configured devices only
 #   $PREFIX/share/doc/msmd/service.md      0644
+#   $PREFIX/share/doc/msmd/wiring.md       0644
 #   $PREFIX/share/doc/msmd/msmd.toml       0644  the built-in defaults, for reference
 #   /etc/msmd/msmd.toml                    0644  only if absent: never overwrites a config
-# and, as root without DESTDIR, the system group and user msmd.
+# The units name /usr/bin/msmd and /usr/share/doc/msmd (the .deb's paths): every
+# `Exec*=/usr/bin/msmd` line (ExecStart, ExecStopPost) is rewritten to $PREFIX/bin/msmd and
+# the `Documentation=file:///usr/share/doc/msmd/` link to $PREFIX/share/doc/msmd/.
+# A /etc/udev/rules.d/60-msmd.rules from an older install (it opened every IIO DAC to the
+# socket's group) is removed.
+# As root without DESTDIR, also the system groups msmd (the socket's users: full access),
+# msmd-ro (read-only socket users, with [socket] readonly_group = "msmd-ro") and msmd-dev
+# (the devices: the units give it to the service, nobody joins it), and the user msmd.
 #
 # Idempotent: an unchanged file is not rewritten (same content, mode and mtime), so a second
 # run changes nothing.
@@ -97,19 +107,25 @@ if [ -n "$destdir" ]; then
 fi
 
 bin_path=$prefix/bin
+sbin_path=$prefix/sbin
 doc_dir=$prefix/share/doc/msmd
 udev_dir=/etc/udev/rules.d
 config=/etc/msmd/msmd.toml
+rules=$udev_dir/70-msmd.rules
+legacy_rules=$udev_dir/60-msmd.rules
 
-# The installed files: source, target (without DESTDIR), mode. Units are filtered (below).
+# The installed files: source, target (without DESTDIR), mode. Binaries are stripped, units
+# rewritten, the rules generated (below); the rules come last, after the config is in place.
 files=(
     "BIN/msmd|$bin_path/msmd|0755"
     "BIN/msmctl|$bin_path/msmctl|0755"
+    "$repo/scripts/msmd-udev-rules|$sbin_path/msmd-udev-rules|0755"
     "UNIT/msmd.service|$unit_dir/msmd.service|0644"
     "UNIT/msmd@.service|$unit_dir/msmd@.service|0644"
-    "$repo/systemd/60-msmd.rules|$udev_dir/60-msmd.rules|0644"
     "$repo/docs/service.md|$doc_dir/service.md|0644"
+    "$repo/docs/wiring.md|$doc_dir/wiring.md|0644"
     "$repo/config/msmd.toml|$doc_dir/msmd.toml|0644"
+    "GEN/70-msmd.rules|$rules|0644"
 )
 
 is_root() { [ "$(id -u)" -eq 0 ]; }
@@ -160,6 +176,7 @@ do_uninstall() {
             note_change "$target"
         fi
     done
+    remove_legacy_rules
     if [ -d "$destdir$doc_dir" ] && rmdir "$destdir$doc_dir" 2>/dev/null; then
         echo "removed    $doc_dir/"
     fi
@@ -170,7 +187,19 @@ do_uninstall() {
     echo "kept       /etc/msmd (your configuration) and /var/lib/msmd (the logs);"
     echo "           remove them by hand if you want: rm -r /etc/msmd /var/lib/msmd"
     if [ -z "$destdir" ] && getent passwd msmd >/dev/null; then
-        echo "kept       user and group msmd (they own the logs); remove: userdel msmd; groupdel msmd"
+        echo "kept       user msmd and groups msmd, msmd-ro, msmd-dev (they own the logs);"
+        echo "           remove: userdel msmd; groupdel msmd; groupdel msmd-ro; groupdel msmd-dev"
+    fi
+}
+
+# The rules of an older install.sh opened every IIO DAC to the socket's group msmd: remove
+# them (only if they are ours, by their first line).
+remove_legacy_rules() {
+    local dst=$destdir$legacy_rules
+    if [ -f "$dst" ] && head -n 1 "$dst" | grep -q '^# udev rules for msmd'; then
+        rm -f "$dst"
+        echo "removed    $legacy_rules (the old rules: every IIO DAC to group msmd)"
+        note_change "$legacy_rules"
     fi
 }
 
@@ -190,27 +219,58 @@ fi
 for b in msmd msmctl; do
     [ -x "$bin_dir/$b" ] || die "no executable $bin_dir/$b (build first, or drop --no-build)"
 done
-for f in systemd/msmd.service systemd/msmd@.service systemd/60-msmd.rules docs/service.md config/msmd.toml; do
+for f in systemd/msmd.service systemd/msmd@.service scripts/msmd-udev-rules docs/service.md \
+    docs/wiring.md config/msmd.toml; do
     [ -f "$repo/$f" ] || die "missing $repo/$f"
 done
 
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
+
+# Stripped binaries: a release build keeps its debug info ([profile.release] debug = 1), some
+# 60 MB per binary that a lab PC does not need.
+if command -v strip >/dev/null; then
+    for b in msmd msmctl; do
+        strip -o "$work/$b" "$bin_dir/$b" || die "strip $bin_dir/$b failed"
+    done
+else
+    echo "note:      strip(1) not found (apt-get install binutils): binaries installed with their debug info"
+    for b in msmd msmctl; do cp "$bin_dir/$b" "$work/$b"; done
+fi
+
 for u in msmd.service msmd@.service; do
     sed -e "s|^\(Exec[A-Za-z]*\)=/usr/bin/msmd |\1=$bin_path/msmd |" \
         -e "s|file:///usr/share/doc/msmd/|file://$doc_dir/|" \
         "$repo/systemd/$u" >"$work/$u"
     grep -q "^ExecStart=$bin_path/msmd " "$work/$u" || die "could not rewrite ExecStart in systemd/$u"
+    grep -q "^ExecStopPost=$bin_path/msmd " "$work/$u" || die "could not rewrite ExecStopPost in systemd/$u"
+    ! grep -q "/usr/share/doc/msmd/" "$work/$u" || [ "$doc_dir" = /usr/share/doc/msmd ] ||
+        die "could not rewrite Documentation in systemd/$u"
 done
+
+# The rules name the devices of every config in /etc/msmd (msmd.toml and the msmd@ RIG.toml
+# files); a msmd.toml not yet installed counts as the one about to be.
+rule_configs=()
+for f in "$destdir"/etc/msmd/*.toml; do
+    [ -f "$f" ] && rule_configs+=(--config "$f")
+done
+[ -e "$destdir$config" ] || rule_configs+=(--config "$repo/config/msmd.toml")
+bash "$repo/scripts/msmd-udev-rules" --msmd "$bin_dir/msmd" "${rule_configs[@]}" >"$work/70-msmd.rules" ||
+    die "cannot generate $rules from the configs in $destdir/etc/msmd (fix the one named above)"
+# The comments name the configs by their paths on the target system.
+sed -i -e "s|^# $destdir/etc/msmd/|# /etc/msmd/|" -e "s|^# $repo/config/msmd.toml:|# $config:|" \
+    "$work/70-msmd.rules"
 
 for entry in "${files[@]}"; do
     IFS='|' read -r src target mode <<<"$entry"
     case $src in
-    BIN/*) src=$bin_dir/${src#BIN/} ;;
+    BIN/*) src=$work/${src#BIN/} ;;
     UNIT/*) src=$work/${src#UNIT/} ;;
+    GEN/*) src=$work/${src#GEN/} ;;
     esac
     install_file "$src" "$target" "$mode"
 done
+remove_legacy_rules
 
 if [ -e "$destdir$config" ]; then
     echo "kept       $config (exists; never overwritten)"
@@ -220,24 +280,37 @@ else
     echo "installed  $config (the defaults: mock backend)"
 fi
 
+# ensure_group NAME WHAT
+ensure_group() {
+    if getent group "$1" >/dev/null; then
+        echo "unchanged  group $1"
+    else
+        groupadd --system "$1"
+        echo "created    group $1 ($2)"
+    fi
+}
+
 if [ -n "$destdir" ]; then
-    echo "skipped    user and group msmd: DESTDIR is set (create them on the target system)"
+    echo "skipped    user msmd, groups msmd, msmd-ro, msmd-dev: DESTDIR is set (create them on the target system)"
 elif ! is_root; then
-    echo "skipped    user and group msmd: not root (run again as root, or: groupadd --system msmd;"
+    echo "skipped    user msmd, groups msmd, msmd-ro, msmd-dev: not root (run again as root, or:"
+    echo "           groupadd --system msmd; groupadd --system msmd-ro; groupadd --system msmd-dev;"
     echo "           useradd --system --gid msmd --home-dir /var/lib/msmd --shell /usr/sbin/nologin msmd)"
 else
-    if getent group msmd >/dev/null; then
-        echo "unchanged  group msmd"
-    else
-        groupadd --system msmd
-        echo "created    group msmd"
-    fi
+    ensure_group msmd "the socket's users"
+    ensure_group msmd-ro "read-only socket users"
+    ensure_group msmd-dev "the devices: only the service"
     if getent passwd msmd >/dev/null; then
         echo "unchanged  user msmd"
     else
         useradd --system --gid msmd --home-dir /var/lib/msmd --no-create-home \
             --shell /usr/sbin/nologin --comment "msmd control daemon" msmd
         echo "created    user msmd"
+    fi
+    members=$(getent group msmd-dev | cut -d: -f4)
+    if [ -n "$members" ]; then
+        echo "warning:   group msmd-dev has members ($members): they can write the DAQ around the"
+        echo "           daemon; the service gets the group from its unit. Remove them: gpasswd -d USER msmd-dev"
     fi
 fi
 
@@ -248,9 +321,10 @@ if live_system; then
     fi
     if [ $rules_changed -eq 1 ] && command -v udevadm >/dev/null; then
         udevadm control --reload
-        udevadm trigger --subsystem-match=iio --subsystem-match=misc >/dev/null 2>&1 || true
+        udevadm trigger --subsystem-match=iio --subsystem-match=misc --subsystem-match=tty >/dev/null 2>&1 || true
         echo "reloaded   udev rules"
     fi
-    echo "next:      usermod -aG msmd YOUR_USER   # socket and log access"
+    echo "next:      usermod -aG msmd YOUR_USER   # the socket and the logs (never msmd-dev)"
     echo "           systemctl enable --now msmd   # or msmd@RIG for /etc/msmd/RIG.toml"
+    echo "           after changing a config's [daq]: $sbin_path/msmd-udev-rules --output $rules"
 fi
