@@ -18,7 +18,9 @@
 #   --load            keep every CPU busy with a user-space load while cyclictest runs
 #   --socket PATH     a running msmd's control socket: add `msmctl status --json` figures
 #   --msmctl PATH     the msmctl binary (default: msmctl on PATH, else target/*/msmctl)
-#   --no-install      do not apt-get install rt-tests when cyclictest is missing
+#   --install         apt-get install rt-tests when cyclictest is missing (root only); without
+#                     it a missing cyclictest is reported with the command that installs it
+#   --no-install      the default (kept for older callers): install nothing
 #   -h, --help        this text
 #
 # Exit status: 0 when the checks ran (findings are printed, not failures), 1 when cyclictest
@@ -40,7 +42,7 @@ cpu=
 load=0
 socket=
 msmctl=
-auto_install=1
+auto_install=0
 
 need_arg() { [ "$2" -ge 2 ] || die "$1 needs a value"; }
 while [ $# -gt 0 ]; do
@@ -53,6 +55,7 @@ while [ $# -gt 0 ]; do
     --load) load=1 ;;
     --socket) need_arg "$1" $#; socket=$2; shift ;;
     --msmctl) need_arg "$1" $#; msmctl=$2; shift ;;
+    --install) auto_install=1 ;;
     --no-install) auto_install=0 ;;
     -h | --help) usage; exit 0 ;;
     *) die "unknown option '$1' (see --help)" ;;
@@ -233,16 +236,22 @@ row "RLIMIT_RTPRIO" "$(ulimit -r) for this shell (the unit sets LimitRTPRIO=99 f
 cyc_status=0
 cyc_p50='' cyc_p99='' cyc_p999='' cyc_max='' cyc_avg='' cyc_min='' cyc_total='' cyc_over=''
 if [ "$duration" -gt 0 ]; then
-    if ! command -v cyclictest >/dev/null && [ $auto_install -eq 1 ] && [ "$(id -u)" -eq 0 ] &&
-        command -v apt-get >/dev/null; then
+    if ! command -v cyclictest >/dev/null && [ $auto_install -eq 1 ]; then
         echo
-        echo "installing rt-tests (cyclictest) with apt-get"
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq rt-tests >/dev/null 2>&1 ||
-            { apt-get update -qq >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq rt-tests >/dev/null 2>&1; } || true
+        if [ "$(id -u)" -ne 0 ]; then
+            echo "--install: not root, so rt-tests (cyclictest) is not installed"
+        elif ! command -v apt-get >/dev/null; then
+            echo "--install: no apt-get here; install cyclictest (rt-tests) with the system's package manager"
+        else
+            echo "installing rt-tests (cyclictest) with apt-get (--install)"
+            DEBIAN_FRONTEND=noninteractive apt-get install -y -qq rt-tests >/dev/null 2>&1 ||
+                { apt-get update -qq >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq rt-tests >/dev/null 2>&1; } || true
+        fi
     fi
     echo
     if ! command -v cyclictest >/dev/null; then
-        echo "cyclictest: not installed (apt-get install rt-tests); skipped"
+        echo "cyclictest: not installed; skipped. Install it: apt-get install rt-tests"
+        echo "            (or run again with --install, as root)"
         cyc_status=1
     else
         hist_max=10000

@@ -218,3 +218,87 @@ fn cyclictest_runs_at_the_configured_priority_and_period() {
         r.stdout
     );
 }
+
+/// A PATH without cyclictest: links to every program of the usual directories but that one,
+/// and an `apt-get` that only records its arguments in `apt-get.log` and fails.
+fn path_without_cyclictest(dir: &Path) -> std::path::PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let bin = dir.join("bin");
+    std::fs::create_dir(&bin).unwrap();
+    for d in ["/usr/local/bin", "/usr/bin", "/bin", "/usr/sbin", "/sbin"] {
+        let Ok(entries) = std::fs::read_dir(d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let name = e.file_name();
+            let link = bin.join(&name);
+            if name == "cyclictest" || name == "apt-get" || link.exists() {
+                continue;
+            }
+            std::os::unix::fs::symlink(e.path(), link).unwrap();
+        }
+    }
+    let apt = bin.join("apt-get");
+    std::fs::write(
+        &apt,
+        format!(
+            "#!/bin/sh\necho \"$*\" >>'{}'\nexit 1\n",
+            dir.join("apt-get.log").display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&apt, std::fs::Permissions::from_mode(0o755)).unwrap();
+    bin
+}
+
+#[test]
+fn a_missing_cyclictest_is_reported_and_installed_only_with_install() {
+    let dir = tempfile::tempdir().unwrap();
+    let bin = path_without_cyclictest(dir.path());
+    let log = dir.path().join("apt-get.log");
+    let run = |extra: &[&str]| {
+        let out = Command::new(bin.join("bash"))
+            .arg(repo().join("scripts/rt-check.sh"))
+            .args(["--duration", "1"])
+            .args(extra)
+            .env("PATH", &bin)
+            .output()
+            .expect("running scripts/rt-check.sh");
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+        )
+    };
+
+    let (code, stdout) = run(&[]);
+    assert_eq!(code, Some(1), "{stdout}");
+    assert!(
+        stdout.contains("cyclictest: not installed; skipped. Install it: apt-get install rt-tests"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("--install"), "{stdout}");
+    assert!(
+        !log.exists(),
+        "rt-check.sh ran apt-get without --install: {}",
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+
+    let (code, stdout) = run(&["--install"]);
+    assert_eq!(code, Some(1), "{stdout}");
+    let root = Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+    if root {
+        let calls = std::fs::read_to_string(&log).unwrap_or_default();
+        assert!(
+            calls
+                .lines()
+                .any(|l| l.contains("install") && l.contains("rt-tests")),
+            "--install as root did not run apt-get install rt-tests: {calls:?}\n{stdout}"
+        );
+    } else {
+        assert!(stdout.contains("--install: not root"), "{stdout}");
+        assert!(!log.exists());
+    }
+}

@@ -259,6 +259,9 @@ fn service_has_the_contracted_settings() {
         assert_eq!(one("Restart"), "on-failure", "{name}");
         assert_eq!(one("User"), "msmd", "{name}");
         assert_eq!(one("Group"), "msmd", "{name}");
+        // The device group (the udev rules' GROUP) is not the socket's group, and no group
+        // that lab users are commonly in (dialout) opens the DAQ to them.
+        assert_eq!(one("SupplementaryGroups"), "msmd-dev", "{name}");
         assert_eq!(one("LimitRTPRIO"), "99", "{name}");
         assert_eq!(one("LimitMEMLOCK"), "infinity", "{name}");
         assert_eq!(one("NoNewPrivileges"), "yes", "{name}");
