@@ -302,6 +302,7 @@ fn service_has_the_contracted_settings() {
             "char-ttyS",
             "char-ttyACM",
             "char-ttyUSB",
+            "char-ttyAMA",
         ] {
             assert!(devices.contains(dev), "{name}: DeviceAllow lacks {dev}");
         }
