@@ -5,7 +5,7 @@
 #
 # Options:
 #   --uninstall       remove what this script installs; keeps /etc/msmd (your config),
-#                     /var/lib/msmd (the logs) and the msmd user and group, and says so
+#                     /var/lib/msmd (the logs), the user msmd and its groups, and says so
 #   --no-build        do not run cargo; take the binaries from target/release
 #   --bin-dir DIR     take the binaries from DIR (implies --no-build), e.g. target/debug
 #   --prefix P        same as PREFIX=P (default /usr/local)
@@ -25,11 +25,13 @@
 #   $PREFIX/share/doc/msmd/wiring.md       0644
 #   $PREFIX/share/doc/msmd/msmd.toml       0644  the built-in defaults, for reference
 #   /etc/msmd/msmd.toml                    0644  only if absent: never overwrites a config
+#
 # The units name /usr/bin/msmd and /usr/share/doc/msmd (the .deb's paths): every
 # `Exec*=/usr/bin/msmd` line (ExecStart, ExecStopPost) is rewritten to $PREFIX/bin/msmd and
 # the `Documentation=file:///usr/share/doc/msmd/` link to $PREFIX/share/doc/msmd/.
 # A /etc/udev/rules.d/60-msmd.rules from an older install (it opened every IIO DAC to the
 # socket's group) is removed.
+#
 # As root without DESTDIR, also the system groups msmd (the socket's users: full access),
 # msmd-ro (read-only socket users, with [socket] readonly_group = "msmd-ro") and msmd-dev
 # (the devices: the units give it to the service, nobody joins it), and the user msmd.

@@ -109,6 +109,7 @@ fn the_units_run_under_a_real_systemd() {
         "msmd@rig1 (mock",
         "DevicePolicy=closed",
         "systemctl stop msmd at 2 A",
+        "postinst warns when msmd-dev has members",
         "passed     all checks",
     ] {
         assert!(
