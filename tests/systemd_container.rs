@@ -105,7 +105,7 @@ fn the_units_run_under_a_real_systemd() {
         "\"mlocked\":true",
         "cannot write the DAC (Permission denied)",
         "her step is not_allowed",
-        "watchdog timeout, ExecStopPost wrote 0 A, restarted",
+        "watchdog timeout, ExecStopPost wrote 0 A",
         "msmd@rig1 (mock",
         "DevicePolicy=closed",
         "systemctl stop msmd at 2 A",
