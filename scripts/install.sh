@@ -184,13 +184,23 @@ do_uninstall() {
     fi
     if live_system; then
         [ $units_changed -eq 0 ] || systemctl daemon-reload
-        [ $rules_changed -eq 0 ] || ! command -v udevadm >/dev/null || udevadm control --reload
+        [ $rules_changed -eq 0 ] || reload_udev
     fi
     echo "kept       /etc/msmd (your configuration) and /var/lib/msmd (the logs);"
     echo "           remove them by hand if you want: rm -r /etc/msmd /var/lib/msmd"
     if [ -z "$destdir" ] && getent passwd msmd >/dev/null; then
         echo "kept       user msmd and groups msmd, msmd-ro, msmd-dev (they own the logs);"
         echo "           remove: userdel msmd; groupdel msmd; groupdel msmd-ro; groupdel msmd-dev"
+    fi
+}
+
+# udevd may not run (a container, a chroot): then the rules apply from the next boot.
+reload_udev() {
+    if command -v udevadm >/dev/null && [ -d /run/udev ] && udevadm control --reload 2>/dev/null; then
+        udevadm trigger --subsystem-match=iio --subsystem-match=misc --subsystem-match=tty >/dev/null 2>&1 || true
+        echo "reloaded   udev rules"
+    else
+        echo "skipped    udev reload: udevd is not running (the rules apply when it starts)"
     fi
 }
 
@@ -321,11 +331,8 @@ if live_system; then
         systemctl daemon-reload
         echo "reloaded   systemd units"
     fi
-    if [ $rules_changed -eq 1 ] && command -v udevadm >/dev/null; then
-        udevadm control --reload
-        udevadm trigger --subsystem-match=iio --subsystem-match=misc --subsystem-match=tty >/dev/null 2>&1 || true
-        echo "reloaded   udev rules"
-    fi
+    [ $rules_changed -eq 0 ] || reload_udev
+
     echo "next:      usermod -aG msmd YOUR_USER   # the socket and the logs (never msmd-dev)"
     echo "           systemctl enable --now msmd   # or msmd@RIG for /etc/msmd/RIG.toml"
     echo "           after changing a config's [daq]: $sbin_path/msmd-udev-rules --output $rules"

@@ -3,8 +3,9 @@
 //! boots a minimal Debian whose PID 1 is systemd in a `systemd-nspawn --boot` container,
 //! installs the package there with apt-get and checks the device and socket groups, READY,
 //! SCHED_FIFO and mlockall, the watchdog restart after SIGSTOP, ExecStopPost's 0 A on the
-//! DAC file of a fake IIO device, `msmd@rig1` beside `msmd`, and DevicePolicy. Each check
-//! prints one `ok` line; the script tears the container down whatever happens.
+//! DAC file of a fake IIO device, `msmd@rig1` beside `msmd`, DevicePolicy, postinst and
+//! postrm, and scripts/install.sh on that live system. Each check prints one `ok` line; the
+//! script tears the container down whatever happens.
 //!
 //! It needs root, mmdebstrap, systemd-nspawn and cargo-deb (.ci/run installs them) and, for
 //! the first run, the network (the rootfs is then cached under target/container/). When one
@@ -110,6 +111,8 @@ fn the_units_run_under_a_real_systemd() {
         "DevicePolicy=closed",
         "systemctl stop msmd at 2 A",
         "postinst warns when msmd-dev has members",
+        "apt purge: postrm removed 70-msmd.rules",
+        "install.sh on the live system: created the groups and user",
         "passed     all checks",
     ] {
         assert!(
