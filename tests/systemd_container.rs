@@ -58,13 +58,14 @@ fn the_units_run_under_a_real_systemd() {
             break Some(s);
         }
         if start.elapsed() > LIMIT {
-            // SIGTERM: the script's trap tears the container down; then make sure.
+            // SIGTERM: the script's trap tears the container down once its current command
+            // (at most 90 s) returns; nspawn also has SIGTERM as its parent-death signal.
             let _ = nix::sys::signal::kill(
                 nix::unistd::Pid::from_raw(child.id() as i32),
                 nix::sys::signal::Signal::SIGTERM,
             );
             let grace = Instant::now();
-            while grace.elapsed() < Duration::from_secs(60) {
+            while grace.elapsed() < Duration::from_secs(120) {
                 if child.try_wait().unwrap().is_some() {
                     break;
                 }
