@@ -1044,7 +1044,7 @@ fn a_bridge_in_the_read_only_group_cannot_command_whatever_its_flags_say() {
     std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
     let d = Daemon::start_in(
         dir,
-        "[socket]\nmode = \"0666\"\nreadonly_group = \"nogroup\"\n",
+        "[socket]\nmode = \"0666\"\nallow_world_writable = true\nreadonly_group = \"nogroup\"\n",
     );
     let mut setpriv = Command::new("setpriv");
     setpriv

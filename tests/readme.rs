@@ -5,8 +5,7 @@
 //! `msmd` and `msmctl` on PATH; `cargo run --release --bin X --` becomes `X`, and
 //! `/tmp/` a private directory. A ```python block runs with python3 where the `mcap`
 //! reader is installed (always in CI). Blocks marked ```sh no-run (installation,
-//! `cargo test` itself, commands that run until stopped) are skipped. After a line
-//! that starts `msmd` in the background, the script waits until the daemon answers.
+//! `cargo test` itself) are skipped.
 
 use std::path::Path;
 use std::process::Command;
@@ -48,20 +47,8 @@ fn localise(text: &str, tmp: &Path) -> String {
         .replace("cargo run --release --bin msmctl --", "msmctl")
         .replace("cargo run --release --bin msmd --", "msmd")
         .replace("/tmp/", &format!("{}/", tmp.display()));
-    let mut out = String::new();
-    for line in s.lines() {
-        out.push_str(line);
-        out.push('\n');
-        let t = line.trim();
-        if t.starts_with("msmd ") && t.ends_with('&') {
-            out.push_str(
-                "for _ in $(seq 300); do msmctl status >/dev/null 2>&1 && break; sleep 0.1; done\n\
-                 msmctl status >/dev/null\n",
-            );
-        }
-    }
-    s.clear();
-    out
+    s.push('\n');
+    s
 }
 
 fn python_has_mcap() -> bool {
