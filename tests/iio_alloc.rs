@@ -1,20 +1,29 @@
 //! The per-cycle path of the iio backend (read + write) does not allocate
-//! (src/daq/mod.rs), measured with a counting global allocator.
+//! (src/daq/mod.rs), measured with a counting global allocator on this test's own
+//! thread (the test harness's threads allocate when they like).
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use msmd::config::{Backend, Config};
 use msmd::daq::iio::IioDaq;
 use msmd::daq::{Daq, DaqFault};
 
 struct Counting;
-static COUNT: AtomicBool = AtomicBool::new(false);
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+/// Count this thread's allocations from now on (or stop).
+fn count(on: bool) {
+    COUNTING.with(|c| c.set(on));
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNT.load(Ordering::Relaxed) {
+        if COUNTING.try_with(|c| c.get()).unwrap_or(false) {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         unsafe { System.alloc(l) }
@@ -45,16 +54,16 @@ fn read_and_write_do_not_allocate_even_on_garbage() {
     cfg.daq.iio.device = dev.clone();
     let mut d = IioDaq::new(&cfg);
     d.start().unwrap();
-    COUNT.store(true, Ordering::Relaxed);
+    count(true);
     for k in 0..1000 {
         d.read().unwrap();
         d.write((k % 50) as f64 * 0.1).unwrap();
     }
-    COUNT.store(false, Ordering::Relaxed);
+    count(false);
     std::fs::write(dev.join("in_voltage0_raw"), "junk\n").unwrap();
-    COUNT.store(true, Ordering::Relaxed);
+    count(true);
     let r = d.read();
-    COUNT.store(false, Ordering::Relaxed);
+    count(false);
     assert_eq!(r, Err(DaqFault::Parse));
     assert_eq!(ALLOCS.load(Ordering::Relaxed), 0);
 }

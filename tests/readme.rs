@@ -80,7 +80,7 @@ fn the_readme_examples_run_as_written() {
     std::fs::create_dir(&work).unwrap();
     let mut script = String::from(
         "set -euo pipefail\n\
-         trap 'kill $(jobs -p) 2>/dev/null; wait 2>/dev/null' EXIT\n",
+         trap 'jobs -p | xargs -r kill 2>/dev/null; wait 2>/dev/null || true' EXIT\n",
     );
     let python = python_has_mcap();
     if !python {
