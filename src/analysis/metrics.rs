@@ -16,6 +16,7 @@
 //! and a `hold` segment begins; between position modes the reference runs on, in a
 //! segment of its own (no step metrics there). So no segment mixes µm and A.
 
+use crate::control::reference::lab_units;
 use crate::control::{flags, Mode, Reference};
 use crate::sample::Sample;
 use serde::Serialize;
@@ -409,7 +410,7 @@ pub fn table(segments: &[SegmentMetrics]) -> String {
             c.settle,
             c.over,
             s.saturated_s,
-            s.label
+            lab_units(&s.label, s.tracks == Tracked::Current)
         );
     }
     out += &notes(segments);

@@ -280,7 +280,10 @@ pub fn comparison_table(runs: &[(&str, &[SegmentMetrics])]) -> String {
                 c.steady,
                 c.settle,
                 c.over,
-                s.label
+                crate::control::reference::lab_units(
+                    &s.label,
+                    s.tracks == crate::analysis::metrics::Tracked::Current
+                )
             );
         }
     }
@@ -335,7 +338,10 @@ pub fn side_by_side(
             seg.mode,
             cells(x),
             cells(y),
-            seg.label
+            crate::control::reference::lab_units(
+                &seg.label,
+                seg.tracks == crate::analysis::metrics::Tracked::Current
+            )
         );
     }
     out

@@ -307,34 +307,10 @@ fn confirm(r: Value) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A reference description of the socket (`step value=2e-4`, SI) in lab units
-/// (`step value=200.0 um`): positions in um, currents in A, rates per second,
-/// frequencies in Hz, durations in s. Unknown forms are returned as they are.
+/// A reference description of the socket in lab units
+/// ([`crate::control::reference::lab_units`]).
 pub fn lab_description(desc: &str, current_mode: bool) -> String {
-    let mut words = desc.split_whitespace();
-    let Some(kind) = words.next() else {
-        return desc.to_string();
-    };
-    let mut out = vec![kind.to_string()];
-    for w in words {
-        let Some((key, value)) = w.split_once('=') else {
-            return desc.to_string();
-        };
-        let Ok(v) = value.parse::<f64>() else {
-            return desc.to_string();
-        };
-        let text = match key {
-            "value" | "offset" | "amplitude" if current_mode => units::fmt_current(v),
-            "value" | "offset" | "amplitude" => units::fmt_position(v),
-            "rate" if current_mode => format!("{v} A/s"),
-            "rate" => format!("{:.1} um/s", v * 1e6),
-            "frequency" | "f0" | "f1" => format!("{v} Hz"),
-            "duration" => format!("{v} s"),
-            _ => value.to_string(),
-        };
-        out.push(format!("{key}={text}"));
-    }
-    out.join(" ")
+    crate::control::reference::lab_units(desc, current_mode)
 }
 
 fn periodic(kind: &str, w: &Periodic, conn: &Connection) -> anyhow::Result<()> {

@@ -43,6 +43,41 @@ pub enum Reference {
     Hold,
 }
 
+/// A reference description ([`Reference::describe`], SI: `step value=2e-4`) in lab
+/// units (`step value=200.0 um`): positions in um, currents in A (`current`: the
+/// reference is a current), rates per second, frequencies in Hz, durations in s.
+/// Text that is not such a description is returned as it is.
+pub fn lab_units(desc: &str, current: bool) -> String {
+    // A note in parentheses after the description stays as it is.
+    if let Some(i) = desc.find(" (") {
+        return format!("{}{}", lab_units(&desc[..i], current), &desc[i..]);
+    }
+    let mut words = desc.split_whitespace();
+    let Some(kind) = words.next() else {
+        return desc.to_string();
+    };
+    let mut out = vec![kind.to_string()];
+    for w in words {
+        let Some((key, value)) = w.split_once('=') else {
+            return desc.to_string();
+        };
+        let Ok(v) = value.parse::<f64>() else {
+            return desc.to_string();
+        };
+        let text = match key {
+            "value" | "offset" | "amplitude" if current => format!("{v:.3} A"),
+            "value" | "offset" | "amplitude" => format!("{:.1} um", v * 1e6),
+            "rate" if current => format!("{v} A/s"),
+            "rate" => format!("{:.1} um/s", v * 1e6),
+            "frequency" | "f0" | "f1" => format!("{v} Hz"),
+            "duration" => format!("{v} s"),
+            _ => value.to_string(),
+        };
+        out.push(format!("{key}={text}"));
+    }
+    out.join(" ")
+}
+
 /// Why a reference was refused; maps onto the socket's error codes.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ReferenceError {
@@ -552,6 +587,24 @@ impl ReferenceGenerator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn descriptions_read_in_lab_units() {
+        assert_eq!(lab_units("step value=2e-4", false), "step value=200.0 um");
+        assert_eq!(
+            lab_units(
+                "sine offset=2e-4 amplitude=1.5e-4 frequency=1 (continued in pi)",
+                false
+            ),
+            "sine offset=200.0 um amplitude=150.0 um frequency=1 Hz (continued in pi)"
+        );
+        assert_eq!(lab_units("step value=1.5e0", true), "step value=1.500 A");
+        assert_eq!(
+            lab_units("hold (after the mode change)", false),
+            "hold (after the mode change)"
+        );
+        assert_eq!(lab_units("not=a=description", false), "not=a=description");
+    }
 
     #[test]
     fn periodic_references_start_at_phase_zero_and_hold_at_the_end() {
