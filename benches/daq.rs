@@ -1,4 +1,4 @@
-//! DAQ backend benchmarks (issue 4, SPEC §6): per-cycle cost of the iio backend on a
+//! DAQ backend benchmarks (docs/daq.md): per-cycle cost of the iio backend on a
 //! tmpfs tree (target: ≤ 5 µs median for one read + one write) and the throughput
 //! of the serial backend in lockstep with the emulator over a pty, controller
 //! included (target: ≥ 5000 cycles/s).

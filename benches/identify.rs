@@ -1,4 +1,4 @@
-//! Benchmark of issue 6: identify the hysteresis of a 100 s log (200 000 samples at
+//! Benchmark: identify the hysteresis of a 100 s log (200 000 samples at
 //! 2 kHz) with a 50×50 Preisach grid in at most 10 s. A timed run, not criterion: one
 //! identification takes seconds. `cargo bench --bench identify`. Under `cargo test`
 //! (no `--bench` argument) it runs once on a 20 s log with a 20×20 grid, untimed, as a
@@ -28,7 +28,7 @@ fn main() {
         .collect();
     let u = triangle_sequence(0.0, &peaks, 4.0, rate);
     assert_eq!(u.len(), triangles * 8000);
-    // The mock rig's dense KP (MODEL §5) with σ = 8 µm noise.
+    // The mock rig's dense KP (docs/control.md §5) with σ = 8 µm noise.
     let mut truth = KpHysteresis::new(rig_operators(&cfg, &MockConfig::default()));
     let x = synthetic_run(&mut truth, &plant, &u, rate, 8e-6, 1);
     let mut times = Vec::new();

@@ -1,4 +1,4 @@
-//! Recorder throughput (issue 3: at least 200 000 samples/s on one core) and MCAP size
+//! Recorder throughput (target: at least 200 000 samples/s on one core) and MCAP size
 //! (at most 100 bytes per sample), on realistic samples from the mock loop.
 //!
 //! `cargo bench --bench recorder`; criterion's median is in

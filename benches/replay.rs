@@ -1,4 +1,4 @@
-//! Replay of a 1-hour log (issue 6 "Performance": 7.2 M samples at 2 kHz in at most
+//! Replay of a 1-hour log (target: 7.2 M samples at 2 kHz in at most
 //! 10 s and 100 MB): synthetic samples generated lazily, so the numbers are the
 //! replay's own. Phases: `summarize` alone (the requirement), then the full
 //! `msmctl replay` pass with the plot data and a CSV export to nowhere, and

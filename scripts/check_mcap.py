@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Independent reader of an msmd MCAP log (SPEC section 5).
+"""Independent reader of an msmd MCAP log (docs/mcap.md).
 
 Uses the Python `mcap` package with `mcap-ros1-support`
 (pip install mcap mcap-ros1-support), not msmd's own code, and prints one JSON object:

@@ -1,4 +1,4 @@
-//! The TOML configuration of SPEC §2.
+//! The TOML configuration of docs/config.md.
 //!
 //! Every key is optional and defaults to the built-in value (which equals
 //! `config/msmd.toml`); unknown keys, wrong types and out-of-range values are
@@ -12,7 +12,7 @@ use crate::control::Mode;
 /// The default config file looked up when `--config` is not given.
 pub const SYSTEM_CONFIG: &str = "/etc/msmd/msmd.toml";
 
-/// Largest current the amplifier may ever be commanded (MODEL §4), A.
+/// Largest current the amplifier may ever be commanded (docs/control.md §4), A.
 pub const CURRENT_LIMIT_A: f64 = 5.0;
 
 /// Default `control.kp_max`, A/m. With `control.ki_max` and `control.ki_over_kp_max`
@@ -118,9 +118,9 @@ impl Default for LoopConfig {
 pub struct ControlConfig {
     /// Mode at start: off, current, pi, ff or 2dof.
     pub mode: Mode,
-    /// Proportional gain, A/m (MODEL §4).
+    /// Proportional gain, A/m (docs/control.md §4).
     pub kp: f64,
-    /// Integral gain, A/(m·s) (MODEL §4).
+    /// Integral gain, A/(m·s) (docs/control.md §4).
     pub ki: f64,
     /// Highest `kp` accepted, in the config and by the `gains` command, A/m.
     pub kp_max: f64,
@@ -133,7 +133,7 @@ pub struct ControlConfig {
     pub filter_hz: f64,
     /// `true`: e = F·x* − F·x; `false` (the seed): e = x* − F·x.
     pub filter_reference: bool,
-    /// Integrator gain K of the inversion-free feedforward, 1/s (MODEL §3).
+    /// Integrator gain K of the inversion-free feedforward, 1/s (docs/control.md §3).
     pub ff_gain: f64,
     /// Upper limit of the commanded current, A (at most 5 A).
     pub current_max: f64,
@@ -146,7 +146,7 @@ pub struct ControlConfig {
     pub position_min: f64,
     /// Highest position reference accepted, m.
     pub position_max: f64,
-    /// Reference in force at start, in the command-line form of SPEC §4
+    /// Reference in force at start, in the command-line form of docs/cli.md
     /// (`sine:offset=200um,amplitude=150um,frequency=1Hz`); absent = hold.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reference: Option<String>,
@@ -174,7 +174,7 @@ impl Default for ControlConfig {
     }
 }
 
-/// The controller's model: its KP hysteresis (MODEL §2) and the plant G(s) (MODEL §1).
+/// The controller's model: its KP hysteresis (docs/control.md §2) and the plant G(s) (docs/control.md §1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
@@ -250,7 +250,7 @@ impl Default for DaqConfig {
     }
 }
 
-/// The mock rig of MODEL §5: its own dense KP, gain error, noise and faults.
+/// The mock rig of docs/control.md §5: its own dense KP, gain error, noise and faults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MockConfig {
@@ -296,7 +296,7 @@ impl Default for MockConfig {
     }
 }
 
-/// SPEC §6.1.
+/// docs/daq.md, IIO.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct IioConfig {
@@ -324,7 +324,7 @@ impl Default for IioConfig {
     }
 }
 
-/// SPEC §6.2.
+/// docs/daq.md, Serial protocol.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SerialConfig {

@@ -1,9 +1,9 @@
-//! What the control thread hands to the recorder every cycle (SPEC §5), and the
+//! What the control thread hands to the recorder every cycle (docs/mcap.md), and the
 //! events it reports. Plain `Copy` data: pushing one never allocates.
 
 use crate::control::{Command, Mode};
 
-/// One control cycle, the payload of `/msm/sample` (field order of SPEC §5).
+/// One control cycle, the payload of `/msm/sample` (field order of docs/mcap.md).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Sample {
     /// Control cycle index since loop start, no gaps.

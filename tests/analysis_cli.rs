@@ -1,5 +1,5 @@
 //! `msmctl identify`, `margins` and `tune` end to end: a synthetic current-mode run
-//! written as the MCAP of SPEC §5, identified through the binary.
+//! written as the MCAP of docs/mcap.md, identified through the binary.
 
 use std::path::Path;
 use std::process::Command;

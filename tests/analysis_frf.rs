@@ -1,4 +1,4 @@
-//! FRF identification on synthetic data (issue 6): a sine sequence through the known
+//! FRF identification on synthetic data: a sine sequence through the known
 //! G (and through a known KP before it) returns ωn, ζ, gain and delay within 3 %.
 
 use msmd::analysis::frf::{detect_segments, estimate, fit, identify};
@@ -13,7 +13,7 @@ const FREQS: [f64; 12] = [
 ];
 
 /// The seed's sine sequence: each frequency for at least 10 periods and 0.6 s,
-/// starting at phase 0 (SPEC §3).
+/// starting at phase 0 (docs/protocol.md).
 fn sine_sequence(offset: f64, amplitude: f64) -> (Vec<f64>, Vec<usize>) {
     let mut u = Vec::new();
     let mut starts = Vec::new();
@@ -120,7 +120,7 @@ fn mismatched_input_is_refused() {
 
 #[test]
 fn the_mock_rig_through_the_configured_model() {
-    // The rig (MODEL §5) has its own KP and +6 % gain; G's input is estimated with the
+    // The rig (docs/control.md §5) has its own KP and +6 % gain; G's input is estimated with the
     // controller's KP. Dynamics (ωn, ζ, delay) come out; the gain carries the mismatch.
     use msmd::config::MockConfig;
     use msmd::model::MockRig;

@@ -1,4 +1,4 @@
-//! Identification on synthetic data (issue 6, "What must hold"): a run simulated from
+//! Identification on synthetic data: a run simulated from
 //! a known KP model (N = 3, and a 50×50 grid) and the known G.
 
 use msmd::analysis::identify::{
@@ -195,7 +195,7 @@ fn a_grid_fits_the_seed_model_under_two_percent_with_noise() {
 
 #[test]
 fn the_mock_rig_is_identified_by_a_grid_under_two_percent() {
-    // The mock rig of MODEL §5: its own dense KP (36 operators), +6 % gain error and
+    // The mock rig of docs/control.md §5: its own dense KP (36 operators), +6 % gain error and
     // σ = 8 µm noise; the identification knows only the nominal κ and delay.
     use msmd::config::MockConfig;
     use msmd::model::MockRig;

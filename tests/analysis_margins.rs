@@ -1,4 +1,4 @@
-//! MODEL §6: the seed's loop margins, and `tune` against them (issue 6 item 4).
+//! docs/control.md §6: the seed's loop margins, and `tune` against them.
 
 use msmd::analysis::margins::{report, slope_sweep, LoopModel, WorstCase};
 use msmd::analysis::tune::{tune, TuneTarget};

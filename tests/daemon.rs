@@ -1,4 +1,4 @@
-//! The real `msmd` binary with the mock backend on a temporary socket (issue 3).
+//! The real `msmd` binary with the mock backend on a temporary socket.
 
 mod common;
 

@@ -1,4 +1,4 @@
-//! `msmctl experiment hysteresis|frf` (issue 6 item 3) against the in-process
+//! `msmctl experiment hysteresis|frf` against the in-process
 //! server: a recording proxy between msmctl and the socket shows every request the
 //! daemon received, in order; a subscription shows the reference the loop ran.
 

@@ -1,4 +1,4 @@
-//! scripts/soak (issue 7 case 6) in `--attach` mode against the in-process server:
+//! scripts/soak in `--attach` mode against the in-process server:
 //! the sampling, the table and each verdict check, passing and failing. The full
 //! run (building and starting the real msmd) needs the daemon binary.
 //!

@@ -1,4 +1,4 @@
-//! Issue 7, cases 2–4 against the real daemon: `kill -9` at random instants, a full
+//! Hostile conditions against the real daemon: `kill -9` at random instants, a full
 //! disk under the log directory, and DAQ faults on the mock and IIO backends.
 
 mod common;

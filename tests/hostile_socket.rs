@@ -1,4 +1,4 @@
-//! Issue 7, case 1: hostile socket traffic against the real daemon. At least 10 000
+//! Hostile socket traffic against the real daemon. At least 10 000
 //! hostile requests — random bytes, truncated and huge lines, deep nesting, wrong
 //! types, NaN/∞ as text, repeated keys, unknown commands, 50 clients at once,
 //! subscribers that never read — while the loop runs. The daemon stays up, every well-formed request gets

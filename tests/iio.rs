@@ -1,4 +1,4 @@
-//! The iio backend (SPEC §6.1) against IIO device trees laid out in temp dirs like
+//! The iio backend (docs/daq.md, IIO) against IIO device trees laid out in temp dirs like
 //! the kernel's sysfs-bus-iio ABI.
 
 use std::fs;

@@ -1,4 +1,4 @@
-//! The control socket of SPEC §3 against the real server with a stand-in control
+//! The control socket of docs/protocol.md against the real server with a stand-in control
 //! thread (tests/ipc_support).
 
 mod ipc_support;

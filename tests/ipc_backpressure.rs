@@ -1,4 +1,4 @@
-//! A subscriber that never reads (SPEC §3 `subscribe`): others are not slowed and
+//! A subscriber that never reads (docs/protocol.md `subscribe`): others are not slowed and
 //! memory stays bounded. A test binary of its own so the process's resident memory
 //! is this test's alone.
 

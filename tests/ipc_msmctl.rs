@@ -1,4 +1,4 @@
-//! `msmctl`'s daemon verbs (SPEC §4) against the in-process server.
+//! `msmctl`'s daemon verbs (docs/cli.md) against the in-process server.
 
 mod ipc_support;
 

@@ -1,4 +1,4 @@
-//! `msmctl log info` and `msmctl log recover` (SPEC §4) through the real binary.
+//! `msmctl log info` and `msmctl log recover` (docs/cli.md) through the real binary.
 
 mod log_common;
 

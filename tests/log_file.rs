@@ -1,4 +1,4 @@
-//! McapLog → LogReader and the independent Python reader (SPEC §5): values, bytes per
+//! McapLog → LogReader and the independent Python reader (docs/mcap.md): values, bytes per
 //! sample, refusal to overwrite, and clear errors for malformed and foreign files.
 
 mod log_common;

@@ -1,5 +1,5 @@
-//! A 1-hour log at 2 kHz (7.2 M samples) streams in constant memory (SPEC §5, issue 6
-//! performance). Long: `cargo test --release --test log_large -- --ignored --nocapture`.
+//! A 1-hour log at 2 kHz (7.2 M samples) streams in constant memory (docs/mcap.md).
+//! Long: `cargo test --release --test log_large -- --ignored --nocapture`.
 
 use msmd::log::{LogMeta, LogReader, McapLog};
 use msmd::sample::Sample;

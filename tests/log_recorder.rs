@@ -1,4 +1,4 @@
-//! The recorder thread (SPEC §5, issue 3 item 4, issue 7 case 3): drains the queues,
+//! The recorder thread (docs/mcap.md): drains the queues,
 //! streams live, flushes, rotates, obeys `record`, survives write errors.
 
 mod log_common;

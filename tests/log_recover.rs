@@ -1,4 +1,4 @@
-//! Crash recovery (SPEC §5, issue 6 item 5, issue 7 case 2): files cut at random
+//! Crash recovery (docs/mcap.md): files cut at random
 //! offsets and a writer killed with SIGKILL keep every complete chunk's samples.
 
 mod log_common;

@@ -1,4 +1,4 @@
-//! Replay and re-simulation of simulated runs (issue 6 "What must hold"): replay
+//! Replay and re-simulation of simulated runs: replay
 //! metrics equal the simulator's for the same run; resim is bit-identical, across
 //! modes, mode switches, gain changes, stops and DAQ faults.
 

@@ -1,5 +1,5 @@
 //! The real `msmd` binary with the serial backend, in lockstep with the device
-//! emulator over a pseudo-terminal (issue 4): the same closed-loop result as
+//! emulator over a pseudo-terminal: the same closed-loop result as
 //! `msmctl simulate`, and a stalled device ends in the safe state within 10 ms.
 
 mod common;

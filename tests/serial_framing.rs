@@ -1,4 +1,4 @@
-//! Framing of serial protocol 1 (SPEC §6.2): CRC, COBS, the streaming decoder.
+//! Framing of serial protocol 1 (docs/daq.md, Serial protocol): CRC, COBS, the streaming decoder.
 
 use msmd::daq::serial::framing::{
     cobs_decode, cobs_encode, crc16, encode_frame, Decoder, Event, FrameError, MAX_FRAME,

@@ -1,4 +1,4 @@
-//! The serial backend (SPEC §6.2) over a real pty against the emulator: handshake
+//! The serial backend (docs/daq.md, Serial protocol) over a real pty against the emulator: handshake
 //! refusals, the closed loop against the mock rig, faults, reconnection, STOP.
 
 use std::path::PathBuf;

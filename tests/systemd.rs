@@ -1,4 +1,4 @@
-//! The systemd units of docs/service.md (issue 5): `systemd-analyze verify` passes on both,
+//! The systemd units of docs/service.md: `systemd-analyze verify` passes on both,
 //! the offline security exposure of each is 4.0 or lower ("OK"), every remaining exposure
 //! item is explained in docs/service.md, the system call filter keeps what the real-time
 //! setup needs, and the template differs from msmd.service only where it must.

@@ -1,6 +1,6 @@
 //! Frequency response of the plant from a sine-sequence run and its fit to the
-//! second-order-plus-delay G(s) = b0·e^(−sT)/(s² + a1·s + a0) of MODEL §1
-//! (issue 6 item 3; the seed's excitation: a sine sequence from 1 to 300 Hz).
+//! second-order-plus-delay G(s) = b0·e^(−sT)/(s² + a1·s + a0) of docs/control.md §1
+//! (the seed's excitation: a sine sequence from 1 to 300 Hz).
 //!
 //! - [`detect_segments`] finds the constant-frequency stretches of the input from its
 //!   upward crossings of the run's median.
@@ -155,7 +155,7 @@ pub fn detect_segments(input: &[f64], rate_hz: f64) -> Result<Vec<Segment>, FrfE
 /// The FRF at each segment: correlation over whole periods after `settle_s` (and at
 /// least two periods) into the segment, means removed, the ZOH divided out.
 /// Segments whose input component is below 1 % of the largest are skipped (an
-/// equivalent current stuck in a play-slot, MODEL §2, carries no information).
+/// equivalent current stuck in a play-slot, docs/control.md §2, carries no information).
 pub fn estimate(
     input: &[f64],
     output: &[f64],

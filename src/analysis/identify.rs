@@ -1,7 +1,7 @@
-//! KP hysteresis identification from a current-mode run (issue 6 item 3, MODEL §2).
+//! KP hysteresis identification from a current-mode run (docs/control.md §2).
 //!
 //! The run is quasi-static (the seed: a 0.1 Hz, 5 A triangle, ideally several
-//! decreasing amplitudes), so the plant G(s) of MODEL §1 acts as its DC gain κ and a
+//! decreasing amplitudes), so the plant G(s) of docs/control.md §1 acts as its DC gain κ and a
 //! lag: x(t + d) ≈ κ·H(u(t)) with d = round((T + a1/a0)·rate) samples — the dead
 //! time T plus the low-frequency group delay a1/a0 of the second-order part.
 //!
@@ -11,7 +11,7 @@
 //! aligned positions against the operators evaluated at the group's mean current from
 //! the exact operator state where the run began. Reversals always end a group, so the
 //! operator memory is carried exactly (the play is exact at every extremum). The
-//! actuator is assumed at rest (every operator retracted, MODEL §2) when the run starts.
+//! actuator is assumed at rest (every operator retracted, docs/control.md §2) when the run starts.
 //!
 //! Two fits: [`fit_operators`] — N operators (α, β, γ each; m fixed), the thresholds
 //! by a coordinate (pattern) search and the weights by NNLS at every candidate — and
@@ -301,7 +301,7 @@ impl FitError {
     }
 }
 
-/// An identified KP model, printable as the `[model]` TOML (SPEC §2).
+/// An identified KP model, printable as the `[model]` TOML (docs/config.md).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct HysteresisFit {
     pub alpha: Vec<f64>,
@@ -548,7 +548,7 @@ pub fn fit_grid(
 
 /// A synthetic current-mode run for tests and benchmarks: drive `h` (from its present
 /// state) and the plant with `current` at `rate_hz`, sample the position as the mock
-/// rig does (read, then apply: MODEL §5) and add white noise of σ = `noise_m` from
+/// rig does (read, then apply: docs/control.md §5) and add white noise of σ = `noise_m` from
 /// [`crate::model::rng::Rng`] seeded with `seed`.
 pub fn synthetic_run(
     h: &mut KpHysteresis,
@@ -570,7 +570,7 @@ pub fn synthetic_run(
         .collect()
 }
 
-/// The seed's identification excitation generalised (issue 6 item 3): one triangle
+/// The seed's identification excitation generalised: one triangle
 /// from `low` up to each amplitude in `peaks` and back, each lasting `period_s`.
 pub fn triangle_sequence(low: f64, peaks: &[f64], period_s: f64, rate_hz: f64) -> Vec<f64> {
     let n = (period_s * rate_hz).round() as usize;

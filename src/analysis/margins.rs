@@ -1,6 +1,6 @@
-//! Loop margins of MODEL §6: L(s) = g·C(s)·G(s)·F(s) with the plant's dead time,
-//! C(s) = Kp + Ki/s (MODEL §4), G(s) the plant of MODEL §1, F(s) the measurement
-//! low-pass of MODEL §4 and g a local slope ∂H/∂u of the KP hysteresis (MODEL §2).
+//! Loop margins of docs/control.md §6: L(s) = g·C(s)·G(s)·F(s) with the plant's dead time,
+//! C(s) = Kp + Ki/s (docs/control.md §4), G(s) the plant of docs/control.md §1, F(s) the measurement
+//! low-pass of docs/control.md §4 and g a local slope ∂H/∂u of the KP hysteresis (docs/control.md §2).
 //!
 //! The loop is sampled on a dense logarithmic grid up to the Nyquist frequency of
 //! the control rate, the phase unwrapped, and every gain crossover (|L| = 1) and
@@ -40,7 +40,7 @@ const GRID_POINTS: usize = 4000;
 /// Lowest frequency of the grid, rad/s.
 const OMEGA_MIN: f64 = 1e-3;
 
-/// The loop L(s)/g of MODEL §6 for the unit slope g = 1.
+/// The loop L(s)/g of docs/control.md §6 for the unit slope g = 1.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopModel {
     /// Proportional gain, A/m.
@@ -117,7 +117,7 @@ impl LoopModel {
         }
     }
 
-    /// Margins for the local slope `g` (MODEL §6).
+    /// Margins for the local slope `g` (docs/control.md §6).
     pub fn margins(&self, g: f64) -> Margins {
         self.sample().margins(g)
     }
@@ -258,7 +258,7 @@ struct PhaseCrossing {
     falling: bool,
 }
 
-/// The margins of MODEL §6 for one slope. `None`: no such crossing up to Nyquist
+/// The margins of docs/control.md §6 for one slope. `None`: no such crossing up to Nyquist
 /// (an infinite margin).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Margins {
@@ -438,7 +438,7 @@ pub fn slope_range(h: &KpHysteresis) -> (f64, f64) {
     }
 }
 
-/// What `msmctl margins` and `msmd --check-config` print (MODEL §6).
+/// What `msmctl margins` and `msmd --check-config` print (docs/control.md §6).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct MarginsReport {
     pub kp: f64,
@@ -462,7 +462,7 @@ pub struct MarginsReport {
 }
 
 /// The margins of the configured loop for g = 1 and the configured model's slope
-/// range (MODEL §6). Called by `msmd --check-config` and `msmctl margins`.
+/// range (docs/control.md §6). Called by `msmd --check-config` and `msmctl margins`.
 pub fn report(cfg: &Config) -> MarginsReport {
     let lm = LoopModel::from_config(cfg);
     let grid = lm.sample();
@@ -592,7 +592,7 @@ impl fmt::Display for MarginsReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "loop margins (MODEL §6): kp = {} A/m, ki = {} A/(m·s), filter {} Hz, delay {} ms",
+            "loop margins (docs/control.md §6): kp = {} A/m, ki = {} A/(m·s), filter {} Hz, delay {} ms",
             self.kp,
             self.ki,
             self.filter_hz,

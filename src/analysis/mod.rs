@@ -1,9 +1,9 @@
 //! From logs to insight: margins, tuning, identification, replay.
 //!
 //! - [`metrics`]: per-segment tracking metrics shared by simulate, demo and replay,
-//! - [`margins`]: gain and phase margins of the loop of MODEL §6,
-//! - [`tune`]: PI gains for target margins (issue 6 item 4),
-//! - [`identify`]: KP hysteresis from a current-mode run (issue 6 item 3),
+//! - [`margins`]: gain and phase margins of the loop of docs/control.md §6,
+//! - [`tune`]: PI gains for target margins,
+//! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
 //! - [`nnls`]: non-negative least squares used by the fits,
 //! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.

@@ -1,6 +1,6 @@
 //! Non-negative least squares min ‖A x − b‖², x ≥ 0, posed on the normal equations
 //! (Gram matrix AᵀA and vector Aᵀb) so that many rows cost nothing after
-//! accumulation. Used for the KP weights γ of issue 6 item 3 (MODEL §2).
+//! accumulation. Used for the KP weights γ of the identification (docs/control.md §2).
 //!
 //! Small problems are solved exactly by the Lawson–Hanson active-set method; large
 //! ones (a Preisach-plane grid of thousands of operators) by cyclic projected

@@ -1,13 +1,13 @@
-//! Figures of a recorded run (issue 6 item 1, `msmctl replay --plot`), drawn with
+//! Figures of a recorded run (`msmctl replay --plot`), drawn with
 //! plotters as PNG or SVG: (a) reference, position and filtered position over
 //! time, (b) the error over time, (c) the current and its parts u_ff, u_pi, (d) the
-//! current–position loop (the seed's hysteresis figure, MODEL §2).
+//! current–position loop (the seed's hysteresis figure, docs/control.md §2).
 //!
 //! [`PlotData`] decimates while streaming, in constant memory: the time series
 //! keep min/max per bucket (at least one bucket per pixel column; buckets merge
 //! pairwise when the log outgrows them, so the length need not be known in
 //! advance), the loop is a density grid over the configured current and position
-//! ranges (SPEC §2 `[control]` limits).
+//! ranges (docs/config.md `[control]` limits).
 //!
 //! Text needs a TrueType font at run time (plotters' `ab_glyph` loads no system
 //! fonts): DejaVu Sans from Debian's `fonts-dejavu-core`, or the file named by

@@ -1,4 +1,4 @@
-//! Replay of a recorded run (issue 6 item 1): the per-segment metrics of
+//! Replay of a recorded run: the per-segment metrics of
 //! [`crate::analysis::metrics`] recomputed from the samples of a log, the run's
 //! totals, CSV export of chosen [`Sample`] fields and the side-by-side comparison
 //! table of several runs (the seed's Fig. 9 for real runs).
@@ -6,7 +6,7 @@
 //! Everything streams: samples are pushed one at a time ([`Summarizer::push`],
 //! [`CsvWriter::push`]) and nothing grows with the length of the log, so a 1-hour
 //! log (7.2 M samples at 2 kHz) replays in constant memory. Samples and events are
-//! those of the MCAP log of SPEC §5; segments start where an applied reference
+//! those of the MCAP log of docs/mcap.md; segments start where an applied reference
 //! command took effect, exactly as the simulator feeds [`Metrics::segment`].
 
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
@@ -18,7 +18,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use std::io::Write;
 
-/// Totals of a whole run (SPEC §5 `flags` and `/msm/event`).
+/// Totals of a whole run (docs/mcap.md `flags` and `/msm/event`).
 #[derive(Debug, Clone, PartialEq, Default, Serialize)]
 pub struct Totals {
     /// Samples in the log.
@@ -27,7 +27,7 @@ pub struct Totals {
     pub last_seq: Option<u64>,
     /// From the first to the end of the last sample's cycle, s.
     pub duration_s: f64,
-    /// Places where `seq` jumps by more than one (SPEC §5: there should be none).
+    /// Places where `seq` jumps by more than one (docs/mcap.md: there should be none).
     pub seq_gaps: u64,
     /// Cycles missing in those gaps.
     pub missing_samples: u64,
@@ -347,7 +347,7 @@ pub fn side_by_side(
     out
 }
 
-/// A field of [`Sample`] (SPEC §5 names) for the CSV export.
+/// A field of [`Sample`] (docs/mcap.md names) for the CSV export.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Field {
     Seq,

@@ -1,14 +1,14 @@
-//! Re-simulation of a recorded run (issue 6 item 2).
+//! Re-simulation of a recorded run (docs/cli.md, `replay --resim`).
 //!
 //! [`resimulate`] feeds the log's recorded positions back through a fresh
 //! [`Controller`] built from the logged config, applying the logged commands at the
 //! cycles they took effect, in the order [`crate::rt::ControlLoop::cycle`] does
 //! (commands first, then the reading, then [`Controller::step`]), and compares the
-//! commanded current bit for bit with the log (SPEC §5 `current`, f32). The daemon
+//! commanded current bit for bit with the log (docs/mcap.md `current`, f32). The daemon
 //! hands the controller exactly the f32 it logs as `position`, so on an intact log
 //! the result is bit-identical.
 //!
-//! [`rerun`] runs the logged command timeline on the mock rig (MODEL §5) with other
+//! [`rerun`] runs the logged command timeline on the mock rig (docs/control.md §5) with other
 //! settings, on the daemon's own control loop like [`crate::sim::run`].
 
 use crate::analysis::metrics::{Metrics, SegmentMetrics};

@@ -1,6 +1,6 @@
 //! PI gains for target margins on the loop L(s) = g·C(s)·G(s)·F(s) of [`super::margins`].
 //!
-//! The PI C(s) = Kp (1 + ωi/s) (MODEL §4) is parametrized by its crossover ωc at a
+//! The PI C(s) = Kp (1 + ωi/s) (docs/control.md §4) is parametrized by its crossover ωc at a
 //! reference slope g_ref (the model's steepest slope, where the phase margin is
 //! smallest; 1 for a `nominal` tuning) and the ratio ρ = ωi/ωc of its integral
 //! corner to that crossover: Kp = 1 / (g_ref·√(1 + ρ²)·|G(jωc) F(jωc)|),
@@ -246,7 +246,7 @@ pub fn tune(cfg: &Config, target: &TuneTarget) -> Result<Tuning, TuneError> {
 }
 
 impl Tuning {
-    /// The `[control]` lines to paste into the config (SPEC §2).
+    /// The `[control]` lines to paste into the config (docs/config.md).
     pub fn toml(&self) -> String {
         format!("[control]\nkp = {:.6e}\nki = {:.6e}\n", self.kp, self.ki)
     }

@@ -1,4 +1,4 @@
-//! `msmctl`: the client of `msmd` and the offline tools (SPEC §4).
+//! `msmctl`: the client of `msmd` and the offline tools (docs/cli.md).
 
 use clap::{Parser, Subcommand};
 use msmd::cli;
@@ -20,7 +20,7 @@ enum Verb {
     Daemon(cli::daemon::DaemonVerb),
     /// Closed loop against the mock rig, as fast as the CPU allows; writes an MCAP.
     Simulate(cli::simulate::Args),
-    /// Loop margins (MODEL §6) from the config.
+    /// Loop margins (docs/control.md §6) from the config.
     Margins(cli::margins::Args),
     /// The seed paper's experiment on the mock rig: step and 1 Hz sine, pi/ff/2dof.
     Demo(cli::demo::Args),
@@ -41,7 +41,7 @@ enum Verb {
 }
 
 /// `msmctl --socket P VERB ...` is accepted as well as `msmctl VERB --socket P ...`
-/// (SPEC §4): a leading `--socket` is moved behind the verb.
+/// (docs/cli.md): a leading `--socket` is moved behind the verb.
 fn arguments() -> Vec<std::ffi::OsString> {
     let mut args: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let first = args.get(1).and_then(|a| a.to_str()).unwrap_or("");

@@ -1,5 +1,5 @@
-//! `msmctl`'s daemon verbs (SPEC §4): they speak to a running `msmd` over its
-//! socket (SPEC §3). Values in lab units (SPEC §1); the unit decides whether a
+//! `msmctl`'s daemon verbs (docs/cli.md): they speak to a running `msmd` over its
+//! socket (docs/protocol.md). Values in lab units (docs/README.md, Names and units); the unit decides whether a
 //! value is a position or a current, and it must fit the daemon's mode.
 
 use crate::cli::units::{self, Quantity};
@@ -359,7 +359,7 @@ fn daemon_mode(c: &mut Client) -> anyhow::Result<crate::control::Mode> {
         .context("the daemon's status has no valid `mode`")
 }
 
-/// Parse reference values; a unit must fit the daemon's mode (SPEC §1: positions
+/// Parse reference values; a unit must fit the daemon's mode (docs/README.md, Names and units: positions
 /// in position modes, currents in `current` mode).
 fn value_for_mode(c: &mut Client, values: &[(&str, &str)]) -> anyhow::Result<Vec<f64>> {
     let mut out = Vec::new();

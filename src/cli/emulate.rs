@@ -1,5 +1,5 @@
 //! `msmctl emulate serial`: the serial DAQ device emulator of
-//! [`crate::daq::emulator`] on a pseudo-terminal (SPEC §4, §6.2).
+//! [`crate::daq::emulator`] on a pseudo-terminal (docs/cli.md; docs/daq.md, Serial protocol).
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -1,7 +1,7 @@
-//! `msmctl experiment hysteresis|frf` (issue 6 item 3, last sentence): drive a
-//! running `msmd` over its control socket (SPEC §3) through the seed's
-//! identification excitations (MODEL §7) in `current` mode, each excitation in a
-//! log file of its own (SPEC §5), then back to 0 A and mode `off`.
+//! `msmctl experiment hysteresis|frf` (docs/cli.md): drive a
+//! running `msmd` over its control socket (docs/protocol.md) through the seed's
+//! identification excitations (docs/control.md §7) in `current` mode, each excitation in a
+//! log file of its own (docs/mcap.md), then back to 0 A and mode `off`.
 //!
 //! - `hysteresis`: for each amplitude A a triangle spanning 0..A (offset A/2,
 //!   amplitude A/2), reached by a ramp to its offset, for `msmctl identify hysteresis`.
@@ -10,9 +10,9 @@
 //!
 //! Every argument is checked before the first motion command; the daemon's limits
 //! come from its `status`. Each reference is waited for in controller time (the
-//! status `seq`, SPEC §5: t = seq / rate_hz), never the wall clock. Ctrl-C (SIGINT),
+//! status `seq`, docs/mcap.md: t = seq / rate_hz), never the wall clock. Ctrl-C (SIGINT),
 //! SIGTERM and SIGHUP, a refusal or any other failure after the first motion
-//! command send `stop` (SPEC §3: mode off, 0 A) before exiting non-zero, unless
+//! command send `stop` (docs/protocol.md: mode off, 0 A) before exiting non-zero, unless
 //! another client has taken the daemon over.
 
 use crate::cli::daemon::Connection;
@@ -101,7 +101,7 @@ pub struct FrfArgs {
     #[arg(long, default_value = "3", allow_hyphen_values = true)]
     pub settle_periods: String,
     /// Rate of the ramps to the bias and back to 0 A (default: the slope of the
-    /// seed's identification triangle, 5 A at 0.1 Hz, MODEL §7).
+    /// seed's identification triangle, 5 A at 0.1 Hz, docs/control.md §7).
     #[arg(long, default_value = "1A/s", value_name = "RATE")]
     pub ramp_rate: String,
     #[command(flatten)]
@@ -154,9 +154,9 @@ pub struct DaemonLimits {
 }
 
 impl DaemonLimits {
-    /// Read the limits off a `status` object (SPEC §3): `loop.rate_hz`, and
+    /// Read the limits off a `status` object (docs/protocol.md): `loop.rate_hz`, and
     /// `limits.current_max` if the daemon reports it, else the amplifier limit of
-    /// 5 A (SPEC §2, MODEL §4: current_max ≤ 5 A).
+    /// 5 A (docs/config.md, docs/control.md §4: current_max ≤ 5 A).
     pub fn from_status(status: &Value) -> anyhow::Result<DaemonLimits> {
         let rate_hz = status["loop"]["rate_hz"]
             .as_f64()
@@ -302,7 +302,7 @@ impl Hysteresis {
     }
 
     /// For each amplitude A: a ramp to A/2, then a triangle of offset A/2 and
-    /// amplitude A/2 (it starts at its offset going up, MODEL §7, so it spans 0..A).
+    /// amplitude A/2 (it starts at its offset going up, docs/control.md §7, so it spans 0..A).
     pub fn plan(&self) -> Plan {
         let mut steps = Vec::new();
         for &a in &self.amplitudes {
@@ -428,7 +428,7 @@ impl Frf {
     }
 
     /// A ramp to the bias, then one sine per frequency of `settle_periods +
-    /// periods` whole periods (each starts and ends at the bias, MODEL §7).
+    /// periods` whole periods (each starts and ends at the bias, docs/control.md §7).
     pub fn plan(&self) -> Plan {
         let mut steps = vec![Reference::Ramp {
             value: self.bias,
@@ -452,7 +452,7 @@ impl Frf {
 }
 
 impl Plan {
-    /// Every step as the daemon will validate it (SPEC §3), a last guard before
+    /// Every step as the daemon will validate it (docs/protocol.md), a last guard before
     /// anything moves.
     pub fn validate(&self, lim: &DaemonLimits) -> anyhow::Result<()> {
         for r in self.steps.iter().chain([&self.return_ramp()]) {
@@ -734,7 +734,7 @@ impl Run {
     }
 
     /// `log.dropped` (the recorder's losses) and `log.samples_lost` (the loop's
-    /// queue to it), SPEC §3 status.
+    /// queue to it), docs/protocol.md status.
     fn dropped(&mut self) -> anyhow::Result<(u64, u64)> {
         let s = self.status()?;
         Ok((

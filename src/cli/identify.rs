@@ -1,5 +1,5 @@
-//! `msmctl identify hysteresis|frf FILE` (SPEC §4, issue 6 item 3): KP hysteresis
-//! and plant FRF identification from a current-mode MCAP log (SPEC §5).
+//! `msmctl identify hysteresis|frf FILE` (docs/cli.md): KP hysteresis
+//! and plant FRF identification from a current-mode MCAP log (docs/mcap.md).
 //!
 //! The log is read with [`crate::log::reader::LogReader`] (complete or crashed files).
 
@@ -282,7 +282,7 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Minimal local decode of the MCAP log of SPEC §5 (`/msm/sample`, `msmd/Sample`,
+/// Minimal local decode of the MCAP log of docs/mcap.md (`/msm/sample`, `msmd/Sample`,
 /// ros1 packed little-endian) — to be replaced by `crate::log::reader::LogReader`
 /// after the merge.
 /// The current-mode part of a log.

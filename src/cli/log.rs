@@ -1,4 +1,4 @@
-//! `msmctl log`: MCAP log maintenance (SPEC §4, §5): `recover FILE [-o OUT]`, `info FILE`.
+//! `msmctl log`: MCAP log maintenance (docs/cli.md, docs/mcap.md): `recover FILE [-o OUT]`, `info FILE`.
 
 use crate::log::info::LogInfo;
 use crate::log::recover::{default_output, recover};

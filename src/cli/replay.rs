@@ -1,4 +1,4 @@
-//! `msmctl replay FILE...` (SPEC §4, issue 6 items 1–2): per-segment metrics and
+//! `msmctl replay FILE...` (docs/cli.md): per-segment metrics and
 //! run totals from MCAP logs, `--csv` export of chosen fields, `--plot` figures,
 //! `--resim` (bit-exact re-run of the controller on the logged positions) and
 //! `--config OTHER` (the logged commands on the mock rig with other settings).
@@ -131,7 +131,7 @@ pub type OpenedLog = (
     Box<dyn Iterator<Item = Result<Sample>>>,
 );
 
-/// Open an MCAP log (SPEC §5): its config (the `msmd` metadata's `config` TOML),
+/// Open an MCAP log (docs/mcap.md): its config (the `msmd` metadata's `config` TOML),
 /// its `/msm/event` events as [`LoopEvent`]s and its `/msm/sample` samples,
 /// streaming in constant memory (the iterator owns what it reads from).
 ///

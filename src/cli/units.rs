@@ -1,4 +1,4 @@
-//! Lab units on the command line (SPEC §1, §4): positions `um`, `mm`, `m` (bare =
+//! Lab units on the command line (docs/README.md, Names and units; docs/cli.md): positions `um`, `mm`, `m` (bare =
 //! metres), currents `mA`, `A`, frequencies `Hz`/`kHz`, durations `ms`/`s`, rates
 //! `um/s`, `mm/s`, `m/s`, `A/s`. And references as `KIND:key=value,...`.
 
@@ -120,7 +120,7 @@ pub struct Segment {
     pub duration: Option<f64>,
 }
 
-/// `KIND:key=value,...` (SPEC §4), e.g. `sine:offset=200um,amplitude=150um,frequency=1Hz,for=5s`.
+/// `KIND:key=value,...` (docs/cli.md), e.g. `sine:offset=200um,amplitude=150um,frequency=1Hz,for=5s`.
 pub fn parse_reference(text: &str) -> Result<Segment, String> {
     let (kind, rest) = text.split_once(':').unwrap_or((text, ""));
     let mut pairs: Vec<(String, String)> = Vec::new();

@@ -1,4 +1,4 @@
-//! Commands in their socket form (SPEC §3): `{"cmd": "step", "value": 2e-4}`. One
+//! Commands in their socket form (docs/protocol.md): `{"cmd": "step", "value": 2e-4}`. One
 //! parser for the socket, the event log and the replay.
 
 use super::controller::CommandError;

@@ -74,7 +74,7 @@ impl Limits {
     }
 }
 
-/// Why a command was refused; maps onto the socket's error codes (SPEC §3).
+/// Why a command was refused; maps onto the socket's error codes (docs/protocol.md).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CommandError {
     #[error("{0}")]

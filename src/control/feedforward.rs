@@ -1,4 +1,4 @@
-//! Inversion-free feedforward (MODEL §3, seed §2.3):
+//! Inversion-free feedforward (docs/control.md §3, seed §2.3):
 //!
 //! ```text
 //! u̇ = K (y*_H − H(u)),   y*_H = x*/κ,   u ∈ [0, u_max]

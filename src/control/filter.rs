@@ -1,10 +1,10 @@
-//! The measurement low-pass F(s) = (μ s + 1)^-2, μ = 1/(2π f_c) (MODEL §4), discretized
+//! The measurement low-pass F(s) = (μ s + 1)^-2, μ = 1/(2π f_c) (docs/control.md §4), discretized
 //! exactly (ZOH). Used on the measured position and, with `filter_reference`, on the
 //! reference too.
 
 use crate::model::lti::{DiscreteSecondOrder, SecondOrder};
 
-/// The measurement filter F of MODEL §4 in discrete form: the filtered value after
+/// The measurement filter F of docs/control.md §4 in discrete form: the filtered value after
 /// holding the sample `x_k` for one period, so the newest sample counts at once.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LowPass {

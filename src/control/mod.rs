@@ -17,7 +17,7 @@ pub use reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerat
 
 use serde::{Deserialize, Serialize};
 
-/// Operating modes (SPEC §1). The numeric values are the MCAP's `MODE_*` constants.
+/// Operating modes (docs/README.md, Names and units). The numeric values are the MCAP's `MODE_*` constants.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Mode {
     /// 0 A.
@@ -99,7 +99,7 @@ pub enum Command {
     Stop,
 }
 
-/// Per-sample flags of the MCAP `flags` field (SPEC §5).
+/// Per-sample flags of the MCAP `flags` field (docs/mcap.md).
 pub mod flags {
     pub const SATURATED: u8 = 1 << 0;
     pub const OVERRUN: u8 = 1 << 1;

@@ -1,4 +1,4 @@
-//! The PI feedback C(s) = Kp + Ki/s (MODEL §4) with conditional-integration
+//! The PI feedback C(s) = Kp + Ki/s (docs/control.md §4) with conditional-integration
 //! anti-windup and bumpless transfer.
 
 /// Discrete PI: u_k = Kp·e_k + I_k, I_k = I_{k−1} + Ki·Ts·e_k (backward Euler), the

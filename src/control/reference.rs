@@ -1,11 +1,11 @@
-//! Reference generators (MODEL §7): step, ramp, sine, triangle, chirp and hold.
+//! Reference generators (docs/control.md §7): step, ramp, sine, triangle, chirp and hold.
 //! Time is `(seq − seq_set)·Ts` from the cycle the reference was set; periodic
 //! references start at phase 0; a finite one holds its last value when it ends.
 
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
-/// A reference as commanded (SPEC §3), SI units: m in position modes, A in `current`.
+/// A reference as commanded (docs/protocol.md), SI units: m in position modes, A in `current`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Reference {

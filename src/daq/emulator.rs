@@ -1,9 +1,9 @@
-//! A serial DAQ device emulator (SPEC §6.2, device side of protocol 1) on a
-//! pseudo-terminal: the mock rig of MODEL §5 behind the ADC/DAC quantization of
+//! A serial DAQ device emulator (docs/daq.md, Serial protocol, device side of protocol 1) on a
+//! pseudo-terminal: the mock rig of docs/control.md §5 behind the ADC/DAC quantization of
 //! `[daq.serial]`, streaming on its own timer or in lockstep, with faults on request.
 //! `msmctl emulate serial` runs it; tests run it in a thread ([`Emulator::spawn`]).
 //!
-//! Device timing as SPEC §6.2 states it: sample k is taken, sent, and the DAC value
+//! Device timing as docs/daq.md, Serial protocol states it: sample k is taken, sent, and the DAC value
 //! in force during the period after it is the one commanded for sample k − 1, so the
 //! loop sees one sample more dead time than the mock backend.
 

@@ -1,4 +1,4 @@
-//! The Linux Industrial I/O backend over sysfs (SPEC §6.1), host-clocked.
+//! The Linux Industrial I/O backend over sysfs (docs/daq.md, IIO), host-clocked.
 //!
 //! Start-up opens `in_<ch>_raw` and `out_<ch>_raw` once and reads the scales and
 //! offsets; each cycle is one `pread` and one `pwrite` at offset 0 through fixed
@@ -42,7 +42,7 @@ struct Open {
     _claim: File,
 }
 
-/// SPEC §6.1. Build with [`IioDaq::new`], then [`Daq::start`].
+/// docs/daq.md, IIO. Build with [`IioDaq::new`], then [`Daq::start`].
 pub struct IioDaq {
     cfg: IioConfig,
     rate_hz: f64,
@@ -121,7 +121,7 @@ fn find_attr(device: &Path, dir: &str, channel: &str, attr: &str) -> Option<Path
     shared.exists().then_some(shared)
 }
 
-/// Scale (required) and offset (optional, 0) of one channel, SPEC §6.1.
+/// Scale (required) and offset (optional, 0) of one channel, docs/daq.md, IIO.
 pub fn channel_scale(device: &Path, dir: &str, channel: &str) -> Result<ChannelScale, DaqError> {
     let scale_path = find_attr(device, dir, channel, "scale").ok_or_else(|| {
         DaqError(format!(

@@ -1,4 +1,4 @@
-//! The mock backend: the mock rig of MODEL §5, host-clocked, in real time.
+//! The mock backend: the mock rig of docs/control.md §5, host-clocked, in real time.
 
 use super::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
 use crate::config::Config;

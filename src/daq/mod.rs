@@ -1,4 +1,4 @@
-//! DAQ driver trait (SPEC §6) and its backends. Small and orthogonal: open in
+//! DAQ driver trait (docs/daq.md) and its backends. Small and orthogonal: open in
 //! [`Daq::start`], one [`Daq::read`] and one [`Daq::write`] per cycle, a safe state,
 //! a stop. No method called per cycle may allocate, log or lock.
 
@@ -127,7 +127,7 @@ pub struct EmergencyZero {
 }
 
 /// The backend `cfg.daq.backend` names, built but not started: the caller calls
-/// [`Daq::start`] once, then [`Daq::read`] / [`Daq::write`] per cycle (SPEC §6).
+/// [`Daq::start`] once, then [`Daq::read`] / [`Daq::write`] per cycle (docs/daq.md).
 pub fn open(cfg: &Config) -> Result<Box<dyn Daq>, DaqError> {
     Ok(match cfg.daq.backend {
         Backend::Mock => Box::new(mock::MockDaq::new(cfg)),

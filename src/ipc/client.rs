@@ -1,4 +1,4 @@
-//! The blocking JSON-lines client of the control socket (SPEC §3), used by `msmctl`
+//! The blocking JSON-lines client of the control socket (docs/protocol.md), used by `msmctl`
 //! and the experiment verbs.
 
 use super::protocol::{parse_sample, ErrorCode};
@@ -10,7 +10,7 @@ use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// Environment variable overriding the socket path (SPEC §4).
+/// Environment variable overriding the socket path (docs/cli.md).
 pub const SOCKET_ENV: &str = "MSMD_SOCKET";
 
 #[derive(Debug, thiserror::Error)]
@@ -45,7 +45,7 @@ impl ClientError {
 
 /// The socket to talk to: `flag` (`--socket` or `MSMD_SOCKET`), else
 /// `socket.path` of `/etc/msmd/msmd.toml` if it exists and loads, else the built-in
-/// default `/run/msmd/msmd.sock` (SPEC §4).
+/// default `/run/msmd/msmd.sock` (docs/cli.md).
 pub fn socket_path(flag: Option<&Path>) -> PathBuf {
     if let Some(p) = flag {
         return p.to_path_buf();

@@ -1,4 +1,4 @@
-//! The control socket (SPEC §3): JSON lines over a Unix stream socket — the wire
+//! The control socket (docs/protocol.md): JSON lines over a Unix stream socket — the wire
 //! format ([`protocol`]), the daemon's server ([`server`]), the blocking client
 //! `msmctl` uses ([`client`]) and the peer rules ([`peer`]).
 

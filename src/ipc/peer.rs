@@ -1,5 +1,5 @@
 //! Who is on the other end of a connection (SO_PEERCRED) and what they may do
-//! (issue 5 item 2): members of `socket.readonly_group` get `status` and `subscribe`
+//! (docs/protocol.md): members of `socket.readonly_group` get `status` and `subscribe`
 //! only, unless they are root or the daemon's own user.
 
 use crate::config::SocketConfig;
@@ -68,7 +68,7 @@ pub enum Access {
     ReadOnly,
 }
 
-/// The socket's access rule (issue 5 item 2).
+/// The socket's access rule (docs/service.md, "Permissions").
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct AccessPolicy {
     /// `socket.readonly_group` resolved; `None` = everyone who can connect gets

@@ -1,4 +1,4 @@
-//! The wire format of the control socket (SPEC §3): error codes, response objects,
+//! The wire format of the control socket (docs/protocol.md): error codes, response objects,
 //! the `{"sample":{...}}` stream line, and the bounded line reader.
 
 use crate::control::{CommandError, Mode};
@@ -8,10 +8,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Map, Number, Value};
 use tokio::io::{AsyncBufRead, AsyncBufReadExt};
 
-/// Longest request line accepted, bytes without the newline (SPEC §3: at most 64 KiB).
+/// Longest request line accepted, bytes without the newline (docs/protocol.md: at most 64 KiB).
 pub const MAX_LINE: usize = 64 * 1024;
 
-/// The error codes of SPEC §3.
+/// The error codes of docs/protocol.md.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ErrorCode {
     ParseError,
@@ -76,7 +76,7 @@ impl Refusal {
 
 impl From<CommandError> for Refusal {
     /// `Invalid` → `invalid_argument`, `OutOfRange` → `out_of_range`,
-    /// `NotAllowed` → `not_allowed` (SPEC §3).
+    /// `NotAllowed` → `not_allowed` (docs/protocol.md).
     fn from(e: CommandError) -> Self {
         match e {
             CommandError::Invalid(m) => Refusal::new(ErrorCode::InvalidArgument, m),
@@ -186,7 +186,7 @@ impl<'de> Visitor<'de> for UniqueVisitor {
     }
 }
 
-/// `{"ok":true, ...fields}` with the request's `id` echoed (SPEC §3).
+/// `{"ok":true, ...fields}` with the request's `id` echoed (docs/protocol.md).
 pub fn ok_response(id: Option<&Value>, fields: Map<String, Value>) -> Value {
     let mut out = Map::new();
     out.insert("ok".into(), Value::Bool(true));
@@ -197,7 +197,7 @@ pub fn ok_response(id: Option<&Value>, fields: Map<String, Value>) -> Value {
     Value::Object(out)
 }
 
-/// `{"ok":false,"error":{"code":C,"message":M}}` with the request's `id` echoed (SPEC §3).
+/// `{"ok":false,"error":{"code":C,"message":M}}` with the request's `id` echoed (docs/protocol.md).
 pub fn error_response(id: Option<&Value>, refusal: &Refusal) -> Value {
     let mut out = Map::new();
     out.insert("ok".into(), Value::Bool(false));
@@ -211,7 +211,7 @@ pub fn error_response(id: Option<&Value>, refusal: &Refusal) -> Value {
     Value::Object(out)
 }
 
-/// One sample as streamed by `subscribe` (SPEC §3): every [`Sample`] field by name,
+/// One sample as streamed by `subscribe` (docs/protocol.md): every [`Sample`] field by name,
 /// `mode` as its name. Serialized straight to text so `f32`s print in their
 /// shortest form.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

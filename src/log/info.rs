@@ -1,4 +1,4 @@
-//! `msmctl log info` (SPEC §4, issue 6 item 5): what a log holds, in one streaming pass.
+//! `msmctl log info` (docs/cli.md): what a log holds, in one streaming pass.
 
 use super::reader::{Cut, LogReader};
 use super::schema::parse_event;

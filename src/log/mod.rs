@@ -1,4 +1,4 @@
-//! The MCAP log of SPEC §5: the recorder, the reader, recovery.
+//! The MCAP log of docs/mcap.md: the recorder, the reader, recovery.
 //!
 //! [`schema`] holds the message formats, [`writer::McapLog`] writes a file,
 //! [`recorder`] is the daemon's recorder thread, [`reader::LogReader`] streams a file
@@ -22,7 +22,7 @@ pub use writer::{LogSummary, McapLog};
 
 use std::path::{Path, PathBuf};
 
-/// What the `msmd` metadata record holds (SPEC §5).
+/// What the `msmd` metadata record holds (docs/mcap.md).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LogMeta {
     /// The effective config as TOML text (key `config`).
@@ -107,7 +107,7 @@ impl LogError {
 /// Result of the log module.
 pub type Result<T> = std::result::Result<T, LogError>;
 
-/// `record {action}` of SPEC §3.
+/// `record {action}` of docs/protocol.md.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RecordAction {
     Start,

@@ -1,4 +1,4 @@
-//! [`LogReader`]: streams an msmd MCAP log (SPEC §5) chunk by chunk in constant memory.
+//! [`LogReader`]: streams an msmd MCAP log (docs/mcap.md) chunk by chunk in constant memory.
 //! A finished file and an unfinished (crashed) one read the same way: sequentially, up to
 //! the last complete chunk.
 
@@ -137,7 +137,7 @@ impl LogReader {
                                     {
                                         wrong = Some(
                                             "its msmd/Sample schema has other fields than this \
-                                             version's (SPEC §5)"
+                                             version's (docs/mcap.md)"
                                                 .into(),
                                         );
                                     } else {

@@ -1,4 +1,4 @@
-//! The daemon's recorder thread (SPEC §5, issue 3 item 4): drains the control thread's
+//! The daemon's recorder thread (docs/mcap.md): drains the control thread's
 //! sample and event queues, feeds the live stream, and writes the MCAP log with
 //! flushes every `log.flush_ms` and rotation past `log.rotate_mb`.
 //!

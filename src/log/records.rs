@@ -1,4 +1,4 @@
-//! Sequential, chunk-at-a-time reading of an MCAP file (SPEC §5), finished or not.
+//! Sequential, chunk-at-a-time reading of an MCAP file (docs/mcap.md), finished or not.
 //!
 //! Records are read by their own framing (opcode, u64 length, body), so the scanner
 //! always knows the byte offset it has reached and stops cleanly at the first record

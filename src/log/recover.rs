@@ -1,4 +1,4 @@
-//! `msmctl log recover` (SPEC §4, §5): copy every complete chunk of an unfinished log
+//! `msmctl log recover` (docs/cli.md, docs/mcap.md): copy every complete chunk of an unfinished log
 //! into a new, complete MCAP with summary. The input is only read.
 
 use super::reader::{Cut, Kind, LogReader, Walk};

@@ -1,13 +1,13 @@
-//! The message formats of the MCAP log (SPEC §5): the `msmd/Sample` ros1msg schema and
+//! The message formats of the MCAP log (docs/mcap.md): the `msmd/Sample` ros1msg schema and
 //! its packed little-endian encoding, and the `foxglove.Log` JSON events on `/msm/event`.
 
 use crate::control::Command;
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use serde_json::{json, Map, Value};
 
-/// Topic of the per-cycle samples (SPEC §5).
+/// Topic of the per-cycle samples (docs/mcap.md).
 pub const SAMPLE_TOPIC: &str = "/msm/sample";
-/// Topic of the loop and daemon events (SPEC §5).
+/// Topic of the loop and daemon events (docs/mcap.md).
 pub const EVENT_TOPIC: &str = "/msm/event";
 /// Schema name of [`SAMPLE_TOPIC`].
 pub const SAMPLE_SCHEMA_NAME: &str = "msmd/Sample";
@@ -21,12 +21,12 @@ pub const EVENT_SCHEMA_NAME: &str = "foxglove.Log";
 pub const EVENT_SCHEMA_ENCODING: &str = "jsonschema";
 /// Message encoding of [`EVENT_TOPIC`].
 pub const EVENT_MESSAGE_ENCODING: &str = "json";
-/// Name of the metadata record holding [`crate::log::LogMeta`] (SPEC §5).
+/// Name of the metadata record holding [`crate::log::LogMeta`] (docs/mcap.md).
 pub const METADATA_NAME: &str = "msmd";
 /// `name` of every event (the foxglove.Log field).
 pub const EVENT_NAME: &str = "msmd";
 
-/// The ros1msg definition of `msmd/Sample`, verbatim from SPEC §5.
+/// The ros1msg definition of `msmd/Sample`, verbatim from docs/mcap.md.
 pub const SAMPLE_SCHEMA: &str = "\
 uint8 MODE_OFF=0
 uint8 MODE_CURRENT=1
@@ -49,7 +49,7 @@ float32 cycle_time_us
 ";
 
 /// The JSON schema of `foxglove.Log`, with msmd's extra fields (`seq`, `event`, `command`)
-/// at the end (SPEC §5).
+/// at the end (docs/mcap.md).
 pub const EVENT_SCHEMA: &str = r#"{"title":"foxglove.Log","description":"A log message","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}},"description":"Timestamp of the log message"},"level":{"title":"foxglove.LogLevel","description":"Log level","oneOf":[{"title":"UNKNOWN","const":0},{"title":"DEBUG","const":1},{"title":"INFO","const":2},{"title":"WARNING","const":3},{"title":"ERROR","const":4},{"title":"FATAL","const":5}]},"message":{"type":"string","description":"Log message"},"name":{"type":"string","description":"Process or node name"},"file":{"type":"string","description":"Filename"},"line":{"type":"integer","minimum":0,"description":"Line number in the file"},"seq":{"type":"integer","minimum":0,"description":"msmd: control cycle of the event"},"event":{"type":"string","description":"msmd: event kind"},"command":{"type":"object","description":"msmd: the command, as its socket request"}}}"#;
 
 /// Size of one encoded [`Sample`] payload, bytes.
@@ -83,7 +83,7 @@ impl Level {
 #[error("an msmd/Sample payload is {SAMPLE_LEN} bytes, this one is {0}")]
 pub struct DecodeError(pub usize);
 
-/// Append `s` to `out` in the field order of SPEC §5, packed little-endian
+/// Append `s` to `out` in the field order of docs/mcap.md, packed little-endian
 /// (`log_time_ns` is the message's log time, not part of the payload).
 #[inline]
 pub fn encode(s: &Sample, out: &mut Vec<u8>) {
@@ -208,7 +208,7 @@ fn base(level: Level, message: String, log_time_ns: u64) -> Fields {
     ]
 }
 
-/// The fields of a loop event's foxglove.Log JSON (SPEC §5), in order: the foxglove
+/// The fields of a loop event's foxglove.Log JSON (docs/mcap.md), in order: the foxglove
 /// fields, then `seq`, `event` and the event's own fields (`command` as its socket
 /// request for Applied/Dropped), enough for [`parse_event`] to rebuild it exactly.
 pub fn event_fields(ev: &LoopEvent, log_time_ns: u64) -> Fields {

@@ -1,4 +1,4 @@
-//! [`McapLog`]: one MCAP file of SPEC §5, written synchronously (by `msmctl simulate`
+//! [`McapLog`]: one MCAP file of docs/mcap.md, written synchronously (by `msmctl simulate`
 //! directly and by the daemon's recorder thread).
 //!
 //! Chunks are built in memory and reach the file whole (zstd, single-threaded), so a
@@ -110,7 +110,7 @@ impl<W: Write + Seek> Seek for Counting<W> {
 
 type Inner = mcap::Writer<Counting<BufWriter<File>>>;
 
-/// One MCAP log file being written (SPEC §5).
+/// One MCAP log file being written (docs/mcap.md).
 pub struct McapLog {
     writer: Inner,
     path: PathBuf,

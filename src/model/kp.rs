@@ -1,4 +1,4 @@
-//! Krasnoselskii–Pokrovskii hysteresis of N elementary operators (MODEL §2).
+//! Krasnoselskii–Pokrovskii hysteresis of N elementary operators (docs/control.md §2).
 //!
 //! Each operator is a play of width `w_n` on the shifted input `v = u + δ_n`, its
 //! state clamped to `±m_n`, weighted by `γ_n`:
@@ -48,7 +48,7 @@ impl KpOperator {
         -self.delta - self.half_width
     }
 
-    /// The play followed by the state clamp, from state `p` for input `u` (MODEL §2).
+    /// The play followed by the state clamp, from state `p` for input `u` (docs/control.md §2).
     #[inline(always)]
     pub fn next_state(&self, p: f64, u: f64) -> f64 {
         let v = u + self.delta;

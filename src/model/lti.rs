@@ -1,5 +1,5 @@
 //! Second-order linear blocks b0/(s² + a1·s + a0) and their exact zero-order-hold
-//! discretization (MODEL §1 for G, §4 for F), plus a whole-sample delay line.
+//! discretization (docs/control.md §1 for G, §4 for F), plus a whole-sample delay line.
 
 use std::f64::consts::PI;
 
@@ -12,7 +12,7 @@ pub struct SecondOrder {
 }
 
 impl SecondOrder {
-    /// F(s) = (μ s + 1)^-2 with μ = 1/(2π f_c) (MODEL §4).
+    /// F(s) = (μ s + 1)^-2 with μ = 1/(2π f_c) (docs/control.md §4).
     pub fn low_pass(corner_hz: f64) -> Self {
         let mu = 1.0 / (2.0 * PI * corner_hz);
         Self {

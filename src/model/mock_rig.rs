@@ -1,4 +1,4 @@
-//! The mock rig of MODEL §5: what the mock DAQ backend and the simulator drive.
+//! The mock rig of docs/control.md §5: what the mock DAQ backend and the simulator drive.
 //!
 //! Deliberately not the controller's model: a denser KP (tens of operators spread
 //! around the model's table, steeper and shallower flanks), a gain error, seeded

@@ -1,4 +1,4 @@
-//! The plant G(s) = b0·e^(−sT) / (s² + a1·s + a0) after the hysteresis (MODEL §1),
+//! The plant G(s) = b0·e^(−sT) / (s² + a1·s + a0) after the hysteresis (docs/control.md §1),
 //! discretized exactly (ZOH) with the dead time as whole samples, round(T/Ts).
 
 use super::lti::{DelayLine, DiscreteSecondOrder, SecondOrder};

@@ -8,7 +8,7 @@ use crate::sample::Sample;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, AtomicU8, Ordering::*};
 use std::sync::{Mutex, OnceLock};
 
-/// What the real-time setup achieved (SPEC §3 `status.realtime`).
+/// What the real-time setup achieved (docs/protocol.md `status.realtime`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct RealtimeInfo {
     pub fifo: bool,

@@ -1,4 +1,4 @@
-//! The device-clocked serial backend (SPEC §6.2): HELLO/HELLO_ACK check, START, one
+//! The device-clocked serial backend (docs/daq.md, Serial protocol): HELLO/HELLO_ACK check, START, one
 //! COMMAND per SAMPLE, counters, reconnection, STOP on exit.
 //!
 //! The port is opened and configured with the `serialport` crate; the per-cycle path
@@ -56,7 +56,7 @@ pub struct DeviceInfo {
     pub dac_bits: u8,
 }
 
-/// SPEC §6.2 host side. Build with [`SerialDaq::new`], then [`Daq::start`].
+/// docs/daq.md, Serial protocol host side. Build with [`SerialDaq::new`], then [`Daq::start`].
 pub struct SerialDaq {
     cfg: SerialConfig,
     rate_hz: f64,
@@ -122,7 +122,7 @@ impl SerialDaq {
     }
 
     /// DAC code for `current` (A): `clamp(round(current / current_scale) −
-    /// current_offset, 0, 2^dac_bits − 1)` (SPEC §6.2); not-a-number commands 0 A.
+    /// current_offset, 0, 2^dac_bits − 1)` (docs/daq.md, Serial protocol); not-a-number commands 0 A.
     pub fn dac_code(&self, current: f64) -> u16 {
         let current = if current.is_finite() { current } else { 0.0 };
         let code = (current / self.cfg.current_scale).round() - self.cfg.current_offset;

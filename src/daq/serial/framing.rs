@@ -1,11 +1,11 @@
-//! Framing of serial protocol 1 (SPEC §6.2): `COBS(payload || crc16) || 0x00`, crc16 =
+//! Framing of serial protocol 1 (docs/daq.md, Serial protocol): `COBS(payload || crc16) || 0x00`, crc16 =
 //! CRC-16/CCITT-FALSE over the payload, appended little-endian; payload at most 64 bytes.
 //!
 //! Everything here works in caller-provided or fixed-size buffers: no allocation.
 
 use crc::{Crc, CRC_16_IBM_3740};
 
-/// Largest payload of a frame, bytes (SPEC §6.2).
+/// Largest payload of a frame, bytes (docs/daq.md, Serial protocol).
 pub const MAX_PAYLOAD: usize = 64;
 /// Payload plus its CRC.
 pub const MAX_BODY: usize = MAX_PAYLOAD + 2;
@@ -18,7 +18,7 @@ pub const MAX_FRAME: usize = MAX_ENCODED + 1;
 /// CRC catalogue calls CRC-16/IBM-3740.
 pub const CRC16: Crc<u16> = Crc::<u16>::new(&CRC_16_IBM_3740);
 
-/// CRC-16/CCITT-FALSE of `data` (SPEC §6.2; check value of "123456789" is 0x29B1).
+/// CRC-16/CCITT-FALSE of `data` (docs/daq.md, Serial protocol; check value of "123456789" is 0x29B1).
 pub fn crc16(data: &[u8]) -> u16 {
     CRC16.checksum(data)
 }

@@ -1,4 +1,4 @@
-//! The serial DAQ link, protocol 1 (SPEC §6.2): framing, messages, the host backend.
+//! The serial DAQ link, protocol 1 (docs/daq.md, Serial protocol): framing, messages, the host backend.
 
 pub mod backend;
 pub mod framing;

@@ -1,4 +1,4 @@
-//! Messages of serial protocol 1 (SPEC §6.2): the payloads inside the frames of
+//! Messages of serial protocol 1 (docs/daq.md, Serial protocol): the payloads inside the frames of
 //! [`super::framing`]. All integers little-endian. Encoding writes into a caller's
 //! buffer and parsing borrows from it: no allocation.
 
@@ -15,7 +15,7 @@ pub const HELLO_ACK: u8 = 0x81;
 pub const STOP_ACK: u8 = 0x83;
 pub const SAMPLE: u8 = 0x84;
 
-/// SAMPLE status bits (SPEC §6.2).
+/// SAMPLE status bits (docs/daq.md, Serial protocol).
 pub mod status {
     /// No valid COMMAND for the device's watchdog time; DAC forced to 0.
     pub const WATCHDOG: u8 = 1 << 0;
