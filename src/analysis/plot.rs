@@ -1,40 +1,49 @@
-//! Figures of a recorded run (issue 6 item 1, `msmctl replay --plot`), drawn with
-//! plotters as PNG or SVG: (a) reference, position and filtered position over
-//! time, (b) the error over time, (c) the current and its parts u_ff, u_pi, (d) the
-//! current–position loop (the seed's hysteresis figure, MODEL §2).
+//! Figures of a recorded run (`msmctl replay --plot`), drawn with plotters as PNG or
+//! SVG (chosen by the file's extension) and laid out for a paper:
 //!
-//! [`PlotData`] decimates while streaming, in constant memory: the time series
-//! keep min/max per bucket (at least one bucket per pixel column; buckets merge
-//! pairwise when the log outgrows them, so the length need not be known in
-//! advance), the loop is a density grid over the configured current and position
-//! ranges (SPEC §2 `[control]` limits).
+//! - (a) the reference, the measured and the filtered position over time;
+//! - (b) the tracking error on a robust range — the 1st to 99th percentile of the
+//!   error once each segment has settled, widened by half that span — so the
+//!   steady error fills the panel; what lies beyond (the start-up transient) is
+//!   clipped at the panel's edge and marked with a triangle and its peak value;
+//! - (c) the current and its parts u_ff and u_pi;
+//! - (d) the current–position loop (the hysteresis figure) as a line of the
+//!   filtered position, one colour per segment, on axes fitted to the data.
 //!
-//! Text needs a TrueType font at run time (plotters' `ab_glyph` loads no system
-//! fonts): DejaVu Sans from Debian's `fonts-dejavu-core`, or the file named by
-//! [`FONT_ENV`].
+//! The segments — where a reference took effect or the mode changed, from the
+//! log's events exactly as `replay` numbers them in its table — are shaded across
+//! (a)–(c) by mode and labelled in a strip above (a) with their number, mode and
+//! reference. Every legend sits outside the plotting areas: in each panel's
+//! caption row, and below (d) for the segments. A window ([`PlotOptions::from`],
+//! [`PlotOptions::to`] or [`PlotOptions::segment`]) keeps only part of the log.
+//!
+//! [`PlotData`] decimates while streaming, in memory bounded whatever the length
+//! of the log: the time series keep min/max per bucket (at least one bucket per
+//! pixel column; buckets merge pairwise when the log outgrows them), the loop
+//! keeps points that moved at least a fraction of the axes (the fraction doubles
+//! when the points outgrow their cap), the error's percentiles come from a
+//! fixed histogram. Only the segment list grows, with the log's events.
+//!
+//! Text is drawn in DejaVu Sans, embedded through the `dejavu` crate (it has the
+//! µ, − and · glyphs the labels use), so no system font is needed; [`FONT_ENV`]
+//! names another TTF/OTF file to use instead.
 
 use crate::config::Config;
-use crate::control::Mode;
-use crate::sample::Sample;
+use crate::control::{Command, Mode, Reference};
+use crate::log::schema::event_seq;
+use crate::sample::{LoopEvent, Sample};
 use anyhow::{anyhow, bail, Context, Result};
+use plotters::coord::ranged1d::{BoldPoints, Ranged};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use std::path::{Path, PathBuf};
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use std::path::Path;
 use std::sync::OnceLock;
 
-/// Environment variable naming a TTF/OTF file to draw the text with.
+/// Environment variable naming a TTF/OTF file to draw the text with instead of
+/// the embedded DejaVu Sans.
 pub const FONT_ENV: &str = "MSMD_PLOT_FONT";
-
-/// Where DejaVu Sans is looked for (Debian/Ubuntu `fonts-dejavu-core`, Arch, Fedora).
-pub const FONT_PATHS: [&str; 3] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
-];
-
-/// Cells of the current–position density grid.
-const GRID_W: usize = 320;
-const GRID_H: usize = 240;
 
 /// Series kept per bucket.
 const N: usize = 9;
@@ -47,6 +56,19 @@ const U_FF: usize = 5;
 const U_PI: usize = 6;
 const CURRENT: usize = 7;
 const CURRENT_REFERENCE: usize = 8;
+
+/// Bins of the error histogram behind the robust error range.
+const HIST_BINS: usize = 8192;
+
+/// Most points the loop line keeps before it thins itself.
+const LOOP_CAP: usize = 40_000;
+
+/// First decimation step of the loop line, as a fraction of the configured
+/// current and position spans (well under a pixel of the panel).
+const LOOP_STEP: f32 = 1.0 / 2000.0;
+
+/// Segments listed under the loop panel; more are summarised in one line.
+const LEGEND_SEGMENTS: usize = 8;
 
 #[derive(Debug, Clone, Copy)]
 struct Bucket {
@@ -91,27 +113,421 @@ impl Bucket {
     }
 }
 
+/// Which part of the log a figure shows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Window {
+    All,
+    /// Log time, s, both ends included.
+    Time(Option<f64>, Option<f64>),
+    /// Segment number, from 1.
+    Segment(usize),
+}
+
+/// A stretch of the log with one mode and one reference: shaded and labelled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Band {
+    t0: f64,
+    t1: f64,
+    mode: u8,
+    /// The segment's number as `replay` prints it (none before the first reference).
+    segment: Option<usize>,
+    reference: Option<Reference>,
+}
+
+impl Band {
+    fn label(&self) -> String {
+        let mode = mode_name(self.mode);
+        match (self.segment, self.reference) {
+            (Some(n), Some(r)) if Mode::from_u8(self.mode) != Some(Mode::Off) => {
+                format!("{n} {mode}: {}", reference_label(&r, self.mode))
+            }
+            (Some(n), _) => format!("{n} {mode}"),
+            (None, _) => mode.to_string(),
+        }
+    }
+
+    fn short_label(&self) -> String {
+        match self.segment {
+            Some(n) => n.to_string(),
+            None => mode_name(self.mode).to_string(),
+        }
+    }
+}
+
+fn mode_name(mode: u8) -> String {
+    Mode::from_u8(mode).map_or_else(|| format!("mode {mode}"), |m| m.as_str().to_string())
+}
+
+/// A number for a label: at most 4 significant digits, no trailing zeros.
+fn num(v: f64) -> String {
+    significant(v, 4)
+}
+
+/// `v` with at most `digits` significant digits (whole numbers keep all theirs),
+/// no trailing zeros, a true minus sign.
+fn significant(v: f64, digits: i32) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return if v.is_finite() {
+            "0".into()
+        } else {
+            v.to_string()
+        };
+    }
+    let digits = (digits - 1 - v.abs().log10().floor() as i32).clamp(0, 9) as usize;
+    let s = format!("{v:.digits$}");
+    let s = if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    };
+    s.replace('-', "\u{2212}")
+}
+
+/// The reference in the units of the mode it ran in: µm in position modes, A in
+/// current mode.
+fn reference_label(r: &Reference, mode: u8) -> String {
+    let position = Mode::from_u8(mode).is_some_and(Mode::is_position);
+    let (k, unit) = if position { (1e6, "µm") } else { (1.0, "A") };
+    let v = |x: f64| num(x * k);
+    let cycles = |c: Option<f64>| {
+        c.map(|c| format!(", {} cycles", num(c)))
+            .unwrap_or_default()
+    };
+    match *r {
+        Reference::Step { value } => format!("step {} {unit}", v(value)),
+        Reference::Ramp { value, rate } => {
+            format!("ramp to {} {unit} at {} {unit}/s", v(value), v(rate))
+        }
+        Reference::Sine {
+            offset,
+            amplitude,
+            frequency,
+            cycles: c,
+        } => format!(
+            "sine {} ± {} {unit}, {} Hz{}",
+            v(offset),
+            v(amplitude),
+            num(frequency),
+            cycles(c)
+        ),
+        Reference::Triangle {
+            offset,
+            amplitude,
+            frequency,
+            cycles: c,
+        } => format!(
+            "triangle {} ± {} {unit}, {} Hz{}",
+            v(offset),
+            v(amplitude),
+            num(frequency),
+            cycles(c)
+        ),
+        Reference::Chirp {
+            offset,
+            amplitude,
+            f0,
+            f1,
+            duration,
+        } => format!(
+            "chirp {} ± {} {unit}, {}–{} Hz in {} s",
+            v(offset),
+            v(amplitude),
+            num(f0),
+            num(f1),
+            num(duration)
+        ),
+        Reference::Hold => "hold".into(),
+    }
+}
+
+/// A stretch of the loop line in one colour.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    /// Index of its first point.
+    start: usize,
+    band: usize,
+    /// It goes on from the previous run's last point (no sample left out between).
+    joined: bool,
+}
+
+/// The current–position loop as a polyline in bounded memory.
+struct LoopPath {
+    /// (current A, filtered position m).
+    points: Vec<(f32, f32)>,
+    runs: Vec<Run>,
+    /// The latest sample when it was not kept: its run ends there.
+    tail: Option<(f32, f32)>,
+    /// Samples were left out since the last point: the next one starts a new run.
+    broken: bool,
+    /// 1 / the configured spans, to measure moves as fractions of the axes.
+    scale: (f32, f32),
+    step: f32,
+    cap: usize,
+}
+
+impl LoopPath {
+    fn new(current_span: f64, position_span: f64, cap: usize) -> Self {
+        Self {
+            points: Vec::new(),
+            runs: Vec::new(),
+            tail: None,
+            broken: false,
+            scale: (1.0 / current_span as f32, 1.0 / position_span as f32),
+            step: LOOP_STEP,
+            cap,
+        }
+    }
+
+    fn far(&self, a: (f32, f32), b: (f32, f32), step: f32) -> bool {
+        ((a.0 - b.0) * self.scale.0).abs() > step || ((a.1 - b.1) * self.scale.1).abs() > step
+    }
+
+    /// A sample left out (mode off, outside the window): the line breaks here.
+    fn gap(&mut self) {
+        self.broken = true;
+    }
+
+    fn push(&mut self, p: (f32, f32), band: usize) {
+        if !(p.0.is_finite() && p.1.is_finite()) {
+            self.gap();
+            return;
+        }
+        if self.broken || self.runs.last().is_none_or(|r| r.band != band) {
+            if let Some(t) = self.tail.take() {
+                self.points.push(t);
+            }
+            self.runs.push(Run {
+                start: self.points.len(),
+                band,
+                joined: !self.broken && !self.runs.is_empty(),
+            });
+            self.points.push(p);
+            self.broken = false;
+        } else if self.far(*self.points.last().unwrap(), p, self.step) {
+            self.points.push(p);
+            self.tail = None;
+        } else {
+            self.tail = Some(p);
+        }
+        if self.points.len() > self.cap {
+            self.thin();
+        }
+    }
+
+    fn end_of(&self, k: usize) -> usize {
+        self.runs.get(k + 1).map_or(self.points.len(), |r| r.start)
+    }
+
+    /// Double the step and re-decimate what is kept; each run keeps its first and
+    /// last point.
+    fn thin(&mut self) {
+        self.step *= 2.0;
+        let mut points = Vec::with_capacity(self.cap / 2 + 2 * self.runs.len() + 1);
+        let mut runs = Vec::with_capacity(self.runs.len());
+        for (k, run) in self.runs.iter().enumerate() {
+            let end = self.end_of(k);
+            runs.push(Run {
+                start: points.len(),
+                ..*run
+            });
+            points.push(self.points[run.start]);
+            for (j, &p) in self.points[run.start + 1..end].iter().enumerate() {
+                let last = run.start + 1 + j == end - 1;
+                if last || self.far(*points.last().unwrap(), p, self.step) {
+                    points.push(p);
+                }
+            }
+        }
+        self.points = points;
+        self.runs = runs;
+    }
+
+    fn len(&self) -> usize {
+        self.points.len() + usize::from(self.tail.is_some())
+    }
+
+    /// Each run as a polyline, ending where the next begins when that one is joined.
+    fn polylines(&self) -> Vec<(usize, Vec<(f32, f32)>)> {
+        let mut out = Vec::with_capacity(self.runs.len());
+        for (k, run) in self.runs.iter().enumerate() {
+            let end = self.end_of(k);
+            let mut line = self.points[run.start..end].to_vec();
+            match self.runs.get(k + 1) {
+                Some(next) if next.joined => line.push(self.points[next.start]),
+                Some(_) => {}
+                None => line.extend(self.tail),
+            }
+            out.push((run.band, line));
+        }
+        out
+    }
+
+    fn range(&self) -> Option<((f64, f64), (f64, f64))> {
+        let mut r: Option<((f64, f64), (f64, f64))> = None;
+        for &(i, x) in self.points.iter().chain(self.tail.iter()) {
+            let (i, x) = (i as f64, x as f64);
+            r = Some(match r {
+                None => ((i, i), (x, x)),
+                Some(((i0, i1), (x0, x1))) => ((i0.min(i), i1.max(i)), (x0.min(x), x1.max(x))),
+            });
+        }
+        r
+    }
+}
+
+/// A fixed histogram of the error, for its percentiles.
+struct ErrorHistogram {
+    bins: Vec<u32>,
+    half_range: f64,
+    n: u64,
+}
+
+impl ErrorHistogram {
+    fn new(half_range: f64) -> Self {
+        Self {
+            bins: vec![0; HIST_BINS],
+            half_range,
+            n: 0,
+        }
+    }
+
+    fn add(&mut self, e: f64) {
+        if !e.is_finite() {
+            return;
+        }
+        let k = ((e + self.half_range) / (2.0 * self.half_range) * HIST_BINS as f64).floor();
+        let k = (k.max(0.0) as usize).min(HIST_BINS - 1);
+        self.bins[k] = self.bins[k].saturating_add(1);
+        self.n += 1;
+    }
+
+    /// The value below which a fraction `q` of the errors lie (bin centre), m.
+    fn quantile(&self, q: f64) -> Option<f64> {
+        if self.n == 0 {
+            return None;
+        }
+        let target = (q * self.n as f64).ceil().max(1.0) as u64;
+        let mut seen = 0u64;
+        for (k, &c) in self.bins.iter().enumerate() {
+            seen += c as u64;
+            if seen >= target {
+                let w = 2.0 * self.half_range / HIST_BINS as f64;
+                return Some(-self.half_range + (k as f64 + 0.5) * w);
+            }
+        }
+        None
+    }
+}
+
+/// A shaded stretch of the figure: one mode, one reference.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Shaded {
+    pub start_s: f64,
+    /// Where its last sample's cycle ends, s.
+    pub end_s: f64,
+    /// The segment's number in `replay`'s table (none before the first reference).
+    pub segment: Option<usize>,
+    pub mode: String,
+    /// As the strip and the loop's legend show it.
+    pub label: String,
+}
+
 /// The streaming, decimated content of the figures.
 pub struct PlotData {
     buckets: Vec<Bucket>,
     open: Option<Bucket>,
     capacity: usize,
     per_bucket: u64,
-    grid: Vec<u32>,
-    current_range: (f64, f64),
-    position_range: (f64, f64),
-    outside: u64,
+    window: Window,
+    settle_s: f64,
+    events: Vec<LoopEvent>,
+    next_event: usize,
+    /// A reference applied and waiting for its first sample.
+    pending: Option<Reference>,
+    /// Segments started so far (numbered as `replay` numbers them).
+    segments: usize,
+    reference: Option<Reference>,
+    mode: Option<u8>,
+    /// When the present mode and reference took effect, s.
+    since_t: f64,
+    bands: Vec<Band>,
+    /// The last sample was inside the window: the next one extends its band.
+    band_open: bool,
+    /// Settled errors: reference − measured position, and the PI error.
+    errors: [ErrorHistogram; 2],
+    path: LoopPath,
     samples: u64,
+    log_span: Option<(f64, f64)>,
     ts: f64,
+    filter_hz: f64,
+    filter_reference: bool,
 }
 
 impl PlotData {
+    /// The whole log, without its events (segments then follow the modes only).
     /// `columns`: the time resolution wanted (the plot's width in pixels is
-    /// plenty); at least 16. Memory stays fixed whatever the length of the log.
+    /// plenty); at least 16. Memory stays bounded whatever the length of the log.
     pub fn new(cfg: &Config, columns: usize) -> Result<Self> {
+        Self::build(
+            cfg,
+            columns,
+            &[],
+            Window::All,
+            PlotOptions::default().settle_s,
+        )
+    }
+
+    /// The figure of a log with its events (in log order, as `replay` reads them):
+    /// segments are numbered as `replay` numbers them, and `opts`'s window
+    /// ([`PlotOptions::from`], [`PlotOptions::to`] or [`PlotOptions::segment`])
+    /// keeps only the samples it covers. Checks `opts` before any sample is read.
+    pub fn for_log(cfg: &Config, events: &[LoopEvent], opts: &PlotOptions) -> Result<Self> {
+        opts.check()?;
+        let window = match (opts.segment, opts.from, opts.to) {
+            (Some(n), _, _) => {
+                let applied = events
+                    .iter()
+                    .filter(|e| {
+                        matches!(
+                            e,
+                            LoopEvent::Applied {
+                                command: Command::Reference(_),
+                                ..
+                            }
+                        )
+                    })
+                    .count();
+                if n > applied {
+                    bail!(
+                        "--segment {n}: the log has {applied} segment{}",
+                        if applied == 1 { "" } else { "s" }
+                    );
+                }
+                Window::Segment(n)
+            }
+            (None, None, None) => Window::All,
+            (None, from, to) => Window::Time(from, to),
+        };
+        Self::build(
+            cfg,
+            (opts.width as usize).max(16),
+            events,
+            window,
+            opts.settle_s,
+        )
+    }
+
+    fn build(
+        cfg: &Config,
+        columns: usize,
+        events: &[LoopEvent],
+        window: Window,
+        settle_s: f64,
+    ) -> Result<Self> {
         if columns < 16 {
             bail!("a plot needs at least 16 columns, got {columns}");
         }
+        crate::analysis::replay::check_events(events)?;
         let c = &cfg.control;
         let span = c.position_max - c.position_min;
         Ok(Self {
@@ -119,22 +535,33 @@ impl PlotData {
             open: None,
             capacity: 2 * columns,
             per_bucket: 1,
-            grid: vec![0; GRID_W * GRID_H],
-            current_range: (0.0, c.current_max),
-            position_range: (c.position_min - 0.1 * span, c.position_max + 0.1 * span),
-            outside: 0,
+            window,
+            settle_s,
+            events: events.to_vec(),
+            next_event: 0,
+            pending: None,
+            segments: 0,
+            reference: None,
+            mode: None,
+            since_t: 0.0,
+            bands: Vec::new(),
+            band_open: false,
+            errors: [
+                ErrorHistogram::new(2.0 * span),
+                ErrorHistogram::new(2.0 * span),
+            ],
+            path: LoopPath::new(c.current_max, span, LOOP_CAP),
             samples: 0,
+            log_span: None,
             ts: cfg.period_s(),
+            filter_hz: c.filter_hz,
+            filter_reference: c.filter_reference,
         })
     }
 
+    /// Samples inside the window.
     pub fn samples(&self) -> u64 {
         self.samples
-    }
-
-    /// Samples of the loop outside the configured current and position ranges.
-    pub fn outside_loop(&self) -> u64 {
-        self.outside
     }
 
     /// Buckets held: between `columns` and `2·columns` once the log is long enough.
@@ -142,12 +569,92 @@ impl PlotData {
         self.buckets.len() + usize::from(self.open.is_some())
     }
 
+    /// Points the loop line keeps (bounded, see the module's description).
+    pub fn loop_points(&self) -> usize {
+        self.path.len()
+    }
+
+    /// The shaded stretches, in order.
+    pub fn segments(&self) -> Vec<Shaded> {
+        self.bands
+            .iter()
+            .map(|b| Shaded {
+                start_s: b.t0,
+                end_s: b.t1,
+                segment: b.segment,
+                mode: mode_name(b.mode),
+                label: b.label(),
+            })
+            .collect()
+    }
+
+    fn take_events(&mut self, seq: u64) {
+        while let Some(e) = self.events.get(self.next_event) {
+            if event_seq(e) > seq {
+                break;
+            }
+            self.next_event += 1;
+            if let LoopEvent::Applied {
+                command: Command::Reference(r),
+                ..
+            } = *e
+            {
+                self.pending = Some(r);
+            }
+        }
+    }
+
+    fn inside(&self, t: f64) -> bool {
+        match self.window {
+            Window::All => true,
+            Window::Time(from, to) => {
+                from.is_none_or(|f| t >= f - 1e-9) && to.is_none_or(|e| t <= e + 1e-9)
+            }
+            Window::Segment(n) => self.segments == n,
+        }
+    }
+
     pub fn push(&mut self, s: &Sample) {
+        self.take_events(s.seq);
+        let mut new_band = false;
+        if let Some(r) = self.pending.take() {
+            self.segments += 1;
+            self.reference = Some(r);
+            new_band = true;
+        }
+        if self.mode != Some(s.mode) {
+            self.mode = Some(s.mode);
+            new_band = true;
+        }
+        if new_band {
+            self.since_t = s.t;
+        }
+        self.log_span = Some(match self.log_span {
+            None => (s.t, s.t + self.ts),
+            Some((a, _)) => (a, s.t + self.ts),
+        });
+        if !self.inside(s.t) {
+            self.band_open = false;
+            self.path.gap();
+            return;
+        }
         self.samples += 1;
+        if new_band || !self.band_open {
+            self.bands.push(Band {
+                t0: s.t,
+                t1: s.t + self.ts,
+                mode: s.mode,
+                segment: (self.segments > 0).then_some(self.segments),
+                reference: self.reference,
+            });
+            self.band_open = true;
+        } else if let Some(b) = self.bands.last_mut() {
+            b.t1 = s.t + self.ts;
+        }
+        let position_mode = Mode::from_u8(s.mode).is_some_and(Mode::is_position);
         let b = self.open.get_or_insert_with(|| Bucket::new(s.t));
         b.t1 = s.t;
         b.n += 1;
-        let position_mode = Mode::from_u8(s.mode).is_some_and(Mode::is_position);
         if position_mode {
             b.add(REFERENCE, s.reference);
             b.add(TRACKING, s.reference - s.position);
@@ -172,17 +679,16 @@ impl PlotData {
                 self.per_bucket *= 2;
             }
         }
-        let (i0, i1) = self.current_range;
-        let (x0, x1) = self.position_range;
-        let ci = (s.current as f64 - i0) / (i1 - i0) * GRID_W as f64;
-        let cx = (s.position as f64 - x0) / (x1 - x0) * GRID_H as f64;
-        // Inclusive at the top: the current limit itself is in the last cell.
-        if (0.0..=GRID_W as f64).contains(&ci) && (0.0..=GRID_H as f64).contains(&cx) {
-            let (ci, cx) = ((ci as usize).min(GRID_W - 1), (cx as usize).min(GRID_H - 1));
-            let cell = &mut self.grid[cx * GRID_W + ci];
-            *cell = cell.saturating_add(1);
+        if position_mode && s.t + 1e-12 >= self.since_t + self.settle_s {
+            self.errors[0].add(s.reference as f64 - s.position as f64);
+            self.errors[1].add(s.error as f64);
+        }
+        // Mode off drives nothing (0 A): the loop leaves it out.
+        if s.mode == Mode::Off as u8 {
+            self.path.gap();
         } else {
-            self.outside += 1;
+            self.path
+                .push((s.current, s.position_filtered), self.bands.len() - 1);
         }
     }
 
@@ -190,7 +696,7 @@ impl PlotData {
         self.buckets.iter().chain(self.open.iter())
     }
 
-    /// Lowest and highest value of the series over the run.
+    /// Lowest and highest value of the series over the window.
     fn range(&self, series: &[usize]) -> Option<(f64, f64)> {
         let mut lo = f32::INFINITY;
         let mut hi = f32::NEG_INFINITY;
@@ -206,10 +712,11 @@ impl PlotData {
     }
 
     /// The min/max envelope of one series as polylines (a break where the series
-    /// is absent, e.g. outside position modes), scaled by `k`.
-    fn envelope(&self, i: usize, k: f64) -> Vec<Vec<(f64, f64)>> {
+    /// is absent, e.g. outside position modes), scaled by `k` and clamped to `clamp`.
+    fn envelope(&self, i: usize, k: f64, clamp: (f64, f64)) -> Vec<Vec<(f64, f64)>> {
         let mut runs = Vec::new();
         let mut run: Vec<(f64, f64)> = Vec::new();
+        let c = |v: f64| v.clamp(clamp.0, clamp.1);
         for (j, b) in self.all_buckets().enumerate() {
             if !b.has(i) {
                 if !run.is_empty() {
@@ -218,7 +725,7 @@ impl PlotData {
                 continue;
             }
             let t = 0.5 * (b.t0 + b.t1);
-            let (lo, hi) = (b.min[i] as f64 * k, b.max[i] as f64 * k);
+            let (lo, hi) = (c(b.min[i] as f64 * k), c(b.max[i] as f64 * k));
             if j % 2 == 0 {
                 run.extend([(t, lo), (t, hi)]);
             } else {
@@ -230,14 +737,102 @@ impl PlotData {
         }
         runs
     }
+
+    /// The time axis: the window's samples, s.
+    fn time_range(&self) -> (f64, f64) {
+        let first = self.all_buckets().next().map_or(0.0, |b| b.t0);
+        let last = self.all_buckets().last().map_or(1.0, |b| b.t1) + self.ts;
+        (first, last.max(first + self.ts))
+    }
+
+    /// The error panel's range, µm: the 1st–99th percentile of each settled error
+    /// (reference − measured position, PI error), together, widened by 3/4 of that
+    /// span on each side (zero always inside) — or the whole error's range when that
+    /// is narrower, or when too little has settled.
+    fn error_range(&self) -> Option<(f64, f64)> {
+        let full = self.range(&[TRACKING, PI_ERROR])?;
+        let full = (full.0 * 1e6, full.1 * 1e6);
+        let mut band: Option<(f64, f64)> = None;
+        for h in &self.errors {
+            if let (Some(p1), Some(p99), true) = (h.quantile(0.01), h.quantile(0.99), h.n >= 200) {
+                let (p1, p99) = (p1 * 1e6, p99 * 1e6);
+                band = Some(band.map_or((p1, p99), |(a, b)| (a.min(p1), b.max(p99))));
+            }
+        }
+        let Some((p1, p99)) = band else {
+            return Some(padded(full));
+        };
+        let m = (0.75 * (p99 - p1)).max(1.0);
+        let robust = ((p1 - m).min(-m), (p99 + m).max(m));
+        if full.0 >= robust.0 && full.1 <= robust.1 {
+            Some(padded(full))
+        } else {
+            Some(robust)
+        }
+    }
+
+    /// Stretches where the error leaves `range` (µm): (time of the peak s, peak µm),
+    /// one per contiguous stretch on each side.
+    fn clipped(&self, range: (f64, f64)) -> Vec<(f64, f64)> {
+        let mut out: Vec<(f64, f64)> = Vec::new();
+        // (above?, t of the peak, peak) of the stretch being followed.
+        let mut run: Option<(bool, f64, f64)> = None;
+        for b in self.all_buckets() {
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for i in [TRACKING, PI_ERROR] {
+                if b.has(i) {
+                    lo = lo.min(b.min[i] as f64 * 1e6);
+                    hi = hi.max(b.max[i] as f64 * 1e6);
+                }
+            }
+            let t = 0.5 * (b.t0 + b.t1);
+            let here = if hi > range.1 {
+                Some((true, hi))
+            } else if lo < range.0 {
+                Some((false, lo))
+            } else {
+                None
+            };
+            match (run, here) {
+                (Some((up, _, peak)), Some((now_up, v))) if up == now_up => {
+                    if (up && v > peak) || (!up && v < peak) {
+                        run = Some((up, t, v));
+                    }
+                }
+                (_, h) => {
+                    if let Some((_, tp, peak)) = run.take() {
+                        out.push((tp, peak));
+                    }
+                    run = h.map(|(up, v)| (up, t, v));
+                }
+            }
+        }
+        if let Some((_, tp, peak)) = run {
+            out.push((tp, peak));
+        }
+        out
+    }
 }
 
-/// Size and title of the figure.
+/// Size, title and window of the figure.
 #[derive(Debug, Clone)]
 pub struct PlotOptions {
     pub width: u32,
     pub height: u32,
     pub title: String,
+    /// Keep samples from this log time on, s (as `replay`'s `start` column).
+    pub from: Option<f64>,
+    /// Keep samples up to this log time, s.
+    pub to: Option<f64>,
+    /// Keep only this segment, numbered from 1 as in `replay`'s table; excludes
+    /// `from` and `to`.
+    pub segment: Option<usize>,
+    /// The error panel's range leaves out this long after each change of segment
+    /// or mode (the transient), s.
+    pub settle_s: f64,
+    /// Draw the legends (they never cover the data; without them the layout is
+    /// the same).
+    pub legends: bool,
 }
 
 impl Default for PlotOptions {
@@ -246,7 +841,59 @@ impl Default for PlotOptions {
             width: 1600,
             height: 1000,
             title: String::new(),
+            from: None,
+            to: None,
+            segment: None,
+            settle_s: 1.0,
+            legends: true,
         }
+    }
+}
+
+impl PlotOptions {
+    /// Every field checked, each error naming it.
+    pub fn check(&self) -> Result<()> {
+        if self.width < 400 || self.height < 300 {
+            bail!(
+                "plot size {}x{} is too small (at least 400x300)",
+                self.width,
+                self.height
+            );
+        }
+        if self.width > 20_000 || self.height > 20_000 {
+            bail!(
+                "plot size {}x{} is too large (at most 20000x20000)",
+                self.width,
+                self.height
+            );
+        }
+        for (name, v) in [("--from", self.from), ("--to", self.to)] {
+            if let Some(v) = v {
+                if !v.is_finite() || v < 0.0 {
+                    bail!("{name} {v} s: a plot window's end must be a finite, non-negative time");
+                }
+            }
+        }
+        if let (Some(a), Some(b)) = (self.from, self.to) {
+            if a >= b {
+                bail!("--from {a} s must be before --to {b} s");
+            }
+        }
+        if let Some(n) = self.segment {
+            if n == 0 {
+                bail!("--segment 0: segments are numbered from 1, as replay prints them");
+            }
+            if self.from.is_some() || self.to.is_some() {
+                bail!("--segment {n} and --from/--to both choose the plot window: give one");
+            }
+        }
+        if !self.settle_s.is_finite() || self.settle_s < 0.0 {
+            bail!(
+                "settle time {} s must be finite and not negative",
+                self.settle_s
+            );
+        }
+        Ok(())
     }
 }
 
@@ -272,66 +919,154 @@ impl Format {
     }
 }
 
-static FONT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-
-/// Register the font once; the error says what to install or set.
-pub fn ensure_font() -> Result<PathBuf> {
-    FONT.get_or_init(|| {
-        let path = match std::env::var_os(FONT_ENV) {
-            Some(p) => PathBuf::from(p),
-            None => FONT_PATHS
-                .iter()
-                .map(PathBuf::from)
-                .find(|p| p.is_file())
-                .ok_or_else(|| {
-                    format!(
-                        "no font to draw the plot's text: install DejaVu Sans (Debian: apt-get install \
-                         fonts-dejavu-core) or set {FONT_ENV} to a .ttf file (looked in {})",
-                        FONT_PATHS.join(", ")
-                    )
-                })?,
-        };
-        let bytes = std::fs::read(&path)
-            .map_err(|e| format!("cannot read the plot font {}: {e}", path.display()))?;
-        // plotters keeps fonts for the life of the process: leaked once, by design.
-        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| format!("{} is not a TrueType/OpenType font", path.display()))?;
-        Ok(path)
-    })
-    .clone()
-    .map_err(|e| anyhow!(e))
+/// A rectangle of the image, pixels, `x1` and `y1` excluded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Rect {
+    pub x0: i32,
+    pub y0: i32,
+    pub x1: i32,
+    pub y1: i32,
 }
 
-/// Draw the four panels of `data` to `out` (`.png` or `.svg`).
-pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<()> {
+impl Rect {
+    pub fn intersects(&self, o: &Rect) -> bool {
+        self.x0 < o.x1 && o.x0 < self.x1 && self.y0 < o.y1 && o.y0 < self.y1
+    }
+
+    pub fn contains(&self, x: i32, y: i32) -> bool {
+        (self.x0..self.x1).contains(&x) && (self.y0..self.y1).contains(&y)
+    }
+
+    fn of(r: (std::ops::Range<i32>, std::ops::Range<i32>)) -> Rect {
+        Rect {
+            x0: r.0.start,
+            y0: r.1.start,
+            x1: r.0.end,
+            y1: r.1.end,
+        }
+    }
+}
+
+/// Where [`render`] put things, and the ranges it chose.
+#[derive(Debug, Clone, Default)]
+pub struct Layout {
+    pub width: u32,
+    pub height: u32,
+    /// The plotting areas (inside the axes) of panels (a), (b), (c), (d).
+    pub panels: [Rect; 4],
+    /// The segment strip above (a).
+    pub strip: Rect,
+    /// Every legend's box.
+    pub legends: Vec<Rect>,
+    /// The time axis, s.
+    pub time_range: (f64, f64),
+    /// The error panel's range, µm, when the window has position-mode samples.
+    pub error_range: Option<(f64, f64)>,
+    /// Errors beyond that range, marked at its edge: (time s, peak µm).
+    pub clipped: Vec<(f64, f64)>,
+    /// The loop panel's axes: current A, filtered position µm.
+    pub loop_range: ((f64, f64), (f64, f64)),
+}
+
+struct FontChoice {
+    family: &'static str,
+    what: String,
+}
+
+static FONT: OnceLock<Result<FontChoice, String>> = OnceLock::new();
+
+/// Register the figures' font once: the file named by [`FONT_ENV`] if set, else the
+/// embedded DejaVu Sans. Returns what is used (for messages).
+pub fn ensure_font() -> Result<String> {
+    font().map(|f| f.what.clone())
+}
+
+fn font() -> Result<&'static FontChoice> {
+    FONT.get_or_init(|| match std::env::var_os(FONT_ENV) {
+        Some(p) => {
+            let path = std::path::PathBuf::from(p);
+            let bytes = std::fs::read(&path).map_err(|e| {
+                format!(
+                    "cannot read the plot font {} (from {FONT_ENV}): {e}",
+                    path.display()
+                )
+            })?;
+            // plotters keeps fonts for the life of the process: leaked once, by design.
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            for style in [FontStyle::Normal, FontStyle::Bold] {
+                plotters::style::register_font("sans-serif", style, bytes).map_err(|_| {
+                    format!(
+                        "{} (from {FONT_ENV}) is not a TrueType/OpenType font",
+                        path.display()
+                    )
+                })?;
+            }
+            Ok(FontChoice {
+                family: "sans-serif",
+                what: path.display().to_string(),
+            })
+        }
+        None => {
+            // The SVG names the family: DejaVu Sans where the viewer has it.
+            let family = "DejaVu Sans, sans-serif";
+            for (style, bytes) in [
+                (FontStyle::Normal, dejavu::sans::regular()),
+                (FontStyle::Bold, dejavu::sans::bold()),
+            ] {
+                plotters::style::register_font(family, style, bytes)
+                    .map_err(|_| "the embedded DejaVu Sans did not load".to_string())?;
+            }
+            Ok(FontChoice {
+                family,
+                what: "DejaVu Sans (embedded)".into(),
+            })
+        }
+    })
+    .as_ref()
+    .map_err(|e| anyhow!("{e}"))
+}
+
+/// Draw the four panels of `data` to `out` (`.png` or `.svg`). The window is
+/// the one `data` was built with; `opts` gives the size, title and legends.
+pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout> {
     let format = Format::of(out)?;
+    opts.check()?;
     if data.samples == 0 {
-        bail!("no samples to plot");
+        match (data.window, data.log_span) {
+            (_, None) => bail!("no samples to plot"),
+            (Window::Segment(n), _) => bail!(
+                "--segment {n}: the log has {} segment{} with samples",
+                data.segments,
+                if data.segments == 1 { "" } else { "s" }
+            ),
+            (Window::Time(from, to), Some((a, b))) => bail!(
+                "no samples in the plot window {} .. {} (the log spans {} s .. {} s)",
+                from.map_or("the start".into(), |v| format!("{v} s")),
+                to.map_or("the end".into(), |v| format!("{v} s")),
+                num(a),
+                num(b)
+            ),
+            (Window::All, _) => bail!("no samples to plot"),
+        }
     }
-    if opts.width < 400 || opts.height < 300 {
-        bail!(
-            "plot size {}x{} is too small (at least 400x300)",
-            opts.width,
-            opts.height
-        );
-    }
-    ensure_font()?;
+    let font = font()?;
     let size = (opts.width, opts.height);
     let context = || format!("drawing {}", out.display());
-    match format {
+    let layout = match format {
         Format::Png => {
             let root = BitMapBackend::new(out, size).into_drawing_area();
-            draw(&root, data, opts).with_context(context)?;
+            let l = draw(&root, data, opts, font.family).with_context(context)?;
             root.present().with_context(context)?;
+            l
         }
         Format::Svg => {
             let root = SVGBackend::new(out, size).into_drawing_area();
-            draw(&root, data, opts).with_context(context)?;
+            let l = draw(&root, data, opts, font.family).with_context(context)?;
             root.present().with_context(context)?;
+            l
         }
-    }
-    Ok(())
+    };
+    Ok(layout)
 }
 
 fn padded((lo, hi): (f64, f64)) -> (f64, f64) {
@@ -344,199 +1079,725 @@ fn padded((lo, hi): (f64, f64)) -> (f64, f64) {
     }
 }
 
-/// A time-series panel: the listed series (index, label, colour, scale).
-fn time_panel<DB: DrawingBackend>(
+/// Decimals that show the axis' tick step exactly (none for whole steps).
+fn tick_decimals(range: (f64, f64), labels: usize) -> usize {
+    let points = RangedCoordf64::from(range.0..range.1).key_points(BoldPoints(labels));
+    let step = points
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min);
+    if !step.is_finite() || step <= 0.0 {
+        return 0;
+    }
+    (0..6)
+        .find(|&d| {
+            let x = step * 10f64.powi(d as i32);
+            (x - x.round()).abs() < 1e-6 * x.max(1.0)
+        })
+        .unwrap_or(6)
+}
+
+/// A tick label: `decimals` places, a true minus sign, no "−0".
+fn tick(v: f64, decimals: usize) -> String {
+    let s = format!("{v:.decimals$}");
+    if s.trim_start_matches('-')
+        .chars()
+        .all(|c| c == '0' || c == '.')
+    {
+        return s.trim_start_matches('-').to_string();
+    }
+    s.replace('-', "\u{2212}")
+}
+
+/// Sizes in pixels, scaled with the figure.
+struct Style {
+    family: &'static str,
+    k: f64,
+}
+
+impl Style {
+    fn px(&self, base: f64) -> i32 {
+        (base * self.k).round().max(1.0) as i32
+    }
+
+    fn font(&self, base: f64) -> TextStyle<'static> {
+        (self.family, (base * self.k).max(9.0))
+            .into_font()
+            .color(&BLACK)
+    }
+
+    fn bold(&self, base: f64) -> TextStyle<'static> {
+        (self.family, (base * self.k).max(9.0), FontStyle::Bold)
+            .into_font()
+            .color(&BLACK)
+    }
+}
+
+const INK: RGBColor = RGBColor(30, 30, 30);
+const GRID: RGBColor = RGBColor(228, 228, 228);
+const MEASURED: RGBColor = RGBColor(160, 196, 232);
+const FILTERED_C: RGBColor = RGBColor(20, 80, 170);
+const TRACKING_C: RGBColor = RGBColor(240, 170, 160);
+const PI_ERROR_C: RGBColor = RGBColor(180, 25, 25);
+const U_FF_C: RGBColor = RGBColor(40, 150, 70);
+const U_PI_C: RGBColor = RGBColor(235, 135, 20);
+const CURRENT_REF_C: RGBColor = RGBColor(150, 150, 150);
+const CLIP_C: RGBColor = RGBColor(120, 0, 0);
+
+/// The shading of a mode: off grey, current purple, pi orange, ff green, 2dof blue.
+fn mode_tint(mode: u8) -> RGBColor {
+    match Mode::from_u8(mode) {
+        Some(Mode::Off) | None => RGBColor(140, 140, 140),
+        Some(Mode::Current) => RGBColor(150, 100, 200),
+        Some(Mode::Pi) => RGBColor(255, 150, 40),
+        Some(Mode::Ff) => RGBColor(60, 170, 60),
+        Some(Mode::TwoDof) => RGBColor(40, 120, 200),
+    }
+}
+
+/// The loop line's colour of band `k`: mode off grey, the others from a palette.
+fn band_color(bands: &[Band], k: usize) -> RGBColor {
+    const PALETTE: [RGBColor; 8] = [
+        RGBColor(31, 90, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 150, 44),
+        RGBColor(148, 80, 189),
+        RGBColor(230, 120, 10),
+        RGBColor(140, 86, 75),
+        RGBColor(210, 80, 170),
+        RGBColor(23, 160, 180),
+    ];
+    if bands
+        .get(k)
+        .is_some_and(|b| Mode::from_u8(b.mode) == Some(Mode::Off))
+    {
+        return RGBColor(130, 130, 130);
+    }
+    let n = bands[..k]
+        .iter()
+        .filter(|b| Mode::from_u8(b.mode) != Some(Mode::Off))
+        .count();
+    PALETTE[n % PALETTE.len()]
+}
+
+#[derive(Clone)]
+enum Key {
+    Line(RGBColor, u32),
+    /// A triangle, as the marks of errors beyond the range.
+    Marker(RGBColor),
+    /// A dot, as the start of the loop.
+    Dot(RGBColor),
+}
+
+/// Legend entries in a row ending at `right`, vertically centred on `cy` (pixels
+/// of `area`); returns the box drawn.
+fn legend_row<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
-    data: &PlotData,
-    caption: &str,
-    y_desc: &str,
-    series: &[(usize, &str, RGBColor, f64)],
-    t_range: (f64, f64),
+    st: &Style,
+    entries: &[(String, Key)],
+    right: i32,
+    cy: i32,
+) -> Result<Rect>
+where
+    DB::ErrorType: 'static,
+{
+    let text = st.font(14.0);
+    let (line, gap, sep) = (st.px(24.0), st.px(6.0), st.px(18.0));
+    let widths: Vec<i32> = entries
+        .iter()
+        .map(|(l, _)| area.estimate_text_size(l, &text).map(|(w, _)| w as i32))
+        .collect::<Result<_, _>>()?;
+    let total: i32 =
+        widths.iter().map(|w| line + gap + w).sum::<i32>() + sep * (entries.len() as i32 - 1);
+    let mut x = right - total;
+    let x_start = x;
+    let h = st.px(9.0);
+    for ((label, key), w) in entries.iter().zip(&widths) {
+        draw_key(area, key, (x, cy), line, st)?;
+        area.draw_text(
+            label,
+            &text.pos(Pos::new(HPos::Left, VPos::Center)),
+            (x + line + gap, cy),
+        )?;
+        x += line + gap + w + sep;
+    }
+    let (bx, by) = area.get_base_pixel();
+    Ok(Rect {
+        x0: bx + x_start,
+        y0: by + cy - h,
+        x1: bx + x - sep,
+        y1: by + cy + h,
+    })
+}
+
+fn draw_key<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    key: &Key,
+    (x, cy): (i32, i32),
+    line: i32,
+    st: &Style,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
+    match *key {
+        Key::Line(c, w) => area.draw(&PathElement::new(
+            vec![(x, cy), (x + line, cy)],
+            c.stroke_width(st.px(w as f64).max(1) as u32),
+        ))?,
+        Key::Marker(c) => {
+            let s = st.px(5.0);
+            let m = x + line / 2;
+            area.draw(&Polygon::new(
+                vec![(m - s, cy + s / 2), (m + s, cy + s / 2), (m, cy - s)],
+                c.filled(),
+            ))?
+        }
+        Key::Dot(c) => area.draw(&Circle::new((x + line / 2, cy), st.px(4.0), c.filled()))?,
+    }
+    Ok(())
+}
+
+/// A time-series panel's series: index, label, colour, line width, scale.
+type Series<'a> = (usize, &'a str, RGBColor, u32, f64);
+
+struct TimePanel<'a> {
+    caption: &'a str,
+    y_desc: &'a str,
+    series: &'a [Series<'a>],
+    /// Fixed y range (else the series' range, padded).
+    y_range: Option<(f64, f64)>,
+    x_desc: bool,
+    empty_note: &'a str,
+}
+
+/// Draws one time panel with its caption and legend row; returns its plotting
+/// area and its legend's box.
+#[allow(clippy::too_many_arguments)]
+fn time_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    data: &PlotData,
+    p: &TimePanel,
+    t_range: (f64, f64),
+    st: &Style,
+    opts: &PlotOptions,
+    extra_keys: &[(String, Key)],
+    clipped: &[(f64, f64)],
+) -> Result<(Rect, Option<Rect>)>
+where
+    DB::ErrorType: 'static,
+{
     // Series absent or identically zero (u_ff and u_pi in current mode) are left out.
-    let present: Vec<&(usize, &str, RGBColor, f64)> = series
+    let present: Vec<&Series> = p
+        .series
         .iter()
         .filter(|(i, ..)| data.range(&[*i]).is_some_and(|r| r != (0.0, 0.0)))
         .collect();
-    let mut lo = f64::INFINITY;
-    let mut hi = f64::NEG_INFINITY;
-    for (i, _, _, k) in &present {
-        if let Some((a, b)) = data.range(&[*i]) {
-            lo = lo.min(a * k).min(b * k);
-            hi = hi.max(a * k).max(b * k);
+    let (y0, y1) = match p.y_range {
+        Some(r) => r,
+        None => {
+            let mut lo = f64::INFINITY;
+            let mut hi = f64::NEG_INFINITY;
+            for (i, _, _, _, k) in &present {
+                if let Some((a, b)) = data.range(&[*i]) {
+                    lo = lo.min(a * k).min(b * k);
+                    hi = hi.max(a * k).max(b * k);
+                }
+            }
+            if present.is_empty() {
+                (-1.0, 1.0)
+            } else {
+                padded((lo, hi))
+            }
+        }
+    };
+    let caption_h = st.px(30.0);
+    let (head, body) = area.split_vertically(caption_h);
+    // No ticks on an empty panel: its range means nothing.
+    let y_labels = if present.is_empty() {
+        0
+    } else {
+        ((body.dim_in_pixel().1 as f64 / (45.0 * st.k)) as usize).clamp(3, 8)
+    };
+    let x_labels = ((body.dim_in_pixel().0 as f64 / (80.0 * st.k)) as usize).clamp(3, 12);
+    let mut chart = ChartBuilder::on(&body)
+        .margin_right(st.px(16.0))
+        .margin_top(st.px(4.0))
+        .x_label_area_size(st.px(if p.x_desc { 46.0 } else { 26.0 }))
+        .y_label_area_size(st.px(70.0))
+        .build_cartesian_2d(t_range.0..t_range.1, y0..y1)?;
+    shade(&mut chart, &data.bands, (y0, y1))?;
+    let (dx, dy) = (
+        tick_decimals(t_range, x_labels),
+        tick_decimals((y0, y1), y_labels.max(1)),
+    );
+    let fx = move |v: &f64| tick(*v, dx);
+    let fy = move |v: &f64| tick(*v, dy);
+    let mut mesh = chart.configure_mesh();
+    mesh.x_labels(x_labels)
+        .y_labels(y_labels)
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fy)
+        .y_desc(p.y_desc)
+        .label_style(st.font(14.0))
+        .axis_desc_style(st.font(15.0))
+        .bold_line_style(GRID)
+        .light_line_style(TRANSPARENT)
+        .axis_style(INK);
+    if p.x_desc {
+        mesh.x_desc("time t (s)");
+    }
+    mesh.draw()?;
+    for &&(i, _, color, width, k) in &present {
+        let style = color.stroke_width(st.px(width as f64).max(1) as u32);
+        for run in data.envelope(i, k, (y0, y1)) {
+            chart.draw_series(LineSeries::new(run, style))?;
         }
     }
-    let (y0, y1) = if present.is_empty() {
-        (-1.0, 1.0)
+    let plot = Rect::of(chart.plotting_area().get_pixel_range());
+    // Errors beyond the range: a triangle at the edge, the largest ones with their value.
+    if !clipped.is_empty() {
+        let s = st.px(6.0);
+        let marks = clipped.iter().map(|&(t, v)| {
+            let up = v > y1;
+            let edge = if up { y1 } else { y0 };
+            let tri = if up {
+                vec![(-s, s + s / 2), (s, s + s / 2), (0, 0)]
+            } else {
+                vec![(-s, -s - s / 2), (s, -s - s / 2), (0, 0)]
+            };
+            EmptyElement::at((t, edge)) + Polygon::new(tri, CLIP_C.filled())
+        });
+        chart.draw_series(marks)?;
+        let mut order: Vec<&(f64, f64)> = clipped.iter().collect();
+        order.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
+        let text = st.font(13.0).color(&CLIP_C);
+        let mut placed: Vec<Rect> = Vec::new();
+        let area_px = chart.plotting_area().strip_coord_spec();
+        let (bx, by) = area_px.get_base_pixel();
+        for &&(t, v) in order.iter().take(6) {
+            let (px, py) = chart.backend_coord(&(t, if v > y1 { y1 } else { y0 }));
+            let label = format!("{} µm", significant(v, 3));
+            let (w, h) = area_px.estimate_text_size(&label, &text)?;
+            let (w, h) = (w as i32, h as i32);
+            let x = (px + s + st.px(3.0)).min(plot.x1 - w - 2);
+            let y = if v > y1 { py + s / 2 } else { py - s / 2 - h };
+            let r = Rect {
+                x0: x - 2,
+                y0: y - 2,
+                x1: x + w + 2,
+                y1: y + h + 2,
+            };
+            if placed.iter().any(|o| o.intersects(&r)) {
+                continue;
+            }
+            placed.push(r);
+            area_px.draw(&Rectangle::new(
+                [(r.x0 - bx, r.y0 - by), (r.x1 - bx, r.y1 - by)],
+                WHITE.mix(0.8).filled(),
+            ))?;
+            area_px.draw_text(
+                &label,
+                &text.pos(Pos::new(HPos::Left, VPos::Top)),
+                (x - bx, y - by),
+            )?;
+        }
+    }
+    if present.is_empty() {
+        let (w, h) = body.dim_in_pixel();
+        body.draw_text(
+            p.empty_note,
+            &st.font(15.0)
+                .color(&RGBColor(110, 110, 110))
+                .pos(Pos::new(HPos::Center, VPos::Center)),
+            (w as i32 / 2, h as i32 / 2),
+        )?;
+    }
+    // Caption and legend in the row above the plotting area.
+    let (hx, _) = head.get_base_pixel();
+    let cy = caption_h / 2 + st.px(2.0);
+    head.draw_text(
+        p.caption,
+        &st.bold(15.0).pos(Pos::new(HPos::Left, VPos::Center)),
+        (plot.x0 - hx, cy),
+    )?;
+    let legend = if opts.legends && !present.is_empty() {
+        let mut entries: Vec<(String, Key)> = present
+            .iter()
+            .map(|&&(_, label, color, width, _)| (label.to_string(), Key::Line(color, width + 1)))
+            .collect();
+        entries.extend(extra_keys.iter().cloned());
+        Some(legend_row(&head, st, &entries, plot.x1 - hx, cy)?)
     } else {
-        padded((lo, hi))
+        None
     };
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, ("sans-serif", 18))
-        .margin(8)
-        .x_label_area_size(32)
-        .y_label_area_size(64)
-        .build_cartesian_2d(t_range.0..t_range.1, y0..y1)?;
-    chart
-        .configure_mesh()
-        .x_desc("t (s)")
-        .y_desc(y_desc)
-        .label_style(("sans-serif", 13))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()?;
-    for &&(i, label, color, k) in &present {
-        let style = ShapeStyle::from(&color).stroke_width(1);
-        let mut first = true;
-        for run in data.envelope(i, k) {
-            let drawn = chart.draw_series(LineSeries::new(run, style))?;
-            if first {
-                drawn
-                    .label(label)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
-                first = false;
+    Ok((plot, legend))
+}
+
+/// The bands shaded by mode, with a thin line where one ends and the next begins.
+fn shade<DB: DrawingBackend>(
+    chart: &mut ChartContext<DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    bands: &[Band],
+    (y0, y1): (f64, f64),
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart.draw_series(bands.iter().map(|b| {
+        Rectangle::new(
+            [(b.t0, y0), (b.t1, y1)],
+            mode_tint(b.mode).mix(0.09).filled(),
+        )
+    }))?;
+    chart.draw_series(
+        bands
+            .iter()
+            .skip(1)
+            .map(|b| PathElement::new(vec![(b.t0, y0), (b.t0, y1)], RGBColor(150, 150, 150))),
+    )?;
+    Ok(())
+}
+
+/// The segment strip: each band's box (mode tint) with its number, mode and
+/// reference, and a swatch of its colour in the loop panel.
+fn strip<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    data: &PlotData,
+    plot: Rect,
+    t_range: (f64, f64),
+    st: &Style,
+) -> Result<Rect>
+where
+    DB::ErrorType: 'static,
+{
+    let (bx, by) = area.get_base_pixel();
+    let (_, h) = area.dim_in_pixel();
+    let (top, bottom) = (st.px(6.0), h as i32 - st.px(2.0));
+    let x_of = |t: f64| {
+        let f = (t - t_range.0) / (t_range.1 - t_range.0);
+        (plot.x0 as f64 + f * (plot.x1 - plot.x0) as f64).round() as i32 - bx
+    };
+    let text = st.font(13.0);
+    let swatch = st.px(14.0);
+    for (k, b) in data.bands.iter().enumerate() {
+        let (x0, x1) = (x_of(b.t0).max(plot.x0 - bx), x_of(b.t1).min(plot.x1 - bx));
+        if x1 <= x0 {
+            continue;
+        }
+        let tint = mode_tint(b.mode);
+        area.draw(&Rectangle::new(
+            [(x0, top), (x1, bottom)],
+            tint.mix(0.28).filled(),
+        ))?;
+        area.draw(&Rectangle::new([(x0, top), (x1, bottom)], tint.mix(0.9)))?;
+        let cy = (top + bottom) / 2;
+        // Mode off has no line in the loop panel, so no swatch.
+        let swatch = if Mode::from_u8(b.mode) == Some(Mode::Off) {
+            0
+        } else {
+            swatch
+        };
+        for label in [b.label(), b.short_label()] {
+            let (w, _) = area.estimate_text_size(&label, &text)?;
+            let need = w as i32 + swatch + st.px(14.0);
+            if need <= x1 - x0 {
+                let x = (x0 + x1 - need) / 2 + st.px(7.0);
+                if swatch > 0 {
+                    let c = band_color(&data.bands, k);
+                    area.draw(&PathElement::new(
+                        vec![(x, cy), (x + swatch, cy)],
+                        c.stroke_width(st.px(3.0).max(1) as u32),
+                    ))?;
+                }
+                let gap = if swatch > 0 { st.px(4.0) } else { 0 };
+                area.draw_text(
+                    &label,
+                    &text.pos(Pos::new(HPos::Left, VPos::Center)),
+                    (x + swatch + gap, cy),
+                )?;
+                break;
             }
         }
     }
-    if !present.is_empty() {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font(("sans-serif", 13))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
-    } else {
-        area.draw_text(
-            "(no samples in a position mode)",
-            &("sans-serif", 14).into_text_style(area),
-            (80, 60),
-        )?;
-    }
-    Ok(())
+    Ok(Rect {
+        x0: plot.x0,
+        y0: by + top,
+        x1: plot.x1,
+        y1: by + bottom,
+    })
 }
 
 fn draw<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     data: &PlotData,
     opts: &PlotOptions,
-) -> Result<()>
+    family: &'static str,
+) -> Result<Layout>
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE)?;
-    let root = if opts.title.is_empty() {
-        root.clone()
-    } else {
-        root.titled(&opts.title, ("sans-serif", 22))?
+    let st = Style {
+        family,
+        k: (opts.width as f64 / 1600.0)
+            .min(opts.height as f64 / 1000.0)
+            .clamp(0.4, 4.0),
     };
-    let (left, right) = root.split_horizontally(opts.width * 60 / 100);
-    let rows = left.split_evenly((3, 1));
-    let first = data.all_buckets().next().map_or(0.0, |b| b.t0);
-    let last = data.all_buckets().last().map_or(1.0, |b| b.t1) + data.ts;
-    let t_range = (first, last.max(first + data.ts));
+    root.fill(&WHITE)?;
+    let body = if opts.title.is_empty() {
+        root.margin(st.px(6.0), st.px(6.0), st.px(6.0), st.px(6.0))
+    } else {
+        let title_h = st.px(34.0);
+        let (head, rest) = root.split_vertically(title_h);
+        let (w, _) = head.dim_in_pixel();
+        head.draw_text(
+            &opts.title,
+            &st.font(19.0).pos(Pos::new(HPos::Center, VPos::Center)),
+            (w as i32 / 2, title_h / 2 + st.px(4.0)),
+        )?;
+        rest.margin(0, st.px(6.0), st.px(6.0), st.px(6.0))
+    };
+    let (bw, _) = body.dim_in_pixel();
+    let (left, right) = body.split_horizontally(bw * 62 / 100);
+    let strip_h = st.px(30.0);
+    let (strip_area, panels) = left.split_vertically(strip_h);
+    let ph = panels.dim_in_pixel().1 as i32;
+    let extra = st.px(20.0);
+    let each = (ph - extra) / 3;
+    let (a_area, rest) = panels.split_vertically(each);
+    let (b_area, c_area) = rest.split_vertically(each);
+    let t_range = data.time_range();
     let um = 1e6;
-    time_panel(
-        &rows[0],
+    let filtered = format!("filtered x_f ({} Hz)", num(data.filter_hz));
+    let mut layout = Layout {
+        width: opts.width,
+        height: opts.height,
+        time_range: t_range,
+        ..Default::default()
+    };
+    let (pa, la) = time_panel(
+        &a_area,
         data,
-        "(a) reference and position",
-        "position (um)",
-        &[
-            (POSITION, "position", RGBColor(150, 190, 235), um),
-            (FILTERED, "position filtered", RGBColor(20, 70, 170), um),
-            (REFERENCE, "reference", BLACK, um),
-        ],
+        &TimePanel {
+            caption: "(a) position",
+            y_desc: "position (µm)",
+            series: &[
+                (POSITION, "measured x", MEASURED, 1, um),
+                (FILTERED, &filtered, FILTERED_C, 2, um),
+                (REFERENCE, "reference x*", INK, 1, um),
+            ],
+            y_range: None,
+            x_desc: false,
+            empty_note: "",
+        },
         t_range,
+        &st,
+        opts,
+        &[],
+        &[],
     )?;
-    time_panel(
-        &rows[1],
+    let error_range = data.error_range();
+    let clipped = error_range.map_or_else(Vec::new, |r| data.clipped(r));
+    let e_label = if data.filter_reference {
+        "PI error e = F·x* − x_f"
+    } else {
+        "PI error e = x* − x_f"
+    };
+    let clip_key = [("beyond the range".to_string(), Key::Marker(CLIP_C))];
+    let (pb, lb) = time_panel(
+        &b_area,
         data,
-        "(b) error",
-        "error (um)",
-        &[
-            (
-                TRACKING,
-                "reference - position",
-                RGBColor(240, 160, 150),
-                um,
-            ),
-            (PI_ERROR, "PI error e", RGBColor(170, 20, 20), um),
-        ],
+        &TimePanel {
+            caption: "(b) tracking error",
+            y_desc: "error (µm)",
+            series: &[
+                (TRACKING, "x* − x (measured)", TRACKING_C, 1, um),
+                (PI_ERROR, e_label, PI_ERROR_C, 1, um),
+            ],
+            y_range: error_range,
+            x_desc: false,
+            empty_note: "no samples in a position mode",
+        },
         t_range,
+        &st,
+        opts,
+        if clipped.is_empty() { &[] } else { &clip_key },
+        &clipped,
     )?;
-    time_panel(
-        &rows[2],
+    let (pc, lc) = time_panel(
+        &c_area,
         data,
-        "(c) current",
-        "current (A)",
-        &[
-            (U_FF, "u_ff", RGBColor(30, 140, 60), 1.0),
-            (U_PI, "u_pi", RGBColor(230, 130, 20), 1.0),
-            (
-                CURRENT_REFERENCE,
-                "reference (current mode)",
-                RGBColor(150, 150, 150),
-                1.0,
-            ),
-            (CURRENT, "current", BLACK, 1.0),
-        ],
+        &TimePanel {
+            caption: "(c) current",
+            y_desc: "current (A)",
+            series: &[
+                (
+                    CURRENT_REFERENCE,
+                    "reference (current mode)",
+                    CURRENT_REF_C,
+                    1,
+                    1.0,
+                ),
+                (U_FF, "feedforward u_ff", U_FF_C, 1, 1.0),
+                (U_PI, "PI u_pi", U_PI_C, 1, 1.0),
+                (CURRENT, "current i", INK, 1, 1.0),
+            ],
+            y_range: None,
+            x_desc: true,
+            empty_note: "",
+        },
         t_range,
+        &st,
+        opts,
+        &[],
+        &[],
     )?;
-    loop_panel(&right, data)
+    layout.strip = strip(&strip_area, data, pa, t_range, &st)?;
+    let (pd, ld) = loop_panel(&right, data, &st, opts, strip_h)?;
+    layout.panels = [pa, pb, pc, pd.0];
+    layout.loop_range = pd.1;
+    layout.legends = [la, lb, lc].into_iter().flatten().chain(ld).collect();
+    layout.error_range = error_range;
+    layout.clipped = clipped;
+    Ok(layout)
 }
 
-/// (d) the current–position loop as a density map (darker = more samples).
-fn loop_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, data: &PlotData) -> Result<()>
+/// (d) the current–position loop: the filtered position against the current, one
+/// colour per segment (as in the strip), the segments listed below.
+type LoopPanel = ((Rect, ((f64, f64), (f64, f64))), Vec<Rect>);
+
+fn loop_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    data: &PlotData,
+    st: &Style,
+    opts: &PlotOptions,
+    top: i32,
+) -> Result<LoopPanel>
 where
     DB::ErrorType: 'static,
 {
-    let (i0, i1) = data.current_range;
-    let (x0, x1) = (data.position_range.0 * 1e6, data.position_range.1 * 1e6);
-    let caption = if data.outside > 0 {
-        format!(
-            "(d) current-position loop ({} samples outside)",
-            data.outside
-        )
+    let lines = data.path.polylines();
+    let mut keys: Vec<usize> = Vec::new();
+    for (band, _) in &lines {
+        if !keys.contains(band) {
+            keys.push(*band);
+        }
+    }
+    let listed = keys.len().min(LEGEND_SEGMENTS);
+    let rows = listed + usize::from(keys.len() > listed);
+    let row_h = st.px(22.0);
+    // The same space with or without the legend: the layout does not depend on it.
+    let legend_h = if rows > 0 {
+        rows as i32 * row_h + st.px(16.0)
     } else {
-        "(d) current-position loop".to_string()
+        0
     };
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, ("sans-serif", 18))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(64)
+    let (_, h) = area.dim_in_pixel();
+    let area = area.margin(top, 0, st.px(20.0), 0);
+    let (upper, below) = area.split_vertically(h as i32 - top - legend_h);
+    let caption_h = st.px(30.0);
+    let (head, body) = upper.split_vertically(caption_h);
+    let ((i0, i1), (x0, x1)) = match data.path.range() {
+        Some(((i0, i1), (x0, x1))) => (padded((i0, i1)), padded((x0 * 1e6, x1 * 1e6))),
+        None => ((0.0, 1.0), (0.0, 1.0)),
+    };
+    let x_labels = ((body.dim_in_pixel().0 as f64 / (80.0 * st.k)) as usize).clamp(3, 10);
+    let y_labels = ((body.dim_in_pixel().1 as f64 / (60.0 * st.k)) as usize).clamp(3, 12);
+    let mut chart = ChartBuilder::on(&body)
+        .margin_right(st.px(16.0))
+        .margin_top(st.px(4.0))
+        .x_label_area_size(st.px(46.0))
+        .y_label_area_size(st.px(70.0))
         .build_cartesian_2d(i0..i1, x0..x1)?;
+    let (dx, dy) = (
+        tick_decimals((i0, i1), x_labels),
+        tick_decimals((x0, x1), y_labels),
+    );
+    let fx = move |v: &f64| tick(*v, dx);
+    let fy = move |v: &f64| tick(*v, dy);
     chart
         .configure_mesh()
-        .x_desc("current (A)")
-        .y_desc("position (um)")
-        .label_style(("sans-serif", 13))
-        .light_line_style(RGBColor(235, 235, 235))
+        .x_labels(x_labels)
+        .y_labels(y_labels)
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fy)
+        .x_desc("current i (A)")
+        .y_desc("filtered position x_f (µm)")
+        .label_style(st.font(14.0))
+        .axis_desc_style(st.font(15.0))
+        .bold_line_style(GRID)
+        .light_line_style(TRANSPARENT)
+        .axis_style(INK)
         .draw()?;
-    let peak = data.grid.iter().copied().max().unwrap_or(0);
-    if peak == 0 {
-        return Ok(());
+    for (band, line) in &lines {
+        let c = band_color(&data.bands, *band);
+        chart.draw_series(LineSeries::new(
+            line.iter().map(|&(i, x)| (i as f64, x as f64 * 1e6)),
+            c.stroke_width(st.px(1.5).max(1) as u32),
+        ))?;
     }
-    let (di, dx) = ((i1 - i0) / GRID_W as f64, (x1 - x0) / GRID_H as f64);
-    let scale = (peak as f64 + 1.0).ln();
-    let cells = data
-        .grid
-        .iter()
-        .enumerate()
-        .filter(|(_, &n)| n > 0)
-        .map(|(k, &n)| {
-            let (cx, ci) = (k / GRID_W, k % GRID_W);
-            // Logarithmic density: a single sample is visible, dwell points dark.
-            let d = 0.35 + 0.65 * (n as f64 + 1.0).ln() / scale;
-            let c = |light: f64, dark: f64| (light + (dark - light) * d) as u8;
-            let color = RGBColor(c(200.0, 10.0), c(215.0, 40.0), c(245.0, 120.0));
-            let a = (i0 + ci as f64 * di, x0 + cx as f64 * dx);
-            Rectangle::new([a, (a.0 + di, a.1 + dx)], color.filled())
+    if let Some(&(i, x)) = data.path.points.first() {
+        chart.draw_series(std::iter::once(Circle::new(
+            (i as f64, x as f64 * 1e6),
+            st.px(4.0),
+            INK.filled(),
+        )))?;
+    }
+    let plot = Rect::of(chart.plotting_area().get_pixel_range());
+    let (hx, _) = head.get_base_pixel();
+    let cy = caption_h / 2 + st.px(2.0);
+    head.draw_text(
+        "(d) current–position loop",
+        &st.bold(15.0).pos(Pos::new(HPos::Left, VPos::Center)),
+        (plot.x0 - hx, cy),
+    )?;
+    let mut legends = Vec::new();
+    if opts.legends && !lines.is_empty() {
+        let first = [("start".to_string(), Key::Dot(INK))];
+        legends.push(legend_row(&head, st, &first, plot.x1 - hx, cy)?);
+    }
+    if opts.legends && legend_h > 0 {
+        let (bx, by) = below.get_base_pixel();
+        let text = st.font(14.0);
+        let line = st.px(24.0);
+        let x = plot.x0 - bx;
+        let mut y = st.px(10.0) + row_h / 2;
+        let mut right = x;
+        for &k in keys.iter().take(listed) {
+            let b = &data.bands[k];
+            let c = band_color(&data.bands, k);
+            draw_key(&below, &Key::Line(c, 3), (x, y), line, st)?;
+            let label = b.label();
+            let (w, _) = below.estimate_text_size(&label, &text)?;
+            below.draw_text(
+                &label,
+                &text.pos(Pos::new(HPos::Left, VPos::Center)),
+                (x + line + st.px(6.0), y),
+            )?;
+            right = right.max(x + line + st.px(6.0) + w as i32);
+            y += row_h;
+        }
+        if keys.len() > listed {
+            let more = format!(
+                "… {} more segments (choose one with a window)",
+                keys.len() - listed
+            );
+            let (w, _) = below.estimate_text_size(&more, &text)?;
+            below.draw_text(
+                &more,
+                &text.pos(Pos::new(HPos::Left, VPos::Center)),
+                (x + line + st.px(6.0), y),
+            )?;
+            right = right.max(x + line + st.px(6.0) + w as i32);
+            y += row_h;
+        }
+        legends.push(Rect {
+            x0: bx + x,
+            y0: by + st.px(10.0),
+            x1: bx + right,
+            y1: by + y - row_h / 2,
         });
-    chart.draw_series(cells)?;
-    Ok(())
+    }
+    Ok(((plot, ((i0, i1), (x0, x1))), legends))
 }
 
 #[cfg(test)]
@@ -551,6 +1812,7 @@ mod tests {
             mode: Mode::TwoDof as u8,
             reference: 2e-4,
             position: (2e-4 + 1e-4 * (t * 3.0).sin()) as f32,
+            position_filtered: (2e-4 + 1e-4 * (t * 3.0).sin()) as f32,
             current: 2.5,
             ..Default::default()
         }
@@ -584,27 +1846,124 @@ mod tests {
             }
             q.push(&s);
         }
-        assert_eq!(q.envelope(REFERENCE, 1.0).len(), 2);
-        assert_eq!(q.envelope(CURRENT_REFERENCE, 1.0).len(), 1);
+        let all = (f64::NEG_INFINITY, f64::INFINITY);
+        assert_eq!(q.envelope(REFERENCE, 1.0, all).len(), 2);
+        assert_eq!(q.envelope(CURRENT_REFERENCE, 1.0, all).len(), 1);
+        // Three bands: 2dof, current, 2dof again.
+        assert_eq!(q.bands.len(), 3);
+        assert_eq!(q.segments()[1].label, "current");
     }
 
     #[test]
-    fn the_loop_grid_counts_every_sample_once() {
-        let cfg = Config::default();
-        let mut p = PlotData::new(&cfg, 16).unwrap();
-        for k in 0..1000 {
-            p.push(&sample(k));
+    fn the_loop_line_stays_bounded_and_keeps_its_ends() {
+        let mut path = LoopPath::new(5.0, 450e-6, 1000);
+        // 200 loops of a noisy ellipse: far more moves than the cap.
+        let n = 200_000;
+        let at = |k: usize| {
+            let ph = k as f64 / 1000.0 * std::f64::consts::TAU;
+            let i = 2.5 + 2.0 * ph.cos() + 0.01 * ((k * 7919) % 13) as f64 / 13.0;
+            let x = 200e-6 + 150e-6 * ph.sin();
+            (i as f32, x as f32)
+        };
+        for k in 0..n {
+            path.push(at(k), usize::from(k >= n / 2));
         }
-        let mut s = sample(1000);
-        s.current = 7.0;
-        p.push(&s);
-        let inside: u64 = p.grid.iter().map(|&n| n as u64).sum();
-        assert_eq!(inside, 1000);
-        assert_eq!(p.outside_loop(), 1);
+        assert!(path.len() <= 1001, "{}", path.len());
+        assert!(path.len() > 200, "{}", path.len());
+        let lines = path.polylines();
+        assert_eq!(lines.len(), 2);
+        assert_eq!(lines[0].1.first(), Some(&at(0)));
+        // The first colour's line ends where the second's begins, which ends at the
+        // last sample.
+        assert_eq!(lines[0].1.last(), lines[1].1.first());
+        assert_eq!(lines[1].1.last(), Some(&at(n - 1)));
+        let ((i0, i1), (x0, x1)) = path.range().unwrap();
+        assert!(i0 < 0.52 && i1 > 4.49, "{i0} {i1}");
+        assert!(x0 < 50.5e-6 && x1 > 349.5e-6, "{x0} {x1}");
+        // A gap (mode off, outside the window) breaks the line: a new run, not joined.
+        path.push((f32::NAN, 1.0), 1);
+        path.push((1.0, 1e-4), 1);
+        path.push((1.1, 1e-4), 1);
+        let lines = path.polylines();
+        assert_eq!(lines.len(), 3);
+        assert_eq!(lines[1].1.last(), Some(&at(n - 1)));
+        assert_eq!(lines[2].1, [(1.0, 1e-4), (1.1, 1e-4)]);
     }
 
     #[test]
-    fn bad_outputs_are_refused_by_name() {
+    fn the_error_range_is_set_by_the_settled_error_not_the_transient() {
+        let cfg = Config::default();
+        let mut p = PlotData::new(&cfg, 200).unwrap();
+        // 0.2 s of a 200 µm start-up error, then ±10 µm for 4 s.
+        for k in 0..8400u64 {
+            let mut s = sample(k);
+            let e = if k < 400 {
+                200e-6 * (1.0 - k as f64 / 400.0)
+            } else {
+                10e-6 * ((k as f64 * 0.37).sin())
+            };
+            s.reference = 2e-4;
+            s.position = (2e-4 - e) as f32;
+            s.error = (0.5 * e) as f32;
+            p.push(&s);
+        }
+        let (lo, hi) = p.error_range().unwrap();
+        assert!(
+            (-25.0..-10.0).contains(&lo) && (10.0..25.0).contains(&hi),
+            "{lo} {hi}"
+        );
+        let clipped = p.clipped((lo, hi));
+        assert_eq!(clipped.len(), 1, "{clipped:?}");
+        let (t, peak) = clipped[0];
+        assert!(t < 0.01 && (peak - 200.0).abs() < 0.5, "{t} {peak}");
+        // With nothing settled (all within the settle time), the whole range is used.
+        let mut q = PlotData::new(&cfg, 200).unwrap();
+        for k in 0..400u64 {
+            let mut s = sample(k);
+            s.position = (2e-4 - 200e-6 * (1.0 - k as f64 / 400.0)) as f32;
+            q.push(&s);
+        }
+        let (_, hi) = q.error_range().unwrap();
+        assert!(hi > 200.0, "{hi}");
+    }
+
+    #[test]
+    fn ticks_are_clean() {
+        assert_eq!(tick(350.0, 0), "350");
+        assert_eq!(tick(-50.0, 0), "\u{2212}50");
+        assert_eq!(tick(-0.0001, 1), "0.0");
+        assert_eq!(tick(2.5, 1), "2.5");
+        assert_eq!(tick_decimals((0.0, 400.0), 6), 0);
+        assert_eq!(tick_decimals((0.4, 3.4), 8), 1);
+        assert_eq!(tick_decimals((3.0, 3.2), 6), 2);
+        assert_eq!(num(200.0), "200");
+        assert_eq!(num(1.5e2), "150");
+        assert_eq!(num(0.25), "0.25");
+        assert_eq!(num(-11.3), "\u{2212}11.3");
+        let sine = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1.5e-4,
+            frequency: 1.0,
+            cycles: None,
+        };
+        assert_eq!(
+            reference_label(&sine, Mode::TwoDof as u8),
+            "sine 200 ± 150 µm, 1 Hz"
+        );
+        let tri = Reference::Triangle {
+            offset: 2.5,
+            amplitude: 2.5,
+            frequency: 0.5,
+            cycles: None,
+        };
+        assert_eq!(
+            reference_label(&tri, Mode::Current as u8),
+            "triangle 2.5 ± 2.5 A, 0.5 Hz"
+        );
+    }
+
+    #[test]
+    fn bad_options_are_refused_by_name() {
         let e = Format::of(Path::new("fig.jpg")).unwrap_err().to_string();
         assert!(e.contains("fig.jpg") && e.contains(".png"), "{e}");
         assert_eq!(Format::of(Path::new("a/FIG.SVG")).unwrap(), Format::Svg);
@@ -613,5 +1972,55 @@ mod tests {
         let e = render(&p, Path::new("x.png"), &PlotOptions::default()).unwrap_err();
         assert!(e.to_string().contains("no samples"), "{e}");
         assert!(PlotData::new(&cfg, 3).is_err());
+        let bad = |o: PlotOptions, what: &str| {
+            let e = PlotData::for_log(&cfg, &[], &o).err().unwrap().to_string();
+            assert!(e.contains(what), "{what}: {e}");
+        };
+        let d = PlotOptions::default;
+        bad(
+            PlotOptions {
+                from: Some(5.0),
+                to: Some(3.0),
+                ..d()
+            },
+            "--from 5 s must be before --to 3 s",
+        );
+        bad(
+            PlotOptions {
+                to: Some(f64::NAN),
+                ..d()
+            },
+            "--to NaN",
+        );
+        bad(
+            PlotOptions {
+                from: Some(-1.0),
+                ..d()
+            },
+            "--from -1",
+        );
+        bad(
+            PlotOptions {
+                segment: Some(0),
+                ..d()
+            },
+            "--segment 0",
+        );
+        bad(
+            PlotOptions {
+                segment: Some(1),
+                from: Some(1.0),
+                ..d()
+            },
+            "give one",
+        );
+        bad(
+            PlotOptions {
+                segment: Some(1),
+                ..d()
+            },
+            "--segment 1: the log has 0 segments",
+        );
+        bad(PlotOptions { width: 100, ..d() }, "100x1000 is too small");
     }
 }
