@@ -1051,21 +1051,41 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     }
     let font = font()?;
     let size = (opts.width, opts.height);
+    // Drawn beside `out` and renamed over it once complete: a failure leaves no
+    // partial figure.
+    // (It keeps the extension: the PNG encoder picks the format by it.)
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ext = match format {
+        Format::Png => "png",
+        Format::Svg => "svg",
+    };
+    let partial = out.with_file_name(format!(".{name}.partial.{ext}"));
     let context = || format!("drawing {}", out.display());
-    let layout = match format {
+    let drawn = match format {
         Format::Png => {
-            let root = BitMapBackend::new(out, size).into_drawing_area();
-            let l = draw(&root, data, opts, font.family).with_context(context)?;
-            root.present().with_context(context)?;
-            l
+            let root = BitMapBackend::new(&partial, size).into_drawing_area();
+            draw(&root, data, opts, font.family)
+                .and_then(|l| root.present().map(|_| l).map_err(Into::into))
         }
         Format::Svg => {
-            let root = SVGBackend::new(out, size).into_drawing_area();
-            let l = draw(&root, data, opts, font.family).with_context(context)?;
-            root.present().with_context(context)?;
-            l
+            let root = SVGBackend::new(&partial, size).into_drawing_area();
+            draw(&root, data, opts, font.family)
+                .and_then(|l| root.present().map(|_| l).map_err(Into::into))
         }
     };
+    let layout = drawn
+        .and_then(|l| {
+            std::fs::rename(&partial, out)
+                .with_context(|| format!("renaming {} to {}", partial.display(), out.display()))?;
+            Ok(l)
+        })
+        .inspect_err(|_| {
+            let _ = std::fs::remove_file(&partial);
+        })
+        .with_context(context)?;
     Ok(layout)
 }
 
@@ -1155,8 +1175,9 @@ fn mode_tint(mode: u8) -> RGBColor {
     }
 }
 
-/// The loop line's colour of band `k`: mode off grey, the others from a palette.
-fn band_color(bands: &[Band], k: usize) -> RGBColor {
+/// The loop line's colour of each band: mode off grey, the others in turn from a
+/// palette.
+fn band_colors(bands: &[Band]) -> Vec<RGBColor> {
     const PALETTE: [RGBColor; 8] = [
         RGBColor(31, 90, 180),
         RGBColor(214, 39, 40),
@@ -1167,17 +1188,18 @@ fn band_color(bands: &[Band], k: usize) -> RGBColor {
         RGBColor(210, 80, 170),
         RGBColor(23, 160, 180),
     ];
-    if bands
-        .get(k)
-        .is_some_and(|b| Mode::from_u8(b.mode) == Some(Mode::Off))
-    {
-        return RGBColor(130, 130, 130);
-    }
-    let n = bands[..k]
+    let mut n = 0;
+    bands
         .iter()
-        .filter(|b| Mode::from_u8(b.mode) != Some(Mode::Off))
-        .count();
-    PALETTE[n % PALETTE.len()]
+        .map(|b| {
+            if Mode::from_u8(b.mode) == Some(Mode::Off) {
+                RGBColor(130, 130, 130)
+            } else {
+                n += 1;
+                PALETTE[(n - 1) % PALETTE.len()]
+            }
+        })
+        .collect()
 }
 
 #[derive(Clone)]
@@ -1479,6 +1501,7 @@ where
     };
     let text = st.font(13.0);
     let swatch = st.px(14.0);
+    let colors = band_colors(&data.bands);
     for (k, b) in data.bands.iter().enumerate() {
         let (x0, x1) = (x_of(b.t0).max(plot.x0 - bx), x_of(b.t1).min(plot.x1 - bx));
         if x1 <= x0 {
@@ -1503,7 +1526,7 @@ where
             if need <= x1 - x0 {
                 let x = (x0 + x1 - need) / 2 + st.px(7.0);
                 if swatch > 0 {
-                    let c = band_color(&data.bands, k);
+                    let c = colors[k];
                     area.draw(&PathElement::new(
                         vec![(x, cy), (x + swatch, cy)],
                         c.stroke_width(st.px(3.0).max(1) as u32),
@@ -1676,9 +1699,11 @@ where
     DB::ErrorType: 'static,
 {
     let lines = data.path.polylines();
+    let colors = band_colors(&data.bands);
+    // Runs come in band order (a band's runs are consecutive).
     let mut keys: Vec<usize> = Vec::new();
     for (band, _) in &lines {
-        if !keys.contains(band) {
+        if keys.last() != Some(band) {
             keys.push(*band);
         }
     }
@@ -1729,7 +1754,7 @@ where
         .axis_style(INK)
         .draw()?;
     for (band, line) in &lines {
-        let c = band_color(&data.bands, *band);
+        let c = colors[*band];
         chart.draw_series(LineSeries::new(
             line.iter().map(|&(i, x)| (i as f64, x as f64 * 1e6)),
             c.stroke_width(st.px(1.5).max(1) as u32),
@@ -1743,6 +1768,16 @@ where
         )))?;
     }
     let plot = Rect::of(chart.plotting_area().get_pixel_range());
+    if lines.is_empty() {
+        let (w, h) = body.dim_in_pixel();
+        body.draw_text(
+            "no samples with the actuator driven (all in mode off)",
+            &st.font(15.0)
+                .color(&RGBColor(110, 110, 110))
+                .pos(Pos::new(HPos::Center, VPos::Center)),
+            (w as i32 / 2, h as i32 / 2),
+        )?;
+    }
     let (hx, _) = head.get_base_pixel();
     let cy = caption_h / 2 + st.px(2.0);
     head.draw_text(
@@ -1764,7 +1799,7 @@ where
         let mut right = x;
         for &k in keys.iter().take(listed) {
             let b = &data.bands[k];
-            let c = band_color(&data.bands, k);
+            let c = colors[k];
             draw_key(&below, &Key::Line(c, 3), (x, y), line, st)?;
             let label = b.label();
             let (w, _) = below.estimate_text_size(&label, &text)?;
@@ -2022,5 +2057,39 @@ mod tests {
             "--segment 1: the log has 0 segments",
         );
         bad(PlotOptions { width: 100, ..d() }, "100x1000 is too small");
+    }
+
+    #[test]
+    fn a_figure_that_cannot_be_written_leaves_nothing_behind() {
+        let cfg = Config::default();
+        let mut p = PlotData::new(&cfg, 400).unwrap();
+        for k in 0..2000 {
+            p.push(&sample(k));
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("no-such-dir").join("fig.png");
+        let e = format!(
+            "{:#}",
+            render(&p, &missing, &PlotOptions::default()).unwrap_err()
+        );
+        assert!(e.contains("fig.png"), "{e}");
+        // A directory where the figure should go: drawn, then not renamed over it.
+        let taken = dir.path().join("fig.svg");
+        std::fs::create_dir(&taken).unwrap();
+        let e = format!(
+            "{:#}",
+            render(&p, &taken, &PlotOptions::default()).unwrap_err()
+        );
+        assert!(e.contains("fig.svg"), "{e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left, ["fig.svg"], "a partial figure was left");
+        // And where it can go, the figure is complete.
+        let ok = dir.path().join("ok.png");
+        let l = render(&p, &ok, &PlotOptions::default()).unwrap();
+        assert_eq!(&std::fs::read(&ok).unwrap()[1..4], b"PNG");
+        assert_eq!((l.width, l.height), (1600, 1000));
     }
 }
