@@ -67,6 +67,16 @@ const LOOP_CAP: usize = 40_000;
 /// current and position spans (well under a pixel of the panel).
 const LOOP_STEP: f32 = 1.0 / 2000.0;
 
+/// Text sizes at the default 1600×1000 (pixels; scaled with the figure): large
+/// enough to read with the figure at a page's width.
+const TICK: f64 = 16.0;
+const DESC: f64 = 17.0;
+const CAPTION: f64 = 17.0;
+const LEGEND: f64 = 16.0;
+const STRIP: f64 = 15.0;
+const NOTE: f64 = 16.0;
+const TITLE: f64 = 21.0;
+
 /// Segments listed under the loop panel; more are summarised in one line.
 const LEGEND_SEGMENTS: usize = 8;
 
@@ -1141,9 +1151,12 @@ impl Style {
     }
 
     fn font(&self, base: f64) -> TextStyle<'static> {
-        (self.family, (base * self.k).max(9.0))
-            .into_font()
-            .color(&BLACK)
+        self.sized(base * self.k)
+    }
+
+    /// A text style of `size` pixels (at least 8), not scaled.
+    fn sized(&self, size: f64) -> TextStyle<'static> {
+        (self.family, size.max(8.0)).into_font().color(&BLACK)
     }
 
     fn bold(&self, base: f64) -> TextStyle<'static> {
@@ -1211,29 +1224,43 @@ enum Key {
     Dot(RGBColor),
 }
 
-/// Legend entries in a row ending at `right`, vertically centred on `cy` (pixels
-/// of `area`); returns the box drawn.
+/// Legend entries in a row ending at `right` and starting no further left than
+/// `left` (the text shrinks to fit), vertically centred on `cy` (pixels of
+/// `area`); returns the box drawn.
 fn legend_row<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     st: &Style,
     entries: &[(String, Key)],
-    right: i32,
+    (left, right): (i32, i32),
     cy: i32,
 ) -> Result<Rect>
 where
     DB::ErrorType: 'static,
 {
-    let text = st.font(14.0);
     let (line, gap, sep) = (st.px(24.0), st.px(6.0), st.px(18.0));
-    let widths: Vec<i32> = entries
-        .iter()
-        .map(|(l, _)| area.estimate_text_size(l, &text).map(|(w, _)| w as i32))
-        .collect::<Result<_, _>>()?;
-    let total: i32 =
-        widths.iter().map(|w| line + gap + w).sum::<i32>() + sep * (entries.len() as i32 - 1);
+    let measure = |size: f64| -> Result<(TextStyle<'static>, Vec<i32>, i32)> {
+        let text = st.sized(size);
+        let widths: Vec<i32> = entries
+            .iter()
+            .map(|(l, _)| area.estimate_text_size(l, &text).map(|(w, _)| w as i32))
+            .collect::<Result<_, _>>()?;
+        let total =
+            widths.iter().map(|w| line + gap + w).sum::<i32>() + sep * (entries.len() as i32 - 1);
+        Ok((text, widths, total))
+    };
+    let mut size = LEGEND * st.k;
+    let (mut text, mut widths, mut total) = measure(size)?;
+    let room = (right - left).max(1);
+    if total > room {
+        // Only the text shrinks: the keys and gaps keep their size.
+        let fixed = entries.len() as i32 * (line + gap) + sep * (entries.len() as i32 - 1);
+        let words: i32 = widths.iter().sum();
+        size *= ((room - fixed).max(1) as f64 / words.max(1) as f64).min(1.0);
+        (text, widths, total) = measure(size)?;
+    }
     let mut x = right - total;
     let x_start = x;
-    let h = st.px(9.0);
+    let h = st.px(10.0);
     for ((label, key), w) in entries.iter().zip(&widths) {
         draw_key(area, key, (x, cy), line, st)?;
         area.draw_text(
@@ -1333,7 +1360,7 @@ where
             }
         }
     };
-    let caption_h = st.px(30.0);
+    let caption_h = st.px(32.0);
     let (head, body) = area.split_vertically(caption_h);
     // No ticks on an empty panel: its range means nothing.
     let y_labels = if present.is_empty() {
@@ -1345,8 +1372,8 @@ where
     let mut chart = ChartBuilder::on(&body)
         .margin_right(st.px(16.0))
         .margin_top(st.px(4.0))
-        .x_label_area_size(st.px(if p.x_desc { 46.0 } else { 26.0 }))
-        .y_label_area_size(st.px(70.0))
+        .x_label_area_size(st.px(if p.x_desc { 54.0 } else { 30.0 }))
+        .y_label_area_size(st.px(80.0))
         .build_cartesian_2d(t_range.0..t_range.1, y0..y1)?;
     shade(&mut chart, &data.bands, (y0, y1))?;
     let (dx, dy) = (
@@ -1361,8 +1388,8 @@ where
         .x_label_formatter(&fx)
         .y_label_formatter(&fy)
         .y_desc(p.y_desc)
-        .label_style(st.font(14.0))
-        .axis_desc_style(st.font(15.0))
+        .label_style(st.font(TICK))
+        .axis_desc_style(st.font(DESC))
         .bold_line_style(GRID)
         .light_line_style(TRANSPARENT)
         .axis_style(INK);
@@ -1393,7 +1420,7 @@ where
         chart.draw_series(marks)?;
         let mut order: Vec<&(f64, f64)> = clipped.iter().collect();
         order.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
-        let text = st.font(13.0).color(&CLIP_C);
+        let text = st.font(STRIP).color(&CLIP_C);
         let mut placed: Vec<Rect> = Vec::new();
         let area_px = chart.plotting_area().strip_coord_spec();
         let (bx, by) = area_px.get_base_pixel();
@@ -1429,7 +1456,7 @@ where
         let (w, h) = body.dim_in_pixel();
         body.draw_text(
             p.empty_note,
-            &st.font(15.0)
+            &st.font(NOTE)
                 .color(&RGBColor(110, 110, 110))
                 .pos(Pos::new(HPos::Center, VPos::Center)),
             (w as i32 / 2, h as i32 / 2),
@@ -1438,18 +1465,29 @@ where
     // Caption and legend in the row above the plotting area.
     let (hx, _) = head.get_base_pixel();
     let cy = caption_h / 2 + st.px(2.0);
+    let caption = st.bold(CAPTION);
     head.draw_text(
         p.caption,
-        &st.bold(15.0).pos(Pos::new(HPos::Left, VPos::Center)),
+        &caption.pos(Pos::new(HPos::Left, VPos::Center)),
         (plot.x0 - hx, cy),
     )?;
+    let after_caption =
+        plot.x0 - hx + head.estimate_text_size(p.caption, &caption)?.0 as i32 + st.px(24.0);
     let legend = if opts.legends && !present.is_empty() {
         let mut entries: Vec<(String, Key)> = present
             .iter()
-            .map(|&&(_, label, color, width, _)| (label.to_string(), Key::Line(color, width + 1)))
+            .map(|&&(_, label, color, width, _)| {
+                (label.to_string(), Key::Line(color, width.max(2)))
+            })
             .collect();
         entries.extend(extra_keys.iter().cloned());
-        Some(legend_row(&head, st, &entries, plot.x1 - hx, cy)?)
+        Some(legend_row(
+            &head,
+            st,
+            &entries,
+            (after_caption, plot.x1 - hx),
+            cy,
+        )?)
     } else {
         None
     };
@@ -1499,7 +1537,7 @@ where
         let f = (t - t_range.0) / (t_range.1 - t_range.0);
         (plot.x0 as f64 + f * (plot.x1 - plot.x0) as f64).round() as i32 - bx
     };
-    let text = st.font(13.0);
+    let text = st.font(STRIP);
     let swatch = st.px(14.0);
     let colors = band_colors(&data.bands);
     for (k, b) in data.bands.iter().enumerate() {
@@ -1569,22 +1607,22 @@ where
     let body = if opts.title.is_empty() {
         root.margin(st.px(6.0), st.px(6.0), st.px(6.0), st.px(6.0))
     } else {
-        let title_h = st.px(34.0);
+        let title_h = st.px(38.0);
         let (head, rest) = root.split_vertically(title_h);
         let (w, _) = head.dim_in_pixel();
         head.draw_text(
             &opts.title,
-            &st.font(19.0).pos(Pos::new(HPos::Center, VPos::Center)),
+            &st.font(TITLE).pos(Pos::new(HPos::Center, VPos::Center)),
             (w as i32 / 2, title_h / 2 + st.px(4.0)),
         )?;
         rest.margin(0, st.px(6.0), st.px(6.0), st.px(6.0))
     };
     let (bw, _) = body.dim_in_pixel();
     let (left, right) = body.split_horizontally(bw * 62 / 100);
-    let strip_h = st.px(30.0);
+    let strip_h = st.px(32.0);
     let (strip_area, panels) = left.split_vertically(strip_h);
     let ph = panels.dim_in_pixel().1 as i32;
-    let extra = st.px(20.0);
+    let extra = st.px(24.0);
     let each = (ph - extra) / 3;
     let (a_area, rest) = panels.split_vertically(each);
     let (b_area, c_area) = rest.split_vertically(each);
@@ -1605,7 +1643,7 @@ where
             y_desc: "position (µm)",
             series: &[
                 (POSITION, "measured x", MEASURED, 1, um),
-                (FILTERED, &filtered, FILTERED_C, 2, um),
+                (FILTERED, &filtered, FILTERED_C, 3, um),
                 (REFERENCE, "reference x*", INK, 1, um),
             ],
             y_range: None,
@@ -1634,7 +1672,7 @@ where
             y_desc: "error (µm)",
             series: &[
                 (TRACKING, "x* − x (measured)", TRACKING_C, 1, um),
-                (PI_ERROR, e_label, PI_ERROR_C, 1, um),
+                (PI_ERROR, e_label, PI_ERROR_C, 2, um),
             ],
             y_range: error_range,
             x_desc: false,
@@ -1657,11 +1695,11 @@ where
                     CURRENT_REFERENCE,
                     "reference (current mode)",
                     CURRENT_REF_C,
-                    1,
+                    4,
                     1.0,
                 ),
-                (U_FF, "feedforward u_ff", U_FF_C, 1, 1.0),
-                (U_PI, "PI u_pi", U_PI_C, 1, 1.0),
+                (U_FF, "feedforward u_ff", U_FF_C, 2, 1.0),
+                (U_PI, "PI u_pi", U_PI_C, 2, 1.0),
                 (CURRENT, "current i", INK, 1, 1.0),
             ],
             y_range: None,
@@ -1709,7 +1747,7 @@ where
     }
     let listed = keys.len().min(LEGEND_SEGMENTS);
     let rows = listed + usize::from(keys.len() > listed);
-    let row_h = st.px(22.0);
+    let row_h = st.px(24.0);
     // The same space with or without the legend: the layout does not depend on it.
     let legend_h = if rows > 0 {
         rows as i32 * row_h + st.px(16.0)
@@ -1719,7 +1757,7 @@ where
     let (_, h) = area.dim_in_pixel();
     let area = area.margin(top, 0, st.px(20.0), 0);
     let (upper, below) = area.split_vertically(h as i32 - top - legend_h);
-    let caption_h = st.px(30.0);
+    let caption_h = st.px(32.0);
     let (head, body) = upper.split_vertically(caption_h);
     let ((i0, i1), (x0, x1)) = match data.path.range() {
         Some(((i0, i1), (x0, x1))) => (padded((i0, i1)), padded((x0 * 1e6, x1 * 1e6))),
@@ -1730,8 +1768,8 @@ where
     let mut chart = ChartBuilder::on(&body)
         .margin_right(st.px(16.0))
         .margin_top(st.px(4.0))
-        .x_label_area_size(st.px(46.0))
-        .y_label_area_size(st.px(70.0))
+        .x_label_area_size(st.px(54.0))
+        .y_label_area_size(st.px(80.0))
         .build_cartesian_2d(i0..i1, x0..x1)?;
     let (dx, dy) = (
         tick_decimals((i0, i1), x_labels),
@@ -1747,8 +1785,8 @@ where
         .y_label_formatter(&fy)
         .x_desc("current i (A)")
         .y_desc("filtered position x_f (µm)")
-        .label_style(st.font(14.0))
-        .axis_desc_style(st.font(15.0))
+        .label_style(st.font(TICK))
+        .axis_desc_style(st.font(DESC))
         .bold_line_style(GRID)
         .light_line_style(TRANSPARENT)
         .axis_style(INK)
@@ -1757,7 +1795,7 @@ where
         let c = colors[*band];
         chart.draw_series(LineSeries::new(
             line.iter().map(|&(i, x)| (i as f64, x as f64 * 1e6)),
-            c.stroke_width(st.px(1.5).max(1) as u32),
+            c.stroke_width(st.px(2.0).max(1) as u32),
         ))?;
     }
     if let Some(&(i, x)) = data.path.points.first() {
@@ -1772,7 +1810,7 @@ where
         let (w, h) = body.dim_in_pixel();
         body.draw_text(
             "no samples with the actuator driven (all in mode off)",
-            &st.font(15.0)
+            &st.font(NOTE)
                 .color(&RGBColor(110, 110, 110))
                 .pos(Pos::new(HPos::Center, VPos::Center)),
             (w as i32 / 2, h as i32 / 2),
@@ -1780,19 +1818,29 @@ where
     }
     let (hx, _) = head.get_base_pixel();
     let cy = caption_h / 2 + st.px(2.0);
+    let caption = st.bold(CAPTION);
+    let title = "(d) current–position loop";
     head.draw_text(
-        "(d) current–position loop",
-        &st.bold(15.0).pos(Pos::new(HPos::Left, VPos::Center)),
+        title,
+        &caption.pos(Pos::new(HPos::Left, VPos::Center)),
         (plot.x0 - hx, cy),
     )?;
+    let after_caption =
+        plot.x0 - hx + head.estimate_text_size(title, &caption)?.0 as i32 + st.px(24.0);
     let mut legends = Vec::new();
     if opts.legends && !lines.is_empty() {
         let first = [("start".to_string(), Key::Dot(INK))];
-        legends.push(legend_row(&head, st, &first, plot.x1 - hx, cy)?);
+        legends.push(legend_row(
+            &head,
+            st,
+            &first,
+            (after_caption, plot.x1 - hx),
+            cy,
+        )?);
     }
     if opts.legends && legend_h > 0 {
         let (bx, by) = below.get_base_pixel();
-        let text = st.font(14.0);
+        let text = st.font(LEGEND);
         let line = st.px(24.0);
         let x = plot.x0 - bx;
         let mut y = st.px(10.0) + row_h / 2;
