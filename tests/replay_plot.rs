@@ -139,6 +139,31 @@ impl Image {
     }
 }
 
+/// Nothing coloured just outside the plotting areas (where only the black axes,
+/// ticks and text are): no line spills out of its panel.
+fn assert_nothing_spills(img: &Image, layout: &Layout) {
+    for (k, p) in layout.panels.iter().enumerate() {
+        let bands = [
+            (p.x0, p.y1 + 1, p.x1, p.y1 + 8),
+            (p.x0, p.y0 - 6, p.x1, p.y0 - 1),
+            (p.x0 - 8, p.y0, p.x0 - 1, p.y1),
+            (p.x1 + 1, p.y0, p.x1 + 8, p.y1),
+        ];
+        for (x0, y0, x1, y1) in bands {
+            for y in y0.max(0)..y1.min(img.h as i32) {
+                for x in x0.max(0)..x1.min(img.w as i32) {
+                    let c = img.px(x, y);
+                    let (lo, hi) = (c.iter().min().unwrap(), c.iter().max().unwrap());
+                    assert!(
+                        hi - lo < 40,
+                        "panel {k}: a coloured pixel {c:?} at ({x}, {y}), outside {p:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 fn area(r: &Rect) -> usize {
     ((r.x1 - r.x0) * (r.y1 - r.y0)) as usize
 }
@@ -183,6 +208,7 @@ fn a_simulated_log_as_png_and_svg_ready_for_a_paper() {
         img.ink(&layout.strip, 1) > 500,
         "the segment strip is empty"
     );
+    assert_nothing_spills(&img, &layout);
 
     // The legends are outside every plotting area: their boxes miss them, and the
     // plotting areas are the same pixel for pixel without the legends.
@@ -355,6 +381,7 @@ fn a_window_chooses_the_time_axis() {
     for r in &l.panels {
         assert!(img.ink(r, 3) * 400 > area(r), "{r:?}");
     }
+    assert_nothing_spills(&img, &l);
 
     let svg = dir.path.join("segment-2.svg");
     let one = PlotOptions {
@@ -436,6 +463,7 @@ fn the_hysteresis_loop_of_a_current_mode_triangle() {
         "1 current: triangle 2.5 ± 2.5 A, 0.5 Hz"
     );
     let img = Image::read(&png);
+    assert_nothing_spills(&img, &l);
     let [pa, pb, pc, pd] = l.panels;
     for r in [pa, pc, pd] {
         assert!(img.ink(&r, 3) * 400 > area(&r), "{r:?}");
@@ -519,6 +547,7 @@ fn a_long_stretch_in_mode_off_and_the_segment_after_it() {
     for r in &l.panels {
         assert!(img.ink(r, 3) * 400 > area(r), "{r:?}");
     }
+    assert_nothing_spills(&img, &l);
 }
 
 /// The figure through `msmctl replay --plot` as a process.

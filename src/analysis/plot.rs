@@ -1077,12 +1077,12 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     let drawn = match format {
         Format::Png => {
             let root = BitMapBackend::new(&partial, size).into_drawing_area();
-            draw(&root, data, opts, font.family)
+            draw(&root, data, opts, font.family, true)
                 .and_then(|l| root.present().map(|_| l).map_err(Into::into))
         }
         Format::Svg => {
             let root = SVGBackend::new(&partial, size).into_drawing_area();
-            draw(&root, data, opts, font.family)
+            draw(&root, data, opts, font.family, false)
                 .and_then(|l| root.present().map(|_| l).map_err(Into::into))
         }
     };
@@ -1143,6 +1143,10 @@ fn tick(v: f64, decimals: usize) -> String {
 struct Style {
     family: &'static str,
     k: f64,
+    /// A bitmap: lines wider than a pixel are drawn as 1-pixel lines side by side.
+    /// (plotters turns a wide polyline into one polygon, and the envelope's
+    /// vertical reversals make that polygon spike out of the panel.)
+    raster: bool,
 }
 
 impl Style {
@@ -1398,32 +1402,32 @@ where
     }
     mesh.draw()?;
     for &&(i, _, color, width, k) in &present {
-        let style = color.stroke_width(st.px(width as f64).max(1) as u32);
         for run in data.envelope(i, k, (y0, y1)) {
-            chart.draw_series(LineSeries::new(run, style))?;
+            polyline(&chart, &run, color, st.px(width as f64).max(1) as u32, st)?;
         }
     }
     let plot = Rect::of(chart.plotting_area().get_pixel_range());
     // Errors beyond the range: a triangle at the edge, the largest ones with their value.
     if !clipped.is_empty() {
         let s = st.px(6.0);
-        let marks = clipped.iter().map(|&(t, v)| {
+        let area_px = chart.plotting_area().strip_coord_spec();
+        let (bx, by) = area_px.get_base_pixel();
+        for &(t, v) in clipped {
             let up = v > y1;
-            let edge = if up { y1 } else { y0 };
+            let (px, py) = chart.backend_coord(&(t, if up { y1 } else { y0 }));
+            // Inside the panel even at its left or right end.
+            let (x, y) = (px.clamp(plot.x0 + s, plot.x1 - 1 - s) - bx, py - by);
             let tri = if up {
-                vec![(-s, s + s / 2), (s, s + s / 2), (0, 0)]
+                vec![(x - s, y + s + s / 2), (x + s, y + s + s / 2), (x, y)]
             } else {
-                vec![(-s, -s - s / 2), (s, -s - s / 2), (0, 0)]
+                vec![(x - s, y - s - s / 2), (x + s, y - s - s / 2), (x, y)]
             };
-            EmptyElement::at((t, edge)) + Polygon::new(tri, CLIP_C.filled())
-        });
-        chart.draw_series(marks)?;
+            area_px.draw(&Polygon::new(tri, CLIP_C.filled()))?;
+        }
         let mut order: Vec<&(f64, f64)> = clipped.iter().collect();
         order.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
         let text = st.font(STRIP).color(&CLIP_C);
         let mut placed: Vec<Rect> = Vec::new();
-        let area_px = chart.plotting_area().strip_coord_spec();
-        let (bx, by) = area_px.get_base_pixel();
         for &&(t, v) in order.iter().take(6) {
             let (px, py) = chart.backend_coord(&(t, if v > y1 { y1 } else { y0 }));
             let label = format!("{} µm", significant(v, 3));
@@ -1492,6 +1496,49 @@ where
         None
     };
     Ok((plot, legend))
+}
+
+/// A line through `points` (chart coordinates), `width` pixels wide.
+fn polyline<DB: DrawingBackend>(
+    chart: &ChartContext<DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    points: &[(f64, f64)],
+    color: RGBColor,
+    width: u32,
+    st: &Style,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    if width <= 1 || !st.raster {
+        let area = chart.plotting_area();
+        area.draw(&PathElement::new(
+            points.to_vec(),
+            color.stroke_width(width),
+        ))?;
+        return Ok(());
+    }
+    let area = chart.plotting_area().strip_coord_spec();
+    let (bx, by) = area.get_base_pixel();
+    let mut px: Vec<(i32, i32)> = Vec::with_capacity(points.len());
+    for p in points {
+        let (x, y) = chart.backend_coord(p);
+        if px.last() != Some(&(x - bx, y - by)) {
+            px.push((x - bx, y - by));
+        }
+    }
+    let w = width as i32;
+    let (lo, hi) = (-(w - 1) / 2, w / 2);
+    for dx in lo..=hi {
+        for dy in lo..=hi {
+            // The corners left out of a 3×3 or wider pen: rounder lines.
+            if w > 2 && (dx == lo || dx == hi) && (dy == lo || dy == hi) {
+                continue;
+            }
+            let shifted: Vec<(i32, i32)> = px.iter().map(|&(x, y)| (x + dx, y + dy)).collect();
+            area.draw(&PathElement::new(shifted, color.stroke_width(1)))?;
+        }
+    }
+    Ok(())
 }
 
 /// The bands shaded by mode, with a thin line where one ends and the next begins.
@@ -1593,6 +1640,7 @@ fn draw<DB: DrawingBackend>(
     data: &PlotData,
     opts: &PlotOptions,
     family: &'static str,
+    raster: bool,
 ) -> Result<Layout>
 where
     DB::ErrorType: 'static,
@@ -1602,6 +1650,7 @@ where
         k: (opts.width as f64 / 1600.0)
             .min(opts.height as f64 / 1000.0)
             .clamp(0.4, 4.0),
+        raster,
     };
     root.fill(&WHITE)?;
     let body = if opts.title.is_empty() {
@@ -1792,11 +1841,11 @@ where
         .axis_style(INK)
         .draw()?;
     for (band, line) in &lines {
-        let c = colors[*band];
-        chart.draw_series(LineSeries::new(
-            line.iter().map(|&(i, x)| (i as f64, x as f64 * 1e6)),
-            c.stroke_width(st.px(2.0).max(1) as u32),
-        ))?;
+        let points: Vec<(f64, f64)> = line
+            .iter()
+            .map(|&(i, x)| (i as f64, x as f64 * 1e6))
+            .collect();
+        polyline(&chart, &points, colors[*band], st.px(2.0).max(1) as u32, st)?;
     }
     if let Some(&(i, x)) = data.path.points.first() {
         chart.draw_series(std::iter::once(Circle::new(
@@ -2134,10 +2183,24 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(left, ["fig.svg"], "a partial figure was left");
-        // And where it can go, the figure is complete.
-        let ok = dir.path().join("ok.png");
-        let l = render(&p, &ok, &PlotOptions::default()).unwrap();
-        assert_eq!(&std::fs::read(&ok).unwrap()[1..4], b"PNG");
-        assert_eq!((l.width, l.height), (1600, 1000));
+        // And where it can go, the figure is complete, at any size allowed.
+        for (w, h) in [(1600, 1000), (400, 300), (700, 1400), (3200, 2000)] {
+            let ok = dir.path().join(format!("ok-{w}x{h}.png"));
+            let opts = PlotOptions {
+                width: w,
+                height: h,
+                title: "a title".into(),
+                ..Default::default()
+            };
+            let l = render(&p, &ok, &opts).unwrap();
+            let png = std::fs::read(&ok).unwrap();
+            assert_eq!(&png[1..4], b"PNG");
+            let size = |k: usize| u32::from_be_bytes(png[k..k + 4].try_into().unwrap());
+            assert_eq!((size(16), size(20)), (w, h));
+            for r in l.panels {
+                assert!(r.x0 >= 0 && r.y0 >= 0 && r.x1 <= w as i32 && r.y1 <= h as i32);
+                assert!(r.x1 > r.x0 && r.y1 > r.y0, "{w}x{h}: {r:?}");
+            }
+        }
     }
 }
