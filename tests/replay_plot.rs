@@ -575,3 +575,66 @@ fn msmctl_replay_draws_the_figure() {
         }
     }
 }
+
+/// A loop line that drifts slowly is drawn unbroken: every pixel column it
+/// crosses has its colour (plotters' own 1-pixel lines drop pixels of short
+/// segments, which drew a slow drift as dots).
+#[test]
+fn a_slow_drift_in_the_loop_is_an_unbroken_line() {
+    let dir = out_dir("drift");
+    let cfg = Config::default();
+    let events = vec![
+        LoopEvent::Applied {
+            seq: 0,
+            command: Command::Mode(Mode::Current),
+        },
+        LoopEvent::Applied {
+            seq: 0,
+            command: Command::Reference(Reference::Step { value: 1.0 }),
+        },
+    ];
+    // Up 300 µm at 2 A, then 2 A → 1 A while the position wanders by a micrometre
+    // (the filtered noise of a hold, as a daemon's PI winds down).
+    let n = 20_000u64;
+    let sample = |seq: u64| {
+        let (i, x) = if seq < n / 4 {
+            (2.0, 300e-6 * seq as f64 / (n / 4) as f64)
+        } else {
+            let f = (seq - n / 4) as f64 / (n - n / 4) as f64;
+            (2.0 - f, 300e-6 + 1e-6 * (seq as f64 * 0.013).sin())
+        };
+        Sample {
+            seq,
+            t: seq as f64 / cfg.loop_.rate_hz,
+            mode: Mode::Current as u8,
+            reference: i as f32,
+            current: i as f32,
+            position: x as f32,
+            position_filtered: x as f32,
+            ..Default::default()
+        }
+    };
+    let opts = PlotOptions::default();
+    let mut data = PlotData::for_log(&cfg, &events, &opts).unwrap();
+    for seq in 0..n {
+        data.push(&sample(seq));
+    }
+    let png = dir.path.join("drift.png");
+    let l = plot::render(&data, &png, &opts).unwrap();
+    let img = Image::read(&png);
+    let p = l.panels[3];
+    let ((i0, i1), (x0, x1)) = l.loop_range;
+    let col = |i: f64| p.x0 + ((i - i0) / (i1 - i0) * (p.x1 - p.x0) as f64) as i32;
+    let row = |x: f64| p.y1 - ((x - x0) / (x1 - x0) * (p.y1 - p.y0) as f64) as i32;
+    let line = [31, 90, 180];
+    let (top, bottom) = (row(310.0), row(295.0));
+    let mut missing = Vec::new();
+    for x in col(1.05)..col(1.95) {
+        if !(top..bottom).any(|y| img.px(x, y) == line) {
+            missing.push(x);
+        }
+    }
+    assert!(col(1.95) - col(1.05) > 300);
+    assert!(missing.is_empty(), "columns without the line: {missing:?}");
+    assert_nothing_spills(&img, &l);
+}

@@ -1509,7 +1509,7 @@ fn polyline<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    if width <= 1 || !st.raster {
+    if !st.raster {
         let area = chart.plotting_area();
         area.draw(&PathElement::new(
             points.to_vec(),
@@ -1517,28 +1517,65 @@ where
         ))?;
         return Ok(());
     }
+    // Own rasterisation: plotters drops pixels of short 1-pixel segments that
+    // rise to the right (a slow loop drawn dotted) and turns wide ones into a
+    // polygon that spikes at the envelope's reversals.
     let area = chart.plotting_area().strip_coord_spec();
     let (bx, by) = area.get_base_pixel();
-    let mut px: Vec<(i32, i32)> = Vec::with_capacity(points.len());
+    let mut pixels: Vec<(i32, i32)> = Vec::new();
+    let mut last: Option<(i32, i32)> = None;
     for p in points {
         let (x, y) = chart.backend_coord(p);
-        if px.last() != Some(&(x - bx, y - by)) {
-            px.push((x - bx, y - by));
+        let to = (x - bx, y - by);
+        match last {
+            None => pixels.push(to),
+            Some(from) if from != to => line_pixels(from, to, &mut pixels),
+            Some(_) => {}
         }
+        last = Some(to);
     }
-    let w = width as i32;
+    let w = width.max(1) as i32;
     let (lo, hi) = (-(w - 1) / 2, w / 2);
+    let (aw, ah) = area.dim_in_pixel();
+    let mut pen: Vec<(i32, i32)> = Vec::new();
     for dx in lo..=hi {
         for dy in lo..=hi {
             // The corners left out of a 3×3 or wider pen: rounder lines.
-            if w > 2 && (dx == lo || dx == hi) && (dy == lo || dy == hi) {
-                continue;
+            if !(w > 2 && (dx == lo || dx == hi) && (dy == lo || dy == hi)) {
+                pen.push((dx, dy));
             }
-            let shifted: Vec<(i32, i32)> = px.iter().map(|&(x, y)| (x + dx, y + dy)).collect();
-            area.draw(&PathElement::new(shifted, color.stroke_width(1)))?;
+        }
+    }
+    let mut drawn = std::collections::HashSet::new();
+    for &(x, y) in &pixels {
+        for &(dx, dy) in &pen {
+            let q = (x + dx, y + dy);
+            // A pen as wide as the line may reach a pixel past the panel's edge.
+            if q.0 >= -1 && q.1 >= -1 && q.0 <= aw as i32 && q.1 <= ah as i32 && drawn.insert(q) {
+                area.draw_pixel(q, &color)?;
+            }
         }
     }
     Ok(())
+}
+
+/// The pixels from `a` (excluded, already drawn) to `b` (included), Bresenham.
+fn line_pixels(a: (i32, i32), b: (i32, i32), out: &mut Vec<(i32, i32)>) {
+    let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
+    let (sx, sy) = ((b.0 - a.0).signum(), (b.1 - a.1).signum());
+    let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
+    while (x, y) != b {
+        let e2 = 2 * err;
+        if e2 >= dy {
+            err += dy;
+            x += sx;
+        }
+        if e2 <= dx {
+            err += dx;
+            y += sy;
+        }
+        out.push((x, y));
+    }
 }
 
 /// The bands shaded by mode, with a thin line where one ends and the next begins.
