@@ -1430,6 +1430,8 @@ where
         let mut placed: Vec<Rect> = Vec::new();
         for &&(t, v) in order.iter().take(6) {
             let (px, py) = chart.backend_coord(&(t, if v > y1 { y1 } else { y0 }));
+            // Beside its triangle, wherever that was moved to stay in the panel.
+            let px = px.clamp(plot.x0 + s, plot.x1 - 1 - s);
             let label = format!("{} µm", significant(v, 3));
             let (w, h) = area_px.estimate_text_size(&label, &text)?;
             let (w, h) = (w as i32, h as i32);
