@@ -306,11 +306,15 @@ fn a_log_dir_that_vanishes_stops_recording_and_start_resumes() {
     );
 }
 
-/// Child half of the write-error test: a file-size limit (RLIMIT_FSIZE, SIGXFSZ
-/// ignored) makes writes fail with EFBIG mid-run, like a full disk.
+/// Not a test: the child half of
+/// `a_write_error_mid_run_stops_recording_counts_losses_and_start_resumes`, which runs it
+/// with `--ignored --exact`. A file-size limit (RLIMIT_FSIZE, SIGXFSZ ignored) makes
+/// writes fail with EFBIG mid-run, like a full disk.
 #[test]
+#[ignore = "a helper process of the write-error test, not a test"]
 fn child_fsize_limit() {
     let Ok(dir) = std::env::var("MSMD_LOG_TEST_FSIZE") else {
+        eprintln!("child_fsize_limit runs only as the child of a_write_error_mid_run_...");
         return;
     };
     let dir = PathBuf::from(dir);
@@ -372,6 +376,7 @@ fn a_write_error_mid_run_stops_recording_counts_losses_and_start_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let out = std::process::Command::new(std::env::current_exe().unwrap())
         .args([
+            "--ignored",
             "--exact",
             "child_fsize_limit",
             "--nocapture",

@@ -138,11 +138,14 @@ fn recover_of_a_file_without_any_chunk_is_refused_clearly() {
     assert!(!dir.path().join("o.mcap").exists());
 }
 
-/// The child half of the SIGKILL test: writes and flushes, reports each flush on
+/// Not a test: the child half of `a_writer_killed_with_sigkill_keeps_every_flushed_sample`,
+/// which runs it with `--ignored --exact`. Writes and flushes, reports each flush on
 /// stdout, then writes more without flushing and waits to be killed.
 #[test]
+#[ignore = "a helper process of the SIGKILL test, not a test"]
 fn child_writer() {
     let Ok(path) = std::env::var("MSMD_LOG_TEST_CHILD") else {
+        eprintln!("child_writer runs only as the child of a_writer_killed_with_sigkill_...");
         return;
     };
     let samples = realistic_samples(12_000, 21);
@@ -165,7 +168,13 @@ fn a_writer_killed_with_sigkill_keeps_every_flushed_sample() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("killed.mcap");
     let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_writer", "--nocapture", "--test-threads=1"])
+        .args([
+            "--ignored",
+            "--exact",
+            "child_writer",
+            "--nocapture",
+            "--test-threads=1",
+        ])
         .env("MSMD_LOG_TEST_CHILD", &path)
         .stdout(Stdio::piped())
         .spawn()
