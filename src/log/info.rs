@@ -20,12 +20,16 @@ pub struct LogInfo {
     pub cut_reason: Option<String>,
     pub version: String,
     pub backend: String,
-    pub rate_hz: f64,
+    /// The control rate of the metadata, Hz; `None` when it is not a usable rate
+    /// (0, negative, NaN, infinite or above 100 kHz), and then `rate_note` says so.
+    pub rate_hz: Option<f64>,
+    pub rate_note: Option<String>,
     pub samples: u64,
     pub first_seq: Option<u64>,
     pub last_seq: Option<u64>,
-    /// Controller time covered, s: (last − first + 1) / rate_hz.
-    pub duration_s: f64,
+    /// Controller time covered, s: (last − first + 1) / rate_hz; `None` without a
+    /// usable rate (the wall-clock span still says how long the run was).
+    pub duration_s: Option<f64>,
     /// Wall-clock span of the samples' log times, s.
     pub wall_s: f64,
     /// Places where seq jumps (or goes back).
@@ -53,6 +57,7 @@ impl LogInfo {
             backend,
             rate_hz,
         } = r.meta().clone();
+        let (rate_hz, rate_note) = usable_rate(rate_hz);
         let mut info = LogInfo {
             file: path.to_path_buf(),
             bytes: r.len(),
@@ -62,10 +67,11 @@ impl LogInfo {
             version,
             backend,
             rate_hz,
+            rate_note,
             samples: 0,
             first_seq: None,
             last_seq: None,
-            duration_s: 0.0,
+            duration_s: None,
             wall_s: 0.0,
             seq_gaps: 0,
             missing_samples: 0,
@@ -103,9 +109,11 @@ impl LogInfo {
             info.cut_at = Some(*offset);
             info.cut_reason = Some(what.clone());
         }
-        if let (Some(a), Some(b)) = (info.first_seq, info.last_seq) {
-            info.duration_s = (b.saturating_sub(a) + 1) as f64 / info.rate_hz;
-        }
+        info.duration_s = match (info.first_seq, info.last_seq, info.rate_hz) {
+            (Some(a), Some(b), Some(rate)) => Some((b.saturating_sub(a) + 1) as f64 / rate),
+            (_, _, Some(_)) => Some(0.0),
+            _ => None,
+        };
         if let Some(t0) = t_first {
             info.wall_s = t_last.saturating_sub(t0) as f64 * 1e-9;
         }
@@ -131,6 +139,25 @@ impl LogInfo {
     }
 }
 
+/// The highest control rate msmd runs at (the config's limit), Hz.
+const MAX_RATE_HZ: f64 = 100_000.0;
+
+/// The metadata's rate if it can be one (finite, positive, at most [`MAX_RATE_HZ`]),
+/// else `None` and why.
+fn usable_rate(rate_hz: f64) -> (Option<f64>, Option<String>) {
+    if rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ {
+        (Some(rate_hz), None)
+    } else {
+        (
+            None,
+            Some(format!(
+                "its metadata rate_hz = {rate_hz} is not a control rate (0 < rate <= \
+                 {MAX_RATE_HZ} Hz): rate unknown, controller time not computed"
+            )),
+        )
+    }
+}
+
 impl std::fmt::Display for LogInfo {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let opt = |v: Option<u64>| v.map_or("-".to_string(), |v| v.to_string());
@@ -151,16 +178,32 @@ impl std::fmt::Display for LogInfo {
                 "complete    no summary (the writer did not finish); `msmctl log recover` writes a complete copy"
             )?,
         }
-        writeln!(
-            f,
-            "msmd        {} · backend {} · {} Hz",
-            self.version, self.backend, self.rate_hz
-        )?;
-        writeln!(
-            f,
-            "duration    {:.3} s controller time, {:.3} s wall clock",
-            self.duration_s, self.wall_s
-        )?;
+        match (self.rate_hz, &self.rate_note) {
+            (Some(rate), _) => writeln!(
+                f,
+                "msmd        {} · backend {} · {rate} Hz",
+                self.version, self.backend
+            )?,
+            (None, note) => writeln!(
+                f,
+                "msmd        {} · backend {} · rate unknown ({})",
+                self.version,
+                self.backend,
+                note.as_deref().unwrap_or("no rate")
+            )?,
+        }
+        match self.duration_s {
+            Some(d) => writeln!(
+                f,
+                "duration    {d:.3} s controller time, {:.3} s wall clock",
+                self.wall_s
+            )?,
+            None => writeln!(
+                f,
+                "duration    unknown controller time (no usable rate), {:.3} s wall clock",
+                self.wall_s
+            )?,
+        }
         writeln!(
             f,
             "samples     {} (seq {} … {})",

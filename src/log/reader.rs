@@ -1,13 +1,14 @@
-//! [`LogReader`]: streams an msmd MCAP log (SPEC §5) chunk by chunk in constant memory.
+//! [`LogReader`]: streams an msmd MCAP log (SPEC §5) chunk by chunk in bounded memory.
 //! A finished file and an unfinished (crashed) one read the same way: sequentially, up to
-//! the last complete chunk.
+//! the last complete chunk, with chunks decompressed on several threads and handed out in
+//! file order.
 
-use super::records::{Scanner, Step};
+use super::records::{self, default_workers, finish_raw, message, Pipeline, Raw, Scanner, Unit};
 use super::schema;
 use super::{LogError, LogMeta, Result};
 use crate::sample::Sample;
-use mcap::records::{Metadata, Record};
-use std::collections::{HashMap, VecDeque};
+use mcap::records::{op, Metadata, Record};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Which topic a channel carries, as far as msmd cares.
@@ -83,6 +84,7 @@ pub struct LogReader {
     meta: LogMeta,
     complete: bool,
     len: u64,
+    workers: usize,
 }
 
 pub(crate) fn parse_meta(path: &Path, m: &Metadata) -> Result<LogMeta> {
@@ -115,16 +117,23 @@ impl LogReader {
         let mut sample_schema = false;
         let mut wrong: Option<String> = None;
         let mut names: Vec<String> = Vec::new();
+        let mut zstd = None;
         loop {
-            match sc.next_unit()? {
-                Step::Records => {
+            let raw = sc.next_raw()?;
+            match finish_raw(raw, &mut zstd) {
+                u @ (Unit::Record { .. } | Unit::Chunk { .. }) => {
                     let mut messages = false;
-                    for r in &sc.records {
-                        match r {
-                            Record::Metadata(m) if m.name == schema::METADATA_NAME => {
-                                meta = Some(parse_meta(path, m)?)
+                    for (opcode, body) in u.records() {
+                        match opcode {
+                            op::MESSAGE => messages = true,
+                            op::METADATA | op::SCHEMA => {}
+                            _ => continue,
+                        }
+                        match mcap::parse_record(opcode, body) {
+                            Ok(Record::Metadata(m)) if m.name == schema::METADATA_NAME => {
+                                meta = Some(parse_meta(path, &m)?)
                             }
-                            Record::Schema { header, data } => {
+                            Ok(Record::Schema { header, data }) => {
                                 names.push(header.name.clone());
                                 if header.name == schema::SAMPLE_SCHEMA_NAME {
                                     if header.encoding != schema::SAMPLE_SCHEMA_ENCODING {
@@ -132,7 +141,7 @@ impl LogReader {
                                             "its msmd/Sample schema is encoded as {:?}, not ros1msg",
                                             header.encoding
                                         ));
-                                    } else if !std::str::from_utf8(data)
+                                    } else if !std::str::from_utf8(&data)
                                         .is_ok_and(schema::is_sample_schema)
                                     {
                                         wrong = Some(
@@ -145,7 +154,6 @@ impl LogReader {
                                     }
                                 }
                             }
-                            Record::Message { .. } => messages = true,
                             _ => {}
                         }
                     }
@@ -153,8 +161,8 @@ impl LogReader {
                         break;
                     }
                 }
-                Step::End => break,
-                Step::BadChunk { offset, what } => {
+                Unit::End => break,
+                Unit::BadChunk { offset, what } => {
                     if !sample_schema || meta.is_none() {
                         return Err(LogError::Corrupt {
                             path: path.to_path_buf(),
@@ -164,8 +172,18 @@ impl LogReader {
                     }
                     break;
                 }
-                Step::Stop { offset, what } => {
+                Unit::Stop { offset, what } => {
                     if !sample_schema || meta.is_none() {
+                        if what.contains("declares") {
+                            // An absurd length, not a cut: say what it is.
+                            return Err(LogError::Corrupt {
+                                path: path.to_path_buf(),
+                                offset,
+                                reason: format!(
+                                    "{what}; this is before the msmd/Sample schema and metadata"
+                                ),
+                            });
+                        }
                         return Err(LogError::Truncated {
                             path: path.to_path_buf(),
                             offset,
@@ -211,7 +229,15 @@ impl LogReader {
             meta,
             complete: sc.complete,
             len: sc.len,
+            workers: default_workers(),
         })
+    }
+
+    /// Decode chunks on `n` threads (1: on the reading thread). The samples and events
+    /// come out in file order whatever `n`.
+    pub fn with_workers(mut self, n: usize) -> Self {
+        self.workers = n.max(1);
+        self
     }
 
     pub fn path(&self) -> &Path {
@@ -251,22 +277,25 @@ impl LogReader {
         self.len == 0
     }
 
-    /// Every sample in file order, one chunk in memory at a time. On an unfinished file
-    /// the stream ends after the last complete chunk ([`Samples::cut`] says where).
+    pub(crate) fn walk(&self) -> Walk {
+        Walk::new(&self.path, self.workers)
+    }
+
+    /// Every sample in file order, a few chunks in memory at a time. On an unfinished
+    /// file the stream ends after the last complete chunk ([`Samples::cut`] says where).
     pub fn samples(&self) -> Samples {
         Samples {
-            walk: Walk::new(&self.path),
-            pending: VecDeque::new(),
+            walk: self.walk(),
+            pos: 0,
         }
     }
 
     /// Every `/msm/event` message: (log_time ns, JSON).
     pub fn events(&self) -> Result<Vec<(u64, serde_json::Value)>> {
-        let mut walk = Walk::new(&self.path);
+        let mut walk = self.walk();
         let mut out = Vec::new();
         while let Some(()) = walk.advance()? {
-            for m in walk.messages(Kind::Event) {
-                let (t, data) = m;
+            for (t, data) in walk.messages(Kind::Event) {
                 let v = serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
                     path: self.path.clone(),
                     offset: walk.unit_offset,
@@ -279,9 +308,21 @@ impl LogReader {
     }
 }
 
+/// Where the units of a [`Walk`] come from.
+enum Source {
+    NotOpened,
+    Sequential {
+        sc: Scanner,
+        zstd: Option<zstd::bulk::Decompressor<'static>>,
+    },
+    Parallel(Pipeline),
+    Done,
+}
+
 /// Sequential walk over the records of a file, tracking channels.
 pub(crate) struct Walk {
-    sc: Option<Result<Scanner>>,
+    src: Source,
+    workers: usize,
     path: PathBuf,
     pub channels: Channels,
     /// Offset of the unit last read.
@@ -292,13 +333,16 @@ pub(crate) struct Walk {
     pub skip_bad_chunks: bool,
     /// The chunks skipped.
     pub skipped: Vec<Cut>,
-    done: bool,
+    unit: Option<records::Held>,
+    chunks: u64,
+    good_until: u64,
 }
 
 impl Walk {
-    pub fn new(path: &Path) -> Walk {
+    pub fn new(path: &Path, workers: usize) -> Walk {
         Walk {
-            sc: None,
+            src: Source::NotOpened,
+            workers,
             path: path.to_path_buf(),
             channels: Channels::default(),
             unit_offset: 0,
@@ -306,100 +350,148 @@ impl Walk {
             complete: false,
             skip_bad_chunks: false,
             skipped: Vec::new(),
-            done: false,
+            unit: None,
+            chunks: 0,
+            good_until: 0,
+        }
+    }
+
+    fn next_held(&mut self) -> Result<records::Held> {
+        if let Source::NotOpened = self.src {
+            let sc = match Scanner::open(&self.path) {
+                Ok(sc) => sc,
+                Err(e) => {
+                    self.src = Source::Done;
+                    return Err(e);
+                }
+            };
+            self.complete = sc.complete;
+            self.src = if self.workers > 1 {
+                Source::Parallel(Pipeline::new(sc, self.workers))
+            } else {
+                Source::Sequential { sc, zstd: None }
+            };
+        }
+        match &mut self.src {
+            Source::Sequential { sc, zstd } => {
+                let raw: Raw = sc.next_raw()?;
+                if matches!(raw, Raw::Chunk(_)) {
+                    sc.chunks += 1;
+                }
+                Ok(records::Held::plain(
+                    finish_raw(raw, zstd),
+                    sc.chunks,
+                    sc.good_until,
+                ))
+            }
+            Source::Parallel(p) => p.next(),
+            Source::NotOpened | Source::Done => Ok(records::Held::plain(
+                Unit::End,
+                self.chunks,
+                self.good_until,
+            )),
         }
     }
 
     /// Read the next unit (a record, or a whole chunk); `None` at the end.
     pub fn advance(&mut self) -> Result<Option<()>> {
-        if self.done {
-            return Ok(None);
-        }
-        if self.sc.is_none() {
-            self.sc = Some(Scanner::open(&self.path));
-        }
-        let sc = match self.sc.as_mut().expect("set above") {
-            Ok(sc) => sc,
-            Err(_) => {
-                self.done = true;
-                let Some(Err(e)) = self.sc.take() else {
-                    unreachable!()
-                };
-                return Err(e);
-            }
-        };
-        self.complete = sc.complete;
+        self.unit = None;
         loop {
-            self.unit_offset = sc.offset;
-            match sc.next_unit()? {
-                Step::Records => {
-                    for r in &sc.records {
-                        self.channels.observe(r);
+            if let Source::Done = self.src {
+                return Ok(None);
+            }
+            let held = match self.next_held() {
+                Ok(h) => h,
+                Err(e) => {
+                    self.src = Source::Done;
+                    return Err(e);
+                }
+            };
+            self.chunks = held.chunks;
+            self.good_until = held.good_until;
+            match &held.unit {
+                Unit::Record { offset, .. } | Unit::Chunk { offset, .. } => {
+                    self.unit_offset = *offset;
+                    for (opcode, body) in held.unit.records() {
+                        if opcode == op::SCHEMA || opcode == op::CHANNEL {
+                            if let Ok(r) = mcap::parse_record(opcode, body) {
+                                self.channels.observe(&r);
+                            }
+                        }
                     }
+                    self.unit = Some(held);
                     return Ok(Some(()));
                 }
-                Step::End => {
-                    self.done = true;
+                Unit::End => {
+                    self.src = Source::Done;
                     return Ok(None);
                 }
-                Step::BadChunk { offset, what } if self.skip_bad_chunks => {
-                    self.skipped.push(Cut { offset, what });
+                Unit::BadChunk { offset, what } if self.skip_bad_chunks => {
+                    self.skipped.push(Cut {
+                        offset: *offset,
+                        what: what.clone(),
+                    });
                 }
-                Step::BadChunk { offset, what } => {
-                    self.done = true;
+                Unit::BadChunk { offset, what } => {
+                    self.src = Source::Done;
                     return Err(LogError::Corrupt {
                         path: self.path.clone(),
-                        offset,
+                        offset: *offset,
                         reason: format!("{what}; `msmctl log recover` copies the rest without it"),
                     });
                 }
-                Step::Stop { offset, what } => {
-                    self.done = true;
-                    if sc.complete {
+                Unit::Stop { offset, what } => {
+                    self.src = Source::Done;
+                    if self.complete || what.contains("declares") {
                         return Err(LogError::Corrupt {
                             path: self.path.clone(),
-                            offset,
-                            reason: what,
+                            offset: *offset,
+                            reason: what.clone(),
                         });
                     }
-                    self.cut = Some(Cut { offset, what });
+                    self.cut = Some(Cut {
+                        offset: *offset,
+                        what: what.clone(),
+                    });
                     return Ok(None);
                 }
             }
         }
     }
 
-    /// The records of the unit last read.
-    pub fn records(&self) -> &[Record<'static>] {
-        match &self.sc {
-            Some(Ok(sc)) => &sc.records,
-            _ => &[],
+    /// The raw (opcode, body) records of the unit last read.
+    pub fn raw_records(&self) -> records::Inner<'_> {
+        match &self.unit {
+            Some(h) => h.unit.records(),
+            None => records::Inner::empty(),
         }
+    }
+
+    /// The parsed records of the unit last read (those that parse; a chunk's framing and
+    /// the records msmd uses were checked when it was read).
+    pub fn records(&self) -> impl Iterator<Item = Record<'_>> {
+        self.raw_records()
+            .filter_map(|(opcode, body)| mcap::parse_record(opcode, body).ok())
     }
 
     /// Chunks read so far.
     pub fn chunks(&self) -> u64 {
-        match &self.sc {
-            Some(Ok(sc)) => sc.chunks,
-            _ => 0,
-        }
+        self.chunks
     }
 
     /// End offset of the last complete record read.
     pub fn good_until(&self) -> u64 {
-        match &self.sc {
-            Some(Ok(sc)) => sc.good_until,
-            _ => 0,
-        }
+        self.good_until
     }
 
     /// (log_time, payload) of the unit's messages on channels of `kind`.
     pub fn messages(&self, kind: Kind) -> impl Iterator<Item = (u64, &[u8])> {
-        self.records().iter().filter_map(move |r| match r {
-            Record::Message { header, data } if self.channels.kind(header.channel_id) == kind => {
-                Some((header.log_time, &data[..]))
+        self.raw_records().filter_map(move |(opcode, body)| {
+            if opcode != op::MESSAGE {
+                return None;
             }
-            _ => None,
+            let (channel, t, data) = message(body);
+            (self.channels.kind(channel) == kind).then_some((t, data))
         })
     }
 }
@@ -407,7 +499,8 @@ impl Walk {
 /// The samples of a log, streamed ([`LogReader::samples`]).
 pub struct Samples {
     walk: Walk,
-    pending: VecDeque<Result<Sample>>,
+    /// Byte position of the next record in the unit last read.
+    pos: usize,
 }
 
 impl Samples {
@@ -427,30 +520,36 @@ impl Iterator for Samples {
 
     fn next(&mut self) -> Option<Result<Sample>> {
         loop {
-            if let Some(s) = self.pending.pop_front() {
-                return Some(s);
+            if let Some(h) = &self.walk.unit {
+                let mut it = h.unit.records_from(self.pos);
+                while let Some((opcode, body)) = it.next() {
+                    if opcode != op::MESSAGE {
+                        continue;
+                    }
+                    let (channel, t, data) = message(body);
+                    if self.walk.channels.kind(channel) != Kind::Sample {
+                        continue;
+                    }
+                    self.pos = it.pos();
+                    return Some(
+                        schema::decode(data)
+                            .map(|mut s| {
+                                s.log_time_ns = t;
+                                s
+                            })
+                            .map_err(|e| LogError::Corrupt {
+                                path: self.walk.path.clone(),
+                                offset: self.walk.unit_offset,
+                                reason: e.to_string(),
+                            }),
+                    );
+                }
             }
+            self.pos = 0;
             match self.walk.advance() {
                 Err(e) => return Some(Err(e)),
                 Ok(None) => return None,
-                Ok(Some(())) => {
-                    let offset = self.walk.unit_offset;
-                    let path = &self.walk.path;
-                    for (t, data) in self.walk.messages(Kind::Sample) {
-                        self.pending.push_back(
-                            schema::decode(data)
-                                .map(|mut s| {
-                                    s.log_time_ns = t;
-                                    s
-                                })
-                                .map_err(|e| LogError::Corrupt {
-                                    path: path.clone(),
-                                    offset,
-                                    reason: e.to_string(),
-                                }),
-                        );
-                    }
-                }
+                Ok(Some(())) => {}
             }
         }
     }

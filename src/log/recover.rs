@@ -1,7 +1,7 @@
 //! `msmctl log recover` (SPEC §4, §5): copy every complete chunk of an unfinished log
 //! into a new, complete MCAP with summary. The input is only read.
 
-use super::reader::{Cut, Kind, LogReader, Walk};
+use super::reader::{Cut, Kind, LogReader};
 use super::writer::{create_new, write_options, CHUNK_SIZE};
 use super::{LogError, Result};
 use mcap::records::{MessageHeader, Record};
@@ -95,18 +95,18 @@ fn copy(
         first_seq: None,
         last_seq: None,
     };
-    let mut walk = Walk::new(input);
+    let mut walk = reader.walk();
     walk.skip_bad_chunks = true;
     while let Some(()) = walk.advance()? {
         for r in walk.records() {
             match r {
                 Record::Metadata(m) => {
-                    w.write_metadata(m).map_err(werr)?;
+                    w.write_metadata(&m).map_err(werr)?;
                     report.metadata += 1;
                 }
                 Record::Schema { header, data } => {
                     let id = w
-                        .add_schema(&header.name, &header.encoding, data)
+                        .add_schema(&header.name, &header.encoding, &data)
                         .map_err(werr)?;
                     schemas.insert(header.id, id);
                 }
@@ -131,9 +131,9 @@ fn copy(
                     w.write_to_known_channel(
                         &MessageHeader {
                             channel_id,
-                            ..*header
+                            ..header
                         },
-                        data,
+                        &data,
                     )
                     .map_err(werr)?;
                     match walk.channels.kind(header.channel_id) {

@@ -321,19 +321,8 @@ impl McapLog {
         // too, and whatever it managed is counted below.
         drop(writer);
         let mut on_disk = durable;
-        if let Ok(mut sc) = super::records::Scanner::resume_at(&path, durable_bytes) {
-            while let Ok(super::records::Step::Records | super::records::Step::BadChunk { .. }) =
-                sc.next_unit()
-            {
-                on_disk += sc
-                    .records
-                    .iter()
-                    .filter(|r| {
-                        matches!(r, mcap::records::Record::Message { header, .. }
-                            if header.channel_id == sample_channel)
-                    })
-                    .count() as u64;
-            }
+        if let Ok(sc) = super::records::Scanner::resume_at(&path, durable_bytes) {
+            on_disk += sc.count_messages(sample_channel);
         }
         Abandoned {
             path,
