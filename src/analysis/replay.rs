@@ -85,6 +85,9 @@ pub struct Summarizer<'a> {
     totals: Totals,
     saturated: u64,
     safe: u64,
+    /// Reference segments started so far (the one of the last sample pushed), and its label.
+    segment: u32,
+    label: String,
 }
 
 impl<'a> Summarizer<'a> {
@@ -105,6 +108,8 @@ impl<'a> Summarizer<'a> {
             totals: Totals::default(),
             saturated: 0,
             safe: 0,
+            segment: 0,
+            label: String::new(),
         })
     }
 
@@ -121,6 +126,8 @@ impl<'a> Summarizer<'a> {
                     t.commands_applied += 1;
                     if let (Command::Reference(r), Some(_)) = (command, seq) {
                         self.metrics.segment(r);
+                        self.segment += 1;
+                        self.label = r.describe();
                     }
                 }
                 LoopEvent::Dropped { .. } => t.commands_dropped += 1,
@@ -175,6 +182,12 @@ impl<'a> Summarizer<'a> {
             self.safe += 1;
         }
         Ok(())
+    }
+
+    /// The segment of the last sample pushed: its number (1 for the first reference
+    /// segment, as in the metrics table; 0 before any) and label (empty before any).
+    pub fn segment(&self) -> (u32, &str) {
+        (self.segment, &self.label)
     }
 
     /// The samples pushed so far.
@@ -447,11 +460,12 @@ impl Field {
 
     /// The value as CSV text: integers exact, floats in their shortest
     /// round-trip form (the f32 the log stores, not a widened f64).
-    fn write(self, s: &Sample, out: &mut impl Write) -> std::io::Result<()> {
+    #[inline]
+    fn write(self, s: &Sample, out: &mut Vec<u8>) {
         match self {
-            Field::Seq => write_json(out, &s.seq),
+            Field::Seq => write_int(out, s.seq),
             Field::T => write_float(out, s.t),
-            Field::Mode => write_json(out, &s.mode),
+            Field::Mode => write_int(out, s.mode),
             Field::Reference => write_float(out, s.reference),
             Field::Position => write_float(out, s.position),
             Field::PositionFiltered => write_float(out, s.position_filtered),
@@ -459,29 +473,28 @@ impl Field {
             Field::UFf => write_float(out, s.u_ff),
             Field::UPi => write_float(out, s.u_pi),
             Field::Current => write_float(out, s.current),
-            Field::Flags => write_json(out, &s.flags),
+            Field::Flags => write_int(out, s.flags),
             Field::WakeLatencyUs => write_float(out, s.wake_latency_us),
             Field::CycleTimeUs => write_float(out, s.cycle_time_us),
-            Field::LogTimeNs => write_json(out, &s.log_time_ns),
+            Field::LogTimeNs => write_int(out, s.log_time_ns),
         }
     }
 }
 
-/// Numbers through serde_json's writer: exact integers and shortest round-trip
-/// floats, several times faster than `Display` (a 1-hour export is ~8 M lines).
-fn write_json<T: Serialize>(out: &mut impl Write, v: &T) -> std::io::Result<()> {
-    serde_json::to_writer(out, v).map_err(std::io::Error::other)
+/// An integer, exact (the digits serde_json writes).
+#[inline]
+fn write_int(out: &mut Vec<u8>, v: impl itoa::Integer) {
+    out.extend_from_slice(itoa::Buffer::new().format(v).as_bytes());
 }
 
-/// A float; NaN and infinities (which JSON cannot hold) as Rust prints them.
-fn write_float<T: Serialize + std::fmt::Display + Into<f64> + Copy>(
-    out: &mut impl Write,
-    v: T,
-) -> std::io::Result<()> {
+/// A float in its shortest round-trip form (as serde_json writes it); NaN and
+/// infinities (which JSON cannot hold) as Rust prints them.
+#[inline]
+fn write_float<T: zmij::Float + std::fmt::Display + Into<f64> + Copy>(out: &mut Vec<u8>, v: T) {
     if v.into().is_finite() {
-        write_json(out, &v)
+        out.extend_from_slice(zmij::Buffer::new().format_finite(v).as_bytes());
     } else {
-        write!(out, "{v}")
+        out.extend_from_slice(v.to_string().as_bytes());
     }
 }
 
@@ -489,6 +502,8 @@ fn write_float<T: Serialize + std::fmt::Display + Into<f64> + Copy>(
 pub struct CsvWriter<W: Write> {
     out: W,
     fields: Vec<Field>,
+    /// The line being built (reused).
+    line: Vec<u8>,
 }
 
 impl<W: Write> CsvWriter<W> {
@@ -499,17 +514,23 @@ impl<W: Write> CsvWriter<W> {
         }
         let header: Vec<&str> = fields.iter().map(|f| f.name()).collect();
         writeln!(out, "{}", header.join(",")).context("writing the CSV header")?;
-        Ok(Self { out, fields })
+        Ok(Self {
+            out,
+            fields,
+            line: Vec::with_capacity(256),
+        })
     }
 
     pub fn push(&mut self, s: &Sample) -> Result<()> {
+        self.line.clear();
         for (i, f) in self.fields.iter().enumerate() {
             if i > 0 {
-                self.out.write_all(b",")?;
+                self.line.push(b',');
             }
-            f.write(s, &mut self.out)?;
+            f.write(s, &mut self.line);
         }
-        self.out.write_all(b"\n").context("writing CSV")?;
+        self.line.push(b'\n');
+        self.out.write_all(&self.line).context("writing CSV")?;
         Ok(())
     }
 
@@ -517,6 +538,224 @@ impl<W: Write> CsvWriter<W> {
     pub fn finish(mut self) -> Result<W> {
         self.out.flush().context("flushing the CSV")?;
         Ok(self.out)
+    }
+}
+
+/// Rows buffered per Parquet row group (about 20 MB of columns).
+const PARQUET_ROW_GROUP: usize = 1 << 18;
+
+/// The Parquet schema of the export: every [`Sample`] field (SPEC §5 names and types),
+/// the reference segment (number and label, as in the metrics table) and, when several
+/// logs go to one file, the log each row comes from.
+fn parquet_schema(with_run: bool) -> String {
+    format!(
+        "message msmd_sample {{
+            {}REQUIRED INT32 segment;
+            REQUIRED BYTE_ARRAY label (UTF8);
+            REQUIRED INT64 seq (INTEGER(64, false));
+            REQUIRED DOUBLE t;
+            REQUIRED INT32 mode (INTEGER(8, false));
+            REQUIRED FLOAT reference;
+            REQUIRED FLOAT position;
+            REQUIRED FLOAT position_filtered;
+            REQUIRED FLOAT error;
+            REQUIRED FLOAT u_ff;
+            REQUIRED FLOAT u_pi;
+            REQUIRED FLOAT current;
+            REQUIRED INT32 flags (INTEGER(8, false));
+            REQUIRED FLOAT wake_latency_us;
+            REQUIRED FLOAT cycle_time_us;
+            REQUIRED INT64 log_time_ns (INTEGER(64, false));
+        }}",
+        if with_run {
+            "REQUIRED BYTE_ARRAY run (UTF8);\n            "
+        } else {
+            ""
+        }
+    )
+}
+
+/// The columns of one row group.
+#[derive(Default)]
+struct Columns {
+    run: Vec<parquet::data_type::ByteArray>,
+    segment: Vec<i32>,
+    label: Vec<parquet::data_type::ByteArray>,
+    seq: Vec<i64>,
+    t: Vec<f64>,
+    mode: Vec<i32>,
+    f32s: [Vec<f32>; 9],
+    flags: Vec<i32>,
+    log_time_ns: Vec<i64>,
+}
+
+/// Parquet export (`replay --parquet`): one row per sample, zstd-compressed columns,
+/// written a row group at a time.
+pub struct ParquetWriter {
+    out: parquet::file::writer::SerializedFileWriter<std::fs::File>,
+    with_run: bool,
+    cols: Columns,
+    /// The run and label of the rows being pushed, shared by every row (no copy per row).
+    run: parquet::data_type::ByteArray,
+    label: (u32, parquet::data_type::ByteArray),
+    rows: u64,
+}
+
+fn pq(e: parquet::errors::ParquetError) -> anyhow::Error {
+    anyhow::anyhow!("Parquet: {e}")
+}
+
+impl ParquetWriter {
+    /// A new Parquet file on `file`; `with_run` adds the `run` column (several logs).
+    pub fn new(file: std::fs::File, with_run: bool) -> Result<Self> {
+        use parquet::basic::{Compression, Encoding, ZstdLevel};
+        use parquet::schema::types::ColumnPath;
+        let schema =
+            parquet::schema::parser::parse_message_type(&parquet_schema(with_run)).map_err(pq)?;
+        let mut props = parquet::file::properties::WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).map_err(pq)?))
+            .set_dictionary_enabled(false)
+            .set_max_row_group_row_count(Some(PARQUET_ROW_GROUP))
+            .set_created_by(format!("msmd {}", env!("CARGO_PKG_VERSION")));
+        for c in ["run", "label"] {
+            props = props.set_column_dictionary_enabled(ColumnPath::from(c), true);
+        }
+        for c in ["segment", "seq", "mode", "flags", "log_time_ns"] {
+            props = props.set_column_encoding(ColumnPath::from(c), Encoding::DELTA_BINARY_PACKED);
+        }
+        for c in [
+            "t",
+            "reference",
+            "position",
+            "position_filtered",
+            "error",
+            "u_ff",
+            "u_pi",
+            "current",
+            "wake_latency_us",
+            "cycle_time_us",
+        ] {
+            props = props.set_column_encoding(ColumnPath::from(c), Encoding::BYTE_STREAM_SPLIT);
+        }
+        let out = parquet::file::writer::SerializedFileWriter::new(
+            file,
+            std::sync::Arc::new(schema),
+            std::sync::Arc::new(props.build()),
+        )
+        .map_err(pq)?;
+        Ok(Self {
+            out,
+            with_run,
+            cols: Columns::default(),
+            run: "".into(),
+            label: (0, "".into()),
+            rows: 0,
+        })
+    }
+
+    /// The `run` value of the rows pushed from now on.
+    pub fn set_run(&mut self, run: &str) {
+        self.run = run.into();
+    }
+
+    /// One sample of segment `segment` (number, label).
+    pub fn push(&mut self, s: &Sample, segment: (u32, &str)) -> Result<()> {
+        if self.label.0 != segment.0 || self.rows == 0 {
+            self.label = (segment.0, segment.1.into());
+        }
+        let c = &mut self.cols;
+        if self.with_run {
+            c.run.push(self.run.clone());
+        }
+        c.segment.push(segment.0 as i32);
+        c.label.push(self.label.1.clone());
+        c.seq.push(s.seq as i64);
+        c.t.push(s.t);
+        c.mode.push(i32::from(s.mode));
+        for (v, x) in c.f32s.iter_mut().zip([
+            s.reference,
+            s.position,
+            s.position_filtered,
+            s.error,
+            s.u_ff,
+            s.u_pi,
+            s.current,
+            s.wake_latency_us,
+            s.cycle_time_us,
+        ]) {
+            v.push(x);
+        }
+        c.flags.push(i32::from(s.flags));
+        c.log_time_ns.push(s.log_time_ns as i64);
+        self.rows += 1;
+        if c.seq.len() >= PARQUET_ROW_GROUP {
+            self.flush_group()?;
+        }
+        Ok(())
+    }
+
+    fn flush_group(&mut self) -> Result<()> {
+        use parquet::data_type::{ByteArrayType, DoubleType, FloatType, Int32Type, Int64Type};
+        if self.cols.seq.is_empty() {
+            return Ok(());
+        }
+        let c = std::mem::take(&mut self.cols);
+        let mut rg = self.out.next_row_group().map_err(pq)?;
+        let mut i = 0;
+        // The columns in schema order (`run` first when there is one).
+        let skip = usize::from(!self.with_run);
+        while let Some(mut col) = rg.next_column().map_err(pq)? {
+            let k = i + skip;
+            i += 1;
+            match k {
+                0 => col.typed::<ByteArrayType>().write_batch(&c.run, None, None),
+                1 => col.typed::<Int32Type>().write_batch(&c.segment, None, None),
+                2 => col
+                    .typed::<ByteArrayType>()
+                    .write_batch(&c.label, None, None),
+                3 => col.typed::<Int64Type>().write_batch(&c.seq, None, None),
+                4 => col.typed::<DoubleType>().write_batch(&c.t, None, None),
+                5 => col.typed::<Int32Type>().write_batch(&c.mode, None, None),
+                6..=12 => col
+                    .typed::<FloatType>()
+                    .write_batch(&c.f32s[k - 6], None, None),
+                13 => col.typed::<Int32Type>().write_batch(&c.flags, None, None),
+                14 | 15 => col
+                    .typed::<FloatType>()
+                    .write_batch(&c.f32s[k - 7], None, None),
+                _ => col
+                    .typed::<Int64Type>()
+                    .write_batch(&c.log_time_ns, None, None),
+            }
+            .map_err(pq)?;
+            col.close().map_err(pq)?;
+        }
+        rg.close().map_err(pq)?;
+        // Keep the buffers' capacity for the next group.
+        let mut c = c;
+        c.run.clear();
+        c.segment.clear();
+        c.label.clear();
+        c.seq.clear();
+        c.t.clear();
+        c.mode.clear();
+        c.f32s.iter_mut().for_each(Vec::clear);
+        c.flags.clear();
+        c.log_time_ns.clear();
+        self.cols = c;
+        Ok(())
+    }
+
+    /// Rows written so far.
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Write the last row group and the footer.
+    pub fn finish(mut self) -> Result<u64> {
+        self.flush_group()?;
+        self.out.close().map_err(pq)?;
+        Ok(self.rows)
     }
 }
 

@@ -30,6 +30,9 @@ pub enum Verb {
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
+        /// Read every sample even when the file's summary has the counts.
+        #[arg(long)]
+        scan: bool,
     },
 }
 
@@ -66,8 +69,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Verb::Info { file, json } => {
-            let info = LogInfo::scan(&file)?;
+        Verb::Info { file, json, scan } => {
+            let info = if scan {
+                LogInfo::scan(&file)?
+            } else {
+                LogInfo::read(&file)?
+            };
             let text = if json {
                 format!("{}\n", serde_json::to_string_pretty(&info)?)
             } else {

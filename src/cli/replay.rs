@@ -6,7 +6,7 @@
 
 use crate::analysis::metrics::{self, SegmentMetrics};
 use crate::analysis::plot::{self, PlotData, PlotOptions};
-use crate::analysis::replay::{self, CsvWriter, Field, ReplayReport, Summarizer};
+use crate::analysis::replay::{self, CsvWriter, Field, ParquetWriter, ReplayReport, Summarizer};
 use crate::analysis::resim::{self, Rerun, ResimReport, Resimulator};
 use crate::cli::units::{parse, Quantity};
 use crate::config::Config;
@@ -34,6 +34,10 @@ pub struct Args {
     /// Comma-separated sample fields for --csv (default: all but the timing fields).
     #[arg(long, requires = "csv", value_name = "LIST")]
     pub fields: Option<String>,
+    /// Export every sample, with its segment number and label, as zstd-compressed
+    /// Parquet; several files (or a directory of logs) go to one file with a `run` column.
+    #[arg(long, value_name = "OUT")]
+    pub parquet: Option<PathBuf>,
     /// Draw the figures to OUT.png or OUT.svg (one input file).
     #[arg(long, value_name = "OUT")]
     pub plot: Option<PathBuf>,
@@ -54,6 +58,8 @@ pub struct Options {
     pub settle_s: f64,
     pub csv: Option<(PathBuf, Vec<Field>)>,
     pub plot: Option<PathBuf>,
+    /// `--parquet OUT`.
+    pub parquet: Option<PathBuf>,
     pub resim: bool,
     /// `--config OTHER`: its name and the config.
     pub other: Option<(String, Config)>,
@@ -96,6 +102,7 @@ impl Options {
             settle_s,
             csv,
             plot: a.plot.clone(),
+            parquet: a.parquet.clone(),
             resim: a.resim,
             other,
         })
@@ -115,6 +122,8 @@ pub struct FileReport {
     pub csv: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plot: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub parquet: Option<PathBuf>,
 }
 
 /// `--config OTHER`: the logged commands re-run on the mock rig with OTHER.
@@ -165,6 +174,7 @@ pub fn process(
     samples: impl Iterator<Item = Result<Sample>>,
     opts: &Options,
     progress: &ProgressBar,
+    mut parquet: Option<&mut ParquetWriter>,
 ) -> Result<FileReport> {
     let mut summary = Summarizer::new(events, cfg, opts.settle_s)?;
     let mut resim = if opts.resim {
@@ -195,6 +205,10 @@ pub fn process(
         }
         if let Some(p) = figure.as_mut() {
             p.push(&s);
+        }
+        if let Some(w) = parquet.as_deref_mut() {
+            w.push(&s, summary.segment())
+                .with_context(|| format!("writing {}", opts.parquet.as_ref().unwrap().display()))?;
         }
         if (i as u64 + 1) % PROGRESS_EVERY == 0 {
             progress.inc(PROGRESS_EVERY);
@@ -248,6 +262,7 @@ pub fn process(
         other,
         csv: opts.csv.as_ref().map(|(p, _)| p.clone()),
         plot: opts.plot.clone(),
+        parquet: opts.parquet.clone(),
     })
 }
 
@@ -285,6 +300,9 @@ pub fn text(r: &FileReport) -> String {
     if let Some(p) = &r.plot {
         s += &format!("plot: {}\n", p.display());
     }
+    if let Some(p) = &r.parquet {
+        s += &format!("parquet: {}\n", p.display());
+    }
     s
 }
 
@@ -312,15 +330,70 @@ fn progress_for(events: &[LoopEvent]) -> ProgressBar {
     bar
 }
 
+/// The logs named: files as given, a directory as its `*.mcap` files in name order.
+pub fn expand_inputs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut logs: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("reading the directory {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.is_file() && f.extension().is_some_and(|x| x == "mcap"))
+                .collect();
+            if logs.is_empty() {
+                bail!("the directory {} holds no .mcap logs", p.display());
+            }
+            logs.sort();
+            out.extend(logs);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
 pub fn run(args: Args) -> Result<()> {
     let opts = Options::from_args(&args)?;
-    let mut reports = Vec::with_capacity(args.files.len());
-    for path in &args.files {
-        let (cfg, events, samples) = open_log(path)?;
-        let name = path.display().to_string();
-        let progress = progress_for(&events);
-        progress.set_message(name.clone());
-        reports.push(process(&name, &cfg, &events, samples, &opts, &progress)?);
+    let files = expand_inputs(&args.files)?;
+    if files.len() > 1 && (opts.csv.is_some() || opts.plot.is_some()) {
+        bail!("--csv and --plot take one input file, got {}", files.len());
+    }
+    let mut parquet = match &opts.parquet {
+        Some(p) => Some(ParquetWriter::new(create_new(p)?, files.len() > 1)?),
+        None => None,
+    };
+    let mut reports = Vec::with_capacity(files.len());
+    let all = (|| -> Result<()> {
+        for path in &files {
+            let (cfg, events, samples) = open_log(path)?;
+            let name = path.display().to_string();
+            if let Some(w) = parquet.as_mut() {
+                w.set_run(&name);
+            }
+            let progress = progress_for(&events);
+            progress.set_message(name.clone());
+            reports.push(process(
+                &name,
+                &cfg,
+                &events,
+                samples,
+                &opts,
+                &progress,
+                parquet.as_mut(),
+            )?);
+        }
+        if let Some(w) = parquet.take() {
+            w.finish()?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = all {
+        // A half-written export is ours to remove; nothing else was changed.
+        if let Some(p) = &opts.parquet {
+            drop(parquet);
+            let _ = std::fs::remove_file(p);
+        }
+        return Err(e);
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&reports)?);
@@ -458,6 +531,7 @@ mod tests {
                 Field::parse_list("seq,current").unwrap(),
             )),
             plot: Some(dir.path().join("run.svg")),
+            parquet: None,
             resim: true,
             other: Some(("half-kp.toml".into(), other)),
         };
@@ -468,6 +542,7 @@ mod tests {
             log.0.iter().copied().map(Ok),
             &opts,
             &ProgressBar::hidden(),
+            None,
         )
         .unwrap();
         assert_eq!(
@@ -497,6 +572,7 @@ mod tests {
             log.0.iter().copied().map(Ok),
             &opts,
             &ProgressBar::hidden(),
+            None,
         )
         .unwrap_err();
         assert!(format!("{e:#}").contains("must not exist"), "{e:#}");

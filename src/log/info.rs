@@ -1,12 +1,133 @@
-//! `msmctl log info` (SPEC §4, issue 6 item 5): what a log holds, in one streaming pass.
+//! `msmctl log info` (SPEC §4): what a log holds. A file msmd finished carries its
+//! sample totals in an `msmd.totals` metadata record and an MCAP summary (statistics,
+//! chunk and metadata indexes) at its end: those are read, plus the few chunks that hold
+//! events. Any other file (unfinished, recovered by an older build, from another tool)
+//! is scanned sample by sample, which gives the same counts.
 
-use super::reader::{Cut, LogReader};
+use super::reader::{Channels, Cut, Kind, LogReader};
+use super::records::{self, finish_raw, Scanner, Unit};
 use super::schema::parse_event;
-use super::{LogMeta, Result};
+use super::{LogError, LogMeta, Result};
 use crate::control::flags;
 use crate::sample::LoopEvent;
+use mcap::records::{op, Metadata, Record};
 use std::collections::BTreeMap;
+use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
+
+/// Name of the metadata record in which a finished file carries its [`SampleTotals`].
+pub const TOTALS_METADATA_NAME: &str = "msmd.totals";
+
+/// Counts over the samples of a file, as `log info` reports them; the writer keeps them
+/// as it writes and stores them at the end ([`TOTALS_METADATA_NAME`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SampleTotals {
+    pub samples: u64,
+    pub first_seq: Option<u64>,
+    pub last_seq: Option<u64>,
+    pub seq_gaps: u64,
+    pub missing_samples: u64,
+    pub saturated: u64,
+    pub overrun: u64,
+    pub daq_fault: u64,
+    pub safe_state: u64,
+    pub first_log_time_ns: Option<u64>,
+    pub last_log_time_ns: u64,
+}
+
+const TOTAL_KEYS: [&str; 11] = [
+    "samples",
+    "first_seq",
+    "last_seq",
+    "seq_gaps",
+    "missing_samples",
+    "saturated",
+    "overrun",
+    "daq_fault",
+    "safe_state",
+    "first_log_time_ns",
+    "last_log_time_ns",
+];
+
+impl SampleTotals {
+    /// Count one sample (in file order).
+    #[inline]
+    pub fn push(&mut self, seq: u64, f: u8, log_time_ns: u64) {
+        if let Some(prev) = self.last_seq {
+            if seq != prev.wrapping_add(1) {
+                self.seq_gaps += 1;
+                self.missing_samples += seq.saturating_sub(prev.wrapping_add(1));
+            }
+        }
+        self.first_seq.get_or_insert(seq);
+        self.last_seq = Some(seq);
+        self.first_log_time_ns.get_or_insert(log_time_ns);
+        self.last_log_time_ns = log_time_ns;
+        self.samples += 1;
+        self.saturated += u64::from(f & flags::SATURATED != 0);
+        self.overrun += u64::from(f & flags::OVERRUN != 0);
+        self.daq_fault += u64::from(f & flags::DAQ_FAULT != 0);
+        self.safe_state += u64::from(f & flags::SAFE_STATE != 0);
+    }
+
+    /// The `msmd.totals` metadata record (absent seqs and times as empty strings).
+    pub fn to_metadata(&self) -> Metadata {
+        let opt = |v: Option<u64>| v.map_or(String::new(), |v| v.to_string());
+        let values = [
+            self.samples.to_string(),
+            opt(self.first_seq),
+            opt(self.last_seq),
+            self.seq_gaps.to_string(),
+            self.missing_samples.to_string(),
+            self.saturated.to_string(),
+            self.overrun.to_string(),
+            self.daq_fault.to_string(),
+            self.safe_state.to_string(),
+            opt(self.first_log_time_ns),
+            self.last_log_time_ns.to_string(),
+        ];
+        Metadata {
+            name: TOTALS_METADATA_NAME.into(),
+            metadata: TOTAL_KEYS
+                .iter()
+                .map(|k| k.to_string())
+                .zip(values)
+                .collect(),
+        }
+    }
+
+    /// Read a `msmd.totals` record back; the key that is missing or not a count.
+    pub fn from_metadata(m: &Metadata) -> std::result::Result<Self, String> {
+        let get = |k: &str| -> std::result::Result<Option<u64>, String> {
+            let v = m
+                .metadata
+                .get(k)
+                .ok_or_else(|| format!("its {TOTALS_METADATA_NAME} record has no key `{k}`"))?;
+            if v.is_empty() {
+                return Ok(None);
+            }
+            v.parse().map(Some).map_err(|_| {
+                format!("its {TOTALS_METADATA_NAME} record's `{k}` = {v:?} is not a count")
+            })
+        };
+        let req = |k: &str| {
+            get(k)?.ok_or_else(|| format!("its {TOTALS_METADATA_NAME} record's `{k}` is empty"))
+        };
+        Ok(SampleTotals {
+            samples: req("samples")?,
+            first_seq: get("first_seq")?,
+            last_seq: get("last_seq")?,
+            seq_gaps: req("seq_gaps")?,
+            missing_samples: req("missing_samples")?,
+            saturated: req("saturated")?,
+            overrun: req("overrun")?,
+            daq_fault: req("daq_fault")?,
+            safe_state: req("safe_state")?,
+            first_log_time_ns: get("first_log_time_ns")?,
+            last_log_time_ns: req("last_log_time_ns")?,
+        })
+    }
+}
 
 /// The summary of one log file.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -44,13 +165,35 @@ pub struct LogInfo {
     pub safe_state: u64,
     pub events: u64,
     pub event_kinds: BTreeMap<String, u64>,
+    /// How the counts were found: `summary` (the totals record and the MCAP summary of a
+    /// finished file) or `scan: why` (every sample read).
+    pub read_from: String,
     pub config_toml: String,
 }
 
 impl LogInfo {
+    /// What `path` holds: from its summary when it is a finished msmd file with a
+    /// totals record, else by reading every sample ([`LogInfo::scan`]).
+    pub fn read(path: &Path) -> Result<LogInfo> {
+        let r = LogReader::open(path)?;
+        let why = if r.is_complete() {
+            match from_summary(&r)? {
+                Ok(info) => return Ok(info),
+                Err(why) => why,
+            }
+        } else {
+            "unfinished, no summary".to_string()
+        };
+        Self::scan_reader(&r, why)
+    }
+
     /// Read `path` once, sample by sample.
     pub fn scan(path: &Path) -> Result<LogInfo> {
         let r = LogReader::open(path)?;
+        Self::scan_reader(&r, "asked to".into())
+    }
+
+    fn empty(r: &LogReader, read_from: String) -> LogInfo {
         let LogMeta {
             config_toml,
             version,
@@ -58,8 +201,8 @@ impl LogInfo {
             rate_hz,
         } = r.meta().clone();
         let (rate_hz, rate_note) = usable_rate(rate_hz);
-        let mut info = LogInfo {
-            file: path.to_path_buf(),
+        LogInfo {
+            file: r.path().to_path_buf(),
             bytes: r.len(),
             complete: r.is_complete(),
             cut_at: None,
@@ -82,52 +225,60 @@ impl LogInfo {
             safe_state: 0,
             events: 0,
             event_kinds: BTreeMap::new(),
+            read_from,
             config_toml,
+        }
+    }
+
+    /// Fill in the sample counts.
+    fn set_totals(&mut self, t: &SampleTotals) {
+        self.samples = t.samples;
+        self.first_seq = t.first_seq;
+        self.last_seq = t.last_seq;
+        self.seq_gaps = t.seq_gaps;
+        self.missing_samples = t.missing_samples;
+        self.saturated = t.saturated;
+        self.overrun = t.overrun;
+        self.daq_fault = t.daq_fault;
+        self.safe_state = t.safe_state;
+        self.duration_s = match (t.first_seq, t.last_seq, self.rate_hz) {
+            (Some(a), Some(b), Some(rate)) => Some((b.saturating_sub(a) + 1) as f64 / rate),
+            (_, _, Some(_)) => Some(0.0),
+            _ => None,
         };
-        let (mut t_first, mut t_last) = (None, 0u64);
+        if let Some(t0) = t.first_log_time_ns {
+            self.wall_s = t.last_log_time_ns.saturating_sub(t0) as f64 * 1e-9;
+        }
+    }
+
+    fn count_event(&mut self, v: &serde_json::Value) {
+        self.events += 1;
+        let kind = v
+            .get("event")
+            .and_then(|k| k.as_str())
+            .unwrap_or("other")
+            .to_string();
+        *self.event_kinds.entry(kind).or_default() += 1;
+        if let Some(LoopEvent::SamplesLost { samples, .. }) = parse_event(v) {
+            self.lost_reported += samples;
+        }
+    }
+
+    fn scan_reader(r: &LogReader, why: String) -> Result<LogInfo> {
+        let mut info = Self::empty(r, format!("scan: {why}"));
+        let mut totals = SampleTotals::default();
         let mut it = r.samples();
         for s in it.by_ref() {
             let s = s?;
-            if let Some(prev) = info.last_seq {
-                if s.seq != prev.wrapping_add(1) {
-                    info.seq_gaps += 1;
-                    info.missing_samples += s.seq.saturating_sub(prev + 1);
-                }
-            }
-            info.first_seq.get_or_insert(s.seq);
-            info.last_seq = Some(s.seq);
-            t_first.get_or_insert(s.log_time_ns);
-            t_last = s.log_time_ns;
-            info.samples += 1;
-            let f = s.flags;
-            info.saturated += u64::from(f & flags::SATURATED != 0);
-            info.overrun += u64::from(f & flags::OVERRUN != 0);
-            info.daq_fault += u64::from(f & flags::DAQ_FAULT != 0);
-            info.safe_state += u64::from(f & flags::SAFE_STATE != 0);
+            totals.push(s.seq, s.flags, s.log_time_ns);
         }
         if let Some(Cut { offset, what }) = it.cut() {
             info.cut_at = Some(*offset);
             info.cut_reason = Some(what.clone());
         }
-        info.duration_s = match (info.first_seq, info.last_seq, info.rate_hz) {
-            (Some(a), Some(b), Some(rate)) => Some((b.saturating_sub(a) + 1) as f64 / rate),
-            (_, _, Some(_)) => Some(0.0),
-            _ => None,
-        };
-        if let Some(t0) = t_first {
-            info.wall_s = t_last.saturating_sub(t0) as f64 * 1e-9;
-        }
+        info.set_totals(&totals);
         for (_, v) in r.events()? {
-            info.events += 1;
-            let kind = v
-                .get("event")
-                .and_then(|k| k.as_str())
-                .unwrap_or("other")
-                .to_string();
-            *info.event_kinds.entry(kind).or_default() += 1;
-            if let Some(LoopEvent::SamplesLost { samples, .. }) = parse_event(&v) {
-                info.lost_reported += samples;
-            }
+            info.count_event(&v);
         }
         Ok(info)
     }
@@ -217,6 +368,7 @@ impl std::fmt::Display for LogInfo {
             self.seq_gaps, self.missing_samples, self.lost_reported
         )?;
         writeln!(f, "dropped     {}", self.dropped())?;
+        writeln!(f, "read from   {}", self.read_from)?;
         writeln!(
             f,
             "flags       saturated {} · overrun {} · daq_fault {} · safe_state {}",
@@ -238,4 +390,193 @@ impl std::fmt::Display for LogInfo {
         }
         Ok(())
     }
+}
+
+/// The most bytes of summary section read (about 0.35 KiB per chunk: a million chunks).
+const MAX_SUMMARY_BYTES: u64 = 512 << 20;
+
+/// [`LogInfo`] of a finished file from its totals record and summary: `Ok(Err(why))`
+/// when the file does not have what it takes (then it is scanned instead).
+fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
+    let path = r.path();
+    let io = |e| LogError::io(path, e);
+    let corrupt = |offset: u64, reason: String| LogError::Corrupt {
+        path: path.to_path_buf(),
+        offset,
+        reason,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let len = r.len();
+    // Footer: opcode, length, summary_start, summary_offset_start, crc; then the magic.
+    let footer_at = len - 8 - 29;
+    f.seek(SeekFrom::Start(footer_at + 9)).map_err(io)?;
+    let mut footer = [0u8; 20];
+    f.read_exact(&mut footer).map_err(io)?;
+    let summary_start = u64::from_le_bytes(footer[..8].try_into().expect("8 bytes"));
+    if summary_start == 0 {
+        return Ok(Err("its footer points to no summary section".into()));
+    }
+    if summary_start < 8 || summary_start > footer_at {
+        return Err(corrupt(
+            footer_at,
+            format!("its footer's summary start {summary_start} is outside the file"),
+        ));
+    }
+    if footer_at - summary_start > MAX_SUMMARY_BYTES {
+        return Ok(Err(format!(
+            "its summary section is {} bytes, more than the {} MiB read whole",
+            footer_at - summary_start,
+            MAX_SUMMARY_BYTES >> 20
+        )));
+    }
+    let mut summary = vec![0u8; (footer_at - summary_start) as usize];
+    f.seek(SeekFrom::Start(summary_start)).map_err(io)?;
+    f.read_exact(&mut summary).map_err(io)?;
+    let mut channels = Channels::default();
+    let mut stats = None;
+    let mut chunk_indexes = Vec::new();
+    let mut totals_at = None;
+    let mut at = 0usize;
+    while at < summary.len() {
+        let offset = summary_start + at as u64;
+        if summary.len() - at < 9 {
+            return Err(corrupt(offset, "a summary record is cut".into()));
+        }
+        let opcode = summary[at];
+        let rec_len = u64::from_le_bytes(summary[at + 1..at + 9].try_into().expect("8 bytes"));
+        if rec_len > (summary.len() - at - 9) as u64 {
+            return Err(corrupt(
+                offset,
+                format!(
+                    "a {} record in the summary declares {rec_len} bytes, more than the \
+                     summary holds",
+                    records::op_name(opcode)
+                ),
+            ));
+        }
+        let body = &summary[at + 9..at + 9 + rec_len as usize];
+        at += 9 + rec_len as usize;
+        if !matches!(
+            opcode,
+            op::SCHEMA | op::CHANNEL | op::STATISTICS | op::CHUNK_INDEX | op::METADATA_INDEX
+        ) {
+            continue;
+        }
+        let rec = mcap::parse_record(opcode, body).map_err(|e| {
+            corrupt(
+                offset,
+                format!(
+                    "its summary's {} record does not parse: {e}",
+                    records::op_name(opcode)
+                ),
+            )
+        })?;
+        match rec {
+            Record::Schema { .. } | Record::Channel(_) => channels.observe(&rec),
+            Record::Statistics(s) => stats = Some(s),
+            Record::ChunkIndex(c) => chunk_indexes.push(c),
+            Record::MetadataIndex(m) if m.name == TOTALS_METADATA_NAME => {
+                totals_at = Some((m.offset, m.length))
+            }
+            _ => {}
+        }
+    }
+    let Some((t_off, t_len)) = totals_at else {
+        return Ok(Err(format!(
+            "its summary has no {TOTALS_METADATA_NAME} record (not written by this msmd)"
+        )));
+    };
+    let Some(stats) = stats else {
+        return Ok(Err("its summary has no statistics record".into()));
+    };
+    if !(9..=records::MAX_RECORD_BYTES).contains(&t_len) || t_off.saturating_add(t_len) > len {
+        return Err(corrupt(
+            t_off,
+            format!("its {TOTALS_METADATA_NAME} index gives {t_len} bytes at byte {t_off}"),
+        ));
+    }
+    let mut rec = vec![0u8; t_len as usize];
+    f.seek(SeekFrom::Start(t_off)).map_err(io)?;
+    f.read_exact(&mut rec).map_err(io)?;
+    let totals = match mcap::parse_record(rec[0], &rec[9..]) {
+        Ok(Record::Metadata(m)) if rec[0] == op::METADATA => {
+            SampleTotals::from_metadata(&m).map_err(|e| corrupt(t_off, e))?
+        }
+        _ => {
+            return Err(corrupt(
+                t_off,
+                format!("its {TOTALS_METADATA_NAME} index points to no metadata record"),
+            ))
+        }
+    };
+    // The totals must agree with the MCAP statistics, or the file is scanned.
+    let count = |kind: Kind| -> u64 {
+        stats
+            .channel_message_counts
+            .iter()
+            .filter(|(&c, _)| channels.kind(c) == kind)
+            .map(|(_, &n)| n)
+            .sum()
+    };
+    if count(Kind::Sample) != totals.samples {
+        return Ok(Err(format!(
+            "its statistics count {} samples, its totals {}",
+            count(Kind::Sample),
+            totals.samples
+        )));
+    }
+    let events_expected = count(Kind::Event);
+    let mut info = LogInfo::empty(r, "summary".into());
+    info.set_totals(&totals);
+    // Events: only the chunks whose message indexes list an event channel.
+    let mut zstd = None;
+    for c in &chunk_indexes {
+        if info.events >= events_expected {
+            break;
+        }
+        if !c
+            .message_index_offsets
+            .keys()
+            .any(|&ch| channels.kind(ch) == Kind::Event)
+        {
+            continue;
+        }
+        let mut sc = Scanner::resume_at(path, c.chunk_start_offset)?;
+        match finish_raw(sc.next_raw()?, &mut zstd) {
+            u @ Unit::Chunk { .. } => {
+                for (opcode, body) in u.records() {
+                    if opcode != op::MESSAGE {
+                        continue;
+                    }
+                    let (ch, _, data) = records::message(body);
+                    if channels.kind(ch) != Kind::Event {
+                        continue;
+                    }
+                    let v = serde_json::from_slice(data).map_err(|e| {
+                        corrupt(
+                            c.chunk_start_offset,
+                            format!("an /msm/event message is not JSON: {e}"),
+                        )
+                    })?;
+                    info.count_event(&v);
+                }
+            }
+            Unit::BadChunk { offset, what } | Unit::Stop { offset, what } => {
+                return Err(corrupt(offset, what))
+            }
+            _ => {
+                return Err(corrupt(
+                    c.chunk_start_offset,
+                    "its chunk index points to no chunk".into(),
+                ))
+            }
+        }
+    }
+    if info.events != events_expected {
+        return Ok(Err(format!(
+            "its statistics count {events_expected} events, its indexed chunks hold {}",
+            info.events
+        )));
+    }
+    Ok(Ok(info))
 }

@@ -1,7 +1,9 @@
 //! `msmctl log recover` (SPEC §4, §5): copy every complete chunk of an unfinished log
 //! into a new, complete MCAP with summary. The input is only read.
 
+use super::info::{SampleTotals, TOTALS_METADATA_NAME};
 use super::reader::{Cut, Kind, LogReader};
+use super::schema::SAMPLE_LEN;
 use super::writer::{create_new, write_options, CHUNK_SIZE};
 use super::{LogError, Result};
 use mcap::records::{MessageHeader, Record};
@@ -95,11 +97,17 @@ fn copy(
         first_seq: None,
         last_seq: None,
     };
+    let mut totals = SampleTotals::default();
+    // A payload that is not a sample: the output gets no totals record (and `log info`
+    // scans it, reporting the bad payload).
+    let mut totals_valid = true;
     let mut walk = reader.walk();
     walk.skip_bad_chunks = true;
     while let Some(()) = walk.advance()? {
         for r in walk.records() {
             match r {
+                // The input's totals describe the input; the output gets its own.
+                Record::Metadata(m) if m.name == TOTALS_METADATA_NAME => {}
                 Record::Metadata(m) => {
                     w.write_metadata(&m).map_err(werr)?;
                     report.metadata += 1;
@@ -139,11 +147,14 @@ fn copy(
                     match walk.channels.kind(header.channel_id) {
                         Kind::Sample => {
                             report.samples += 1;
-                            if data.len() >= 8 {
+                            if data.len() == SAMPLE_LEN {
                                 let seq =
                                     u64::from_le_bytes(data[..8].try_into().expect("8 bytes"));
                                 report.first_seq.get_or_insert(seq);
                                 report.last_seq = Some(seq);
+                                totals.push(seq, data[45], header.log_time);
+                            } else {
+                                totals_valid = false;
                             }
                         }
                         Kind::Event => report.events += 1,
@@ -158,6 +169,9 @@ fn copy(
     report.kept_bytes = walk.good_until();
     report.cut = walk.cut.clone();
     report.corrupt_chunks = walk.skipped.clone();
+    if totals_valid {
+        w.write_metadata(&totals.to_metadata()).map_err(werr)?;
+    }
     w.finish().map_err(werr)?;
     let mut inner = w.into_inner();
     inner.flush().map_err(|e| LogError::io(output, e))?;

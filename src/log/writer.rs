@@ -128,6 +128,8 @@ pub struct McapLog {
     in_chunk: u64,
     first_seq: Option<u64>,
     last_seq: Option<u64>,
+    /// Counts of the samples written, for the totals record `finish` writes.
+    totals: super::info::SampleTotals,
 }
 
 impl McapLog {
@@ -203,6 +205,7 @@ impl McapLog {
             in_chunk: 0,
             first_seq: None,
             last_seq: None,
+            totals: Default::default(),
         };
         log.flush()?;
         Ok(log)
@@ -237,6 +240,7 @@ impl McapLog {
         }
         self.first_seq.get_or_insert(s.seq);
         self.last_seq = Some(s.seq);
+        self.totals.push(s.seq, s.flags, s.log_time_ns);
         self.count_message()
     }
 
@@ -333,7 +337,12 @@ impl McapLog {
 
     /// Write the summary and footer, flush and close the file.
     pub fn finish(mut self) -> Result<LogSummary> {
-        if let Err(e) = self.writer.finish() {
+        let totals = self.totals.to_metadata();
+        if let Err(e) = self
+            .writer
+            .write_metadata(&totals)
+            .and_then(|()| self.writer.finish().map(drop))
+        {
             return Err(self.werr(e));
         }
         let mut sink = self.writer.into_inner();
