@@ -225,7 +225,11 @@ fn chunks_decoded_in_parallel_give_exactly_the_sequential_samples_events_and_rep
             assert_same(x, y);
         }
         assert_eq!(par.events().unwrap(), ev_a, "{workers} workers");
+        assert_eq!(par.events_walked().unwrap(), ev_a, "{workers} workers");
     }
+    // Events from the summary's chunk indexes are those of a walk over every chunk.
+    assert_eq!(seq.events_walked().unwrap(), ev_a);
+    assert_eq!(ev_a.len(), 4);
     let loop_events = |r: &LogReader| -> Vec<LoopEvent> {
         r.events()
             .unwrap()

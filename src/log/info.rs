@@ -395,10 +395,92 @@ impl std::fmt::Display for LogInfo {
 /// The most bytes of summary section read (about 0.35 KiB per chunk: a million chunks).
 const MAX_SUMMARY_BYTES: u64 = 512 << 20;
 
-/// [`LogInfo`] of a finished file from its totals record and summary: `Ok(Err(why))`
-/// when the file does not have what it takes (then it is scanned instead).
-fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
-    let path = r.path();
+/// What the summary section of a finished file says, as far as msmd uses it.
+pub(crate) struct SummarySection {
+    pub channels: Channels,
+    pub stats: Option<mcap::records::Statistics>,
+    /// In file order.
+    pub chunk_indexes: Vec<mcap::records::ChunkIndex>,
+    /// Offset and length of the `msmd.totals` metadata record.
+    pub totals_at: Option<(u64, u64)>,
+}
+
+impl SummarySection {
+    /// Messages on channels of `kind`, from the statistics.
+    pub fn count(&self, kind: Kind) -> Option<u64> {
+        let stats = self.stats.as_ref()?;
+        Some(
+            stats
+                .channel_message_counts
+                .iter()
+                .filter(|(&c, _)| self.channels.kind(c) == kind)
+                .map(|(_, &n)| n)
+                .sum(),
+        )
+    }
+
+    /// Call `f` with (chunk offset, log time, payload) of every message on channels of
+    /// `kind`, in file order, decoding only the chunks whose message indexes list such a
+    /// channel; stops once `expected` messages were seen.
+    pub fn for_each_in_chunks(
+        &self,
+        path: &Path,
+        kind: Kind,
+        expected: u64,
+        mut f: impl FnMut(u64, u64, &[u8]) -> Result<()>,
+    ) -> Result<u64> {
+        let mut zstd = None;
+        let mut seen = 0;
+        for c in &self.chunk_indexes {
+            if seen >= expected {
+                break;
+            }
+            if !c
+                .message_index_offsets
+                .keys()
+                .any(|&ch| self.channels.kind(ch) == kind)
+            {
+                continue;
+            }
+            let corrupt = |offset: u64, reason: String| LogError::Corrupt {
+                path: path.to_path_buf(),
+                offset,
+                reason,
+            };
+            let mut sc = Scanner::resume_at(path, c.chunk_start_offset)?;
+            match finish_raw(sc.next_raw()?, &mut zstd) {
+                u @ Unit::Chunk { .. } => {
+                    for (opcode, body) in u.records() {
+                        if opcode != op::MESSAGE {
+                            continue;
+                        }
+                        let (ch, t, data) = records::message(body);
+                        if self.channels.kind(ch) == kind {
+                            seen += 1;
+                            f(c.chunk_start_offset, t, data)?;
+                        }
+                    }
+                }
+                Unit::BadChunk { offset, what } | Unit::Stop { offset, what } => {
+                    return Err(corrupt(offset, what))
+                }
+                _ => {
+                    return Err(corrupt(
+                        c.chunk_start_offset,
+                        "its chunk index points to no chunk".into(),
+                    ))
+                }
+            }
+        }
+        Ok(seen)
+    }
+}
+
+/// The summary section of a finished file (`Ok(Err(why))` when there is none to use).
+pub(crate) fn read_summary(
+    path: &Path,
+    len: u64,
+) -> Result<std::result::Result<SummarySection, String>> {
     let io = |e| LogError::io(path, e);
     let corrupt = |offset: u64, reason: String| LogError::Corrupt {
         path: path.to_path_buf(),
@@ -406,7 +488,9 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
         reason,
     };
     let mut f = std::fs::File::open(path).map_err(io)?;
-    let len = r.len();
+    if len < 8 + 29 + 8 {
+        return Ok(Err("it is too short to have a summary".into()));
+    }
     // Footer: opcode, length, summary_start, summary_offset_start, crc; then the magic.
     let footer_at = len - 8 - 29;
     f.seek(SeekFrom::Start(footer_at + 9)).map_err(io)?;
@@ -432,10 +516,12 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
     let mut summary = vec![0u8; (footer_at - summary_start) as usize];
     f.seek(SeekFrom::Start(summary_start)).map_err(io)?;
     f.read_exact(&mut summary).map_err(io)?;
-    let mut channels = Channels::default();
-    let mut stats = None;
-    let mut chunk_indexes = Vec::new();
-    let mut totals_at = None;
+    let mut out = SummarySection {
+        channels: Channels::default(),
+        stats: None,
+        chunk_indexes: Vec::new(),
+        totals_at: None,
+    };
     let mut at = 0usize;
     while at < summary.len() {
         let offset = summary_start + at as u64;
@@ -472,21 +558,43 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
             )
         })?;
         match rec {
-            Record::Schema { .. } | Record::Channel(_) => channels.observe(&rec),
-            Record::Statistics(s) => stats = Some(s),
-            Record::ChunkIndex(c) => chunk_indexes.push(c),
+            Record::Schema { .. } | Record::Channel(_) => out.channels.observe(&rec),
+            Record::Statistics(s) => out.stats = Some(s),
+            Record::ChunkIndex(c) => out.chunk_indexes.push(c),
             Record::MetadataIndex(m) if m.name == TOTALS_METADATA_NAME => {
-                totals_at = Some((m.offset, m.length))
+                out.totals_at = Some((m.offset, m.length))
             }
             _ => {}
         }
     }
+    out.chunk_indexes.sort_by_key(|c| c.chunk_start_offset);
+    Ok(Ok(out))
+}
+
+/// [`LogInfo`] of a finished file from its totals record and summary: `Ok(Err(why))`
+/// when the file does not have what it takes (then it is scanned instead).
+fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
+    let path = r.path();
+    let len = r.len();
+    let io = |e| LogError::io(path, e);
+    let corrupt = |offset: u64, reason: String| LogError::Corrupt {
+        path: path.to_path_buf(),
+        offset,
+        reason,
+    };
+    let sum = match read_summary(path, len)? {
+        Ok(s) => s,
+        Err(why) => return Ok(Err(why)),
+    };
+    let totals_at = sum.totals_at;
+    let mut f = std::fs::File::open(path).map_err(io)?;
     let Some((t_off, t_len)) = totals_at else {
         return Ok(Err(format!(
             "its summary has no {TOTALS_METADATA_NAME} record (not written by this msmd)"
         )));
     };
-    let Some(stats) = stats else {
+    let (Some(samples), Some(events_expected)) = (sum.count(Kind::Sample), sum.count(Kind::Event))
+    else {
         return Ok(Err("its summary has no statistics record".into()));
     };
     if !(9..=records::MAX_RECORD_BYTES).contains(&t_len) || t_off.saturating_add(t_len) > len {
@@ -510,67 +618,24 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
         }
     };
     // The totals must agree with the MCAP statistics, or the file is scanned.
-    let count = |kind: Kind| -> u64 {
-        stats
-            .channel_message_counts
-            .iter()
-            .filter(|(&c, _)| channels.kind(c) == kind)
-            .map(|(_, &n)| n)
-            .sum()
-    };
-    if count(Kind::Sample) != totals.samples {
+    if samples != totals.samples {
         return Ok(Err(format!(
-            "its statistics count {} samples, its totals {}",
-            count(Kind::Sample),
+            "its statistics count {samples} samples, its totals {}",
             totals.samples
         )));
     }
-    let events_expected = count(Kind::Event);
     let mut info = LogInfo::empty(r, "summary".into());
     info.set_totals(&totals);
     // Events: only the chunks whose message indexes list an event channel.
-    let mut zstd = None;
-    for c in &chunk_indexes {
-        if info.events >= events_expected {
-            break;
-        }
-        if !c
-            .message_index_offsets
-            .keys()
-            .any(|&ch| channels.kind(ch) == Kind::Event)
-        {
-            continue;
-        }
-        let mut sc = Scanner::resume_at(path, c.chunk_start_offset)?;
-        match finish_raw(sc.next_raw()?, &mut zstd) {
-            u @ Unit::Chunk { .. } => {
-                for (opcode, body) in u.records() {
-                    if opcode != op::MESSAGE {
-                        continue;
-                    }
-                    let (ch, _, data) = records::message(body);
-                    if channels.kind(ch) != Kind::Event {
-                        continue;
-                    }
-                    let v = serde_json::from_slice(data).map_err(|e| {
-                        corrupt(
-                            c.chunk_start_offset,
-                            format!("an /msm/event message is not JSON: {e}"),
-                        )
-                    })?;
-                    info.count_event(&v);
-                }
-            }
-            Unit::BadChunk { offset, what } | Unit::Stop { offset, what } => {
-                return Err(corrupt(offset, what))
-            }
-            _ => {
-                return Err(corrupt(
-                    c.chunk_start_offset,
-                    "its chunk index points to no chunk".into(),
-                ))
-            }
-        }
+    let mut values = Vec::new();
+    sum.for_each_in_chunks(path, Kind::Event, events_expected, |at, _, data| {
+        let v: serde_json::Value = serde_json::from_slice(data)
+            .map_err(|e| corrupt(at, format!("an /msm/event message is not JSON: {e}")))?;
+        values.push(v);
+        Ok(())
+    })?;
+    for v in &values {
+        info.count_event(v);
     }
     if info.events != events_expected {
         return Ok(Err(format!(

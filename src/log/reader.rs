@@ -23,7 +23,8 @@ pub(crate) enum Kind {
 #[derive(Debug, Default)]
 pub(crate) struct Channels {
     schemas: HashMap<u16, Kind>,
-    channels: HashMap<u16, Kind>,
+    /// Indexed by channel id (looked up once per message).
+    channels: Vec<Kind>,
 }
 
 impl Channels {
@@ -58,14 +59,22 @@ impl Channels {
                     }
                     _ => Kind::Other,
                 };
-                self.channels.insert(c.id, kind);
+                let i = usize::from(c.id);
+                if self.channels.len() <= i {
+                    self.channels.resize(i + 1, Kind::Other);
+                }
+                self.channels[i] = kind;
             }
             _ => {}
         }
     }
 
+    #[inline]
     pub fn kind(&self, channel: u16) -> Kind {
-        self.channels.get(&channel).copied().unwrap_or(Kind::Other)
+        self.channels
+            .get(usize::from(channel))
+            .copied()
+            .unwrap_or(Kind::Other)
     }
 }
 
@@ -290,8 +299,40 @@ impl LogReader {
         }
     }
 
-    /// Every `/msm/event` message: (log_time ns, JSON).
+    /// Every `/msm/event` message: (log_time ns, JSON), in file order. A finished file
+    /// decodes only the chunks its summary lists with events (and is walked whole when
+    /// the summary does not account for every event).
     pub fn events(&self) -> Result<Vec<(u64, serde_json::Value)>> {
+        if self.complete {
+            if let Ok(sum) = super::info::read_summary(&self.path, self.len)? {
+                if let Some(expected) = sum.count(Kind::Event) {
+                    let mut out = Vec::new();
+                    let seen = sum.for_each_in_chunks(
+                        &self.path,
+                        Kind::Event,
+                        expected,
+                        |at, t, data| {
+                            let v =
+                                serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
+                                    path: self.path.clone(),
+                                    offset: at,
+                                    reason: format!("an /msm/event message is not JSON: {e}"),
+                                })?;
+                            out.push((t, v));
+                            Ok(())
+                        },
+                    )?;
+                    if seen == expected {
+                        return Ok(out);
+                    }
+                }
+            }
+        }
+        self.events_walked()
+    }
+
+    /// [`LogReader::events`] by reading every chunk.
+    pub fn events_walked(&self) -> Result<Vec<(u64, serde_json::Value)>> {
         let mut walk = self.walk();
         let mut out = Vec::new();
         while let Some(()) = walk.advance()? {
