@@ -447,3 +447,71 @@ fn the_crafted_files_are_valid_mcap_apart_from_their_flaw() {
     let r = msmctl(&["log", "recover", p]);
     assert_eq!(r.code, 0, "{}{}", r.stdout, r.stderr);
 }
+
+#[test]
+fn absurd_lengths_after_good_chunks_fail_replay_and_recover_keeps_what_precedes_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.mcap");
+    let mut log = McapLog::create(&good, &meta()).unwrap();
+    for s in realistic_samples(3000, 9) {
+        log.write_sample(&s).unwrap();
+    }
+    log.flush().unwrap();
+    std::mem::forget(log); // a crash: no summary
+    let base = std::fs::read(&good).unwrap();
+
+    // A chunk declaring 8 GiB uncompressed: skipped by recover, an error elsewhere.
+    let mut f = base.clone();
+    let mut m = Vec::new();
+    message(&mut m, 1, 0, 1, &sample_bytes(5000));
+    let at = chunk(&mut f, &m, 8 << 30);
+    // A chunk whose records declare 2^60 bytes inside a record of a few bytes: the
+    // framing is gone from here on.
+    let mut f2 = f.clone();
+    let stop_at = f2.len() as u64;
+    let mut b = Vec::new();
+    b.extend_from_slice(&[0u8; 16]);
+    b.extend_from_slice(&100u64.to_le_bytes());
+    b.extend_from_slice(&0u32.to_le_bytes());
+    string(&mut b, "zstd");
+    b.extend_from_slice(&(1u64 << 60).to_le_bytes());
+    b.extend_from_slice(&[0u8; 100]);
+    record(&mut f2, 0x06, &b);
+
+    for (name, bytes) in [("bad-chunk", &f), ("bad-chunk-then-stop", &f2)] {
+        let path = dir.path().join(format!("{name}.mcap"));
+        std::fs::write(&path, bytes).unwrap();
+        let p = path.to_str().unwrap();
+        for args in [vec!["replay", p], vec!["log", "info", p]] {
+            let r = msmctl(&args);
+            assert_ne!(r.code, 0, "{name}: {args:?}: {}", r.stdout);
+            assert!(
+                r.stderr.contains(&format!("byte {at}")),
+                "{name}: {args:?}: {}",
+                r.stderr
+            );
+        }
+        let r = msmctl(&["log", "recover", p]);
+        assert_eq!(r.code, 0, "{name}: {}{}", r.stdout, r.stderr);
+        assert!(r.stdout.contains("3000 samples"), "{name}: {}", r.stdout);
+        assert!(
+            r.stdout
+                .contains(&format!("left out a corrupt chunk at byte {at}")),
+            "{name}: {}",
+            r.stdout
+        );
+        if name == "bad-chunk-then-stop" {
+            assert!(
+                r.stdout
+                    .contains(&format!("dropped the rest from byte {stop_at}")),
+                "{name}: {}",
+                r.stdout
+            );
+        }
+        let out = dir.path().join(format!("{name}.recovered.mcap"));
+        let r = msmctl(&["log", "info", "--json", out.to_str().unwrap()]);
+        let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+        assert_eq!(v["samples"], 3000);
+        assert_eq!(v["read_from"], "summary");
+    }
+}

@@ -483,7 +483,10 @@ impl Walk {
                 }
                 Unit::Stop { offset, what } => {
                     self.src = Source::Done;
-                    if self.complete || what.contains("declares") {
+                    // An absurd length is corruption, not a cut, except to `recover`,
+                    // which keeps what comes before it (and says where it stopped).
+                    let absurd = what.contains("declares") && !self.skip_bad_chunks;
+                    if self.complete || absurd {
                         return Err(LogError::Corrupt {
                             path: self.path.clone(),
                             offset: *offset,
@@ -498,6 +501,14 @@ impl Walk {
                 }
             }
         }
+    }
+
+    /// The unit last read is a chunk (not one record outside chunks).
+    pub fn unit_is_chunk(&self) -> bool {
+        matches!(
+            self.unit.as_ref().map(|h| &h.unit),
+            Some(Unit::Chunk { .. })
+        )
     }
 
     /// The raw (opcode, body) records of the unit last read.
