@@ -515,3 +515,97 @@ fn absurd_lengths_after_good_chunks_fail_replay_and_recover_keeps_what_precedes_
         assert_eq!(v["read_from"], "summary");
     }
 }
+
+#[path = "support/python_reader.rs"]
+mod python_reader;
+
+#[test]
+fn recover_copies_chunks_whole_and_rewrites_those_whose_channel_was_left_out() {
+    let dir = tempfile::tempdir().unwrap();
+    // Chunk A: the sample schema and channel 1, 200 samples. Chunk B: undecodable (it
+    // would have defined channel 2). Chunk C: 300 samples on channel 1 and 50 messages
+    // on channel 2, which is defined nowhere now.
+    let mut f = header();
+    metadata(&mut f, &meta(), "2000");
+    let mut a = sample_schema_and_channel();
+    for k in 0..200u32 {
+        message(&mut a, 1, k, 1_000 + k as u64, &sample_bytes(k as u64));
+    }
+    chunk(&mut f, &a, a.len() as u64);
+    let b_at = f.len() as u64;
+    let mut b = Vec::new();
+    b.extend_from_slice(&[0u8; 16]);
+    b.extend_from_slice(&4096u64.to_le_bytes());
+    b.extend_from_slice(&0u32.to_le_bytes());
+    string(&mut b, "zstd");
+    b.extend_from_slice(&64u64.to_le_bytes());
+    b.extend_from_slice(&[0xA5u8; 64]);
+    record(&mut f, 0x06, &b);
+    let mut c = Vec::new();
+    for k in 200..500u32 {
+        message(&mut c, 1, k, 1_000 + k as u64, &sample_bytes(k as u64));
+        if k % 6 == 0 {
+            message(&mut c, 2, k, 1_000 + k as u64, b"other");
+        }
+    }
+    chunk(&mut f, &c, c.len() as u64);
+    let input = dir.path().join("holes.mcap");
+    std::fs::write(&input, &f).unwrap();
+    let r = msmctl(&["log", "recover", input.to_str().unwrap()]);
+    assert_eq!(r.code, 0, "{}{}", r.stdout, r.stderr);
+    assert!(r.stdout.contains("500 samples"), "{}", r.stdout);
+    assert!(
+        r.stdout
+            .contains(&format!("left out a corrupt chunk at byte {b_at}")),
+        "{}",
+        r.stdout
+    );
+    let out = dir.path().join("holes.recovered.mcap");
+    let back: Vec<u64> = msmd::log::LogReader::open(&out)
+        .unwrap()
+        .samples()
+        .map(|s| s.unwrap().seq)
+        .collect();
+    assert_eq!(back, (0..500).collect::<Vec<u64>>());
+    if let Some(v) = python_reader::check(&out) {
+        assert_eq!(v["samples"], 500);
+        assert_eq!(v["has_summary"], true);
+    }
+
+    // A sound crashed log is copied chunk for chunk: the same compressed bytes.
+    let crashed = dir.path().join("crashed.mcap");
+    let mut log = McapLog::create(&crashed, &meta()).unwrap();
+    for (i, s) in realistic_samples(5000, 4).iter().enumerate() {
+        log.write_sample(s).unwrap();
+        if (i + 1) % 1000 == 0 {
+            log.flush().unwrap();
+        }
+    }
+    std::mem::forget(log);
+    let out = dir.path().join("crashed.recovered.mcap");
+    msmd::log::recover(&crashed, &out).unwrap();
+    let chunks = |p: &std::path::Path| -> Vec<Vec<u8>> {
+        let bytes = std::fs::read(p).unwrap();
+        // The unfinished input ends in a cut; its chunks are those before.
+        mcap::read::LinearReader::new(&bytes)
+            .unwrap()
+            .map_while(|r| r.ok())
+            .filter_map(|r| match r {
+                mcap::records::Record::Chunk { data, .. } => Some(data.into_owned()),
+                _ => None,
+            })
+            .collect()
+    };
+    assert_eq!(chunks(&out).len(), 6);
+    assert_eq!(chunks(&crashed), chunks(&out));
+    if let Some(v) = python_reader::check(&out) {
+        assert_eq!(v["samples"], 5000);
+        assert_eq!(v["seq_gaps"], 0);
+        assert_eq!(v["has_summary"], true);
+    }
+    let summary = mcap::Summary::read(&std::fs::read(&out).unwrap())
+        .unwrap()
+        .expect("a summary");
+    assert_eq!(summary.chunk_indexes.len(), 6);
+    assert_eq!(summary.stats.unwrap().message_count, 5000);
+}

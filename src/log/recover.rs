@@ -9,7 +9,7 @@ use super::writer::{create_new, write_options, CHUNK_SIZE};
 use super::{LogError, Result};
 use mcap::records::{MessageHeader, Record};
 use std::collections::HashMap;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, Seek, Write};
 use std::path::{Path, PathBuf};
 
 /// What [`recover`] copied.
@@ -61,10 +61,14 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport> {
         Ok(again) => match copy_chunks(&reader, input, output, file) {
             Ok(Some(r)) => Ok(r),
             // A message on a channel the copy cannot define: rewrite message by message.
-            Ok(None) => again
-                .set_len(0)
-                .map_err(|e| LogError::io(output, e))
-                .and_then(|()| copy(&reader, input, output, again)),
+            Ok(None) => {
+                let mut again = again;
+                again
+                    .set_len(0)
+                    .and_then(|()| again.seek(std::io::SeekFrom::Start(0)).map(drop))
+                    .map_err(|e| LogError::io(output, e))
+                    .and_then(|()| copy(&reader, input, output, again))
+            }
             Err(e) => Err(e),
         },
         Err(_) => copy(&reader, input, output, file),
