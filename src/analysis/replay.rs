@@ -589,7 +589,7 @@ struct Columns {
     log_time_ns: Vec<i64>,
 }
 
-/// Parquet export (`replay --parquet`): one row per sample, zstd-compressed columns,
+/// Parquet export (`replay --parquet`): one row per sample, zstd-compressed (level 1) columns,
 /// written a row group at a time.
 pub struct ParquetWriter {
     out: parquet::file::writer::SerializedFileWriter<std::fs::File>,
@@ -613,8 +613,10 @@ impl ParquetWriter {
         let schema =
             parquet::schema::parser::parse_message_type(&parquet_schema(with_run)).map_err(pq)?;
         let mut props = parquet::file::properties::WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).map_err(pq)?))
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).map_err(pq)?))
             .set_dictionary_enabled(false)
+            // Min/max per column chunk (what readers prune row groups by), not per page.
+            .set_statistics_enabled(parquet::file::properties::EnabledStatistics::Chunk)
             .set_max_row_group_row_count(Some(PARQUET_ROW_GROUP))
             .set_created_by(format!("msmd {}", env!("CARGO_PKG_VERSION")));
         for c in ["run", "label"] {
