@@ -544,7 +544,7 @@ impl<W: Write> CsvWriter<W> {
 /// Rows buffered per Parquet row group (about 20 MB of columns).
 const PARQUET_ROW_GROUP: usize = 1 << 18;
 
-/// The Parquet schema of the export: every [`Sample`] field (SPEC §5 names and types),
+/// The Parquet schema of the export: every [`Sample`] field (the log's names and types),
 /// the reference segment (number and label, as in the metrics table) and, when several
 /// logs go to one file, the log each row comes from.
 fn parquet_schema(with_run: bool) -> String {

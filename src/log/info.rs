@@ -1,4 +1,4 @@
-//! `msmctl log info` (SPEC §4): what a log holds. A file msmd finished carries its
+//! `msmctl log info`: what a log holds. A file msmd finished carries its
 //! sample totals in an `msmd.totals` metadata record and an MCAP summary (statistics,
 //! chunk and metadata indexes) at its end: those are read, plus the few chunks that hold
 //! events. Any other file (unfinished, recovered by an older build, from another tool)

@@ -1,4 +1,4 @@
-//! [`LogReader`]: streams an msmd MCAP log (SPEC §5) chunk by chunk in bounded memory.
+//! [`LogReader`]: streams an msmd MCAP log chunk by chunk in bounded memory.
 //! A finished file and an unfinished (crashed) one read the same way: sequentially, up to
 //! the last complete chunk, with chunks decompressed on several threads and handed out in
 //! file order.
