@@ -574,6 +574,38 @@ fn msmctl_replay_draws_the_figure() {
             assert_eq!((img.w, img.h), (1600, 1000));
         }
     }
+    // The window flags: a time range, one segment, and a segment the log lacks.
+    let run = |args: &[&str]| {
+        Process::new(env!("CARGO_BIN_EXE_msmctl"))
+            .arg("replay")
+            .arg(&log)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let window = dir.path.join("window.svg");
+    let o = run(&[
+        "--plot",
+        window.to_str().unwrap(),
+        "--from",
+        "2s",
+        "--to",
+        "5s",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read_to_string(&window)
+        .unwrap()
+        .contains("time t (s)"));
+    let seg = dir.path.join("segment.png");
+    let o = run(&["--plot", seg.to_str().unwrap(), "--segment", "2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bad = dir.path.join("bad.png");
+    let o = run(&["--plot", bad.to_str().unwrap(), "--segment", "7"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--segment 7"));
+    assert!(!bad.exists(), "no figure for a refused window");
+    let o = run(&["--from", "2s"]);
+    assert!(!o.status.success(), "--from needs --plot");
 }
 
 /// A loop line that drifts slowly is drawn unbroken: every pixel column it

@@ -41,6 +41,15 @@ pub struct Args {
     /// Draw the figures to OUT.png or OUT.svg (one input file).
     #[arg(long, value_name = "OUT")]
     pub plot: Option<PathBuf>,
+    /// The figure from this log time on (as the table's `start`, e.g. 15s).
+    #[arg(long, requires = "plot", value_name = "TIME")]
+    pub from: Option<String>,
+    /// The figure up to this log time.
+    #[arg(long, requires = "plot", value_name = "TIME")]
+    pub to: Option<String>,
+    /// The figure of one segment, numbered as in the table.
+    #[arg(long, requires = "plot", conflicts_with_all = ["from", "to"], value_name = "N")]
+    pub segment: Option<usize>,
     /// Re-run the controller on the logged positions; fails unless bit-identical.
     #[arg(long)]
     pub resim: bool,
@@ -58,6 +67,8 @@ pub struct Options {
     pub settle_s: f64,
     pub csv: Option<(PathBuf, Vec<Field>)>,
     pub plot: Option<PathBuf>,
+    /// The figure's window and settings (checked up front).
+    pub plot_options: PlotOptions,
     /// `--parquet OUT`.
     pub parquet: Option<PathBuf>,
     pub resim: bool,
@@ -91,6 +102,19 @@ impl Options {
         if let Some(p) = &a.plot {
             plot::Format::of(p)?;
         }
+        let time = |name: &str, v: &Option<String>| -> Result<Option<f64>> {
+            v.as_deref()
+                .map(|t| parse(t, Quantity::Duration).map_err(|e| anyhow::anyhow!("{name}: {e}")))
+                .transpose()
+        };
+        let plot_options = PlotOptions {
+            from: time("--from", &a.from)?,
+            to: time("--to", &a.to)?,
+            segment: a.segment,
+            settle_s,
+            ..Default::default()
+        };
+        plot_options.check()?;
         let other = match &a.config {
             Some(p) => Some((
                 p.display().to_string(),
@@ -102,6 +126,7 @@ impl Options {
             settle_s,
             csv,
             plot: a.plot.clone(),
+            plot_options,
             parquet: a.parquet.clone(),
             resim: a.resim,
             other,
@@ -190,7 +215,7 @@ pub fn process(
         None => None,
     };
     let mut figure = match &opts.plot {
-        Some(_) => Some(PlotData::new(cfg, 1200)?),
+        Some(_) => Some(PlotData::for_log(cfg, events, &opts.plot_options)?),
         None => None,
     };
     for (i, s) in samples.enumerate() {
@@ -232,7 +257,7 @@ pub fn process(
             out,
             &PlotOptions {
                 title,
-                ..Default::default()
+                ..opts.plot_options.clone()
             },
         )?;
     }
@@ -532,6 +557,7 @@ mod tests {
                 Field::parse_list("seq,current").unwrap(),
             )),
             plot: Some(dir.path().join("run.svg")),
+            plot_options: PlotOptions::default(),
             parquet: None,
             resim: true,
             other: Some(("half-kp.toml".into(), other)),
