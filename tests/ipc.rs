@@ -561,7 +561,15 @@ fn the_client_reports_the_daemons_code_and_message() {
         .err()
         .unwrap();
     assert!(matches!(e, ClientError::Connect { .. }), "{e}");
-    assert!(e.to_string().contains("nothing.sock"));
+    let text = e.to_string();
+    assert!(
+        text.contains("nothing.sock") && text.contains("no msmd answers"),
+        "{text}"
+    );
+    assert!(
+        text.contains("systemctl start msmd"),
+        "says how to start one: {text}"
+    );
 }
 
 fn socket_cfg(dir: &std::path::Path) -> SocketConfig {

@@ -178,6 +178,10 @@ fn gains_record_and_the_socket_override() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("none.sock"), "{err}");
+    // Said once, with what to do.
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert_eq!(err.matches("No such file").count(), 0, "{err}");
+    assert!(err.contains("no msmd answers") && err.contains("start one"), "{err}");
 }
 
 #[test]

@@ -13,15 +13,40 @@ use std::time::Duration;
 /// Environment variable overriding the socket path (docs/cli.md).
 pub const SOCKET_ENV: &str = "MSMD_SOCKET";
 
+/// One sentence: what failed, and what to do about it.
+fn connect_message(path: &std::path::Path, e: &std::io::Error) -> String {
+    const START: &str = "start one (`msmd --config FILE`, or `systemctl start msmd`), or name \
+                         its socket with --socket PATH or MSMD_SOCKET";
+    match e.kind() {
+        std::io::ErrorKind::NotFound => {
+            format!(
+                "no msmd answers at {}: there is no socket there; {START}",
+                path.display()
+            )
+        }
+        std::io::ErrorKind::ConnectionRefused => format!(
+            "no msmd answers at {}: the socket is left from a daemon that is not running; {START}",
+            path.display()
+        ),
+        std::io::ErrorKind::PermissionDenied => format!(
+            "cannot connect to msmd at {}: permission denied (the socket's group, `msmd` by \
+             default, may connect: ask to join it)",
+            path.display()
+        ),
+        _ => format!("cannot connect to msmd at {}: {e}", path.display()),
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
     /// The daemon refused the request.
     #[error("{message} ({code})")]
     Refused { code: ErrorCode, message: String },
-    #[error("cannot connect to msmd at {path}: {source}")]
+    #[error("{}", connect_message(path, error))]
     Connect {
         path: PathBuf,
-        source: std::io::Error,
+        /// Why `connect` failed (not a `source`: the message already says it).
+        error: std::io::Error,
     },
     #[error("talking to msmd: {0}")]
     Io(#[from] std::io::Error),
@@ -71,9 +96,9 @@ pub struct Client {
 impl Client {
     pub fn connect(path: impl AsRef<Path>) -> Result<Client, ClientError> {
         let path = path.as_ref();
-        let stream = UnixStream::connect(path).map_err(|source| ClientError::Connect {
+        let stream = UnixStream::connect(path).map_err(|error| ClientError::Connect {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let writer = stream.try_clone()?;
         Ok(Client {
