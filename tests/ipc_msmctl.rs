@@ -181,7 +181,10 @@ fn gains_record_and_the_socket_override() {
     // Said once, with what to do.
     assert_eq!(err.lines().count(), 1, "{err}");
     assert_eq!(err.matches("No such file").count(), 0, "{err}");
-    assert!(err.contains("no msmd answers") && err.contains("start one"), "{err}");
+    assert!(
+        err.contains("no msmd answers") && err.contains("start one"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -274,7 +274,8 @@ fn a_simulated_log_as_png_and_svg_ready_for_a_paper() {
     }
     let report = summary.finish();
     // The shaded stretches: the two segments, and the log's last sample, taken
-    // after the stop (mode off), which the table counts into segment 2.
+    // after the stop (mode off), which ends segment 2 in the table and belongs to
+    // none.
     let shaded = data.segments();
     let labels: Vec<&str> = shaded.iter().map(|s| s.label.as_str()).collect();
     assert_eq!(
@@ -282,7 +283,7 @@ fn a_simulated_log_as_png_and_svg_ready_for_a_paper() {
         [
             "1 2dof: step 200 µm",
             "2 2dof: sine 200 ± 150 µm, 1 Hz",
-            "2 off"
+            "off"
         ]
     );
     assert_eq!(report.segments.len(), 2);
@@ -389,15 +390,16 @@ fn a_window_chooses_the_time_axis() {
         ..Default::default()
     };
     let (data, l) = figure(&log, &one, &svg).unwrap();
-    assert_eq!(data.samples(), 10001);
+    assert_eq!(data.samples(), 10000);
     assert!(
-        (l.time_range.0 - 3.0).abs() < 1e-9 && (l.time_range.1 - 8.0005).abs() < 1e-6,
+        (l.time_range.0 - 3.0).abs() < 1e-9 && (l.time_range.1 - 8.0).abs() < 1e-6,
         "{:?}",
         l.time_range
     );
-    // The segment, and the last sample of the log in it, after the stop (mode off).
+    // The segment as the table has it: the log's last sample, after the stop (mode
+    // off), belongs to none.
     let labels: Vec<String> = data.segments().into_iter().map(|s| s.label).collect();
-    assert_eq!(labels, ["2 2dof: sine 200 ± 150 µm, 1 Hz", "2 off"]);
+    assert_eq!(labels, ["2 2dof: sine 200 ± 150 µm, 1 Hz"]);
     // The sine alone: no start-up transient, so nothing is clipped.
     assert!(l.clipped.is_empty(), "{:?}", l.clipped);
     let texts = svg_texts(&std::fs::read_to_string(&svg).unwrap());

@@ -107,6 +107,7 @@ fn the_units_run_under_a_real_systemd() {
         "\"mlocked\":true",
         "cannot write the DAC (Permission denied)",
         "her step is not_allowed",
+        "journalctl -u msmd names why the rig stopped",
         "watchdog timeout, ExecStopPost wrote 0 A",
         "msmd@rig1 (mock",
         "DevicePolicy=closed",

@@ -643,7 +643,9 @@ impl PlotData {
             None => (s.t, s.t + self.ts),
             Some((a, _)) => (a, s.t + self.ts),
         });
-        if !self.inside(s.t) {
+        let off_in_a_segment_window =
+            matches!(self.window, Window::Segment(_)) && Mode::from_u8(s.mode) == Some(Mode::Off);
+        if !self.inside(s.t) || off_in_a_segment_window {
             self.band_open = false;
             self.path.gap();
             return;
@@ -654,7 +656,10 @@ impl PlotData {
                 t0: s.t,
                 t1: s.t + self.ts,
                 mode: s.mode,
-                segment: (self.segments > 0).then_some(self.segments),
+                // Mode off ends a segment in `replay`'s table: an off stretch belongs
+                // to none.
+                segment: (self.segments > 0 && Mode::from_u8(s.mode) != Some(Mode::Off))
+                    .then_some(self.segments),
                 reference: self.reference,
             });
             self.band_open = true;
