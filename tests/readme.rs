@@ -4,7 +4,7 @@
 //! Every ```sh block runs in one bash session (`set -e`), with the debug binaries as
 //! `msmd` and `msmctl` on PATH; `cargo run --release --bin X --` becomes `X`, and
 //! `/tmp/` a private directory. A ```python block runs with python3 where the `mcap`
-//! reader is installed (always in CI). Blocks marked ```sh no-run (installation,
+//! reader and pyarrow are installed (always in CI). Blocks marked ```sh no-run (installation,
 //! `cargo test` itself) are skipped.
 
 use std::path::Path;
@@ -53,7 +53,7 @@ fn localise(text: &str, tmp: &Path) -> String {
 
 fn python_has_mcap() -> bool {
     Command::new("python3")
-        .args(["-c", "import mcap, mcap_ros1"])
+        .args(["-c", "import mcap, mcap_ros1, pyarrow.parquet"])
         .output()
         .is_ok_and(|o| o.status.success())
 }
@@ -86,9 +86,9 @@ fn the_readme_examples_run_as_written() {
     if !python {
         assert!(
             std::env::var("CI").is_err(),
-            "python3 with mcap and mcap-ros1-support is missing; .ci/run installs it"
+            "python3 with mcap, mcap-ros1-support and pyarrow is missing; .ci/run installs them"
         );
-        eprintln!("the README's Python example is skipped: the mcap reader is not installed");
+        eprintln!("the README's Python examples are skipped: mcap or pyarrow is not installed");
     }
     for (i, b) in blocks.iter().enumerate() {
         match b {
