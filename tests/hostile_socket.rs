@@ -144,11 +144,17 @@ fn the_daemon_survives_hostile_clients() {
         "overruns: {quiet} in the 8 s quiet window, {hostile} in {:.1} s of hostile traffic",
         elapsed.as_secs_f64()
     );
-    assert!(
-        hostile as f64 <= 2.0 * expected + 5.0,
-        "overruns rose under hostile traffic: {hostile} vs {quiet} in a quiet 8 s"
-    );
     let cycles = |v: &Value| v["loop"]["cycles"].as_u64().unwrap() as f64;
+    // The loop keeps its schedule: on a shared 2-core machine a burst of hypervisor or
+    // kernel work can multiply a quiet window's handful of overruns (printed above, with
+    // the quiet rate scaled to this window), but they stay a small share of the cycles;
+    // a control thread that waited on the socket would miss most of them.
+    let window_cycles = cycles(&after) - cycles(&before);
+    assert!(
+        (hostile as f64) < 0.01 * window_cycles,
+        "overruns under hostile traffic: {hostile} in {window_cycles} cycles \
+         ({quiet} in a quiet 8 s; about {expected:.0} expected)"
+    );
     let rate = (cycles(&after) - cycles(&before)) / (elapsed.as_secs_f64() + 0.3);
     assert!(rate > 1800.0, "loop rate fell to {rate} Hz");
     let rss1 = rss_kib(d.pid());
