@@ -282,9 +282,6 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Minimal local decode of the MCAP log of docs/mcap.md (`/msm/sample`, `msmd/Sample`,
-/// ros1 packed little-endian) — to be replaced by `crate::log::reader::LogReader`
-/// after the merge.
 /// The current-mode part of a log.
 pub mod current_run {
     use super::*;

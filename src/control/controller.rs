@@ -239,11 +239,6 @@ impl Controller {
         self.reference.active()
     }
 
-    /// Whether the reference in force has ended (a finite one holds its last value).
-    pub fn reference_finished(&self) -> bool {
-        self.reference.finished(self.seq)
-    }
-
     pub fn gains(&self) -> (f64, f64) {
         (self.pi.kp, self.pi.ki)
     }
