@@ -36,6 +36,28 @@ pub struct RecoverReport {
     pub last_seq: Option<u64>,
 }
 
+impl RecoverReport {
+    /// Nothing copied yet from `reader` (at `input`) to `output`.
+    fn empty(input: &Path, output: &Path, reader: &LogReader) -> Self {
+        Self {
+            input: input.to_path_buf(),
+            output: output.to_path_buf(),
+            input_complete: reader.is_complete(),
+            input_bytes: reader.len(),
+            kept_bytes: 0,
+            cut: None,
+            corrupt_chunks: Vec::new(),
+            chunks: 0,
+            samples: 0,
+            events: 0,
+            other_messages: 0,
+            metadata: 0,
+            first_seq: None,
+            last_seq: None,
+        }
+    }
+}
+
 /// `X.recovered.mcap` beside `X` (`run.mcap` → `run.recovered.mcap`).
 pub fn default_output(input: &Path) -> PathBuf {
     let stem = match input.extension() {
@@ -152,22 +174,7 @@ fn copy_chunks(
         }),
     );
     out.emit(&buf)?;
-    let mut report = RecoverReport {
-        input: input.to_path_buf(),
-        output: output.to_path_buf(),
-        input_complete: reader.is_complete(),
-        input_bytes: reader.len(),
-        kept_bytes: 0,
-        cut: None,
-        corrupt_chunks: Vec::new(),
-        chunks: 0,
-        samples: 0,
-        events: 0,
-        other_messages: 0,
-        metadata: 0,
-        first_seq: None,
-        last_seq: None,
-    };
+    let mut report = RecoverReport::empty(input, output, reader);
     let mut totals = SampleTotals::default();
     let mut totals_valid = true;
     let mut schemas: BTreeMap<u16, Vec<u8>> = BTreeMap::new();
@@ -433,22 +440,7 @@ fn copy(
         .map_err(werr)?;
     let mut schemas: HashMap<u16, u16> = HashMap::new();
     let mut channels: HashMap<u16, u16> = HashMap::new();
-    let mut report = RecoverReport {
-        input: input.to_path_buf(),
-        output: output.to_path_buf(),
-        input_complete: reader.is_complete(),
-        input_bytes: reader.len(),
-        kept_bytes: 0,
-        cut: None,
-        corrupt_chunks: Vec::new(),
-        chunks: 0,
-        samples: 0,
-        events: 0,
-        other_messages: 0,
-        metadata: 0,
-        first_seq: None,
-        last_seq: None,
-    };
+    let mut report = RecoverReport::empty(input, output, reader);
     let mut totals = SampleTotals::default();
     // A payload that is not a sample: the output gets no totals record (and `log info`
     // scans it, reporting the bad payload).
