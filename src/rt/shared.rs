@@ -19,20 +19,60 @@ pub struct RealtimeInfo {
     pub dma_latency_held: bool,
 }
 
+/// `N` words behind a seqlock: one writer (the control thread) never waits, readers
+/// retry until they saw a whole, unchanged copy.
+pub struct Seqlock<const N: usize> {
+    version: AtomicU64,
+    words: [AtomicU64; N],
+}
+
+impl<const N: usize> Default for Seqlock<N> {
+    fn default() -> Self {
+        Self {
+            version: AtomicU64::new(0),
+            words: std::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+}
+
+impl<const N: usize> Seqlock<N> {
+    /// Publish `w` (the single writer only).
+    #[inline]
+    pub fn store(&self, w: [u64; N]) {
+        let v = self.version.load(Relaxed);
+        self.version.store(v.wrapping_add(1), Relaxed);
+        std::sync::atomic::fence(Release);
+        for (a, b) in self.words.iter().zip(w) {
+            a.store(b, Relaxed);
+        }
+        self.version.store(v.wrapping_add(2), Release);
+    }
+
+    /// The last whole copy published.
+    pub fn load(&self) -> [u64; N] {
+        loop {
+            let v0 = self.version.load(Acquire);
+            if v0 % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let w: [u64; N] = std::array::from_fn(|i| self.words[i].load(Relaxed));
+            std::sync::atomic::fence(Acquire);
+            if self.version.load(Relaxed) == v0 {
+                return w;
+            }
+        }
+    }
+}
+
 /// The latest sample, behind a seqlock (single writer: the control thread).
 #[derive(Default)]
-pub struct SampleCell {
-    version: AtomicU64,
-    words: [AtomicU64; 14],
-}
+pub struct SampleCell(Seqlock<14>);
 
 impl SampleCell {
     #[inline]
     pub fn store(&self, s: &Sample) {
-        let v = self.version.load(Relaxed);
-        self.version.store(v.wrapping_add(1), Relaxed);
-        std::sync::atomic::fence(Release);
-        let w = [
+        self.0.store([
             s.seq,
             s.t.to_bits(),
             s.mode as u64,
@@ -47,41 +87,27 @@ impl SampleCell {
             s.wake_latency_us.to_bits() as u64,
             s.cycle_time_us.to_bits() as u64,
             s.log_time_ns,
-        ];
-        for (a, b) in self.words.iter().zip(w) {
-            a.store(b, Relaxed);
-        }
-        self.version.store(v.wrapping_add(2), Release);
+        ]);
     }
 
     pub fn load(&self) -> Sample {
-        loop {
-            let v0 = self.version.load(Acquire);
-            if v0 % 2 == 1 {
-                std::hint::spin_loop();
-                continue;
-            }
-            let w: [u64; 14] = std::array::from_fn(|i| self.words[i].load(Relaxed));
-            std::sync::atomic::fence(Acquire);
-            if self.version.load(Relaxed) == v0 {
-                let f = |i: usize| f32::from_bits(w[i] as u32);
-                return Sample {
-                    seq: w[0],
-                    t: f64::from_bits(w[1]),
-                    mode: w[2] as u8,
-                    reference: f(3),
-                    position: f(4),
-                    position_filtered: f(5),
-                    error: f(6),
-                    u_ff: f(7),
-                    u_pi: f(8),
-                    current: f(9),
-                    flags: w[10] as u8,
-                    wake_latency_us: f(11),
-                    cycle_time_us: f(12),
-                    log_time_ns: w[13],
-                };
-            }
+        let w = self.0.load();
+        let f = |i: usize| f32::from_bits(w[i] as u32);
+        Sample {
+            seq: w[0],
+            t: f64::from_bits(w[1]),
+            mode: w[2] as u8,
+            reference: f(3),
+            position: f(4),
+            position_filtered: f(5),
+            error: f(6),
+            u_ff: f(7),
+            u_pi: f(8),
+            current: f(9),
+            flags: w[10] as u8,
+            wake_latency_us: f(11),
+            cycle_time_us: f(12),
+            log_time_ns: w[13],
         }
     }
 }
@@ -133,10 +159,7 @@ impl DaqCells {
 /// The reference in force, behind a seqlock (single writer: the control thread), so
 /// `status` shows what the loop runs — also a reference from the config at start.
 #[derive(Default)]
-pub struct ReferenceCell {
-    version: AtomicU64,
-    words: [AtomicU64; 6],
-}
+pub struct ReferenceCell(Seqlock<6>);
 
 impl ReferenceCell {
     #[inline]
@@ -172,57 +195,43 @@ impl ReferenceCell {
             } => (4, [offset, amplitude, f0, f1, duration]),
             Reference::Hold => (5, [0.0; 5]),
         };
-        let ver = self.version.load(Relaxed);
-        self.version.store(ver.wrapping_add(1), Relaxed);
-        std::sync::atomic::fence(Release);
-        self.words[0].store(kind, Relaxed);
-        for (a, x) in self.words[1..].iter().zip(v) {
-            a.store(x.to_bits(), Relaxed);
+        let mut w = [kind; 6];
+        for (a, x) in w[1..].iter_mut().zip(v) {
+            *a = x.to_bits();
         }
-        self.version.store(ver.wrapping_add(2), Release);
+        self.0.store(w);
     }
 
     pub fn load(&self) -> Reference {
-        loop {
-            let v0 = self.version.load(Acquire);
-            if v0 % 2 == 1 {
-                std::hint::spin_loop();
-                continue;
-            }
-            let w: [u64; 6] = std::array::from_fn(|i| self.words[i].load(Relaxed));
-            std::sync::atomic::fence(Acquire);
-            if self.version.load(Relaxed) != v0 {
-                continue;
-            }
-            let f = |i: usize| f64::from_bits(w[i]);
-            let cycles = |i: usize| Some(f(i)).filter(|c| !c.is_nan());
-            return match w[0] {
-                0 => Reference::Step { value: f(1) },
-                1 => Reference::Ramp {
-                    value: f(1),
-                    rate: f(2),
-                },
-                2 => Reference::Sine {
-                    offset: f(1),
-                    amplitude: f(2),
-                    frequency: f(3),
-                    cycles: cycles(4),
-                },
-                3 => Reference::Triangle {
-                    offset: f(1),
-                    amplitude: f(2),
-                    frequency: f(3),
-                    cycles: cycles(4),
-                },
-                4 => Reference::Chirp {
-                    offset: f(1),
-                    amplitude: f(2),
-                    f0: f(3),
-                    f1: f(4),
-                    duration: f(5),
-                },
-                _ => Reference::Hold,
-            };
+        let w = self.0.load();
+        let f = |i: usize| f64::from_bits(w[i]);
+        let cycles = |i: usize| Some(f(i)).filter(|c| !c.is_nan());
+        match w[0] {
+            0 => Reference::Step { value: f(1) },
+            1 => Reference::Ramp {
+                value: f(1),
+                rate: f(2),
+            },
+            2 => Reference::Sine {
+                offset: f(1),
+                amplitude: f(2),
+                frequency: f(3),
+                cycles: cycles(4),
+            },
+            3 => Reference::Triangle {
+                offset: f(1),
+                amplitude: f(2),
+                frequency: f(3),
+                cycles: cycles(4),
+            },
+            4 => Reference::Chirp {
+                offset: f(1),
+                amplitude: f(2),
+                f0: f(3),
+                f1: f(4),
+                duration: f(5),
+            },
+            _ => Reference::Hold,
         }
     }
 }
