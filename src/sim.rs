@@ -6,33 +6,54 @@
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::cli::units::Segment;
 use crate::config::Config;
-use crate::control::{validate, Command, Controller, Limits, Mode};
+use crate::control::{validate, Command, CommandError, Limits, Mode};
 use crate::daq::mock::MockDaq;
 use crate::log::schema::event_seq;
-use crate::rt::shared::LoopShared;
-use crate::rt::{ControlLoop, CycleTiming};
+use crate::log::LogError;
+use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use crate::sample::{LoopEvent, Sample};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Default length of a segment without `for=` whose reference has no end of its own
 /// (or ends at once, like a step), s.
 pub const DEFAULT_SEGMENT_S: f64 = 2.0;
 
+/// What a [`Sink`] may fail with: any error of the sink's own (the MCAP writer's
+/// [`LogError`], a comparison's, …).
+pub type SinkError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Why a simulated run stopped or was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("no --reference given")]
+    NoReference,
+    #[error("reference {index} ({reference}): {error}")]
+    Reference {
+        /// 1-based, as the command line counts them.
+        index: usize,
+        reference: String,
+        error: CommandError,
+    },
+    #[error("more than {capacity} commands queued for one cycle")]
+    CommandQueueFull { capacity: usize },
+    #[error(transparent)]
+    Sink(SinkError),
+}
+
 /// Where a run's samples and events go (the MCAP writer, or nothing).
 pub trait Sink {
-    fn sample(&mut self, s: &Sample) -> anyhow::Result<()>;
-    fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> anyhow::Result<()>;
+    fn sample(&mut self, s: &Sample) -> Result<(), SinkError>;
+    fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> Result<(), SinkError>;
 }
 
 /// Discards everything (metrics only).
 pub struct NullSink;
 
 impl Sink for NullSink {
-    fn sample(&mut self, _: &Sample) -> anyhow::Result<()> {
+    fn sample(&mut self, _: &Sample) -> Result<(), SinkError> {
         Ok(())
     }
-    fn event(&mut self, _: &LoopEvent, _: u64) -> anyhow::Result<()> {
+    fn event(&mut self, _: &LoopEvent, _: u64) -> Result<(), SinkError> {
         Ok(())
     }
 }
@@ -44,34 +65,32 @@ pub struct McapSink {
 
 impl McapSink {
     /// Create `path` (never overwriting) with `cfg` in the metadata.
-    pub fn create(path: &std::path::Path, cfg: &Config) -> anyhow::Result<Self> {
+    pub fn create(path: &std::path::Path, cfg: &Config) -> Result<Self, LogError> {
         let log = crate::log::writer::McapLog::create(path, &crate::log::LogMeta::for_config(cfg))?;
         Ok(Self { log })
     }
 
-    pub fn finish(self) -> anyhow::Result<()> {
+    pub fn finish(self) -> Result<(), LogError> {
         self.log.finish()?;
         Ok(())
     }
 }
 
 impl Sink for McapSink {
-    fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
+    fn sample(&mut self, s: &Sample) -> Result<(), SinkError> {
         Ok(self.log.write_sample(s)?)
     }
-    fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> anyhow::Result<()> {
+    fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> Result<(), SinkError> {
         Ok(self.log.write_event(e, log_time_ns)?)
     }
 }
 
-/// The daemon's [`ControlLoop`] with the mock backend on virtual time, and the
-/// queues around it: what `simulate`, `demo` and `replay --config` drive. Each
-/// [`Self::cycle`] streams what the cycle produced into metrics and a sink.
+/// The daemon's [`ControlLoop`] with the mock backend on virtual time, and its
+/// ports ([`LoopHarness`]): what `simulate`, `demo` and `replay --config` drive.
+/// Each [`Self::cycle`] streams what the cycle produced into metrics and a sink.
 pub struct VirtualLoop {
     lp: ControlLoop,
-    commands: rtrb::Producer<Command>,
-    samples: rtrb::Consumer<Sample>,
-    events: rtrb::Consumer<LoopEvent>,
+    ports: LoopPorts,
     epoch_ns: u64,
     period_ns: f64,
     /// Samples produced so far.
@@ -82,57 +101,46 @@ pub struct VirtualLoop {
 
 impl VirtualLoop {
     pub fn new(cfg: &Config) -> Self {
-        let rate = cfg.loop_.rate_hz;
-        let (commands, cmd_rx) = rtrb::RingBuffer::new(64);
-        let (sample_tx, samples) = rtrb::RingBuffer::new(16);
-        let (event_tx, events) = rtrb::RingBuffer::new(256);
-        let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
         let epoch_ns = crate::rt::clock::wall_ns();
-        let mut lp = ControlLoop::new(
-            Controller::new(cfg),
-            Box::new(MockDaq::new(cfg)),
-            cmd_rx,
-            sample_tx,
-            event_tx,
-            shared,
-            rate,
-        )
-        .with_virtual_time(epoch_ns);
+        let LoopHarness { control, ports } =
+            LoopHarness::new(cfg, Box::new(MockDaq::new(cfg)), PortSizes::OFFLINE);
+        let mut lp = control.with_virtual_time(epoch_ns);
         lp.begin();
         Self {
             lp,
-            commands,
-            samples,
-            events,
+            ports,
             epoch_ns,
-            period_ns: 1e9 / rate,
+            period_ns: 1e9 / cfg.loop_.rate_hz,
             produced: 0,
             dropped: 0,
         }
     }
 
     /// Queue a command; it takes effect at the next cycle, as in the daemon.
-    pub fn command(&mut self, c: Command) -> anyhow::Result<()> {
-        self.commands
+    pub fn command(&mut self, c: Command) -> Result<(), SimError> {
+        self.ports
+            .commands
             .push(c)
-            .map_err(|_| anyhow::anyhow!("more than 64 commands queued for one cycle"))
+            .map_err(|_| SimError::CommandQueueFull {
+                capacity: PortSizes::OFFLINE.commands,
+            })
     }
 
     /// One cycle, its events and sample streamed to `metrics` and `sink`.
-    pub fn cycle(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> anyhow::Result<()> {
+    pub fn cycle(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<(), SimError> {
         self.lp.cycle(CycleTiming::default(), 0);
         self.drain(metrics, sink)
     }
 
     /// The last cycle (mode off, 0 A), as at the daemon's shutdown.
-    pub fn finish(mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> anyhow::Result<u64> {
+    pub fn finish(mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<u64, SimError> {
         self.lp.shutdown();
         self.drain(metrics, sink)?;
         Ok(self.produced)
     }
 
-    fn drain(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> anyhow::Result<()> {
-        while let Ok(e) = self.events.pop() {
+    fn drain(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<(), SimError> {
+        while let Ok(e) = self.ports.events.pop() {
             match e {
                 LoopEvent::Applied {
                     command: Command::Reference(r),
@@ -142,11 +150,11 @@ impl VirtualLoop {
                 _ => {}
             }
             let at = self.epoch_ns + (event_seq(&e) as f64 * self.period_ns) as u64;
-            sink.event(&e, at)?;
+            sink.event(&e, at).map_err(SimError::Sink)?;
         }
-        while let Ok(s) = self.samples.pop() {
+        while let Ok(s) = self.ports.samples.pop() {
             metrics.push(&s);
-            sink.sample(&s)?;
+            sink.sample(&s).map_err(SimError::Sink)?;
             self.produced += 1;
         }
         Ok(())
@@ -188,14 +196,18 @@ impl Plan {
     }
 
     /// Every segment checked against the mode and the config's limits.
-    pub fn validate(&self, cfg: &Config) -> anyhow::Result<()> {
+    pub fn validate(&self, cfg: &Config) -> Result<(), SimError> {
         if self.segments.is_empty() {
-            anyhow::bail!("no --reference given");
+            return Err(SimError::NoReference);
         }
         let limits = Limits::from_config(cfg);
         for (i, s) in self.segments.iter().enumerate() {
-            validate(&Command::Reference(s.reference), self.mode, &limits).map_err(|e| {
-                anyhow::anyhow!("reference {} ({}): {e}", i + 1, s.reference.describe())
+            validate(&Command::Reference(s.reference), self.mode, &limits).map_err(|error| {
+                SimError::Reference {
+                    index: i + 1,
+                    reference: s.reference.describe(),
+                    error,
+                }
             })?;
         }
         Ok(())
@@ -224,7 +236,7 @@ pub fn run(
     plan: &Plan,
     settle_s: f64,
     sink: &mut dyn Sink,
-) -> anyhow::Result<Outcome> {
+) -> Result<Outcome, SimError> {
     plan.validate(cfg)?;
     let rate = cfg.loop_.rate_hz;
     let started = Instant::now();
@@ -253,11 +265,11 @@ mod tests {
 
     struct Collect(Vec<Sample>, Vec<LoopEvent>);
     impl Sink for Collect {
-        fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
+        fn sample(&mut self, s: &Sample) -> Result<(), SinkError> {
             self.0.push(*s);
             Ok(())
         }
-        fn event(&mut self, e: &LoopEvent, _: u64) -> anyhow::Result<()> {
+        fn event(&mut self, e: &LoopEvent, _: u64) -> Result<(), SinkError> {
             self.1.push(*e);
             Ok(())
         }

@@ -1,24 +1,68 @@
 //! Re-simulation of a recorded run (docs/cli.md, `replay --resim`).
 //!
-//! [`resimulate`] feeds the log's recorded positions back through a fresh
-//! [`Controller`] built from the logged config, applying the logged commands at the
-//! cycles they took effect, in the order [`crate::rt::ControlLoop::cycle`] does
-//! (commands first, then the reading, then [`Controller::step`]), and compares the
-//! commanded current bit for bit with the log (docs/mcap.md `current`, f32). The daemon
-//! hands the controller exactly the f32 it logs as `position`, so on an intact log
-//! the result is bit-identical.
+//! [`resimulate`] runs the daemon's own [`ControlLoop`] ([`LoopHarness`]) with a
+//! fresh controller built from the logged config on the [`ReplayDaq`] backend: each
+//! cycle reads the logged position (or the logged fault, see [`Resimulator`]), the
+//! logged commands enter the command queue before the cycle they took effect at, and
+//! the loop's last cycle is its shutdown where the log has one. The commanded
+//! current is compared bit for bit with the log (docs/mcap.md `current`, f32). The
+//! daemon hands the controller exactly the f32 it logs as `position`, so on an
+//! intact log the result is bit-identical.
 //!
 //! [`rerun`] runs the logged command timeline on the mock rig (docs/control.md §5) with other
 //! settings, on the daemon's own control loop like [`crate::sim::run`].
 
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
-use crate::control::{Command, Controller};
+use crate::control::{flags, Command};
+use crate::daq::replay::{FeedFull, Recorded, ReplayDaq, ReplayFeed};
+use crate::daq::{DaqError, DaqFault};
 use crate::log::schema::event_seq;
-use crate::sample::{LoopEvent, Sample};
-use crate::sim::{Sink, VirtualLoop};
-use anyhow::{anyhow, bail, Context, Result};
+use crate::rt::control_loop::COMMANDS_PER_CYCLE;
+use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
+use crate::sample::{LoopEvent, SafeReason, Sample};
+use crate::sim::{SimError, Sink, VirtualLoop};
 use serde::Serialize;
+
+/// What reading a log's next sample may fail with (the reader's own error).
+pub type ReadError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Why a log cannot be re-simulated or re-run.
+#[derive(Debug, thiserror::Error)]
+pub enum ResimError {
+    #[error("events are not in cycle order: an event of cycle {later} follows one of cycle {earlier}")]
+    EventsOutOfOrder { earlier: u64, later: u64 },
+    #[error(
+        "the log starts at seq {0}: resim needs the run from its first cycle \
+         (a rotated file continues an earlier one)"
+    )]
+    StartsLate(u64),
+    #[error("sample seq {seq} follows seq {after}: the samples are not in cycle order")]
+    SamplesOutOfOrder { seq: u64, after: u64 },
+    #[error("sample seq {seq} follows the loop's shutdown at seq {shutdown}")]
+    AfterShutdown { seq: u64, shutdown: u64 },
+    #[error(
+        "{count} commands applied at seq {seq}: the loop applies at most {max} per cycle, \
+         so this is no log of this loop"
+    )]
+    TooManyCommands { seq: u64, count: usize, max: usize },
+    #[error("the logged backend: {0}")]
+    Backend(#[from] DaqError),
+    #[error(transparent)]
+    Feed(#[from] FeedFull),
+    #[error("reading sample {index}: {error}")]
+    Read { index: usize, error: ReadError },
+    #[error("the logged rate must be positive, got {0} Hz")]
+    BadRate(f64),
+    #[error("settle time must be a finite, non-negative duration, got {0} s")]
+    BadSettle(f64),
+    #[error("the log holds no samples to re-run")]
+    NoSamples,
+    #[error("cycle {seq}: {error}")]
+    Sim { seq: u64, error: SimError },
+    #[error(transparent)]
+    Run(#[from] SimError),
+}
 
 /// The first cycle whose current differs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -38,11 +82,11 @@ pub struct ResimReport {
     /// Cycles whose current differs in any bit.
     pub mismatches: u64,
     pub first_mismatch: Option<Mismatch>,
-    /// Cycles missing from the log (seq gaps): stepped on the last position, not
+    /// Cycles missing from the log (seq gaps): run on the last position, not
     /// compared. After a gap the controller's state is no longer the logged one.
     pub gap_cycles: u64,
-    /// Logged `applied` commands the fresh controller refused: the log and the
-    /// controller disagree (another version or config).
+    /// Logged `applied` commands the fresh loop dropped: the log and the controller
+    /// disagree (another version or config).
     pub refused_commands: u64,
 }
 
@@ -79,35 +123,83 @@ impl ResimReport {
     }
 }
 
+/// The events in cycle order, as the loop emits them.
+fn check_order(events: &[LoopEvent]) -> Result<(), ResimError> {
+    match events
+        .windows(2)
+        .find(|w| event_seq(&w[1]) < event_seq(&w[0]))
+    {
+        Some(w) => Err(ResimError::EventsOutOfOrder {
+            earlier: event_seq(&w[0]),
+            later: event_seq(&w[1]),
+        }),
+        None => Ok(()),
+    }
+}
+
+/// What the log says about one cycle, from its events.
+#[derive(Default)]
+struct CycleEvents {
+    commands: usize,
+    /// A run of read faults starts here (`daq_fault`).
+    fault_starts: bool,
+    /// The read succeeded after a run of faults (`daq_recovered`).
+    recovered: bool,
+    /// The loop entered its safe state for frame loss (that read was a frame loss).
+    frame_loss: bool,
+    /// The loop's last cycle (`safe_state` with reason `shutdown`).
+    shutdown: bool,
+}
+
 /// The streaming form of [`resimulate`]: push the samples in order, then
 /// [`Self::finish`].
+///
+/// Which cycles were read faults comes from the events, as the loop logged them: a
+/// run of faults starts at a `daq_fault` event and ends at the next `daq_recovered`
+/// (docs/mcap.md); the fault is a frame loss where the loop entered its safe state
+/// for one, else a timeout (the safe-state rule counts both alike). A cycle flagged
+/// `daq_fault` outside such a run was a failed write. The safe state after faults is
+/// then the loop's own doing, by the logged backend's rule.
 pub struct Resimulator<'a> {
-    controller: Controller,
+    control: ControlLoop,
+    ports: LoopPorts,
+    feed: ReplayFeed,
     events: &'a [LoopEvent],
     next_event: usize,
     next_seq: u64,
     last_position: f64,
+    in_fault_run: bool,
+    shutdown_at: Option<u64>,
     report: ResimReport,
 }
 
 impl<'a> Resimulator<'a> {
     /// `cfg`: the run's config (the log's metadata); `events` in log order.
-    pub fn new(events: &'a [LoopEvent], cfg: &Config) -> Result<Self> {
-        crate::analysis::replay::check_events(events)?;
+    pub fn new(events: &'a [LoopEvent], cfg: &Config) -> Result<Self, ResimError> {
+        check_order(events)?;
+        let (daq, feed) = ReplayDaq::new(cfg)?;
+        let LoopHarness { control, ports } =
+            LoopHarness::new(cfg, Box::new(daq), PortSizes::OFFLINE);
+        let mut control = control.with_virtual_time(0);
+        control.begin();
         Ok(Self {
-            controller: Controller::new(cfg),
+            control,
+            ports,
+            feed,
             events,
             next_event: 0,
             next_seq: 0,
             last_position: 0.0,
+            in_fault_run: false,
+            shutdown_at: None,
             report: ResimReport::default(),
         })
     }
 
-    /// What the control loop did at the start of cycle `seq`, before the step:
-    /// applied commands in order, and the safe state (`Command::Stop`) it entered
-    /// after DAQ faults or at shutdown.
-    fn apply_events(&mut self, seq: u64) {
+    /// The events of cycle `seq`: its applied commands queued for the loop, the rest
+    /// summed up.
+    fn take_events(&mut self, seq: u64) -> Result<CycleEvents, ResimError> {
+        let mut c = CycleEvents::default();
         while let Some(e) = self.events.get(self.next_event) {
             if event_seq(e) > seq {
                 break;
@@ -115,56 +207,123 @@ impl<'a> Resimulator<'a> {
             self.next_event += 1;
             match *e {
                 LoopEvent::Applied { command, .. } => {
-                    let applied = self.controller.apply(command);
-                    self.report.refused_commands += u64::from(!applied);
+                    c.commands += 1;
+                    if c.commands > COMMANDS_PER_CYCLE {
+                        let count = self.events[self.next_event..]
+                            .iter()
+                            .take_while(|e| event_seq(e) == seq)
+                            .filter(|e| matches!(e, LoopEvent::Applied { .. }))
+                            .count()
+                            + c.commands;
+                        return Err(ResimError::TooManyCommands {
+                            seq,
+                            count,
+                            max: COMMANDS_PER_CYCLE,
+                        });
+                    }
+                    // Room for a cycle's commands: the queue is empty between cycles.
+                    let _ = self.ports.commands.push(command);
                 }
-                LoopEvent::SafeState { .. } => {
-                    self.controller.apply(Command::Stop);
-                }
+                LoopEvent::DaqFault { .. } => c.fault_starts = true,
+                LoopEvent::DaqRecovered { .. } => c.recovered = true,
+                LoopEvent::SafeState { reason, .. } => match reason {
+                    SafeReason::FrameLoss => c.frame_loss = true,
+                    SafeReason::Shutdown => c.shutdown = true,
+                    SafeReason::Stop | SafeReason::DaqFaults(_) => {}
+                },
                 _ => {}
             }
         }
+        Ok(c)
+    }
+
+    /// One cycle of the loop on `logged` (`None`: missing from the log, run on the
+    /// last position and not compared).
+    fn run_cycle(&mut self, seq: u64, logged: Option<&Sample>) -> Result<(), ResimError> {
+        let ev = self.take_events(seq)?;
+        if ev.recovered {
+            self.in_fault_run = false;
+        }
+        if ev.fault_starts {
+            self.in_fault_run = true;
+        }
+        let recorded = match logged {
+            None => Recorded {
+                read: Ok(self.last_position),
+                write_fault: false,
+            },
+            Some(_) if self.in_fault_run => Recorded {
+                read: Err(if ev.frame_loss {
+                    DaqFault::FrameLoss
+                } else {
+                    DaqFault::Timeout
+                }),
+                write_fault: false,
+            },
+            Some(s) => Recorded {
+                read: Ok(s.position as f64),
+                write_fault: s.flags & flags::DAQ_FAULT != 0,
+            },
+        };
+        if let Some(s) = logged {
+            // The position the controller saw: the loop logs exactly the f32 it
+            // passed to the step, also when a fault made it reuse the last reading.
+            self.last_position = s.position as f64;
+        }
+        self.feed.push(recorded)?;
+        if ev.shutdown {
+            self.control.shutdown();
+            self.shutdown_at = Some(seq);
+        } else {
+            self.control.cycle(CycleTiming::default(), 0);
+        }
+        while let Ok(e) = self.ports.events.pop() {
+            if let LoopEvent::Dropped { .. } = e {
+                self.report.refused_commands += 1;
+            }
+        }
+        let Ok(out) = self.ports.samples.pop() else {
+            unreachable!("every cycle of the loop pushes its sample onto an empty queue")
+        };
+        self.next_seq = seq + 1;
+        match logged {
+            None => self.report.gap_cycles += 1,
+            Some(s) => {
+                self.report.cycles += 1;
+                if out.current.to_bits() != s.current.to_bits() {
+                    self.report.mismatches += 1;
+                    self.report.first_mismatch.get_or_insert(Mismatch {
+                        seq: s.seq,
+                        logged: s.current,
+                        resimulated: out.current,
+                    });
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The next sample of the log (increasing `seq`, starting at 0).
-    pub fn push(&mut self, s: &Sample) -> Result<()> {
-        if self.next_seq == 0 && self.report.cycles == 0 && s.seq != 0 {
-            bail!(
-                "the log starts at seq {}: resim needs the run from its first cycle \
-                 (a rotated file continues an earlier one)",
-                s.seq
-            );
+    pub fn push(&mut self, s: &Sample) -> Result<(), ResimError> {
+        if self.next_seq == 0 && s.seq != 0 {
+            return Err(ResimError::StartsLate(s.seq));
         }
         if s.seq < self.next_seq {
-            bail!(
-                "sample seq {} follows seq {}: the samples are not in cycle order",
-                s.seq,
-                self.next_seq - 1
-            );
-        }
-        while self.next_seq < s.seq {
-            self.apply_events(self.next_seq);
-            self.controller.step(self.last_position);
-            self.next_seq += 1;
-            self.report.gap_cycles += 1;
-        }
-        self.apply_events(s.seq);
-        // The position the controller saw: the loop logs exactly the f32 it passed
-        // to the step, also when a DAQ fault made it reuse the last reading.
-        let x = s.position as f64;
-        let current = self.controller.step(x).current as f32;
-        self.last_position = x;
-        self.next_seq += 1;
-        self.report.cycles += 1;
-        if current.to_bits() != s.current.to_bits() {
-            self.report.mismatches += 1;
-            self.report.first_mismatch.get_or_insert(Mismatch {
+            return Err(ResimError::SamplesOutOfOrder {
                 seq: s.seq,
-                logged: s.current,
-                resimulated: current,
+                after: self.next_seq - 1,
             });
         }
-        Ok(())
+        if let Some(shutdown) = self.shutdown_at {
+            return Err(ResimError::AfterShutdown {
+                seq: s.seq,
+                shutdown,
+            });
+        }
+        while self.next_seq < s.seq {
+            self.run_cycle(self.next_seq, None)?;
+        }
+        self.run_cycle(s.seq, Some(s))
     }
 
     pub fn finish(self) -> ResimReport {
@@ -174,13 +333,16 @@ impl<'a> Resimulator<'a> {
 
 /// Re-run the controller on the recorded positions and compare the currents.
 pub fn resimulate(
-    samples: impl Iterator<Item = Result<Sample>>,
+    samples: impl Iterator<Item = Result<Sample, ReadError>>,
     events: &[LoopEvent],
     cfg: &Config,
-) -> Result<ResimReport> {
+) -> Result<ResimReport, ResimError> {
     let mut r = Resimulator::new(events, cfg)?;
     for (i, sample) in samples.enumerate() {
-        let sample = sample.with_context(|| format!("reading sample {}", i + 1))?;
+        let sample = sample.map_err(|error| ResimError::Read {
+            index: i + 1,
+            error,
+        })?;
         r.push(&sample)?;
     }
     Ok(r.finish())
@@ -210,16 +372,16 @@ pub fn rerun(
     cfg: &Config,
     settle_s: f64,
     sink: &mut dyn Sink,
-) -> Result<Rerun> {
-    crate::analysis::replay::check_events(events)?;
+) -> Result<Rerun, ResimError> {
+    check_order(events)?;
     if !(logged_rate_hz.is_finite() && logged_rate_hz > 0.0) {
-        bail!("the logged rate must be positive, got {logged_rate_hz} Hz");
+        return Err(ResimError::BadRate(logged_rate_hz));
     }
     if !settle_s.is_finite() || settle_s < 0.0 {
-        bail!("settle time must be a finite, non-negative duration, got {settle_s} s");
+        return Err(ResimError::BadSettle(settle_s));
     }
     if cycles == 0 {
-        bail!("the log holds no samples to re-run");
+        return Err(ResimError::NoSamples);
     }
     let rate = cfg.loop_.rate_hz;
     let scale = rate / logged_rate_hz;
@@ -254,7 +416,8 @@ pub fn rerun(
             if at > seq {
                 break;
             }
-            vl.command(cmd).map_err(|e| anyhow!("cycle {seq}: {e}"))?;
+            vl.command(cmd)
+                .map_err(|error| ResimError::Sim { seq, error })?;
             next += 1;
         }
         vl.cycle(&mut metrics, sink)?;
@@ -272,7 +435,7 @@ pub fn rerun(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::{Mode, Reference};
+    use crate::control::{Controller, Mode, Reference};
 
     #[test]
     fn a_tampered_current_is_found_at_its_cycle() {

@@ -10,17 +10,17 @@
 use anyhow::Context;
 use clap::Parser;
 use msmd::config::Config;
-use msmd::control::{Command, Controller};
 use msmd::daq::inject::{Injection, PanicOnRead};
 use msmd::daq::zero::{self, OutputTarget, ZeroOutcome};
 use msmd::ipc::server::{self, ServerContext};
 use msmd::log::recorder;
 use msmd::log::LogMeta;
-use msmd::rt::control_loop::{self, ControlLoop, RtSettings};
+use msmd::rt::control_loop::{self, RtSettings};
 use msmd::rt::guard::{Signals, StopCause};
 use msmd::rt::setup;
 use msmd::rt::shared::{CommandSender, LoopShared};
-use msmd::sample::{LoopEvent, Sample};
+use msmd::rt::{LoopHarness, PortSizes};
+use msmd::sample::Sample;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -343,32 +343,17 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         tracing::warn!(read = n, "MSMD_FAULT_INJECT: the control thread will panic");
         daq = Box::new(PanicOnRead::new(daq, n));
     }
-    let backend = daq.name();
-    let shared = Arc::new(LoopShared::new(
-        cfg.loop_.rate_hz,
-        backend,
-        cfg.control.mode,
-    ));
-    let (cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(256);
-    let (sample_tx, sample_rx) = rtrb::RingBuffer::<Sample>::new(cfg.loop_.queue_samples);
-    let (event_tx, event_rx) = rtrb::RingBuffer::<LoopEvent>::new(4096);
+    let LoopHarness { control: lp, ports } =
+        LoopHarness::new(&cfg, daq, PortSizes::daemon(&cfg));
+    let shared = ports.shared.clone();
     let (live, _) = tokio::sync::broadcast::channel::<Sample>(4096);
-    let lp = ControlLoop::new(
-        Controller::new(&cfg),
-        daq,
-        cmd_rx,
-        sample_tx,
-        event_tx,
-        shared.clone(),
-        cfg.loop_.rate_hz,
-    );
     let meta = LogMeta::for_config(&cfg);
     let recorder = Arc::new(
         recorder::spawn(
             &cfg,
             meta,
-            sample_rx,
-            event_rx,
+            ports.samples,
+            ports.events,
             live.clone(),
             shared.clone(),
         )
@@ -384,8 +369,8 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         mlocked,
         dma_latency_held: dma.is_some(),
     };
-    let (control, report) = control_loop::spawn(lp, rt, stop.clone())
-        .map_err(|e| refuse(&cfg, anyhow::Error::msg(e)))?;
+    let (control, report) =
+        control_loop::spawn(lp, rt, stop.clone()).map_err(|e| refuse(&cfg, e.into()))?;
     // From here on, however `run` ends, the loop's last cycle is at 0 A.
     let mut control = LoopGuard {
         stop,
@@ -411,7 +396,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         ServerContext::new(
             cfg.clone(),
             shared.clone(),
-            CommandSender::new(cmd_tx),
+            CommandSender::new(ports.commands),
             recorder.clone(),
             live,
         )

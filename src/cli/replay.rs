@@ -476,11 +476,11 @@ mod tests {
     #[derive(Default)]
     struct Collect(Vec<Sample>, Vec<LoopEvent>);
     impl Sink for Collect {
-        fn sample(&mut self, s: &Sample) -> Result<()> {
+        fn sample(&mut self, s: &Sample) -> Result<(), crate::sim::SinkError> {
             self.0.push(*s);
             Ok(())
         }
-        fn event(&mut self, e: &LoopEvent, _: u64) -> Result<()> {
+        fn event(&mut self, e: &LoopEvent, _: u64) -> Result<(), crate::sim::SinkError> {
             self.1.push(*e);
             Ok(())
         }

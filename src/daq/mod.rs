@@ -7,6 +7,7 @@ pub mod emulator;
 pub mod iio;
 pub mod inject;
 pub mod mock;
+pub mod replay;
 pub mod serial;
 pub mod zero;
 

@@ -5,28 +5,27 @@
 //! counted, not replayed.
 
 use super::clock::{monotonic_ns, sleep_until, wall_ns};
-use super::setup::{self, SetupReport};
+use super::harness::LoopEnds;
+use super::setup::{self, SetupError, SetupReport};
 use super::shared::LoopShared;
 use crate::control::{flags, Command, Controller, Mode};
-use crate::daq::{Clocking, Daq, DaqFault};
+use crate::daq::{Clocking, Daq, DaqError, DaqFault};
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use std::sync::atomic::{AtomicBool, Ordering::*};
 use std::sync::Arc;
 
 /// Commands applied per cycle at most (the rest wait for the next cycle).
-const COMMANDS_PER_CYCLE: usize = 8;
+pub const COMMANDS_PER_CYCLE: usize = 8;
 
 /// Overrun events are reported at most this often, cycles = rate_hz (once a second).
 const OVERRUN_REPORT_SECONDS: u64 = 1;
 
-/// Everything the control thread owns, allocated before the first cycle.
+/// Everything the control thread owns, allocated before the first cycle. Built
+/// with its ports by [`super::LoopHarness`].
 pub struct ControlLoop {
     pub controller: Controller,
     pub daq: Box<dyn Daq>,
-    pub commands: rtrb::Consumer<Command>,
-    pub samples: rtrb::Producer<Sample>,
-    pub events: rtrb::Producer<LoopEvent>,
-    pub shared: Arc<LoopShared>,
+    ends: LoopEnds,
     period_ns: u64,
     rate_hz: f64,
     safe_after: u32,
@@ -64,26 +63,20 @@ pub struct CycleTiming {
 }
 
 impl ControlLoop {
-    pub fn new(
+    pub(super) fn new(
         controller: Controller,
         daq: Box<dyn Daq>,
-        commands: rtrb::Consumer<Command>,
-        samples: rtrb::Producer<Sample>,
-        events: rtrb::Producer<LoopEvent>,
-        shared: Arc<LoopShared>,
+        ends: LoopEnds,
         rate_hz: f64,
     ) -> Self {
         let safe_after = daq.safe_after_faults().max(1);
-        shared
+        ends.shared
             .device_clocked
             .store(daq.clocking() == Clocking::Device, Relaxed);
         Self {
             controller,
             daq,
-            commands,
-            samples,
-            events,
-            shared,
+            ends,
             period_ns: (1e9 / rate_hz).round() as u64,
             rate_hz,
             safe_after,
@@ -105,15 +98,20 @@ impl ControlLoop {
         self
     }
 
+    /// What the loop publishes (the same [`LoopShared`] its ports hold).
+    pub fn shared(&self) -> &Arc<LoopShared> {
+        &self.ends.shared
+    }
+
     fn event(&mut self, e: LoopEvent) {
         // A full event queue loses the event, never blocks the loop.
-        let _ = self.events.push(e);
+        let _ = self.ends.events.push(e);
     }
 
     /// Commands waiting in the queue, applied at this cycle boundary.
     fn apply_commands(&mut self) {
         for _ in 0..COMMANDS_PER_CYCLE {
-            let Ok(cmd) = self.commands.pop() else { break };
+            let Ok(cmd) = self.ends.commands.pop() else { break };
             let seq = self.controller.seq();
             if self.controller.apply(cmd) {
                 if let Command::Mode(m) = cmd {
@@ -239,15 +237,15 @@ impl ControlLoop {
         let dt = now_ns.saturating_sub(t0);
         if dt >= 1_000_000_000 {
             let hz = (seq - seq0) as f64 * 1e9 / dt as f64;
-            self.shared.set_measured_rate_hz(hz);
+            self.ends.shared.set_measured_rate_hz(hz);
             self.rate_window = (seq, now_ns);
         }
     }
 
     fn publish(&mut self, s: &Sample, wake_latency_ns: u64, cycle_ns: u64) {
-        if self.samples.push(*s).is_err() {
-            self.shared.samples_lost.fetch_add(1, Relaxed);
-            let lost = self.shared.samples_lost.load(Relaxed);
+        if self.ends.samples.push(*s).is_err() {
+            self.ends.shared.samples_lost.fetch_add(1, Relaxed);
+            let lost = self.ends.shared.samples_lost.load(Relaxed);
             if lost.is_power_of_two() {
                 self.event(LoopEvent::SamplesLost {
                     seq: s.seq,
@@ -255,7 +253,7 @@ impl ControlLoop {
                 });
             }
         }
-        let sh = &self.shared;
+        let sh = &self.ends.shared;
         sh.last.store(s);
         sh.mode.store(s.mode, Relaxed);
         sh.safe_state.store(self.safe_state, Relaxed);
@@ -273,8 +271,8 @@ impl ControlLoop {
 
     /// Count an overrun and report it, rate-limited.
     fn overrun(&mut self, missed: u64, seq: u64) {
-        self.shared.overruns.fetch_add(1, Relaxed);
-        self.shared.missed_periods.fetch_add(missed, Relaxed);
+        self.ends.shared.overruns.fetch_add(1, Relaxed);
+        self.ends.shared.missed_periods.fetch_add(missed, Relaxed);
         self.overruns_unreported += 1;
         self.missed_unreported += missed;
         let every = (self.rate_hz as u64 * OVERRUN_REPORT_SECONDS).max(1);
@@ -336,7 +334,7 @@ impl ControlLoop {
 
     /// Mark the loop running and log its start (called by [`Self::run`]).
     pub fn begin(&mut self) {
-        self.shared.running.store(true, Release);
+        self.ends.shared.running.store(true, Release);
         self.event(LoopEvent::Started {
             seq: self.controller.seq(),
         });
@@ -355,19 +353,40 @@ impl ControlLoop {
         self.daq.safe();
         self.daq.stop();
         self.event(LoopEvent::Stopped { seq: last.seq });
-        self.shared.running.store(false, Release);
+        self.ends.shared.running.store(false, Release);
     }
 }
 
+/// Why the control thread did not start (it left the output alone: the DAQ was not
+/// started, or its own start failed).
+#[derive(Debug, thiserror::Error)]
+pub enum SpawnError {
+    #[error("loop.require_realtime is set and the real-time setup failed: {}", problems(.0))]
+    Realtime(Vec<SetupError>),
+    #[error("DAQ {backend} failed to start: {error}")]
+    Daq {
+        backend: &'static str,
+        error: DaqError,
+    },
+    #[error("cannot spawn the control thread: {0}")]
+    Thread(#[source] std::io::Error),
+    #[error("the control thread died during setup")]
+    Died,
+}
+
+fn problems(p: &[SetupError]) -> String {
+    p.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")
+}
+
 /// Start the control thread: real-time setup, `daq.start()`, then [`ControlLoop::run`].
-/// Returns once the setup succeeded (or failed: `Err` with every reason), so the
-/// caller can report READY only when the loop really runs.
+/// Returns once the setup succeeded (or failed, with every reason), so the caller
+/// can report READY only when the loop really runs.
 pub fn spawn(
     mut lp: ControlLoop,
     rt: RtSettings,
     stop: Arc<AtomicBool>,
-) -> Result<(std::thread::JoinHandle<()>, SetupReport), String> {
-    let (tx, rx) = std::sync::mpsc::channel::<Result<SetupReport, String>>();
+) -> Result<(std::thread::JoinHandle<()>, SetupReport), SpawnError> {
+    let (tx, rx) = std::sync::mpsc::channel::<Result<SetupReport, SpawnError>>();
     let handle = std::thread::Builder::new()
         .name("msmd-control".into())
         .stack_size(setup::PREFAULT_STACK_BYTES * 4)
@@ -375,27 +394,25 @@ pub fn spawn(
             let report = setup::setup_thread(rt.priority, rt.cpu, rt.mlocked, rt.dma_latency_held);
             let mut problems = report.problems.clone();
             if !rt.mlocked {
-                problems.push("memory is not locked (mlockall failed)".into());
+                problems.push(SetupError::MemoryNotLocked);
             }
             if rt.require_realtime && !problems.is_empty() {
-                let _ = tx.send(Err(format!(
-                    "loop.require_realtime is set and the real-time setup failed: {}",
-                    problems.join("; ")
-                )));
+                let _ = tx.send(Err(SpawnError::Realtime(problems)));
                 return;
             }
-            if let Err(e) = lp.daq.start() {
-                let _ = tx.send(Err(format!("DAQ {} failed to start: {e}", lp.daq.name())));
+            if let Err(error) = lp.daq.start() {
+                let backend = lp.daq.name();
+                let _ = tx.send(Err(SpawnError::Daq { backend, error }));
                 return;
             }
             if let Some(z) = lp.daq.emergency_zero() {
                 super::guard::EmergencyOutput::arm(z.fd, &z.bytes);
             }
-            let _ = lp.shared.realtime.set(report.info);
+            let _ = lp.shared().realtime.set(report.info);
             let _ = tx.send(Ok(report));
             lp.run(&stop);
         })
-        .map_err(|e| format!("cannot spawn the control thread: {e}"))?;
+        .map_err(SpawnError::Thread)?;
     match rx.recv() {
         Ok(Ok(report)) => Ok((handle, report)),
         Ok(Err(e)) => {
@@ -404,7 +421,7 @@ pub fn spawn(
         }
         Err(_) => {
             let _ = handle.join();
-            Err("the control thread died during setup".into())
+            Err(SpawnError::Died)
         }
     }
 }

@@ -4,8 +4,10 @@
 pub mod clock;
 pub mod control_loop;
 pub mod guard;
+pub mod harness;
 pub mod setup;
 pub mod shared;
 pub mod stats;
 
-pub use control_loop::{ControlLoop, CycleTiming, RtSettings};
+pub use control_loop::{ControlLoop, CycleTiming, RtSettings, SpawnError};
+pub use harness::{LoopHarness, LoopPorts, PortSizes};
