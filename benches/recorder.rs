@@ -4,7 +4,9 @@
 //! `cargo bench --bench recorder`; criterion's median is in
 //! target/criterion/<name>/new/estimates.json.
 
-#[path = "../tests/log_common/mod.rs"]
+// The tests' sample generator alone (tests/common/mod.rs says why it is shared).
+#[path = "../tests/common/log.rs"]
+#[allow(dead_code)]
 mod log_common;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};

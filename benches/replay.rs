@@ -14,7 +14,7 @@ use msmd::cli::units::Segment;
 use msmd::config::Config;
 use msmd::control::{flags, Command, Mode, Reference};
 use msmd::sample::{LoopEvent, Sample};
-use msmd::sim::{self, Plan, Sink};
+use msmd::sim::{self, Plan, Sink, SinkError};
 use std::time::Instant;
 
 const RATE_HZ: f64 = 2000.0;
@@ -144,10 +144,10 @@ fn events(n: u64) -> Vec<LoopEvent> {
 struct Events(Vec<LoopEvent>);
 
 impl Sink for Events {
-    fn sample(&mut self, _: &Sample) -> anyhow::Result<()> {
+    fn sample(&mut self, _: &Sample) -> Result<(), SinkError> {
         Ok(())
     }
-    fn event(&mut self, e: &LoopEvent, _: u64) -> anyhow::Result<()> {
+    fn event(&mut self, e: &LoopEvent, _: u64) -> Result<(), SinkError> {
         self.0.push(*e);
         Ok(())
     }
@@ -157,10 +157,10 @@ impl Sink for Events {
 struct ToResim<'a>(Resimulator<'a>);
 
 impl Sink for ToResim<'_> {
-    fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
-        self.0.push(s)
+    fn sample(&mut self, s: &Sample) -> Result<(), SinkError> {
+        Ok(self.0.push(s)?)
     }
-    fn event(&mut self, _: &LoopEvent, _: u64) -> anyhow::Result<()> {
+    fn event(&mut self, _: &LoopEvent, _: u64) -> Result<(), SinkError> {
         Ok(())
     }
 }
@@ -269,7 +269,7 @@ fn main() -> anyhow::Result<()> {
 
     reset_peak();
     let t0 = Instant::now();
-    let r = resim::resimulate(Synthetic::new(n), &ev, &cfg)?;
+    let r = resim::resimulate(Synthetic::new(n).map(|s| s.map_err(Into::into)), &ev, &cfg)?;
     let dt = t0.elapsed().as_secs_f64();
     let (peak, _) = memory();
     assert_eq!(r.cycles, n);

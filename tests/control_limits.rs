@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::Daemon;
+use common::daemon::Daemon;
 use serde_json::Value;
 use std::time::{Duration, Instant};
 

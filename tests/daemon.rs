@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{msmctl, python_check, Daemon};
+use common::daemon::{msmctl, python_check, Daemon};
 use msmd::log::reader::LogReader;
 use serde_json::Value;
 use std::time::{Duration, Instant};

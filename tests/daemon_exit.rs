@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{dac, iio_tree, try_dac, write_config, Daemon};
+use common::daemon::{dac, iio_tree, try_dac, write_config, Daemon};
 use msmd::log::reader::LogReader;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};

@@ -2,9 +2,9 @@
 //! server: a recording proxy between msmctl and the socket shows every request the
 //! daemon received, in order; a subscription shows the reference the loop ran.
 
-mod ipc_support;
+mod common;
 
-use ipc_support::Harness;
+use common::ipc::Harness;
 use msmd::control::{Command, Mode, Reference};
 use msmd::ipc::client::Client;
 use serde_json::{json, Value};
@@ -473,7 +473,7 @@ fn bad_arguments_are_refused_before_anything_moves() {
     assert_eq!(proxy.received(), vec![]);
     assert!(!proxy.requests.lock().unwrap().is_empty());
     assert_eq!(h.conn().status()["mode"], "off");
-    assert_eq!(h.control.popped.load(SeqCst), 0);
+    assert_eq!(h.popped(), 0);
 }
 
 /// A running msmctl, killed and reaped if a test fails before it ends.

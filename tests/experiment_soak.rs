@@ -5,9 +5,9 @@
 //! The RSS the script reads is this test process's (the server's peer), so the
 //! scenarios run one at a time.
 
-mod ipc_support;
+mod common;
 
-use ipc_support::Harness;
+use common::ipc::Harness;
 use serde_json::json;
 use std::process::{Command, Output};
 use std::sync::atomic::Ordering::SeqCst;
@@ -52,7 +52,7 @@ const LOOSE_P99: &[&str] = &["--p99-growth", "1000"];
 fn a_steady_daemon_passes_and_is_sent_nothing() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let h = running_sine();
-    let popped = h.control.popped.load(SeqCst);
+    let popped = h.popped();
     let csv = h.dir.path().join("soak.csv");
     let o = soak(
         &h,
@@ -103,11 +103,7 @@ fn a_steady_daemon_passes_and_is_sent_nothing() {
             "{r}"
         );
     }
-    assert_eq!(
-        h.control.popped.load(SeqCst),
-        popped,
-        "--attach sent commands"
-    );
+    assert_eq!(h.popped(), popped, "--attach sent commands");
     assert_eq!(h.conn().status()["mode"], "2dof");
 }
 

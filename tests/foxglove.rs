@@ -9,7 +9,7 @@
 
 mod common;
 
-use common::Daemon;
+use common::daemon::Daemon;
 use msmd::log::reader::LogReader;
 use msmd::sample::Sample;
 use serde_json::{json, Value};

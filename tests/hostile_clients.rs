@@ -12,7 +12,7 @@
 
 mod common;
 
-use common::Daemon;
+use common::daemon::Daemon;
 use serde_json::{json, Value};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::fs::{MetadataExt, PermissionsExt};

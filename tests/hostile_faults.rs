@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{dac, iio_tree, msmctl, Daemon};
+use common::daemon::{dac, iio_tree, msmctl, Daemon};
 use msmd::log::reader::LogReader;
 use msmd::model::rng::Rng;
 use std::path::Path;

@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{Client, Daemon};
+use common::daemon::{Client, Daemon};
 use msmd::model::rng::Rng;
 use serde_json::Value;
 use std::io::Write;

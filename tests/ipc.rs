@@ -1,9 +1,9 @@
 //! The control socket of docs/protocol.md against the real server with a stand-in control
-//! thread (tests/ipc_support).
+//! thread (tests/common/ipc.rs).
 
-mod ipc_support;
+mod common;
 
-use ipc_support::{code, Conn, Harness, Options};
+use common::ipc::{code, Conn, Harness, Options};
 use msmd::config::SocketConfig;
 use msmd::control::Mode;
 use msmd::ipc::client::{Client, ClientError};
@@ -22,7 +22,7 @@ fn observable(h: &Harness, c: &mut Conn) -> (Value, Value, Value, u64) {
         s["mode"].clone(),
         s["reference"].clone(),
         s["gains"].clone(),
-        h.control.popped.load(SeqCst),
+        h.popped(),
     )
 }
 
@@ -222,8 +222,7 @@ fn the_safe_state_resets_the_reference() {
     c.ok(json!({"cmd": "mode", "mode": "pi"}));
     c.ok(json!({"cmd": "step", "value": 2e-4}));
     assert_eq!(c.status()["reference"], "step value=2e-4");
-    h.control.fault.store(true, SeqCst);
-    h.wait_cycles(5);
+    h.daq_faults_until_safe();
     let s = c.status();
     assert_eq!(s["mode"], "off");
     assert_eq!(s["reference"], "off");
@@ -286,7 +285,7 @@ fn fifty_clients_at_once() {
             .collect::<Vec<f64>>()
     });
     assert_eq!(results.len(), 50);
-    assert_eq!(h.control.applied.load(SeqCst), 1 + 250);
+    assert_eq!(h.applied(), 1 + 250);
     assert!(rate > h.min_rate(), "the loop ran at {rate} Hz");
 }
 
@@ -419,11 +418,7 @@ fn a_full_queue_is_busy_and_a_hung_loop_is_internal() {
     assert_eq!(code(&r), "busy", "{r}");
     h.control.paused.store(false, SeqCst);
     h.wait_cycles(3);
-    assert_eq!(
-        h.control.popped.load(SeqCst),
-        2,
-        "the refused command was queued"
-    );
+    assert_eq!(h.popped(), 2, "the refused command was queued");
 }
 
 #[test]
@@ -524,7 +519,7 @@ fn readonly_group_members_get_status_and_subscribe_only() {
         Options::default(),
     );
     let mut c = h.conn();
-    let popped = h.control.popped.load(SeqCst);
+    let popped = h.popped();
     for req in [
         json!({"cmd": "mode", "mode": "pi"}),
         json!({"cmd": "stop"}),
@@ -539,7 +534,7 @@ fn readonly_group_members_get_status_and_subscribe_only() {
             .unwrap()
             .contains("read-only"));
     }
-    assert_eq!(h.control.popped.load(SeqCst), popped);
+    assert_eq!(h.popped(), popped);
     assert!(!msmd::log::RecorderControl::status(&*h.recorder).recording);
     c.status();
     c.ok(json!({"cmd": "subscribe", "rate_hz": 10}));
@@ -863,7 +858,7 @@ fn an_unknown_readonly_group_is_named() {
     let shared = std::sync::Arc::new(msmd::rt::shared::LoopShared::new(2000.0, "mock", Mode::Off));
     let (producer, _consumer) = rtrb::RingBuffer::new(4);
     let (live, _) = tokio::sync::broadcast::channel(4);
-    let recorder = std::sync::Arc::new(ipc_support::TestRecorder::default());
+    let recorder = std::sync::Arc::new(common::ipc::TestRecorder::default());
     let e = msmd::ipc::ServerContext::new(
         cfg,
         shared,

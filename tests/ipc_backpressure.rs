@@ -2,9 +2,9 @@
 //! memory stays bounded. A test binary of its own so the process's resident memory
 //! is this test's alone.
 
-mod ipc_support;
+mod common;
 
-use ipc_support::{rss_bytes, Harness};
+use common::ipc::{rss_bytes, Harness};
 use serde_json::{json, Value};
 use std::io::Read;
 use std::sync::atomic::Ordering::SeqCst;

@@ -1,8 +1,8 @@
 //! `msmctl`'s daemon verbs (docs/cli.md) against the in-process server.
 
-mod ipc_support;
+mod common;
 
-use ipc_support::Harness;
+use common::ipc::Harness;
 use serde_json::Value;
 use std::process::{Command, Output};
 

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{iio_tree, Daemon};
+use common::daemon::{iio_tree, Daemon};
 use std::time::{Duration, Instant};
 
 fn wait_for(d: &Daemon, what: &str, pred: impl Fn(&serde_json::Value) -> bool) {

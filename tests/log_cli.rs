@@ -1,8 +1,8 @@
 //! `msmctl log info` and `msmctl log recover` (docs/cli.md) through the real binary.
 
-mod log_common;
+mod common;
 
-use log_common::{meta, realistic_samples};
+use common::log::{meta, realistic_samples};
 use msmd::control::flags;
 use msmd::log::McapLog;
 use msmd::sample::LoopEvent;

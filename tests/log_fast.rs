@@ -3,9 +3,9 @@
 //! chunks decoded on several threads give exactly the samples, events and replay report
 //! of a sequential read.
 
-mod log_common;
+mod common;
 
-use log_common::{assert_same, meta, realistic_samples};
+use common::log::{assert_same, meta, realistic_samples};
 use msmd::analysis::replay::summarize;
 use msmd::config::Config;
 use msmd::control::{flags, Command, Reference};

@@ -1,9 +1,9 @@
 //! McapLog → LogReader and the independent Python reader (docs/mcap.md): values, bytes per
 //! sample, refusal to overwrite, and clear errors for malformed and foreign files.
 
-mod log_common;
+mod common;
 
-use log_common::{assert_same, meta, realistic_samples};
+use common::log::{assert_same, meta, realistic_samples};
 use msmd::control::{Command, Mode, Reference};
 use msmd::log::schema::{self, parse_event, Level};
 use msmd::log::{LogError, LogReader, McapLog};
@@ -146,16 +146,13 @@ fn create_never_overwrites() {
     assert_eq!(std::fs::read(&path).unwrap(), b"precious");
 }
 
-#[path = "support/python_reader.rs"]
-mod python_reader;
-
 #[test]
 fn the_python_mcap_reader_sees_the_same_log() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("run.mcap");
     let samples = realistic_samples(5000, 4);
     write(&path, &samples, 2000);
-    let Some(v) = python_reader::check(&path) else {
+    let Some(v) = common::python::check(&path) else {
         return;
     };
     assert_eq!(v["samples"], 5000);

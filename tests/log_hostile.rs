@@ -5,9 +5,9 @@
 //! an address-space limit: it must exit with an error naming the byte offset (or succeed
 //! where the file is sound), never die of a signal, and its peak memory stays bounded.
 
-mod log_common;
+mod common;
 
-use log_common::{meta, realistic_samples};
+use common::log::{meta, realistic_samples};
 use msmd::log::{LogMeta, McapLog};
 use std::os::unix::process::CommandExt;
 use std::process::{Command, Stdio};
@@ -516,9 +516,6 @@ fn absurd_lengths_after_good_chunks_fail_replay_and_recover_keeps_what_precedes_
     }
 }
 
-#[path = "support/python_reader.rs"]
-mod python_reader;
-
 #[test]
 fn recover_copies_chunks_whole_and_rewrites_those_whose_channel_was_left_out() {
     let dir = tempfile::tempdir().unwrap();
@@ -567,7 +564,7 @@ fn recover_copies_chunks_whole_and_rewrites_those_whose_channel_was_left_out() {
         .map(|s| s.unwrap().seq)
         .collect();
     assert_eq!(back, (0..500).collect::<Vec<u64>>());
-    if let Some(v) = python_reader::check(&out) {
+    if let Some(v) = common::python::check(&out) {
         assert_eq!(v["samples"], 500);
         assert_eq!(v["has_summary"], true);
     }
@@ -598,7 +595,7 @@ fn recover_copies_chunks_whole_and_rewrites_those_whose_channel_was_left_out() {
     };
     assert_eq!(chunks(&out).len(), 6);
     assert_eq!(chunks(&crashed), chunks(&out));
-    if let Some(v) = python_reader::check(&out) {
+    if let Some(v) = common::python::check(&out) {
         assert_eq!(v["samples"], 5000);
         assert_eq!(v["seq_gaps"], 0);
         assert_eq!(v["has_summary"], true);

@@ -1,9 +1,9 @@
 //! The recorder thread (docs/mcap.md): drains the queues,
 //! streams live, flushes, rotates, obeys `record`, survives write errors.
 
-mod log_common;
+mod common;
 
-use log_common::{assert_same, meta, realistic_samples};
+use common::log::{assert_same, meta, realistic_samples};
 use msmd::config::Config;
 use msmd::control::{Command, Mode};
 use msmd::log::{recorder, LogReader, RecordAction, Recorder, RecorderControl};

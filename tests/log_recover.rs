@@ -1,9 +1,9 @@
 //! Crash recovery (docs/mcap.md): files cut at random
 //! offsets and a writer killed with SIGKILL keep every complete chunk's samples.
 
-mod log_common;
+mod common;
 
-use log_common::{assert_same, meta, realistic_samples};
+use common::log::{assert_same, meta, realistic_samples};
 use msmd::log::recover::default_output;
 use msmd::log::{recover, LogError, LogReader, McapLog};
 use msmd::model::rng::Rng;
@@ -29,9 +29,6 @@ fn chunk_ends(bytes: &[u8]) -> Vec<(u64, u64)> {
         .map(|c| (c.chunk_start_offset, c.chunk_start_offset + c.chunk_length))
         .collect()
 }
-
-#[path = "support/python_reader.rs"]
-mod python_reader;
 
 #[test]
 fn a_file_cut_anywhere_recovers_exactly_its_complete_chunks() {
@@ -210,7 +207,7 @@ fn a_writer_killed_with_sigkill_keeps_every_flushed_sample() {
         assert_same(a, b);
     }
     // The independent reader agrees on the recovered file.
-    let Some(v) = python_reader::check(&out) else {
+    let Some(v) = common::python::check(&out) else {
         return;
     };
     assert_eq!(v["samples"], flushed as u64);

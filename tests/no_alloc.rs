@@ -3,13 +3,11 @@
 //! and event queues (also when full), the published statistics.
 
 use msmd::config::Config;
-use msmd::control::{Command, Controller, Mode, Reference};
+use msmd::control::{Command, Mode, Reference};
 use msmd::daq::mock::MockDaq;
-use msmd::rt::shared::LoopShared;
-use msmd::rt::{ControlLoop, CycleTiming};
+use msmd::rt::{CycleTiming, LoopHarness, PortSizes};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::Arc;
 
 struct Counting;
 
@@ -60,20 +58,18 @@ fn the_control_cycle_never_allocates() {
             cfg.model.gamma = vec![5.0 / (n as f64 * 1.44); n];
             cfg.model.m = vec![0.72; n];
         }
-        let (mut tx, rx) = rtrb::RingBuffer::new(64);
-        // A tiny sample queue that nobody drains: the full-queue path runs as well.
-        let (stx, _srx) = rtrb::RingBuffer::new(8);
-        let (etx, _erx) = rtrb::RingBuffer::new(8);
-        let shared = Arc::new(LoopShared::new(2000.0, "mock", Mode::Off));
-        let mut lp = ControlLoop::new(
-            Controller::new(&cfg),
-            Box::new(MockDaq::new(&cfg)),
-            rx,
-            stx,
-            etx,
-            shared.clone(),
-            2000.0,
-        );
+        // Tiny sample and event queues that nobody drains: the full-queue paths run
+        // as well.
+        let sizes = PortSizes {
+            commands: 64,
+            samples: 8,
+            events: 8,
+        };
+        let LoopHarness {
+            control: mut lp,
+            ports,
+        } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), sizes);
+        let (mut tx, shared) = (ports.commands, ports.shared);
         lp.begin();
         let commands = [
             Command::Mode(Mode::TwoDof),

@@ -6,14 +6,11 @@ use msmd::analysis::metrics::SegmentMetrics;
 use msmd::analysis::{replay, resim};
 use msmd::cli::units::parse_reference;
 use msmd::config::Config;
-use msmd::control::Controller;
 use msmd::control::{flags, Command, Mode};
 use msmd::daq::mock::MockDaq;
-use msmd::rt::shared::LoopShared;
-use msmd::rt::{ControlLoop, CycleTiming};
+use msmd::rt::{CycleTiming, LoopHarness, PortSizes};
 use msmd::sample::{LoopEvent, SafeReason, Sample};
-use msmd::sim::{self, Plan, Sink};
-use std::sync::Arc;
+use msmd::sim::{self, Plan, Sink, SinkError};
 
 #[derive(Default)]
 struct Collect {
@@ -22,11 +19,11 @@ struct Collect {
 }
 
 impl Sink for Collect {
-    fn sample(&mut self, s: &Sample) -> anyhow::Result<()> {
+    fn sample(&mut self, s: &Sample) -> Result<(), SinkError> {
         self.samples.push(*s);
         Ok(())
     }
-    fn event(&mut self, e: &LoopEvent, _: u64) -> anyhow::Result<()> {
+    fn event(&mut self, e: &LoopEvent, _: u64) -> Result<(), SinkError> {
         self.events.push(*e);
         Ok(())
     }
@@ -129,22 +126,11 @@ fn resim_is_bit_identical_in_every_mode() {
 /// A run on the daemon's own loop and the mock rig, commands pushed at chosen
 /// cycles as the socket would (independent of `resim::rerun`).
 fn drive(cfg: &Config, timeline: &[(u64, Command)], cycles: u64) -> Collect {
-    let rate = cfg.loop_.rate_hz;
-    let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::new(64);
-    let (sample_tx, mut sample_rx) = rtrb::RingBuffer::new(16);
-    let (event_tx, mut event_rx) = rtrb::RingBuffer::new(256);
-    let shared = Arc::new(LoopShared::new(rate, "mock", cfg.control.mode));
-    let mut lp = ControlLoop::new(
-        Controller::new(cfg),
-        Box::new(MockDaq::new(cfg)),
-        cmd_rx,
-        sample_tx,
-        event_tx,
-        shared,
-        rate,
-    )
-    .with_virtual_time(0);
+    let LoopHarness { control, ports } =
+        LoopHarness::new(cfg, Box::new(MockDaq::new(cfg)), PortSizes::OFFLINE);
+    let mut lp = control.with_virtual_time(0);
     let mut log = Collect::default();
+    let (mut cmd_tx, mut sample_rx, mut event_rx) = (ports.commands, ports.samples, ports.events);
     let mut drain = |log: &mut Collect| {
         while let Ok(e) = event_rx.pop() {
             log.events.push(e);
@@ -286,7 +272,23 @@ fn resim_is_bit_identical_with_daq_faults_and_the_safe_state() {
             // Off after the safe state: the later references no longer fit the mode.
             assert!(t.commands_dropped > 0);
         }
-        // Without the fault events the safe state is missed and the currents differ.
+        // The loop enters the safe state itself, from the logged faults: without
+        // the fault events (each flagged cycle then reads as a failed write) the
+        // safe state is missed and the currents differ; without the logged
+        // safe-state events nothing changes.
+        let no_faults: Vec<LoopEvent> = log
+            .events
+            .iter()
+            .copied()
+            .filter(|e| {
+                !matches!(
+                    e,
+                    LoopEvent::DaqFault { .. } | LoopEvent::DaqRecovered { .. }
+                )
+            })
+            .collect();
+        let r = resim::resimulate(log.samples.iter().copied().map(Ok), &no_faults, &cfg).unwrap();
+        assert_eq!(r.mismatches > 0, rate > 0.1, "dropout {rate}: {}", r.text());
         let no_safe: Vec<LoopEvent> = log
             .events
             .iter()
@@ -301,10 +303,8 @@ fn resim_is_bit_identical_with_daq_faults_and_the_safe_state() {
                 )
             })
             .collect();
-        if no_safe.len() < log.events.len() {
-            let r = resim::resimulate(log.samples.iter().copied().map(Ok), &no_safe, &cfg).unwrap();
-            assert!(r.mismatches > 0);
-        }
+        let r = resim::resimulate(log.samples.iter().copied().map(Ok), &no_safe, &cfg).unwrap();
+        assert!(r.is_exact(), "dropout {rate}: {}", r.text());
     }
 }
 

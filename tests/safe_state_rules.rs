@@ -7,10 +7,9 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use msmd::config::Config;
-use msmd::control::{flags, Command, Controller, Mode, Reference};
+use msmd::control::{flags, Command, Mode, Reference};
 use msmd::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
-use msmd::rt::control_loop::{ControlLoop, CycleTiming};
-use msmd::rt::shared::LoopShared;
+use msmd::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use msmd::sample::{LoopEvent, SafeReason, Sample};
 
 /// Reads from a script (then a fixed position); records every current written.
@@ -48,9 +47,7 @@ impl Daq for ScriptedDaq {
 
 struct Rig {
     lp: ControlLoop,
-    commands: rtrb::Producer<Command>,
-    samples: rtrb::Consumer<Sample>,
-    events: rtrb::Consumer<LoopEvent>,
+    ports: LoopPorts,
     written: Arc<Mutex<Vec<f64>>>,
 }
 
@@ -63,46 +60,34 @@ impl Rig {
             script: script.into(),
             written: written.clone(),
         };
-        let (mut commands, cmd_rx) = rtrb::RingBuffer::new(16);
-        let (sample_tx, samples) = rtrb::RingBuffer::new(1024);
-        let (event_tx, events) = rtrb::RingBuffer::new(1024);
-        let shared = Arc::new(LoopShared::new(2000.0, "mock", Mode::Off));
-        let mut lp = ControlLoop::new(
-            Controller::new(&cfg),
-            Box::new(daq),
-            cmd_rx,
-            sample_tx,
-            event_tx,
-            shared,
-            2000.0,
-        )
-        .with_virtual_time(0);
+        let sizes = PortSizes {
+            commands: 16,
+            samples: 1024,
+            events: 1024,
+        };
+        let LoopHarness { control, mut ports } = LoopHarness::new(&cfg, Box::new(daq), sizes);
+        let mut lp = control.with_virtual_time(0);
         lp.begin();
-        commands.push(Command::Mode(Mode::Current)).unwrap();
-        commands
+        ports.commands.push(Command::Mode(Mode::Current)).unwrap();
+        ports
+            .commands
             .push(Command::Reference(Reference::Step { value: 1.0 }))
             .unwrap();
-        Rig {
-            lp,
-            commands,
-            samples,
-            events,
-            written,
-        }
+        Rig { lp, ports, written }
     }
 
     fn run(&mut self, cycles: usize) -> Vec<Sample> {
         (0..cycles)
             .map(|_| {
                 self.lp.cycle(CycleTiming::default(), 0);
-                self.samples.pop().unwrap()
+                self.ports.samples.pop().unwrap()
             })
             .collect()
     }
 
     fn safe_reasons(&mut self) -> Vec<(u64, SafeReason)> {
         let mut out = Vec::new();
-        while let Ok(e) = self.events.pop() {
+        while let Ok(e) = self.ports.events.pop() {
             if let LoopEvent::SafeState { seq, reason } = e {
                 out.push((seq, reason));
             }
@@ -155,8 +140,12 @@ fn a_mode_command_during_a_run_of_faults_is_undone_by_the_next_faulted_cycle() {
     let mut rig = Rig::new(script);
     let s = rig.run(12);
     assert!(in_safe_state(&s[7]) && in_safe_state(&s[11]));
-    rig.commands.push(Command::Mode(Mode::Current)).unwrap();
-    rig.commands
+    rig.ports
+        .commands
+        .push(Command::Mode(Mode::Current))
+        .unwrap();
+    rig.ports
+        .commands
         .push(Command::Reference(Reference::Step { value: 1.0 }))
         .unwrap();
     let s = rig.run(20);
@@ -189,7 +178,7 @@ fn a_reading_that_is_not_finite_is_a_daq_fault_and_never_reaches_the_controller(
         rig.safe_reasons(),
         vec![(s[24].seq, SafeReason::DaqFaults(3))]
     );
-    let published = rig.lp.shared.daq.load();
+    let published = rig.ports.shared.daq.load();
     assert_eq!(published.non_finite, 5);
     assert_eq!(published.faults, 5);
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{msmctl, Daemon};
+use common::daemon::{msmctl, Daemon};
 use msmd::log::reader::LogReader;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};

@@ -2,16 +2,20 @@
 //! refusals, the closed loop against the mock rig, faults, reconnection, STOP.
 
 use std::path::PathBuf;
-use std::sync::{Mutex, MutexGuard};
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use msmd::config::{Backend, Config};
-use msmd::control::{Command, Controller, Mode, Reference};
+use msmd::control::{flags, Command, Controller, Mode, Reference};
 use msmd::daq::emulator::{Emulator, EmulatorHandle, Faults, Options, Window};
 use msmd::daq::serial::link::{loss_limit, WINDOW};
 use msmd::daq::serial::SerialDaq;
-use msmd::daq::{self, Daq, DaqFault};
+use msmd::daq::{self, Clocking, Daq, DaqCounters, DaqError, DaqFault};
 use msmd::model::MockRig;
+use msmd::rt::clock::monotonic_ns;
+use msmd::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
+use msmd::sample::LoopEvent;
 
 /// The tests here measure timing on a shared machine: one at a time, so that they
 /// do not compete with each other for the two cores.
@@ -49,83 +53,132 @@ fn sine() -> Reference {
     }
 }
 
-/// What the daemon's loop does with a device-clocked backend: read, step, write;
-/// after `safe_after_faults` consecutive faults the safe state (mode off, 0 A).
+/// The read faults a backend returned, by kind (the loop itself logs only a run's
+/// start and the safe state).
+#[derive(Default)]
+struct ReadFaults {
+    frame_loss: AtomicU64,
+    /// Any kind but a timeout, a disconnect or a frame loss: none is expected.
+    unexpected: AtomicU64,
+}
+
+/// The serial backend with its read faults counted.
+struct Watched {
+    inner: Box<dyn Daq>,
+    faults: Arc<ReadFaults>,
+}
+
+impl Daq for Watched {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+    fn clocking(&self) -> Clocking {
+        self.inner.clocking()
+    }
+    fn safe_after_faults(&self) -> u32 {
+        self.inner.safe_after_faults()
+    }
+    fn start(&mut self) -> Result<(), DaqError> {
+        self.inner.start()
+    }
+    fn read(&mut self) -> Result<f64, DaqFault> {
+        self.inner.read().inspect_err(|f| match f {
+            DaqFault::FrameLoss => {
+                self.faults.frame_loss.fetch_add(1, Relaxed);
+            }
+            DaqFault::Timeout | DaqFault::Disconnected => {}
+            _ => {
+                self.faults.unexpected.fetch_add(1, Relaxed);
+            }
+        })
+    }
+    fn write(&mut self, current: f64) -> Result<(), DaqFault> {
+        self.inner.write(current)
+    }
+    fn safe(&mut self) {
+        self.inner.safe()
+    }
+    fn stop(&mut self) {
+        self.inner.stop()
+    }
+    fn counters(&self) -> DaqCounters {
+        self.inner.counters()
+    }
+}
+
+/// The daemon's own loop (`rt::LoopHarness`, `ControlLoop::cycle`) on the serial
+/// backend, its cycles run one by one as the device paces them, watched from outside:
+/// its safe-state entries and how long after the last good sample each came.
 struct Loop {
-    ctl: Controller,
-    daq: Box<dyn Daq>,
-    consecutive: u32,
-    safe: bool,
+    lp: ControlLoop,
+    ports: LoopPorts,
+    read_faults: Arc<ReadFaults>,
     safe_entries: u32,
-    faults: u32,
     last_ok: Instant,
     /// Wall time from the last good sample to each safe-state entry.
     silence_to_safe: Vec<Duration>,
     /// Good samples after the last safe-state entry.
     ok_after_safe: u64,
-    /// Cycles refused for frame loss.
-    frame_loss: u64,
 }
 
 impl Loop {
     fn new(cfg: &Config) -> Self {
-        let mut daq = daq::open(cfg).unwrap();
+        let read_faults = Arc::new(ReadFaults::default());
+        let mut daq = Watched {
+            inner: daq::open(cfg).unwrap(),
+            faults: read_faults.clone(),
+        };
         daq.start().unwrap();
-        let mut ctl = Controller::new(cfg);
-        assert!(ctl.apply(Command::Reference(sine())));
+        let LoopHarness {
+            control: mut lp,
+            mut ports,
+        } = LoopHarness::new(cfg, Box::new(daq), PortSizes::OFFLINE);
+        lp.begin();
+        ports.commands.push(Command::Reference(sine())).unwrap();
         Self {
-            ctl,
-            daq,
-            consecutive: 0,
-            safe: false,
+            lp,
+            ports,
+            read_faults,
             safe_entries: 0,
-            faults: 0,
             last_ok: Instant::now(),
             silence_to_safe: Vec::new(),
             ok_after_safe: 0,
-            frame_loss: 0,
         }
     }
 
     /// One cycle; returns the position read if there was one.
     fn cycle(&mut self) -> Option<f64> {
-        match self.daq.read() {
-            Ok(x) => {
-                self.consecutive = 0;
-                self.last_ok = Instant::now();
-                if self.safe_entries > 0 {
-                    self.ok_after_safe += 1;
-                }
-                let out = self.ctl.step(x);
-                self.daq.write(out.current).unwrap();
-                Some(x)
+        let s = self.lp.cycle(CycleTiming::default(), monotonic_ns());
+        while self.ports.samples.pop().is_ok() {}
+        while let Ok(e) = self.ports.events.pop() {
+            if let LoopEvent::SafeState { .. } = e {
+                self.safe_entries += 1;
+                self.silence_to_safe.push(self.last_ok.elapsed());
             }
-            Err(f) => {
-                assert!(
-                    matches!(
-                        f,
-                        DaqFault::Timeout | DaqFault::Disconnected | DaqFault::FrameLoss
-                    ),
-                    "{f}"
-                );
-                self.faults += 1;
-                self.consecutive += 1;
-                if f == DaqFault::FrameLoss {
-                    self.frame_loss += 1;
-                    // The sample is answered, with the safe 0 A, as rt::ControlLoop does.
-                    self.daq.write(0.0).unwrap();
-                }
-                let trip =
-                    f == DaqFault::FrameLoss || self.consecutive >= self.daq.safe_after_faults();
-                if trip && !self.safe {
-                    self.safe = true;
-                    self.safe_entries += 1;
-                    self.silence_to_safe.push(self.last_ok.elapsed());
-                    self.ctl.apply(Command::Stop);
-                    self.daq.safe();
-                }
-                None
-            }
+        }
+        if s.flags & flags::DAQ_FAULT != 0 {
+            return None;
+        }
+        self.last_ok = Instant::now();
+        if self.safe_entries > 0 {
+            self.ok_after_safe += 1;
+        }
+        Some(s.position as f64)
+    }
+
+    fn frame_loss(&self) -> u64 {
+        self.read_faults.frame_loss.load(Relaxed)
+    }
+}
+
+impl Drop for Loop {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            assert_eq!(
+                self.read_faults.unexpected.load(Relaxed),
+                0,
+                "a read fault other than a timeout, a disconnect or a frame loss"
+            );
         }
     }
 }
@@ -234,14 +287,14 @@ fn closed_loop_over_the_pty_matches_the_mock_rig() {
         if lp.cycle().is_none() {
             panic!(
                 "cycle {k}: a fault in a clean lockstep run: {:?}",
-                lp.daq.counters()
+                lp.lp.daq.counters()
             );
         }
-        reference.push(lp.ctl.last().reference);
+        reference.push(lp.lp.controller.last().reference);
     }
     let rate = n as f64 / t0.elapsed().as_secs_f64();
-    let c = lp.daq.counters();
-    lp.daq.stop();
+    let c = lp.lp.daq.counters();
+    lp.lp.daq.stop();
     let emu = emu.stop().unwrap();
     let truth = emu.truth();
     assert!(truth.len() >= n, "{} samples taken", truth.len());
@@ -287,10 +340,10 @@ fn lockstep_runs_are_deterministic() {
         let trace: Vec<(u64, u64)> = (0..2000)
             .map(|_| {
                 let x = lp.cycle().expect("clean run");
-                (x.to_bits(), lp.ctl.last().current.to_bits())
+                (x.to_bits(), lp.lp.controller.last().current.to_bits())
             })
             .collect();
-        lp.daq.stop();
+        lp.lp.daq.stop();
         drop(emu);
         trace
     };
@@ -319,7 +372,7 @@ fn faulty_run(faults: Faults, cycles: usize, timeout_ms: f64) -> (Loop, Emulator
     for _ in 0..cycles {
         lp.cycle();
     }
-    lp.daq.stop();
+    lp.lp.daq.stop();
     let emu = emu.stop().unwrap();
     (lp, emu)
 }
@@ -339,7 +392,7 @@ fn corrupt_dropped_and_late_samples_are_counted_and_ridden_through() {
         // later. A long timeout keeps a busy test machine out of the count.
         20.0,
     );
-    let c = lp.daq.counters();
+    let c = lp.lp.daq.counters();
     let s = emu.stats();
     eprintln!("{c:?}\n{s:?}");
     assert!(s.corrupted > 10 && s.dropped > 10 && s.late > 10, "{s:?}");
@@ -353,7 +406,7 @@ fn corrupt_dropped_and_late_samples_are_counted_and_ridden_through() {
     assert!(c.seq_gaps <= s.dropped + s.corrupted, "{c:?} {s:?}");
     // The host sees the late flags of the samples it received.
     assert!(c.late > 0 && c.late <= s.late, "{c:?} {s:?}");
-    assert_eq!(lp.ctl.mode(), Mode::TwoDof);
+    assert_eq!(lp.lp.controller.mode(), Mode::TwoDof);
 }
 
 #[test]
@@ -370,7 +423,7 @@ fn a_stall_goes_to_the_safe_state_within_10_ms_and_comes_back() {
         1500,
         Config::default().daq.serial.timeout_ms,
     );
-    let c = lp.daq.counters();
+    let c = lp.lp.daq.counters();
     eprintln!("{c:?} {:?} {:?}", lp.silence_to_safe, emu.stats());
     assert_eq!(emu.stats().stalls, 1);
     assert_eq!(lp.safe_entries, 1);
@@ -387,7 +440,11 @@ fn a_stall_goes_to_the_safe_state_within_10_ms_and_comes_back() {
         "samples flow again: {}",
         lp.ok_after_safe
     );
-    assert_eq!(lp.ctl.mode(), Mode::Off, "the safe state is mode off");
+    assert_eq!(
+        lp.lp.controller.mode(),
+        Mode::Off,
+        "the safe state is mode off"
+    );
 }
 
 #[test]
@@ -404,7 +461,7 @@ fn a_disconnect_goes_to_the_safe_state_and_reconnects() {
         1500,
         Config::default().daq.serial.timeout_ms,
     );
-    let c = lp.daq.counters();
+    let c = lp.lp.daq.counters();
     let s = emu.stats();
     eprintln!("{c:?} {:?} {s:?}", lp.silence_to_safe);
     assert_eq!(s.disconnects, 1);
@@ -490,8 +547,8 @@ fn a_stall_on_the_device_timer_is_a_safe_state_then_a_seq_gap() {
     while t0.elapsed() < Duration::from_millis(500) {
         lp.cycle();
     }
-    let c = lp.daq.counters();
-    lp.daq.stop();
+    let c = lp.lp.daq.counters();
+    lp.lp.daq.stop();
     let s = emu.stop().unwrap().stats();
     eprintln!("{c:?} {:?} {s:?}", lp.silence_to_safe);
     assert_eq!(s.stalls, 1);
@@ -501,7 +558,7 @@ fn a_stall_on_the_device_timer_is_a_safe_state_then_a_seq_gap() {
     // than 16 of the last 64 frames are lost, 64 − 16 = 48 of them.
     assert!((95..=110).contains(&c.seq_gaps), "{c:?}");
     let refused = (WINDOW - loss_limit(cfg.daq.serial.max_frame_loss)) as u64;
-    assert_eq!((c.frame_loss, lp.frame_loss), (refused, refused), "{c:?}");
+    assert_eq!((c.frame_loss, lp.frame_loss()), (refused, refused), "{c:?}");
     assert!(
         lp.ok_after_safe > 300,
         "samples flow again: {}",

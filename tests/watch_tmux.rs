@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{msmctl, Daemon};
+use common::daemon::{msmctl, Daemon};
 use std::process::Command;
 use std::time::{Duration, Instant};
 

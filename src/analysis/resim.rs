@@ -30,7 +30,9 @@ pub type ReadError = Box<dyn std::error::Error + Send + Sync + 'static>;
 /// Why a log cannot be re-simulated or re-run.
 #[derive(Debug, thiserror::Error)]
 pub enum ResimError {
-    #[error("events are not in cycle order: an event of cycle {later} follows one of cycle {earlier}")]
+    #[error(
+        "events are not in cycle order: an event of cycle {later} follows one of cycle {earlier}"
+    )]
     EventsOutOfOrder { earlier: u64, later: u64 },
     #[error(
         "the log starts at seq {0}: resim needs the run from its first cycle \

@@ -343,8 +343,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         tracing::warn!(read = n, "MSMD_FAULT_INJECT: the control thread will panic");
         daq = Box::new(PanicOnRead::new(daq, n));
     }
-    let LoopHarness { control: lp, ports } =
-        LoopHarness::new(&cfg, daq, PortSizes::daemon(&cfg));
+    let LoopHarness { control: lp, ports } = LoopHarness::new(&cfg, daq, PortSizes::daemon(&cfg));
     let shared = ports.shared.clone();
     let (live, _) = tokio::sync::broadcast::channel::<Sample>(4096);
     let meta = LogMeta::for_config(&cfg);

@@ -111,7 +111,9 @@ impl ControlLoop {
     /// Commands waiting in the queue, applied at this cycle boundary.
     fn apply_commands(&mut self) {
         for _ in 0..COMMANDS_PER_CYCLE {
-            let Ok(cmd) = self.ends.commands.pop() else { break };
+            let Ok(cmd) = self.ends.commands.pop() else {
+                break;
+            };
             let seq = self.controller.seq();
             if self.controller.apply(cmd) {
                 if let Command::Mode(m) = cmd {
@@ -375,7 +377,10 @@ pub enum SpawnError {
 }
 
 fn problems(p: &[SetupError]) -> String {
-    p.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")
+    p.iter()
+        .map(|e| e.to_string())
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 /// Start the control thread: real-time setup, `daq.start()`, then [`ControlLoop::run`].

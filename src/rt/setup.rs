@@ -27,9 +27,15 @@ pub enum SetupError {
     #[error("/dev/cpu_dma_latency: {0}")]
     DmaLatency(Arc<std::io::Error>),
     #[error("cpu {cpu}: {errno}")]
-    NoSuchCpu { cpu: usize, errno: nix::errno::Errno },
+    NoSuchCpu {
+        cpu: usize,
+        errno: nix::errno::Errno,
+    },
     #[error("pinning to cpu {cpu} failed: {errno}")]
-    Pin { cpu: usize, errno: nix::errno::Errno },
+    Pin {
+        cpu: usize,
+        errno: nix::errno::Errno,
+    },
     #[error("priority {priority}: {reason}")]
     BadPriority { priority: i32, reason: String },
     #[error("SCHED_FIFO {priority} failed ({reason}): needs CAP_SYS_NICE or LimitRTPRIO")]

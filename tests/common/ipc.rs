@@ -1,16 +1,19 @@
-//! The real control-socket server in-process on a temp socket, with a stand-in
-//! control thread: it pops the command queue at each cycle boundary, applies the
-//! commands to a real `Controller` driving a `MockRig`, and publishes `LoopShared`
-//! at the configured rate (2 kHz), as the daemon's control thread does.
-#![allow(dead_code)]
+//! The real control-socket server in-process on a temp socket, around the real
+//! control loop (`rt::LoopHarness`, started by `rt::control_loop::spawn` as the
+//! daemon starts it) on the mock backend behind [`Gate`], a DAQ wrapper whose knobs
+//! hang the loop or give it a run of faults. A drain thread stands in for the
+//! recorder: it forwards the samples to the live channel and counts the commands
+//! the loop popped.
 
 use msmd::config::Config;
-use msmd::control::{flags, Command, Controller};
+use msmd::daq::mock::MockDaq;
+use msmd::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
 use msmd::ipc::server::{bind, serve, ServerContext};
 use msmd::log::{RecordAction, RecorderControl, RecorderStatus};
-use msmd::model::MockRig;
+use msmd::rt::control_loop::{self, RtSettings};
 use msmd::rt::shared::{CommandSender, LoopShared};
-use msmd::sample::Sample;
+use msmd::rt::{LoopHarness, PortSizes};
+use msmd::sample::{LoopEvent, Sample};
 use serde_json::{json, Value};
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::UnixStream;
@@ -55,18 +58,71 @@ impl RecorderControl for TestRecorder {
     }
 }
 
-/// Knobs and counters of the stand-in control thread.
+/// Knobs of the loop under test, and what the drain thread counted.
 #[derive(Default)]
 pub struct LoopControl {
-    pub stop: AtomicBool,
-    /// While set the loop does not run (no cycles, no pops): a hung loop.
+    /// Ends the loop (its last cycle at 0 A, as in the daemon).
+    pub stop: Arc<AtomicBool>,
+    /// While set the loop hangs in its DAQ read: no cycles, no pops.
     pub paused: AtomicBool,
-    /// Go to the safe state (mode off, 0 A) as a run of DAQ faults would.
+    /// Set: the next reads fail, a run of the backend's `safe_after_faults`
+    /// timeouts, which takes the loop to its safe state (mode off, 0 A).
     pub fault: AtomicBool,
-    /// Commands the controller applied.
-    pub applied: AtomicU64,
-    /// Commands popped from the queue.
-    pub popped: AtomicU64,
+    /// Commands the loop applied (`applied` events).
+    applied: AtomicU64,
+    /// Commands popped from the queue (`applied` and `dropped` events).
+    popped: AtomicU64,
+    /// Cycles whose samples and events the drain thread has handled.
+    drained: AtomicU64,
+}
+
+/// The mock backend with [`LoopControl`]'s knobs in its read.
+struct Gate {
+    inner: MockDaq,
+    control: Arc<LoopControl>,
+    faults_left: u32,
+}
+
+impl Daq for Gate {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+    fn clocking(&self) -> Clocking {
+        self.inner.clocking()
+    }
+    fn safe_after_faults(&self) -> u32 {
+        self.inner.safe_after_faults()
+    }
+    fn start(&mut self) -> Result<(), DaqError> {
+        self.inner.start()
+    }
+    fn read(&mut self) -> Result<f64, DaqFault> {
+        while self.control.paused.load(SeqCst) && !self.control.stop.load(SeqCst) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        if self.control.fault.swap(false, SeqCst) {
+            self.faults_left = self.inner.safe_after_faults();
+        }
+        // The rig runs on through the faults, as a real one would.
+        let x = self.inner.read();
+        if self.faults_left > 0 {
+            self.faults_left -= 1;
+            return Err(DaqFault::Timeout);
+        }
+        x
+    }
+    fn write(&mut self, current: f64) -> Result<(), DaqFault> {
+        self.inner.write(current)
+    }
+    fn safe(&mut self) {
+        self.inner.safe()
+    }
+    fn stop(&mut self) {
+        self.inner.stop()
+    }
+    fn counters(&self) -> DaqCounters {
+        self.inner.counters()
+    }
 }
 
 pub struct Harness {
@@ -77,9 +133,10 @@ pub struct Harness {
     pub control: Arc<LoopControl>,
     pub recorder: Arc<TestRecorder>,
     pub ctx: Arc<ServerContext>,
-    /// Whether the stand-in loop got SCHED_FIFO.
-    fifo: Arc<AtomicBool>,
+    /// Whether the loop got SCHED_FIFO.
+    fifo: bool,
     loop_thread: Option<std::thread::JoinHandle<()>>,
+    drain_thread: Option<std::thread::JoinHandle<()>>,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     server: Option<std::thread::JoinHandle<std::io::Result<()>>>,
 }
@@ -114,34 +171,75 @@ impl Harness {
         config.socket.path = path.clone();
         config.daq.mock.noise_m = 0.0;
         edit_config(&mut config);
-        let shared = Arc::new(LoopShared::new(
-            config.loop_.rate_hz,
-            "mock",
-            config.control.mode,
-        ));
-        let (producer, consumer) = rtrb::RingBuffer::<Command>::new(opts.queue);
+        let control = Arc::new(LoopControl::default());
+        let gate = Gate {
+            inner: MockDaq::new(&config),
+            control: control.clone(),
+            faults_left: 0,
+        };
+        let sizes = PortSizes {
+            commands: opts.queue,
+            // Seconds of samples: a drain thread starved on a loaded machine
+            // loses none.
+            samples: 8192,
+            events: 4096,
+        };
+        let LoopHarness { control: lp, ports } = LoopHarness::new(&config, Box::new(gate), sizes);
+        let shared = ports.shared.clone();
         let (live, _) = tokio::sync::broadcast::channel::<Sample>(opts.live_capacity);
         let recorder = Arc::new(TestRecorder {
             dir: dir.path().to_path_buf(),
             ..Default::default()
         });
-        let control = Arc::new(LoopControl::default());
         let mut ctx = ServerContext::new(
             config.clone(),
             shared.clone(),
-            CommandSender::new(producer),
+            CommandSender::new(ports.commands),
             recorder.clone(),
             live.clone(),
         )
         .unwrap();
         edit_ctx(&mut ctx);
         let ctx = Arc::new(ctx);
-        let fifo = Arc::new(AtomicBool::new(false));
-        let loop_thread = {
-            let (config, shared, control) = (config.clone(), shared.clone(), control.clone());
-            let fifo = fifo.clone();
-            std::thread::spawn(move || {
-                control_thread(config, shared, consumer, live, control, fifo)
+        let rt = RtSettings {
+            // Below the daemon's default: the tests share the machine.
+            priority: 20,
+            cpu: None,
+            require_realtime: false,
+            mlocked: false,
+            dma_latency_held: false,
+        };
+        let (loop_thread, report) = control_loop::spawn(lp, rt, control.stop.clone()).unwrap();
+        let drain_thread = {
+            let control = control.clone();
+            let (mut samples, mut events) = (ports.samples, ports.events);
+            std::thread::spawn(move || loop {
+                let stopped = control.stop.load(SeqCst);
+                // Samples first: the events of a cycle are queued before its sample.
+                let mut last = None;
+                while let Ok(s) = samples.pop() {
+                    last = Some(s.seq);
+                    let _ = live.send(s);
+                }
+                while let Ok(e) = events.pop() {
+                    match e {
+                        LoopEvent::Applied { .. } => {
+                            control.applied.fetch_add(1, SeqCst);
+                            control.popped.fetch_add(1, SeqCst);
+                        }
+                        LoopEvent::Dropped { .. } => {
+                            control.popped.fetch_add(1, SeqCst);
+                        }
+                        _ => {}
+                    }
+                }
+                if let Some(seq) = last {
+                    control.drained.store(seq + 1, SeqCst);
+                }
+                if stopped {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(1));
             })
         };
         let listener = bind(&config.socket).unwrap();
@@ -168,8 +266,9 @@ impl Harness {
             control,
             recorder,
             ctx,
-            fifo,
+            fifo: report.info.fifo,
             loop_thread: Some(loop_thread),
+            drain_thread: Some(drain_thread),
             shutdown: Some(tx),
             server: Some(server),
         };
@@ -177,14 +276,46 @@ impl Harness {
         h
     }
 
-    /// Wait until the loop has run `n` more cycles.
+    /// Wait until the loop has run `n` more cycles and their samples and events
+    /// are drained.
     pub fn wait_cycles(&self, n: u64) {
-        let c0 = self.shared.cycles.load(SeqCst);
+        let target = self.shared.cycles.load(SeqCst) + n;
+        self.wait_drained(target);
+    }
+
+    fn wait_drained(&self, cycles: u64) {
         let t0 = Instant::now();
-        while self.shared.cycles.load(SeqCst) < c0 + n {
+        while self.shared.cycles.load(SeqCst) < cycles || self.control.drained.load(SeqCst) < cycles
+        {
             assert!(
                 t0.elapsed() < Duration::from_secs(10),
                 "the loop does not run"
+            );
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// Commands popped from the queue by the cycles run so far.
+    pub fn popped(&self) -> u64 {
+        self.wait_drained(self.shared.cycles.load(SeqCst));
+        self.control.popped.load(SeqCst)
+    }
+
+    /// Commands applied by the cycles run so far.
+    pub fn applied(&self) -> u64 {
+        self.wait_drained(self.shared.cycles.load(SeqCst));
+        self.control.applied.load(SeqCst)
+    }
+
+    /// A run of DAQ faults (see [`LoopControl::fault`]), until the loop is in its
+    /// safe state.
+    pub fn daq_faults_until_safe(&self) {
+        self.control.fault.store(true, SeqCst);
+        let t0 = Instant::now();
+        while !self.shared.safe_state.load(SeqCst) {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "the faults did not reach the safe state"
             );
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -198,7 +329,7 @@ impl Harness {
     /// runs SCHED_FIFO like the daemon's, 70 % when it had to share the CPU at normal
     /// priority with everything else on the machine.
     pub fn min_rate(&self) -> f64 {
-        let share = if self.fifo.load(SeqCst) { 0.95 } else { 0.7 };
+        let share = if self.fifo { 0.95 } else { 0.7 };
         share * self.config.loop_.rate_hz
     }
 
@@ -225,94 +356,10 @@ impl Drop for Harness {
         if let Some(t) = self.loop_thread.take() {
             let _ = t.join();
         }
+        if let Some(t) = self.drain_thread.take() {
+            let _ = t.join();
+        }
     }
-}
-
-/// SCHED_FIFO for the calling thread, as the daemon's loop has it, when permitted.
-fn become_fifo() -> bool {
-    let param = libc::sched_param { sched_priority: 20 };
-    // SAFETY: sched_setscheduler on the calling thread (pid 0) with a valid param.
-    unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
-}
-
-fn control_thread(
-    cfg: Config,
-    shared: Arc<LoopShared>,
-    mut commands: rtrb::Consumer<Command>,
-    live: tokio::sync::broadcast::Sender<Sample>,
-    control: Arc<LoopControl>,
-    fifo: Arc<AtomicBool>,
-) {
-    fifo.store(become_fifo(), SeqCst);
-    let mut ctl = Controller::new(&cfg);
-    let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
-    let period = Duration::from_secs_f64(1.0 / cfg.loop_.rate_hz);
-    let mut next = Instant::now();
-    let mut x = 0.0;
-    shared.running.store(true, SeqCst);
-    while !control.stop.load(Relaxed) {
-        next += period;
-        let now = Instant::now();
-        if now < next {
-            std::thread::sleep(next - now);
-        } else if now - next > period {
-            let missed = ((now - next).as_secs_f64() / period.as_secs_f64()) as u64;
-            shared.overruns.fetch_add(1, Relaxed);
-            shared.missed_periods.fetch_add(missed, Relaxed);
-            next = now;
-        }
-        let woke = Instant::now();
-        shared
-            .wake_latency
-            .record(woke.saturating_duration_since(next).as_nanos() as u64);
-        if control.paused.load(Relaxed) {
-            continue;
-        }
-        if control.fault.swap(false, SeqCst) {
-            ctl.apply(Command::Stop);
-            shared.safe_state.store(true, SeqCst);
-        }
-        while let Ok(cmd) = commands.pop() {
-            control.popped.fetch_add(1, SeqCst);
-            if ctl.apply(cmd) {
-                control.applied.fetch_add(1, SeqCst);
-                if ctl.mode() != msmd::control::Mode::Off {
-                    shared.safe_state.store(false, SeqCst);
-                }
-            }
-        }
-        if let Ok(p) = rig.read() {
-            x = p;
-        }
-        let seq = ctl.seq();
-        let o = ctl.step(x);
-        rig.apply(o.current);
-        let safe = shared.safe_state.load(Relaxed);
-        let s = Sample {
-            seq,
-            t: seq as f64 / cfg.loop_.rate_hz,
-            mode: ctl.mode() as u8,
-            reference: o.reference as f32,
-            position: o.position as f32,
-            position_filtered: o.position_filtered as f32,
-            error: o.error as f32,
-            u_ff: o.u_ff as f32,
-            u_pi: o.u_pi as f32,
-            current: o.current as f32,
-            flags: if o.saturated { flags::SATURATED } else { 0 }
-                | if safe { flags::SAFE_STATE } else { 0 },
-            wake_latency_us: woke.saturating_duration_since(next).as_nanos() as f32 / 1e3,
-            cycle_time_us: woke.elapsed().as_nanos() as f32 / 1e3,
-            log_time_ns: 0,
-        };
-        shared.last.store(&s);
-        shared.reference.store(ctl.reference());
-        shared.mode.store(ctl.mode() as u8, SeqCst);
-        let _ = live.send(s);
-        shared.cycle_time.record(woke.elapsed().as_nanos() as u64);
-        shared.cycles.fetch_add(1, SeqCst);
-    }
-    shared.running.store(false, SeqCst);
 }
 
 /// A raw JSON-lines connection, to send anything at all.

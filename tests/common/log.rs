@@ -1,7 +1,6 @@
 //! Shared by the log tests and benches/recorder.rs: realistic samples from the closed
 //! loop on the mock rig (2dof, 1 Hz sine), with timing figures and wall-clock stamps
 //! as the daemon would log them.
-#![allow(dead_code)]
 
 use msmd::config::Config;
 use msmd::control::{flags, Command, Controller, Mode, Reference};
