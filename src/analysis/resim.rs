@@ -488,4 +488,138 @@ mod tests {
         let e = resimulate([Ok(s)].into_iter(), &[], &cfg).unwrap_err();
         assert!(e.to_string().contains("starts at seq 10"), "{e}");
     }
+
+    /// Reads a script (a serial backend's faults: timeouts, frame losses, failed
+    /// writes), then a fixed position.
+    struct Scripted {
+        script: Vec<(Result<f64, DaqFault>, bool)>,
+        k: usize,
+        safe_after: u32,
+        write_fault: bool,
+    }
+
+    impl crate::daq::Daq for Scripted {
+        fn name(&self) -> &'static str {
+            "serial"
+        }
+        fn clocking(&self) -> crate::daq::Clocking {
+            crate::daq::Clocking::Device
+        }
+        fn safe_after_faults(&self) -> u32 {
+            self.safe_after
+        }
+        fn start(&mut self) -> Result<(), DaqError> {
+            Ok(())
+        }
+        fn read(&mut self) -> Result<f64, DaqFault> {
+            let (r, w) = self.script.get(self.k).copied().unwrap_or((Ok(2e-4), false));
+            self.k += 1;
+            self.write_fault = w;
+            r
+        }
+        fn write(&mut self, _: f64) -> Result<(), DaqFault> {
+            if self.write_fault {
+                Err(DaqFault::Io(5))
+            } else {
+                Ok(())
+            }
+        }
+        fn safe(&mut self) {}
+        fn stop(&mut self) {}
+        fn counters(&self) -> crate::daq::DaqCounters {
+            Default::default()
+        }
+    }
+
+    #[test]
+    fn a_serial_run_with_timeouts_frame_losses_and_failed_writes_is_bit_identical() {
+        let mut cfg = Config::default();
+        cfg.daq.backend = crate::config::Backend::Serial;
+        let n = cfg.daq.serial.safe_after_timeouts as usize;
+        let x = |k: usize| 2e-4 + 1e-4 * (k as f64 * 0.01).sin();
+        let mut script: Vec<_> = (0..600).map(|k| (Ok(x(k)), false)).collect();
+        // Fewer timeouts than the rule counts, ridden through; a failed write; a
+        // frame loss (safe at once); a run of timeouts long enough for the rule,
+        // with a mode command in it (undone by the next faulted cycle).
+        for k in 100..100 + n - 1 {
+            script[k].0 = Err(DaqFault::Timeout);
+        }
+        script[120].1 = true;
+        script[150].0 = Err(DaqFault::FrameLoss);
+        for k in 300..300 + 3 * n {
+            script[k].0 = Err(DaqFault::Timeout);
+        }
+        let daq = Scripted {
+            script,
+            k: 0,
+            safe_after: cfg.daq.serial.safe_after_timeouts,
+            write_fault: false,
+        };
+        let LoopHarness { control, mut ports } =
+            LoopHarness::new(&cfg, Box::new(daq), PortSizes::OFFLINE);
+        let mut lp = control.with_virtual_time(0);
+        lp.begin();
+        let sine = Command::Reference(Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 2.0,
+            cycles: None,
+        });
+        let timeline = [
+            (0, Command::Mode(Mode::TwoDof)),
+            (0, sine),
+            (200, Command::Mode(Mode::TwoDof)),
+            (200, sine),
+            (300 + n as u64 + 1, Command::Mode(Mode::Pi)),
+            (500, Command::Mode(Mode::Pi)),
+            (500, Command::Reference(Reference::Step { value: 1e-4 })),
+        ];
+        let (mut samples, mut events) = (Vec::new(), Vec::new());
+        for seq in 0..599u64 {
+            for (_, c) in timeline.iter().filter(|(at, _)| *at == seq) {
+                ports.commands.push(*c).unwrap();
+            }
+            lp.cycle(CycleTiming::default(), 0);
+            while let Ok(e) = ports.events.pop() {
+                events.push(e);
+            }
+            while let Ok(s) = ports.samples.pop() {
+                samples.push(s);
+            }
+        }
+        lp.shutdown();
+        events.extend(std::iter::from_fn(|| ports.events.pop().ok()));
+        samples.extend(std::iter::from_fn(|| ports.samples.pop().ok()));
+        let reasons: Vec<SafeReason> = events
+            .iter()
+            .filter_map(|e| match *e {
+                LoopEvent::SafeState { reason, .. } => Some(reason),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            reasons,
+            [
+                SafeReason::FrameLoss,
+                SafeReason::DaqFaults(n as u32),
+                SafeReason::DaqFaults(n as u32 + 2),
+                SafeReason::Shutdown
+            ],
+            "{events:?}"
+        );
+        assert!(samples[120].flags & flags::DAQ_FAULT != 0);
+        let r = resimulate(samples.iter().copied().map(Ok), &events, &cfg).unwrap();
+        assert!(r.is_exact(), "{}", r.text());
+        assert_eq!(r.cycles, 600);
+        // Replayed as a mock log (its rule: 20 faults), the run of timeouts no
+        // longer reaches the safe state where the serial one did.
+        let mock = Config::default();
+        let r = resimulate(samples.iter().copied().map(Ok), &events, &mock).unwrap();
+        assert_eq!(
+            r.first_mismatch.map(|m| m.seq),
+            Some(300 + n as u64 - 1),
+            "{}",
+            r.text()
+        );
+    }
 }
