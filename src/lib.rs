@@ -14,6 +14,7 @@ pub mod demo;
 pub mod ipc;
 pub mod log;
 pub mod model;
+pub mod rng;
 pub mod rt;
 pub mod sample;
 pub mod sim;

@@ -422,7 +422,7 @@ fn fits_that_explain_nothing_are_refused() {
     // A position that does not follow the current at all.
     let noise = dir.path().join("noise.mcap");
     let u = triangle_sequence(0.0, &[5.0, 4.2, 3.4, 2.6], 10.0, RATE);
-    let mut rng = msmd::model::rng::Rng::new(9);
+    let mut rng = msmd::rng::Rng::new(9);
     let x: Vec<f64> = u.iter().map(|_| 2e-4 + 5e-5 * rng.gaussian()).collect();
     write_log(&noise, &u, &x, 1);
     let (ok, out, err) = msmctl(&["identify", "hysteresis", noise.to_str().unwrap()]);

@@ -3,8 +3,8 @@
 
 use msmd::analysis::frf::{detect_segments, estimate, fit, identify};
 use msmd::config::ModelConfig;
-use msmd::model::rng::Rng;
 use msmd::model::{KpHysteresis, PlantModel};
+use msmd::rng::Rng;
 use std::f64::consts::PI;
 
 const RATE: f64 = 2000.0;

@@ -80,6 +80,18 @@ fn a_ten_second_run_logs_every_sample() {
         .take(1000)
         .all(|x| x.reference == 2.5e-4_f32));
     assert_eq!(s.last().unwrap().current, 0.0);
+    // The daemon's log re-simulates bit for bit (docs/cli.md, `replay --resim`).
+    let out = msmctl(&["replay", "--resim", "--json", logs[0].to_str().unwrap()]);
+    assert!(out.status.success(), "{out:?}");
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let resim = &report[0]["resim"];
+    assert_eq!(resim["cycles"].as_u64(), Some(n), "{resim}");
+    assert_eq!(resim["mismatches"], 0, "{resim}");
+    assert_eq!(
+        (&resim["gap_cycles"], &resim["refused_commands"]),
+        (&Value::from(0), &Value::from(0)),
+        "{resim}"
+    );
 }
 
 #[test]

@@ -5,7 +5,7 @@ mod common;
 
 use common::daemon::{dac, iio_tree, msmctl, Daemon};
 use msmd::log::reader::LogReader;
-use msmd::model::rng::Rng;
+use msmd::rng::Rng;
 use std::path::Path;
 use std::time::{Duration, Instant};
 

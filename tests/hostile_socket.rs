@@ -8,7 +8,7 @@
 mod common;
 
 use common::daemon::{Client, Daemon};
-use msmd::model::rng::Rng;
+use msmd::rng::Rng;
 use serde_json::Value;
 use std::io::Write;
 use std::os::unix::net::UnixStream;

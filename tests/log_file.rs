@@ -205,7 +205,7 @@ fn malformed_files_give_clear_errors() {
     assert!(matches!(e, LogError::Empty { .. }), "{e}");
     assert!(e.to_string().contains("empty"), "{e}");
 
-    let mut rng = msmd::model::rng::Rng::new(9);
+    let mut rng = msmd::rng::Rng::new(9);
     let random: Vec<u8> = (0..4096).map(|_| rng.next_u64() as u8).collect();
     let e = open_err(&random);
     assert!(matches!(e, LogError::NotMcap { .. }), "{e}");

@@ -6,7 +6,7 @@ mod common;
 use common::log::{assert_same, meta, realistic_samples};
 use msmd::log::recover::default_output;
 use msmd::log::{recover, LogError, LogReader, McapLog};
-use msmd::model::rng::Rng;
+use msmd::rng::Rng;
 use msmd::sample::Sample;
 use std::io::{BufRead, BufReader};
 use std::path::Path;

@@ -4,7 +4,7 @@ use msmd::daq::serial::framing::{
     cobs_decode, cobs_encode, crc16, encode_frame, Decoder, Event, FrameError, MAX_FRAME,
     MAX_PAYLOAD,
 };
-use msmd::model::rng::Rng;
+use msmd::rng::Rng;
 
 #[test]
 fn crc16_ccitt_false_check_value() {

@@ -549,7 +549,7 @@ pub fn fit_grid(
 /// A synthetic current-mode run for tests and benchmarks: drive `h` (from its present
 /// state) and the plant with `current` at `rate_hz`, sample the position as the mock
 /// rig does (read, then apply: docs/control.md §5) and add white noise of σ = `noise_m` from
-/// [`crate::model::rng::Rng`] seeded with `seed`.
+/// [`crate::rng::Rng`] seeded with `seed`.
 pub fn synthetic_run(
     h: &mut KpHysteresis,
     plant: &PlantModel,
@@ -559,7 +559,7 @@ pub fn synthetic_run(
     seed: u64,
 ) -> Vec<f64> {
     let mut p = plant.discretize(1.0 / rate_hz);
-    let mut rng = crate::model::rng::Rng::new(seed);
+    let mut rng = crate::rng::Rng::new(seed);
     current
         .iter()
         .map(|&u| {

@@ -264,7 +264,7 @@ fn coordinate_descent_from(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::rng::Rng;
+    use crate::rng::Rng;
 
     fn problem(rows: usize, n: usize, truth: &[f64], seed: u64) -> NormalEquations {
         let mut rng = Rng::new(seed);

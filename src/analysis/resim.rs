@@ -512,7 +512,11 @@ mod tests {
             Ok(())
         }
         fn read(&mut self) -> Result<f64, DaqFault> {
-            let (r, w) = self.script.get(self.k).copied().unwrap_or((Ok(2e-4), false));
+            let (r, w) = self
+                .script
+                .get(self.k)
+                .copied()
+                .unwrap_or((Ok(2e-4), false));
             self.k += 1;
             self.write_fault = w;
             r
@@ -541,13 +545,13 @@ mod tests {
         // Fewer timeouts than the rule counts, ridden through; a failed write; a
         // frame loss (safe at once); a run of timeouts long enough for the rule,
         // with a mode command in it (undone by the next faulted cycle).
-        for k in 100..100 + n - 1 {
-            script[k].0 = Err(DaqFault::Timeout);
+        for step in &mut script[100..100 + n - 1] {
+            step.0 = Err(DaqFault::Timeout);
         }
         script[120].1 = true;
         script[150].0 = Err(DaqFault::FrameLoss);
-        for k in 300..300 + 3 * n {
-            script[k].0 = Err(DaqFault::Timeout);
+        for step in &mut script[300..300 + 3 * n] {
+            step.0 = Err(DaqFault::Timeout);
         }
         let daq = Scripted {
             script,

@@ -29,7 +29,6 @@ pub struct Feedforward {
     u_max: f64,
     u: f64,
     h: f64,
-    iterations: usize,
 }
 
 impl Feedforward {
@@ -42,7 +41,6 @@ impl Feedforward {
             u_max,
             u: 0.0,
             h,
-            iterations: 0,
         }
     }
 
@@ -58,11 +56,6 @@ impl Feedforward {
 
     pub fn model(&self) -> &KpHysteresis {
         &self.model
-    }
-
-    /// Newton iterations of the last step (for benchmarks and tests).
-    pub fn last_iterations(&self) -> usize {
-        self.iterations
     }
 
     /// Back to rest: u = 0, every model operator retracted.
@@ -95,14 +88,22 @@ impl Feedforward {
     /// One step toward the position reference `x_ref` (m); returns u, A.
     #[inline]
     pub fn step(&mut self, x_ref: f64) -> f64 {
-        let target = x_ref / self.dc_gain;
-        self.u = self.solve(target);
-        self.h = self.model.update(self.u);
-        self.u
+        self.advance(x_ref).0
     }
 
-    /// The backward-Euler root on [0, u_max], from the committed state; never commits.
-    fn solve(&mut self, target: f64) -> f64 {
+    /// [`Self::step`], and the Newton iterations its solve took.
+    #[inline]
+    fn advance(&mut self, x_ref: f64) -> (f64, usize) {
+        let target = x_ref / self.dc_gain;
+        let (u, iterations) = self.solve(target);
+        self.u = u;
+        self.h = self.model.update(u);
+        (u, iterations)
+    }
+
+    /// The backward-Euler root on [0, u_max], from the committed state, and the
+    /// iterations it took; never commits.
+    fn solve(&self, target: f64) -> (f64, usize) {
         let uk = self.u;
         let c = self.k_ts;
         let model = &self.model;
@@ -113,14 +114,14 @@ impl Feedforward {
         let (mut lo, mut hi) = (0.0, self.u_max);
         let (mut lo_known, mut hi_known) = (false, false);
         let mut u = uk.clamp(lo, hi);
-        self.iterations = 0;
         // Try the present point first with the slope toward the target.
         let mut up = target > self.h;
+        let mut iterations = 0;
         for _ in 0..MAX_ITERATIONS {
-            self.iterations += 1;
+            iterations += 1;
             let (r, slope) = residual(u, up);
             if r.abs() <= RESIDUAL_TOLERANCE {
-                return u;
+                return (u, iterations);
             }
             let root_above = r < 0.0;
             if root_above {
@@ -150,7 +151,7 @@ impl Feedforward {
             };
         }
         // At a bound the residual keeps its sign: the integrator saturates there.
-        u.clamp(0.0, self.u_max)
+        (u.clamp(0.0, self.u_max), iterations)
     }
 }
 
@@ -241,8 +242,8 @@ mod tests {
         (0..20_000)
             .map(|k| {
                 let t = k as f64 * TS;
-                ff.step(2e-4 + 1.5e-4 * (2.0 * std::f64::consts::PI * 5.0 * t).sin());
-                ff.last_iterations()
+                ff.advance(2e-4 + 1.5e-4 * (2.0 * std::f64::consts::PI * 5.0 * t).sin())
+                    .1
             })
             .max()
             .unwrap()

@@ -20,8 +20,8 @@ use nix::sys::termios::{cfmakeraw, tcgetattr, tcsetattr, SetArg};
 use super::serial::framing::{encode_frame, Decoder, Event, MAX_FRAME, MAX_PAYLOAD};
 use super::serial::protocol::{status, DeviceMsg, HostMsg, PROTOCOL_VERSION};
 use crate::config::{Config, SerialConfig};
-use crate::model::rng::Rng;
 use crate::model::MockRig;
+use crate::rng::Rng;
 
 /// A fault window in device time (samples since the emulator started / rate), s.
 #[derive(Debug, Clone, Copy, PartialEq)]

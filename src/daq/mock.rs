@@ -16,10 +16,6 @@ impl MockDaq {
             counters: DaqCounters::default(),
         }
     }
-
-    pub fn rig(&self) -> &MockRig {
-        &self.rig
-    }
 }
 
 impl Daq for MockDaq {

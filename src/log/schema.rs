@@ -391,7 +391,7 @@ pub fn parse_event(v: &Value) -> Option<LoopEvent> {
 mod tests {
     use super::*;
     use crate::control::{Mode, Reference};
-    use crate::model::rng::Rng;
+    use crate::rng::Rng;
 
     fn sample(i: u64) -> Sample {
         Sample {

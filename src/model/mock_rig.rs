@@ -6,8 +6,8 @@
 
 use super::kp::{KpHysteresis, KpOperator};
 use super::plant::{Plant, PlantModel};
-use super::rng::Rng;
 use crate::config::{MockConfig, ModelConfig};
+use crate::rng::Rng;
 
 /// A reading the rig could not deliver (the `dropout_rate` fault).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -24,7 +24,6 @@ pub struct MockRig {
     ts: f64,
     seq: u64,
     stuck_value: Option<f64>,
-    last_current: f64,
 }
 
 impl MockRig {
@@ -40,7 +39,6 @@ impl MockRig {
             ts,
             seq: 0,
             stuck_value: None,
-            last_current: 0.0,
         }
     }
 
@@ -57,10 +55,6 @@ impl MockRig {
     /// The rig's own hysteresis (for tests and figures).
     pub fn hysteresis(&self) -> &KpHysteresis {
         &self.hysteresis
-    }
-
-    pub fn last_current(&self) -> f64 {
-        self.last_current
     }
 
     fn within(&self, at: f64, dur: f64) -> bool {
@@ -88,7 +82,6 @@ impl MockRig {
 
     /// Hold `current` (A) for one period and advance to the next sample.
     pub fn apply(&mut self, current: f64) {
-        self.last_current = current;
         let h = self.hysteresis.update(current);
         self.plant.advance(h);
         self.seq += 1;

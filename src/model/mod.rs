@@ -4,7 +4,6 @@ pub mod kp;
 pub mod lti;
 pub mod mock_rig;
 pub mod plant;
-pub mod rng;
 
 pub use kp::{KpHysteresis, KpOperator};
 pub use mock_rig::MockRig;

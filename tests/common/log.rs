@@ -5,7 +5,7 @@
 use msmd::config::Config;
 use msmd::control::{flags, Command, Controller, Mode, Reference};
 use msmd::model::mock_rig::MockRig;
-use msmd::model::rng::Rng;
+use msmd::rng::Rng;
 use msmd::sample::Sample;
 
 /// Wall clock of sample 0 in the generated runs, ns.

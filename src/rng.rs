@@ -1,5 +1,7 @@
 //! A small seeded generator (xoshiro256++ seeded by SplitMix64) with Gaussian draws:
-//! bit-identical across platforms and releases, allocation-free.
+//! bit-identical across platforms and releases, allocation-free. The mock rig's
+//! sensor noise and faults (docs/control.md §5), the emulator's link faults, the
+//! identification's excitation and the tests' fuzzing draw from it.
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rng {
