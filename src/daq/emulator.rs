@@ -14,7 +14,6 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use nix::sys::termios::{cfmakeraw, tcgetattr, tcsetattr, SetArg};
 
 use super::serial::framing::{encode_frame, Decoder, Event, MAX_FRAME, MAX_PAYLOAD};
@@ -119,6 +118,41 @@ pub struct EmulatorStats {
     pub starts: u64,
 }
 
+/// Why the emulator could not start or go on.
+#[derive(Debug, thiserror::Error)]
+pub enum EmulatorError {
+    #[error("emulator: adc_bits must be 1..=32 and dac_bits 1..=16, got {adc} and {dac}")]
+    Bits { adc: u8, dac: u8 },
+    #[error("emulator: fault {name} is a probability in [0, 1], got {p}")]
+    Probability { name: &'static str, p: f64 },
+    #[error(
+        "emulator: watchdog_s and lockstep_wait_s must be positive, got {watchdog_s} and \
+         {lockstep_wait_s:?}"
+    )]
+    Timing {
+        watchdog_s: f64,
+        lockstep_wait_s: Option<f64>,
+    },
+    #[error("emulator: fault {name} needs at_s ≥ 0 and for_s > 0, got {at_s} and {for_s}")]
+    Window {
+        name: &'static str,
+        at_s: f64,
+        for_s: f64,
+    },
+    #[error("{what}: {errno}")]
+    Pty {
+        what: &'static str,
+        errno: nix::errno::Errno,
+    },
+    #[error("cannot create the link {}: {error}", path.display())]
+    Link {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+    #[error("the emulator thread panicked")]
+    Panicked,
+}
+
 struct Pty {
     master: OwnedFd,
     /// Held open so the master never sees a hang-up between host sessions.
@@ -126,12 +160,13 @@ struct Pty {
     path: PathBuf,
 }
 
-fn open_pty(link: Option<&Path>) -> anyhow::Result<Pty> {
-    let r = nix::pty::openpty(None, None).context("cannot open a pseudo-terminal")?;
-    let mut t = tcgetattr(r.slave.as_fd()).context("tcgetattr on the pty")?;
+fn open_pty(link: Option<&Path>) -> Result<Pty, EmulatorError> {
+    let pty = |what| move |errno| EmulatorError::Pty { what, errno };
+    let r = nix::pty::openpty(None, None).map_err(pty("cannot open a pseudo-terminal"))?;
+    let mut t = tcgetattr(r.slave.as_fd()).map_err(pty("tcgetattr on the pty"))?;
     cfmakeraw(&mut t);
-    tcsetattr(r.slave.as_fd(), SetArg::TCSANOW, &t).context("raw mode on the pty")?;
-    let path = nix::unistd::ttyname(r.slave.as_fd()).context("ttyname of the pty")?;
+    tcsetattr(r.slave.as_fd(), SetArg::TCSANOW, &t).map_err(pty("raw mode on the pty"))?;
+    let path = nix::unistd::ttyname(r.slave.as_fd()).map_err(pty("ttyname of the pty"))?;
     // SAFETY: fcntl on an open descriptor.
     unsafe {
         let fd = r.master.as_raw_fd();
@@ -141,10 +176,14 @@ fn open_pty(link: Option<&Path>) -> anyhow::Result<Pty> {
     if let Some(link) = link {
         let tmp = link.with_extension("msmd-link-tmp");
         let _ = std::fs::remove_file(&tmp);
-        std::os::unix::fs::symlink(&path, &tmp)
-            .with_context(|| format!("cannot create the link {}", tmp.display()))?;
-        std::fs::rename(&tmp, link)
-            .with_context(|| format!("cannot create the link {}", link.display()))?;
+        std::os::unix::fs::symlink(&path, &tmp).map_err(|error| EmulatorError::Link {
+            path: tmp.clone(),
+            error,
+        })?;
+        std::fs::rename(&tmp, link).map_err(|error| EmulatorError::Link {
+            path: link.to_path_buf(),
+            error,
+        })?;
     }
     Ok(Pty {
         master: r.master,
@@ -180,13 +219,12 @@ pub struct Emulator {
 
 impl Emulator {
     /// Open the pty (and the link) and build the rig from `[model]`, `[daq.mock]`.
-    pub fn new(cfg: &Config, opts: Options) -> anyhow::Result<Self> {
+    pub fn new(cfg: &Config, opts: Options) -> Result<Self, EmulatorError> {
         if !(1..=32).contains(&opts.adc_bits) || !(1..=16).contains(&opts.dac_bits) {
-            anyhow::bail!(
-                "emulator: adc_bits must be 1..=32 and dac_bits 1..=16, got {} and {}",
-                opts.adc_bits,
-                opts.dac_bits
-            );
+            return Err(EmulatorError::Bits {
+                adc: opts.adc_bits,
+                dac: opts.dac_bits,
+            });
         }
         for (name, p) in [
             ("corrupt", opts.faults.corrupt),
@@ -194,16 +232,15 @@ impl Emulator {
             ("late", opts.faults.late),
         ] {
             if !(0.0..=1.0).contains(&p) {
-                anyhow::bail!("emulator: fault {name} is a probability in [0, 1], got {p}");
+                return Err(EmulatorError::Probability { name, p });
             }
         }
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !positive(opts.watchdog_s) || !opts.lockstep_wait_s.is_none_or(positive) {
-            anyhow::bail!(
-                "emulator: watchdog_s and lockstep_wait_s must be positive, got {} and {:?}",
-                opts.watchdog_s,
-                opts.lockstep_wait_s
-            );
+            return Err(EmulatorError::Timing {
+                watchdog_s: opts.watchdog_s,
+                lockstep_wait_s: opts.lockstep_wait_s,
+            });
         }
         for (name, w) in [
             ("stall", opts.faults.stall),
@@ -211,11 +248,11 @@ impl Emulator {
         ] {
             if let Some(w) = w {
                 if !(w.at_s.is_finite() && w.at_s >= 0.0 && positive(w.for_s)) {
-                    anyhow::bail!(
-                        "emulator: fault {name} needs at_s ≥ 0 and for_s > 0, got {} and {}",
-                        w.at_s,
-                        w.for_s
-                    );
+                    return Err(EmulatorError::Window {
+                        name,
+                        at_s: w.at_s,
+                        for_s: w.for_s,
+                    });
                 }
             }
         }
@@ -312,11 +349,11 @@ impl Emulator {
     }
 
     /// Serve the host until `stop` is set.
-    pub fn run(&mut self, stop: &AtomicBool) -> anyhow::Result<EmulatorStats> {
+    pub fn run(&mut self, stop: &AtomicBool) -> Result<EmulatorStats, EmulatorError> {
         while !stop.load(Ordering::Relaxed) {
             if !self.streaming {
                 self.release_exclusive();
-                self.pump(Instant::now() + Duration::from_millis(20))?;
+                self.pump(Instant::now() + Duration::from_millis(20));
                 continue;
             }
             if self.opts.lockstep {
@@ -326,7 +363,7 @@ impl Emulator {
                     // period later, as the device on its timer would.
                     let next = Instant::now() + self.period;
                     while Instant::now() < next && !stop.load(Ordering::Relaxed) {
-                        self.pump(next)?;
+                        self.pump(next);
                     }
                     continue;
                 }
@@ -336,7 +373,7 @@ impl Emulator {
                     && Instant::now() < deadline
                     && !stop.load(Ordering::Relaxed)
                 {
-                    self.pump(deadline)?;
+                    self.pump(deadline);
                 }
             } else {
                 self.tick(stop)?;
@@ -347,7 +384,7 @@ impl Emulator {
                     self.next_tick = now;
                 }
                 while Instant::now() < self.next_tick && !stop.load(Ordering::Relaxed) {
-                    self.pump(self.next_tick)?;
+                    self.pump(self.next_tick);
                 }
             }
         }
@@ -368,7 +405,7 @@ impl Emulator {
 
     /// Take sample `seq`, send it, hold the DAC for one period. Returns whether the
     /// host can answer it (sent intact).
-    fn tick(&mut self, stop: &AtomicBool) -> anyhow::Result<bool> {
+    fn tick(&mut self, stop: &AtomicBool) -> Result<bool, EmulatorError> {
         let f = self.opts.faults.clone();
         if let Some(w) = f.disconnect {
             if !self.disconnect_done && self.time() >= w.at_s {
@@ -385,7 +422,7 @@ impl Emulator {
                     self.stats.stalls += 1;
                     let until = Instant::now() + Duration::from_secs_f64(w.for_s);
                     while Instant::now() < until && !stop.load(Ordering::Relaxed) {
-                        self.pump(until)?;
+                        self.pump(until);
                     }
                 }
             } else if self.in_window(f.stall) {
@@ -471,7 +508,7 @@ impl Emulator {
         Ok(intact)
     }
 
-    fn disconnect(&mut self, for_s: f64, stop: &AtomicBool) -> anyhow::Result<()> {
+    fn disconnect(&mut self, for_s: f64, stop: &AtomicBool) -> Result<(), EmulatorError> {
         self.pty = None;
         self.streaming = false;
         self.dac = 0;
@@ -527,10 +564,10 @@ impl Emulator {
     }
 
     /// Wait for host bytes until `deadline` (one poll) and act on complete frames.
-    fn pump(&mut self, deadline: Instant) -> anyhow::Result<()> {
+    fn pump(&mut self, deadline: Instant) {
         let Some(pty) = &self.pty else {
             std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
-            return Ok(());
+            return;
         };
         let fd = pty.master.as_raw_fd();
         let wait = deadline.saturating_duration_since(Instant::now());
@@ -546,17 +583,17 @@ impl Emulator {
         // SAFETY: one valid pollfd and timespec.
         let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
         if r <= 0 {
-            return Ok(());
+            return;
         }
         if pfd.revents & libc::POLLIN == 0 {
             std::thread::sleep(wait.min(Duration::from_millis(1)));
-            return Ok(());
+            return;
         }
         let mut buf = [0u8; 1024];
         // SAFETY: buf is valid for its length.
         let n = unsafe { libc::read(fd, buf.as_mut_ptr() as *mut libc::c_void, buf.len()) };
         if n <= 0 {
-            return Ok(());
+            return;
         }
         for &b in &buf[..n as usize] {
             match self.decoder.push(b) {
@@ -568,7 +605,6 @@ impl Emulator {
                 Event::Pending => {}
             }
         }
-        Ok(())
     }
 
     fn handle(&mut self) {
@@ -622,7 +658,7 @@ impl Emulator {
 /// An emulator running in its own thread; stopped on [`EmulatorHandle::stop`] or drop.
 pub struct EmulatorHandle {
     stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<anyhow::Result<Emulator>>>,
+    thread: Option<JoinHandle<Result<Emulator, EmulatorError>>>,
     path: PathBuf,
 }
 
@@ -633,11 +669,11 @@ impl EmulatorHandle {
     }
 
     /// Stop the thread and return the emulator (its [`Emulator::stats`], rig, truth).
-    pub fn stop(mut self) -> anyhow::Result<Emulator> {
+    pub fn stop(mut self) -> Result<Emulator, EmulatorError> {
         self.stop.store(true, Ordering::Relaxed);
         match self.thread.take().expect("joined once").join() {
             Ok(r) => r,
-            Err(_) => anyhow::bail!("the emulator thread panicked"),
+            Err(_) => Err(EmulatorError::Panicked),
         }
     }
 }

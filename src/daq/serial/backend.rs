@@ -56,6 +56,49 @@ pub struct DeviceInfo {
     pub dac_bits: u8,
 }
 
+/// Why the device could not be opened or refused the handshake (docs/daq.md, serial
+/// protocol 1: HELLO, HELLO_ACK, START).
+#[derive(Debug, thiserror::Error)]
+pub enum SerialError {
+    #[error("cannot open serial port {path}: {error}")]
+    Open {
+        path: String,
+        error: serialport::Error,
+    },
+    #[error("serial: {0}")]
+    Claim(DaqError),
+    #[error("serial port {path}: sending {msg} failed: {fault}")]
+    Send {
+        path: String,
+        msg: &'static str,
+        fault: DaqFault,
+    },
+    #[error("serial device at {path} did not answer HELLO within {ms} ms")]
+    NoAnswer { path: String, ms: u128 },
+    #[error("serial device at {path}: {fault} during HELLO")]
+    Hello { path: String, fault: DaqFault },
+    #[error(
+        "serial device `{}` at {path} speaks protocol {}, msmd speaks protocol {PROTOCOL_VERSION}",
+        .device.name, .device.protocol
+    )]
+    Protocol { path: String, device: DeviceInfo },
+    #[error(
+        "serial device `{}` at {path} samples at {} Hz but loop.rate_hz is {loop_hz} Hz; \
+         set loop.rate_hz to the device's rate",
+        .device.name, .device.rate_hz
+    )]
+    Rate {
+        path: String,
+        device: DeviceInfo,
+        loop_hz: f64,
+    },
+    #[error(
+        "serial device `{}` at {path} announces a {}-bit DAC; protocol 1 carries 1 to 16 bits",
+        .device.name, .device.dac_bits
+    )]
+    DacBits { path: String, device: DeviceInfo },
+}
+
 /// docs/daq.md, Serial protocol host side. Build with [`SerialDaq::new`], then [`Daq::start`].
 pub struct SerialDaq {
     cfg: SerialConfig,
@@ -77,7 +120,6 @@ pub struct SerialDaq {
     device: Option<DeviceInfo>,
     counters: DaqCounters,
     next_reconnect: Instant,
-    last_error: Option<String>,
 }
 
 impl SerialDaq {
@@ -102,18 +144,12 @@ impl SerialDaq {
             device: None,
             counters: DaqCounters::default(),
             next_reconnect: Instant::now(),
-            last_error: None,
         }
     }
 
     /// What the device announced at the last successful handshake.
     pub fn device(&self) -> Option<&DeviceInfo> {
         self.device.as_ref()
-    }
-
-    /// Why the last reconnection attempt failed, if it did.
-    pub fn last_error(&self) -> Option<&str> {
-        self.last_error.as_deref()
     }
 
     /// Whether the port is open (false while the device is gone).
@@ -149,13 +185,16 @@ impl SerialDaq {
 
     /// Open the port, HELLO, check the HELLO_ACK, START. Allocates (start-up and
     /// reconnection only).
-    fn connect(&mut self, budget: Duration) -> Result<(), String> {
+    fn connect(&mut self, budget: Duration) -> Result<(), SerialError> {
         let path = self.path();
         let port = serialport::new(path.as_str(), self.cfg.baud)
             .timeout(self.timeout)
             .open_native()
-            .map_err(|e| format!("cannot open serial port {path}: {e}"))?;
-        claim::claim_fd(&port, &self.cfg.port).map_err(|e| format!("serial: {e}"))?;
+            .map_err(|error| SerialError::Open {
+                path: path.clone(),
+                error,
+            })?;
+        claim::claim_fd(&port, &self.cfg.port).map_err(SerialError::Claim)?;
         let _ = port.clear(ClearBuffer::All);
         self.fd = port.as_raw_fd();
         self.port = Some(port);
@@ -169,20 +208,25 @@ impl SerialDaq {
         result
     }
 
-    fn handshake(&mut self, budget: Duration, path: &str) -> Result<(), String> {
+    fn handshake(&mut self, budget: Duration, path: &str) -> Result<(), SerialError> {
         let deadline = Instant::now() + budget;
+        let path = path.to_string();
         self.send(HostMsg::Hello)
-            .map_err(|f| format!("serial port {path}: sending HELLO failed: {f}"))?;
+            .map_err(|fault| SerialError::Send {
+                path: path.clone(),
+                msg: "HELLO",
+                fault,
+            })?;
         let info = loop {
             match self.next_frame(deadline) {
                 Ok(()) => {}
                 Err(DaqFault::Timeout) => {
-                    return Err(format!(
-                        "serial device at {path} did not answer HELLO within {} ms",
-                        budget.as_millis()
-                    ))
+                    return Err(SerialError::NoAnswer {
+                        path,
+                        ms: budget.as_millis(),
+                    })
                 }
-                Err(f) => return Err(format!("serial device at {path}: {f} during HELLO")),
+                Err(fault) => return Err(SerialError::Hello { path, fault }),
             }
             if let Ok(DeviceMsg::HelloAck {
                 protocol,
@@ -202,28 +246,26 @@ impl SerialDaq {
             }
         };
         if info.protocol != PROTOCOL_VERSION {
-            return Err(format!(
-                "serial device `{}` at {path} speaks protocol {}, msmd speaks protocol {PROTOCOL_VERSION}",
-                info.name, info.protocol
-            ));
+            return Err(SerialError::Protocol { path, device: info });
         }
         if info.rate_hz as f64 != self.rate_hz {
-            return Err(format!(
-                "serial device `{}` at {path} samples at {} Hz but loop.rate_hz is {} Hz; \
-                 set loop.rate_hz to the device's rate",
-                info.name, info.rate_hz, self.rate_hz
-            ));
+            return Err(SerialError::Rate {
+                path,
+                device: info,
+                loop_hz: self.rate_hz,
+            });
         }
         if !(1..=16).contains(&info.dac_bits) {
-            return Err(format!(
-                "serial device `{}` at {path} announces a {}-bit DAC; protocol 1 carries 1 to 16 bits",
-                info.name, info.dac_bits
-            ));
+            return Err(SerialError::DacBits { path, device: info });
         }
         self.dac_max = ((1u32 << info.dac_bits) - 1) as f64;
         self.device = Some(info);
         self.send(HostMsg::Start)
-            .map_err(|f| format!("serial port {path}: sending START failed: {f}"))?;
+            .map_err(|fault| SerialError::Send {
+                path,
+                msg: "START",
+                fault,
+            })?;
         self.pending = None;
         self.last_seq = None;
         self.link.reset();
@@ -402,13 +444,10 @@ impl SerialDaq {
         let deadline = start + self.timeout;
         if start >= self.next_reconnect {
             self.next_reconnect = start + RECONNECT_INTERVAL;
-            match self.connect(self.timeout) {
-                Ok(()) => {
-                    self.counters.reconnects += 1;
-                    self.last_error = None;
-                    return self.next_sample(deadline);
-                }
-                Err(e) => self.last_error = Some(e),
+            // Still gone: the next attempt after RECONNECT_INTERVAL.
+            if self.connect(self.timeout).is_ok() {
+                self.counters.reconnects += 1;
+                return self.next_sample(deadline);
             }
         }
         let now = Instant::now();
@@ -513,7 +552,7 @@ impl Daq for SerialDaq {
 
     fn start(&mut self) -> Result<(), DaqError> {
         self.connect(HANDSHAKE_TIMEOUT.max(self.timeout))
-            .map_err(DaqError)
+            .map_err(|e| DaqError(e.to_string()))
     }
 
     fn read(&mut self) -> Result<f64, DaqFault> {

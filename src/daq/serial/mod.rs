@@ -5,4 +5,4 @@ pub mod framing;
 pub mod link;
 pub mod protocol;
 
-pub use backend::{zero_output, DeviceInfo, SerialDaq};
+pub use backend::{zero_output, DeviceInfo, SerialDaq, SerialError};
