@@ -4,7 +4,8 @@
 //!
 //! A port is a pair: the loop's end ([`LoopEnds`], owned by the control thread,
 //! wait-free) and the outside end ([`LoopPorts`]). A new port is one field in each
-//! struct and one line in [`ports`]; a caller that has no use for it leaves it alone.
+//! struct and one line where both are made; a caller that has no use for it leaves
+//! it alone.
 
 use super::control_loop::ControlLoop;
 use super::shared::LoopShared;
@@ -46,7 +47,7 @@ impl PortSizes {
 }
 
 /// The loop's ends of its ports.
-pub struct LoopEnds {
+pub(super) struct LoopEnds {
     pub(super) commands: rtrb::Consumer<Command>,
     pub(super) samples: rtrb::Producer<Sample>,
     pub(super) events: rtrb::Producer<LoopEvent>,
@@ -68,7 +69,7 @@ pub struct LoopPorts {
 }
 
 /// Both ends of every port, `shared` naming the loop's backend and start mode.
-pub fn ports(sizes: PortSizes, shared: Arc<LoopShared>) -> (LoopEnds, LoopPorts) {
+fn ports(sizes: PortSizes, shared: Arc<LoopShared>) -> (LoopEnds, LoopPorts) {
     let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(sizes.commands);
     let (sample_tx, sample_rx) = rtrb::RingBuffer::new(sizes.samples);
     let (event_tx, event_rx) = rtrb::RingBuffer::new(sizes.events);
