@@ -43,7 +43,7 @@ fn running_sine() -> Harness {
     h
 }
 
-/// The loop's cycle-time p99 in the stand-in (a debug build sharing the CPU with
+/// The loop's cycle-time p99 in the test harness (a debug build sharing the CPU with
 /// the other tests) is no steady figure over 1 s windows; this scenario checks the
 /// sampling and the other verdicts, so the p99 bound is loose here.
 const LOOSE_P99: &[&str] = &["--p99-growth", "1000"];

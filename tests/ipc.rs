@@ -1,5 +1,5 @@
-//! The control socket of docs/protocol.md against the real server with a stand-in control
-//! thread (tests/common/ipc.rs).
+//! The control socket of docs/protocol.md against the real server around the real
+//! control loop on the mock rig (tests/common/ipc.rs).
 
 mod common;
 

@@ -325,8 +325,8 @@ impl Harness {
         Conn::open(&self.path)
     }
 
-    /// The lowest loop rate a test accepts: 95 % of nominal when the stand-in loop
-    /// runs SCHED_FIFO like the daemon's, 70 % when it had to share the CPU at normal
+    /// The lowest loop rate a test accepts: 95 % of nominal when the loop runs
+    /// SCHED_FIFO like the daemon's, 70 % when it had to share the CPU at normal
     /// priority with everything else on the machine.
     pub fn min_rate(&self) -> f64 {
         let share = if self.fifo { 0.95 } else { 0.7 };
