@@ -225,6 +225,10 @@ fn the_safe_state_resets_the_reference() {
     h.daq_faults_until_safe();
     let s = c.status();
     assert_eq!(s["mode"], "off");
+    // The backend counts the run of timeouts its fault rule took.
+    let rule = msmd::daq::Daq::safe_after_faults(&msmd::daq::mock::MockDaq::new(&h.config));
+    let timeouts = s["daq"]["faults"]["timeouts"].as_u64().unwrap();
+    assert!(timeouts >= u64::from(rule), "{rule} in a row: {s}");
     assert_eq!(s["reference"], "off");
     assert_eq!(s["safe_state"], true);
     assert_eq!(

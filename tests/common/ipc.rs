@@ -81,6 +81,8 @@ struct Gate {
     inner: MockDaq,
     control: Arc<LoopControl>,
     faults_left: u32,
+    /// Timeouts given so far (counted as the backend's own, as a real one does).
+    timeouts: u64,
 }
 
 impl Daq for Gate {
@@ -107,6 +109,7 @@ impl Daq for Gate {
         let x = self.inner.read();
         if self.faults_left > 0 {
             self.faults_left -= 1;
+            self.timeouts += 1;
             return Err(DaqFault::Timeout);
         }
         x
@@ -121,7 +124,10 @@ impl Daq for Gate {
         self.inner.stop()
     }
     fn counters(&self) -> DaqCounters {
-        self.inner.counters()
+        let mut c = self.inner.counters();
+        c.faults += self.timeouts;
+        c.timeouts += self.timeouts;
+        c
     }
 }
 
@@ -176,6 +182,7 @@ impl Harness {
             inner: MockDaq::new(&config),
             control: control.clone(),
             faults_left: 0,
+            timeouts: 0,
         };
         let sizes = PortSizes {
             commands: opts.queue,
