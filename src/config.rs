@@ -276,6 +276,13 @@ pub struct MockConfig {
     pub burst_for_s: f64,
     /// Noise standard deviation during the burst, m.
     pub burst_noise_m: f64,
+    /// Warm-up (docs/control.md §5): the drift below runs linearly from 0 to its full
+    /// size over this time, s, then holds; 0 = no warm-up.
+    pub warmup_s: f64,
+    /// Relative drop of the rig's gain at the end of the warm-up (0.1 = −10 %).
+    pub warmup_gain_drop: f64,
+    /// Shift of every switching threshold α, β of the rig at the end of the warm-up, A.
+    pub warmup_threshold_shift_a: f64,
 }
 
 impl Default for MockConfig {
@@ -292,6 +299,9 @@ impl Default for MockConfig {
             burst_at_s: -1.0,
             burst_for_s: 0.0,
             burst_noise_m: 80e-6,
+            warmup_s: 0.0,
+            warmup_gain_drop: 0.0,
+            warmup_threshold_shift_a: 0.0,
         }
     }
 }
@@ -635,6 +645,35 @@ impl Config {
         finite("daq.mock.burst_at_s", k.burst_at_s)?;
         finite_nonneg("daq.mock.burst_for_s", k.burst_for_s)?;
         finite_nonneg("daq.mock.burst_noise_m", k.burst_noise_m)?;
+        finite_nonneg("daq.mock.warmup_s", k.warmup_s)?;
+        finite_nonneg("daq.mock.warmup_gain_drop", k.warmup_gain_drop)?;
+        if k.warmup_gain_drop >= 1.0 {
+            return Err(invalid(
+                "daq.mock.warmup_gain_drop",
+                format!(
+                    "{} must be below 1 (a drop of 1 leaves the rig without gain)",
+                    k.warmup_gain_drop
+                ),
+            ));
+        }
+        finite("daq.mock.warmup_threshold_shift_a", k.warmup_threshold_shift_a)?;
+        if k.warmup_threshold_shift_a.abs() > CURRENT_LIMIT_A {
+            return Err(invalid(
+                "daq.mock.warmup_threshold_shift_a",
+                format!(
+                    "{} A moves the thresholds by more than the amplifier's range of \
+                     {CURRENT_LIMIT_A} A",
+                    k.warmup_threshold_shift_a
+                ),
+            ));
+        }
+        if k.warmup_s == 0.0 && (k.warmup_gain_drop != 0.0 || k.warmup_threshold_shift_a != 0.0) {
+            return Err(invalid(
+                "daq.mock.warmup_s",
+                "is 0 (no warm-up) but daq.mock.warmup_gain_drop or \
+                 daq.mock.warmup_threshold_shift_a is set: give the warm-up's duration",
+            ));
+        }
         let i = &self.daq.iio;
         nonzero_finite("daq.iio.sensor_m_per_mv", i.sensor_m_per_mv)?;
         finite("daq.iio.sensor_offset_m", i.sensor_offset_m)?;
@@ -997,5 +1036,26 @@ mod tests {
             .is_some());
         let e = err("[bogus]\nx = 1\n");
         assert!(e.contains("bogus"), "{e}");
+    }
+
+    #[test]
+    fn mock_warmup_keys_are_checked_by_name() {
+        let ok = "[daq.mock]\nwarmup_s = 60.0\nwarmup_gain_drop = 0.1\nwarmup_threshold_shift_a = -0.2\n";
+        let c = Config::from_toml(ok).unwrap();
+        assert_eq!(c.daq.mock.warmup_s, 60.0);
+        assert_eq!(c.daq.mock.warmup_threshold_shift_a, -0.2);
+        for (text, key) in [
+            ("warmup_s = -1.0", "daq.mock.warmup_s"),
+            ("warmup_s = 10.0\nwarmup_gain_drop = 1.0", "daq.mock.warmup_gain_drop"),
+            ("warmup_s = 10.0\nwarmup_gain_drop = -0.1", "daq.mock.warmup_gain_drop"),
+            (
+                "warmup_s = 10.0\nwarmup_threshold_shift_a = 6.0",
+                "daq.mock.warmup_threshold_shift_a",
+            ),
+            ("warmup_gain_drop = 0.1", "daq.mock.warmup_s"),
+        ] {
+            let e = err(&format!("[daq.mock]\n{text}\n"));
+            assert!(e.contains(key), "{text}: {e}");
+        }
     }
 }

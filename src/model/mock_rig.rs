@@ -2,7 +2,8 @@
 //!
 //! Deliberately not the controller's model: a denser KP (tens of operators spread
 //! around the model's table, steeper and shallower flanks), a gain error, seeded
-//! white sensor noise and optional faults. Deterministic for a given seed.
+//! white sensor noise, optional faults and an optional warm-up (a gain that drifts and
+//! switching thresholds that move). Deterministic for a given seed.
 
 use super::kp::{KpHysteresis, KpOperator};
 use super::plant::{Plant, PlantModel};
@@ -49,12 +50,41 @@ impl MockRig {
         self.seq as f64 * self.ts
     }
 
-    /// The true displacement at the present sample, m (no noise).
-    pub fn true_position(&self) -> f64 {
-        self.gain * self.plant.output()
+    /// How far the warm-up has come at the present sample: 0 at start, rising linearly
+    /// to 1 at `warmup_s`, then 1; always 0 without a warm-up (docs/control.md §5).
+    pub fn warmth(&self) -> f64 {
+        if self.cfg.warmup_s > 0.0 {
+            (self.time() / self.cfg.warmup_s).min(1.0)
+        } else {
+            0.0
+        }
     }
 
-    /// The rig's own hysteresis (for tests and figures).
+    /// The rig's gain at the present sample: (1 + gain_error)·(1 − warmup_gain_drop·warmth).
+    pub fn gain(&self) -> f64 {
+        if self.cfg.warmup_s > 0.0 {
+            self.gain * (1.0 - self.cfg.warmup_gain_drop * self.warmth())
+        } else {
+            self.gain
+        }
+    }
+
+    /// How far every switching threshold has moved at the present sample, A.
+    pub fn threshold_shift(&self) -> f64 {
+        if self.cfg.warmup_s > 0.0 {
+            self.cfg.warmup_threshold_shift_a * self.warmth()
+        } else {
+            0.0
+        }
+    }
+
+    /// The true displacement at the present sample, m (no noise).
+    pub fn true_position(&self) -> f64 {
+        self.gain() * self.plant.output()
+    }
+
+    /// The rig's own hysteresis at its cold thresholds (for tests and figures); during a
+    /// warm-up it sees the current minus [`Self::threshold_shift`].
     pub fn hysteresis(&self) -> &KpHysteresis {
         &self.hysteresis
     }
@@ -89,7 +119,13 @@ impl MockRig {
     /// Hold `current` (A) for one period and advance to the next sample.
     pub fn apply(&mut self, current: f64) {
         self.last_current = current;
-        let h = self.hysteresis.update(current);
+        // Moving every threshold α, β by s is the same as moving the input by −s
+        // (docs/control.md §5), which keeps the operators and their memory as they are.
+        let h = if self.cfg.warmup_s > 0.0 {
+            self.hysteresis.update(current - self.threshold_shift())
+        } else {
+            self.hysteresis.update(current)
+        };
         self.plant.advance(h);
         self.seq += 1;
     }
@@ -176,6 +212,69 @@ mod tests {
         let h = rig.hysteresis().output();
         let expect = 1.06 * m.plant_b0 / m.plant_a0 * h;
         assert!((rig.read().unwrap() - expect).abs() < 1e-12);
+    }
+
+    #[test]
+    fn warmup_drops_the_gain_and_moves_the_thresholds_then_holds() {
+        let m = ModelConfig::default();
+        let k = MockConfig {
+            noise_m: 0.0,
+            warmup_s: 1.0,
+            warmup_gain_drop: 0.1,
+            warmup_threshold_shift_a: 0.3,
+            ..Default::default()
+        };
+        let mut rig = MockRig::new(&m, &k, 1000.0);
+        assert_eq!(rig.warmth(), 0.0);
+        assert!((rig.gain() - 1.06).abs() < 1e-15);
+        for _ in 0..500 {
+            rig.apply(2.0);
+        }
+        assert!((rig.warmth() - 0.5).abs() < 1e-12);
+        assert!((rig.gain() - 1.06 * 0.95).abs() < 1e-12);
+        assert!((rig.threshold_shift() - 0.15).abs() < 1e-12);
+        for _ in 0..1500 {
+            rig.apply(2.0);
+        }
+        assert_eq!(rig.warmth(), 1.0);
+        assert!((rig.gain() - 1.06 * 0.9).abs() < 1e-12);
+        // The warm rig is the cold one driven by the current minus the shift, its
+        // position scaled by the gain ratio: replay the shifted inputs on a cold rig.
+        let mut cold = MockRig::new(
+            &m,
+            &MockConfig {
+                noise_m: 0.0,
+                ..Default::default()
+            },
+            1000.0,
+        );
+        for i in 0..2000 {
+            cold.apply(2.0 - 0.3 * (i as f64 / 1000.0).min(1.0));
+        }
+        let ratio = rig.read().unwrap() / cold.read().unwrap();
+        assert!((ratio - 0.9).abs() < 1e-9, "{ratio}");
+    }
+
+    #[test]
+    fn without_warmup_the_readings_are_those_of_the_default_rig() {
+        // Zero drop and shift over a nonzero time change nothing, bit for bit.
+        let m = ModelConfig::default();
+        let run = |k: MockConfig| {
+            let mut rig = MockRig::new(&m, &k, 2000.0);
+            (0..3000)
+                .map(|i| {
+                    let y = rig.read().unwrap();
+                    rig.apply(2.5 + 2.0 * (i as f64 * 0.003).sin());
+                    y.to_bits()
+                })
+                .collect::<Vec<_>>()
+        };
+        let plain = run(MockConfig::default());
+        let zero = run(MockConfig {
+            warmup_s: 5.0,
+            ..Default::default()
+        });
+        assert_eq!(plain, zero);
     }
 
     #[test]
