@@ -227,6 +227,13 @@ impl QuasiStatic {
         ne
     }
 
+    /// The NNLS problem for operators `ops` with unknown weights γ ≥ 0 on these rows
+    /// (the rows' positions against each operator's output times κ), for fits that add
+    /// their own penalty rows (the commissioning candidates, docs/control.md §8).
+    pub fn normal_equations_for(&self, ops: &[KpOperator]) -> NormalEquations {
+        self.normal_equations(ops)
+    }
+
     /// Model positions at the rows for a complete KP model (its own γ), m.
     fn predict(&self, h: &KpHysteresis) -> Vec<f64> {
         let mut h = h.clone();

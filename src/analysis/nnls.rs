@@ -54,6 +54,83 @@ impl NormalEquations {
         self.rows += 1;
     }
 
+    /// Add the penalty `w·(x_i − x_j)²`: one stacked Tikhonov row √w·(e_i − e_j) ≈ 0,
+    /// written straight into the Gram matrix. The smoothness penalty on neighbouring
+    /// weights of a Preisach grid (docs/control.md §8).
+    pub fn add_difference(&mut self, i: usize, j: usize, w: f64) {
+        debug_assert!(i < self.n && j < self.n && i != j);
+        let (a, b) = (i.min(j), i.max(j));
+        self.gram[a * self.n + a] += w;
+        self.gram[b * self.n + b] += w;
+        self.gram[a * self.n + b] -= w;
+    }
+
+    /// Add the penalty `w·(x_i − target)²`: the stacked row √w·e_i ≈ √w·target (a ridge
+    /// toward `target`).
+    pub fn add_ridge(&mut self, i: usize, w: f64, target: f64) {
+        debug_assert!(i < self.n);
+        self.gram[i * self.n + i] += w;
+        self.rhs[i] += w * target;
+        self.bb += w * target * target;
+    }
+
+    /// The mean of the Gram matrix's diagonal, Σ w·a_i² / n: the scale against which
+    /// a relative penalty weight is set.
+    pub fn diagonal_mean(&self) -> f64 {
+        if self.n == 0 {
+            return 0.0;
+        }
+        (0..self.n).map(|i| self.gram[i * self.n + i]).sum::<f64>() / self.n as f64
+    }
+
+    /// Least squares with every unknown in its box `lo[i] ..= hi[i]`, by projected
+    /// coordinate descent from `start` (projected into the box first), at most `sweeps`
+    /// passes, until no coordinate moves by more than `tol` relative to the largest.
+    /// The boxes bound the weights of the online adaptation (docs/control.md §8).
+    pub fn solve_bounded(
+        &self,
+        lo: &[f64],
+        hi: &[f64],
+        start: &[f64],
+        sweeps: usize,
+        tol: f64,
+    ) -> Vec<f64> {
+        let n = self.n;
+        debug_assert!(lo.len() == n && hi.len() == n && start.len() == n);
+        let g = self.symmetric();
+        let mut x: Vec<f64> = (0..n).map(|i| start[i].clamp(lo[i], hi[i])).collect();
+        let mut r: Vec<f64> = (0..n)
+            .map(|i| {
+                let row = &g[i * n..(i + 1) * n];
+                row.iter().zip(&x).map(|(a, b)| a * b).sum::<f64>() - self.rhs[i]
+            })
+            .collect();
+        for _ in 0..sweeps {
+            let mut biggest = 0.0_f64;
+            for j in 0..n {
+                let d = g[j * n + j];
+                if d <= 0.0 {
+                    continue;
+                }
+                let new = (x[j] - r[j] / d).clamp(lo[j], hi[j]);
+                let delta = new - x[j];
+                if delta != 0.0 {
+                    x[j] = new;
+                    let col = &g[j * n..(j + 1) * n];
+                    for (ri, &gij) in r.iter_mut().zip(col) {
+                        *ri += gij * delta;
+                    }
+                    biggest = biggest.max(delta.abs());
+                }
+            }
+            let size = x.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            if biggest <= tol * size.max(f64::MIN_POSITIVE) {
+                break;
+            }
+        }
+        x
+    }
+
     /// Mirror the accumulated upper triangle into the lower one.
     fn symmetric(&self) -> Vec<f64> {
         let n = self.n;
@@ -305,6 +382,48 @@ mod tests {
         let x = ne.solve_nonnegative();
         assert_eq!(x[1], 0.0);
         assert!((x[0] - (ab / aa).max(0.0)).abs() < 1e-9, "{x:?}");
+    }
+
+    #[test]
+    fn difference_and_ridge_rows_equal_stacked_rows() {
+        // The penalties written into the Gram matrix are the same problem as the rows
+        // √w·(e_0 − e_2) ≈ 0 and √w·e_1 ≈ √w·3 added with add_row.
+        let truth = [1.0, 2.0, 0.5];
+        let mut a = problem(30, 3, &truth, 11);
+        let mut b = a.clone();
+        a.add_difference(2, 0, 4.0);
+        a.add_ridge(1, 9.0, 3.0);
+        b.add_row(&[1.0, 0.0, -1.0], 0.0, 4.0);
+        b.add_row(&[0.0, 1.0, 0.0], 3.0, 9.0);
+        let (xa, xb) = (a.solve_nonnegative(), b.solve_nonnegative());
+        for i in 0..3 {
+            assert!((xa[i] - xb[i]).abs() < 1e-12, "{xa:?} {xb:?}");
+        }
+        assert!((a.residual(&xa) - b.residual(&xb)).abs() < 1e-9);
+        assert!(a.diagonal_mean() > 0.0);
+    }
+
+    #[test]
+    fn bounded_solve_respects_its_boxes_and_finds_the_interior_optimum() {
+        let truth = [1.0, 2.0, 0.5, 3.0];
+        let ne = problem(60, 4, &truth, 13);
+        let inf = f64::INFINITY;
+        let free = ne.solve_bounded(&[-inf; 4], &[inf; 4], &[0.0; 4], 10_000, 1e-14);
+        for i in 0..4 {
+            assert!((free[i] - truth[i]).abs() < 1e-7, "{free:?}");
+        }
+        let (lo, hi) = ([0.0, 2.5, 0.0, 0.0], [0.8, 3.0, 1.0, 10.0]);
+        let x = ne.solve_bounded(&lo, &hi, &truth, 10_000, 1e-14);
+        for i in 0..4 {
+            assert!(x[i] >= lo[i] && x[i] <= hi[i], "{x:?}");
+        }
+        assert_eq!(x[0], 0.8);
+        assert_eq!(x[1], 2.5);
+        // No feasible point is better than the solution.
+        let r = ne.residual(&x);
+        for probe in [[0.8, 2.5, 0.4, 3.1], [0.7, 2.6, 0.6, 2.9], [0.0, 3.0, 1.0, 2.0]] {
+            assert!(ne.residual(&probe) >= r - 1e-9, "{probe:?}");
+        }
     }
 
     #[test]

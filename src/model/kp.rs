@@ -91,6 +91,15 @@ impl KpOperator {
     }
 }
 
+/// A weight set [`KpHysteresis::set_weights`] refused.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum WeightError {
+    #[error("{got} weights for a model of {operators} operators")]
+    Length { got: usize, operators: usize },
+    #[error("weight γ[{index}] = {value} is not a finite number ≥ 0")]
+    Invalid { index: usize, value: f64 },
+}
+
 /// A KP model: its operators and their committed states.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KpHysteresis {
@@ -134,6 +143,36 @@ impl KpHysteresis {
 
     pub fn is_empty(&self) -> bool {
         self.ops.is_empty()
+    }
+
+    /// The weights γ_n, into `out` (one per operator).
+    pub fn weights_into(&self, out: &mut [f64]) {
+        for (o, g) in out.iter_mut().zip(&self.ops) {
+            *o = g.gamma;
+        }
+    }
+
+    /// Replace every weight γ_n by `gamma[n]`, keeping the thresholds and the operators'
+    /// memory (the states p_n do not depend on γ, docs/control.md §2): the swap of an
+    /// adapted weight set into a running model. Never allocates. Refused, changing
+    /// nothing, if the length differs or a weight is negative or not finite.
+    pub fn set_weights(&mut self, gamma: &[f64]) -> Result<(), WeightError> {
+        if gamma.len() != self.ops.len() {
+            return Err(WeightError::Length {
+                got: gamma.len(),
+                operators: self.ops.len(),
+            });
+        }
+        if let Some(i) = gamma.iter().position(|g| !(g.is_finite() && *g >= 0.0)) {
+            return Err(WeightError::Invalid {
+                index: i,
+                value: gamma[i],
+            });
+        }
+        for (o, &g) in self.ops.iter_mut().zip(gamma) {
+            o.gamma = g;
+        }
+        Ok(())
     }
 
     /// Committed operator states p_n.
@@ -359,6 +398,35 @@ mod tests {
             let line = (u - 2.0).clamp(-0.72, 0.72) + 0.72;
             assert!((y - line).abs() < 1e-12, "u={u} y={y} line={line}");
         }
+    }
+
+    #[test]
+    fn set_weights_keeps_the_memory_and_refuses_bad_sets() {
+        let mut h = seed();
+        h.update(4.0);
+        h.update(2.0);
+        let states = h.states().to_vec();
+        h.set_weights(&[2.0, 1.4, 0.0]).unwrap();
+        assert_eq!(h.states(), &states[..]);
+        let mut g = [0.0; 3];
+        h.weights_into(&mut g);
+        assert_eq!(g, [2.0, 1.4, 0.0]);
+        let expect: f64 = [2.0, 1.4, 0.0]
+            .iter()
+            .zip(h.operators())
+            .zip(&states)
+            .map(|((g, o), p)| g * (p + o.m))
+            .sum();
+        assert!((h.output() - expect).abs() < 1e-15);
+        assert!(matches!(
+            h.set_weights(&[1.0, 1.0]),
+            Err(WeightError::Length { got: 2, operators: 3 })
+        ));
+        let e = h.set_weights(&[1.0, f64::NAN, 1.0]).unwrap_err();
+        assert!(e.to_string().contains("γ[1]"), "{e}");
+        assert!(h.set_weights(&[1.0, -1.0, 1.0]).is_err());
+        h.weights_into(&mut g);
+        assert_eq!(g, [2.0, 1.4, 0.0]);
     }
 
     #[test]
