@@ -4,10 +4,12 @@
 //! - [`margins`]: gain and phase margins of the loop of docs/control.md §6,
 //! - [`tune`]: PI gains for target margins,
 //! - [`identify`]: KP hysteresis from a current-mode run,
+//! - [`commission`]: the commissioning excitation and the choice among candidate models,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
 //! - [`nnls`]: non-negative least squares used by the fits,
 //! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.
 
+pub mod commission;
 pub mod frf;
 pub mod identify;
 pub mod margins;
