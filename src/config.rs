@@ -656,7 +656,10 @@ impl Config {
                 ),
             ));
         }
-        finite("daq.mock.warmup_threshold_shift_a", k.warmup_threshold_shift_a)?;
+        finite(
+            "daq.mock.warmup_threshold_shift_a",
+            k.warmup_threshold_shift_a,
+        )?;
         if k.warmup_threshold_shift_a.abs() > CURRENT_LIMIT_A {
             return Err(invalid(
                 "daq.mock.warmup_threshold_shift_a",
@@ -1046,8 +1049,14 @@ mod tests {
         assert_eq!(c.daq.mock.warmup_threshold_shift_a, -0.2);
         for (text, key) in [
             ("warmup_s = -1.0", "daq.mock.warmup_s"),
-            ("warmup_s = 10.0\nwarmup_gain_drop = 1.0", "daq.mock.warmup_gain_drop"),
-            ("warmup_s = 10.0\nwarmup_gain_drop = -0.1", "daq.mock.warmup_gain_drop"),
+            (
+                "warmup_s = 10.0\nwarmup_gain_drop = 1.0",
+                "daq.mock.warmup_gain_drop",
+            ),
+            (
+                "warmup_s = 10.0\nwarmup_gain_drop = -0.1",
+                "daq.mock.warmup_gain_drop",
+            ),
             (
                 "warmup_s = 10.0\nwarmup_threshold_shift_a = 6.0",
                 "daq.mock.warmup_threshold_shift_a",

@@ -136,19 +136,26 @@ fn on_nested_triangles_alone_the_fine_plain_grid_overfits_and_loses() {
     let seed = KpHysteresis::from_config(&r.cfg.model);
     let candidates: Vec<Candidate> = [10, 20, 30, 40]
         .into_iter()
-        .flat_map(|points| {
-            [0.0, 1e-4].map(|smoothness| Candidate { points, smoothness })
-        })
+        .flat_map(|points| [0.0, 1e-4].map(|smoothness| Candidate { points, smoothness }))
         .collect();
     let report = commission(&r.train, &r.valid_measured, &candidates, &seed, &options()).unwrap();
     println!("{report}");
     let fine = report
         .candidates
         .iter()
-        .find(|c| c.candidate == Candidate { points: 30, smoothness: 0.0 })
+        .find(|c| {
+            c.candidate
+                == Candidate {
+                    points: 30,
+                    smoothness: 0.0,
+                }
+        })
         .unwrap();
     let w = report.winner();
-    assert!(fine.validation.rms_m > 2.0 * fine.training.rms_m, "{fine:?}");
+    assert!(
+        fine.validation.rms_m > 2.0 * fine.training.rms_m,
+        "{fine:?}"
+    );
     assert_ne!(fine.candidate, w.candidate);
     assert!(w.validation.rms_m < fine.validation.rms_m);
 }

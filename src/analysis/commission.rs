@@ -261,7 +261,8 @@ impl Excitation {
     pub fn samples(&self, rate_hz: f64) -> Vec<f64> {
         let ts = 1.0 / rate_hz;
         let mut gen = ReferenceGenerator::new(ts, 0.0);
-        let mut out = Vec::with_capacity((self.duration_s() * rate_hz) as usize + 2 * self.waypoints.len());
+        let mut out =
+            Vec::with_capacity((self.duration_s() * rate_hz) as usize + 2 * self.waypoints.len());
         let mut seq = 0u64;
         for r in self.references() {
             gen.set(r, seq);
@@ -583,7 +584,12 @@ impl fmt::Display for CommissionReport {
             "{:<16} {:>9} {:>11} {:>11} {:>11} {:>11}",
             "candidate", "operators", "train rms", "train max", "valid rms", "valid max"
         )?;
-        let row = |f: &mut fmt::Formatter<'_>, label: &str, ops: usize, t: &FitError, v: &FitError, mark: &str| {
+        let row = |f: &mut fmt::Formatter<'_>,
+                   label: &str,
+                   ops: usize,
+                   t: &FitError,
+                   v: &FitError,
+                   mark: &str| {
             writeln!(
                 f,
                 "{label:<16} {ops:>9} {:>11.2} {:>11.2} {:>11.2} {:>11.2}{mark}",
@@ -664,7 +670,9 @@ mod tests {
         );
         // Never steeper than the rate, and every reversal point is reached exactly.
         let step = 1.0 / rate;
-        assert!(u.windows(2).all(|w| (w[1] - w[0]).abs() <= step * (1.0 + 1e-9)));
+        assert!(u
+            .windows(2)
+            .all(|w| (w[1] - w[0]).abs() <= step * (1.0 + 1e-9)));
         for &w in &e.waypoints {
             assert!(u.contains(&w), "{w} is never reached");
         }

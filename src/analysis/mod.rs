@@ -5,10 +5,12 @@
 //! - [`tune`]: PI gains for target margins,
 //! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`commission`]: the commissioning excitation and the choice among candidate models,
+//! - [`adapt`]: the online estimator of the KP weights that runs beside the loop,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
 //! - [`nnls`]: non-negative least squares used by the fits,
 //! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.
 
+pub mod adapt;
 pub mod commission;
 pub mod frf;
 pub mod identify;

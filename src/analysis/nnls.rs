@@ -421,7 +421,11 @@ mod tests {
         assert_eq!(x[1], 2.5);
         // No feasible point is better than the solution.
         let r = ne.residual(&x);
-        for probe in [[0.8, 2.5, 0.4, 3.1], [0.7, 2.6, 0.6, 2.9], [0.0, 3.0, 1.0, 2.0]] {
+        for probe in [
+            [0.8, 2.5, 0.4, 3.1],
+            [0.7, 2.6, 0.6, 2.9],
+            [0.0, 3.0, 1.0, 2.0],
+        ] {
             assert!(ne.residual(&probe) >= r - 1e-9, "{probe:?}");
         }
     }

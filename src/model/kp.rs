@@ -420,7 +420,10 @@ mod tests {
         assert!((h.output() - expect).abs() < 1e-15);
         assert!(matches!(
             h.set_weights(&[1.0, 1.0]),
-            Err(WeightError::Length { got: 2, operators: 3 })
+            Err(WeightError::Length {
+                got: 2,
+                operators: 3
+            })
         ));
         let e = h.set_weights(&[1.0, f64::NAN, 1.0]).unwrap_err();
         assert!(e.to_string().contains("γ[1]"), "{e}");
