@@ -77,10 +77,16 @@ fn options() -> SelectOptions {
 
 #[test]
 fn the_chosen_model_beats_the_seed_table_on_the_rig() {
-    let train_u = ExcitationSpec::training(5.0, 1.0)
-        .design()
-        .unwrap()
-        .samples(2000.0);
+    let training = ExcitationSpec::training(5.0, 1.0).design().unwrap();
+    let validation = ExcitationSpec::validation(5.0, 1.0).design().unwrap();
+    println!(
+        "training excitation {:.1} s, {} reversal points; validation {:.1} s, {}",
+        training.duration_s(),
+        training.waypoints.len(),
+        validation.duration_s(),
+        validation.waypoints.len()
+    );
+    let train_u = training.samples(2000.0);
     let r = rig_runs(&train_u);
     let seed = KpHysteresis::from_config(&r.cfg.model);
     let candidates = default_candidates();

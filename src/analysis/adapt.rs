@@ -446,8 +446,8 @@ impl Adaptation {
         (s / (to - from).max(1) as f64).sqrt()
     }
 
-    /// The rows the last solve held out (the newest share of the window), as
-    /// (first row, rows): what [`Outcome::Accepted`] was judged on.
+    /// The held-out rows of the present window (its newest share), as (first row, rows):
+    /// what an update judges its candidate on.
     fn split(&self) -> (usize, usize) {
         let held = ((self.len as f64 * self.opts.held_out_share).ceil() as usize).max(1);
         (self.len - held, held)

@@ -99,7 +99,7 @@ impl ExcitationSpec {
         Self {
             current_max,
             rate_a_per_s,
-            nested_peaks: 2,
+            nested_peaks: 3,
             reversal_curves: 3,
             random_reversals: 32,
             seed: 2,
