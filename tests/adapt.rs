@@ -90,8 +90,17 @@ fn converges_on_a_warming_rig_and_every_accepted_update_predicts_its_held_out_ro
         rig.apply(u);
         est.push(u, x);
         if k % 2000 == 1999 {
+            let old = est.weights().to_vec();
             if let Outcome::Accepted { before_m, after_m } = est.update() {
                 accepted.push((k, before_m, after_m));
+                // No weight moved by more than the step bound of AdaptOptions::default().
+                let mean = est.initial_weights().iter().sum::<f64>() / old.len() as f64;
+                for (g, new) in old.iter().zip(est.weights()) {
+                    assert!(
+                        (new - g).abs() <= 0.25 * g.max(mean) * (1.0 + 1e-12),
+                        "{g} -> {new}"
+                    );
+                }
             }
         }
     }

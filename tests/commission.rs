@@ -68,11 +68,7 @@ fn rig_runs(training: &[f64]) -> Rig {
 }
 
 fn options() -> SelectOptions {
-    SelectOptions {
-        lo: 0.0,
-        hi: 5.0,
-        tie_tolerance: 0.05,
-    }
+    SelectOptions::over(0.0, 5.0)
 }
 
 #[test]

@@ -402,6 +402,17 @@ pub struct SelectOptions {
     pub tie_tolerance: f64,
 }
 
+impl SelectOptions {
+    /// Grids over `lo ..= hi` A, ties within 5 %.
+    pub fn over(lo: f64, hi: f64) -> Self {
+        Self {
+            lo,
+            hi,
+            tie_tolerance: 0.05,
+        }
+    }
+}
+
 /// One candidate's fit and scores.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CandidateScore {
@@ -691,6 +702,93 @@ mod tests {
         let low = ReferenceBounds::new(0.0, 4.0, "A", 2000.0, 100.0);
         let err = e.check(&low).unwrap_err().to_string();
         assert!(err.contains("outside the limits"), "{err}");
+    }
+
+    /// Rows of a noise-free run of the default table on the training or validation
+    /// excitation.
+    fn rows(validation: bool) -> QuasiStatic {
+        use crate::analysis::identify::{quasi_static, synthetic_run, QuasiStaticOptions};
+        use crate::config::ModelConfig;
+        use crate::model::PlantModel;
+        let cfg = ModelConfig::default();
+        let plant = PlantModel::from_config(&cfg);
+        let spec = if validation {
+            ExcitationSpec::validation(5.0, 4.0)
+        } else {
+            ExcitationSpec::training(5.0, 4.0)
+        };
+        let u = spec.design().unwrap().samples(2000.0);
+        let x = synthetic_run(
+            &mut KpHysteresis::from_config(&cfg),
+            &plant,
+            &u,
+            2000.0,
+            0.0,
+            1,
+        );
+        let opts = QuasiStaticOptions {
+            dc_gain: plant.g.dc_gain(),
+            delay_samples: crate::analysis::identify::quasi_static_delay(&plant, 2000.0),
+            rows: 300,
+        };
+        quasi_static(&u, &x, 2000.0, &opts).unwrap()
+    }
+
+    #[test]
+    fn the_report_ranks_every_candidate_once_and_refuses_bad_choices() {
+        let (t, v) = (rows(false), rows(true));
+        let seed = KpHysteresis::from_config(&crate::config::ModelConfig::default());
+        let cands = [
+            Candidate {
+                points: 4,
+                smoothness: 0.0,
+            },
+            Candidate {
+                points: 8,
+                smoothness: 1e-4,
+            },
+            Candidate {
+                points: 12,
+                smoothness: 0.0,
+            },
+        ];
+        let r = commission(&t, &v, &cands, &seed, &SelectOptions::over(0.0, 5.0)).unwrap();
+        let mut ranked = r.ranking.clone();
+        ranked.sort();
+        assert_eq!(ranked, vec![0, 1, 2]);
+        assert_eq!(r.ranking[0], r.winner);
+        // The runs are the default table's own, noise-free: it predicts them (up to the
+        // quasi-static lag) far better than any grid.
+        assert!(
+            r.seed_validation.rms_m < 0.5 * r.winner().validation.rms_m,
+            "{r}"
+        );
+        assert!(r.reason().contains(&r.winner().candidate.label()));
+        let e = commission(&t, &v, &[], &seed, &SelectOptions::over(0.0, 5.0)).unwrap_err();
+        assert!(e.to_string().starts_with("candidates"), "{e}");
+        let e = commission(
+            &t,
+            &v,
+            &cands,
+            &seed,
+            &SelectOptions {
+                tie_tolerance: -0.1,
+                ..SelectOptions::over(0.0, 5.0)
+            },
+        )
+        .unwrap_err();
+        assert!(e.to_string().starts_with("tie_tolerance"), "{e}");
+        let e = fit_candidate(
+            &t,
+            &Candidate {
+                points: 61,
+                smoothness: 0.0,
+            },
+            0.0,
+            5.0,
+        )
+        .unwrap_err();
+        assert!(e.to_string().starts_with("candidate points"), "{e}");
     }
 
     #[test]
