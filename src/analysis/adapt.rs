@@ -241,7 +241,10 @@ pub struct Adaptation {
 
 impl Adaptation {
     /// An estimator for model `h` (its operators, weights and present memory) behind the
-    /// plant of `model` at `rate_hz`.
+    /// plant of `model` at `rate_hz`. The memory must be the actuator's: build it while
+    /// the actuator is at rest (0 A since the last descent, `h` reset), not from the
+    /// feedforward's model, whose memory follows the feedforward's own command rather
+    /// than the applied current.
     pub fn new(
         h: &KpHysteresis,
         model: &ModelConfig,
