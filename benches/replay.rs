@@ -10,8 +10,8 @@
 use msmd::analysis::plot::PlotData;
 use msmd::analysis::replay::{self, CsvWriter, Field, Summarizer};
 use msmd::analysis::resim::{self, Resimulator};
-use msmd::cli::units::Segment;
 use msmd::config::Config;
+use msmd::control::reference_text::Segment;
 use msmd::control::{flags, Command, Mode, Reference};
 use msmd::sample::{LoopEvent, Sample};
 use msmd::sim::{self, Plan, Sink};

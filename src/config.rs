@@ -740,7 +740,8 @@ impl Config {
             return Ok(None);
         };
         let key = "control.reference";
-        let seg = crate::cli::units::parse_reference(text).map_err(|e| invalid(key, e))?;
+        let seg = crate::control::reference_text::parse_reference(text)
+            .map_err(|e| invalid(key, e.to_string()))?;
         if seg.duration.is_some() {
             return Err(invalid(
                 key,

@@ -2,8 +2,8 @@
 //! ff and 2dof, `filter_reference` off (the seed's structure) and on.
 
 use crate::analysis::metrics::SegmentMetrics;
-use crate::cli::units::parse_reference;
 use crate::config::Config;
+use crate::control::reference_text::parse_reference;
 use crate::control::Mode;
 use crate::sim::{self, Plan, Sink};
 

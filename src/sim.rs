@@ -4,8 +4,8 @@
 //! simulated log and a daemon log are the same kind of file.
 
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
-use crate::cli::units::Segment;
 use crate::config::Config;
+use crate::control::reference_text::Segment;
 use crate::control::{validate, Command, Controller, Limits, Mode};
 use crate::daq::mock::MockDaq;
 use crate::log::schema::event_seq;
@@ -249,7 +249,7 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cli::units::parse_reference;
+    use crate::control::reference_text::parse_reference;
 
     struct Collect(Vec<Sample>, Vec<LoopEvent>);
     impl Sink for Collect {

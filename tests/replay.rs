@@ -4,8 +4,8 @@
 
 use msmd::analysis::metrics::SegmentMetrics;
 use msmd::analysis::{replay, resim};
-use msmd::cli::units::parse_reference;
 use msmd::config::Config;
+use msmd::control::reference_text::parse_reference;
 use msmd::control::Controller;
 use msmd::control::{flags, Command, Mode};
 use msmd::daq::mock::MockDaq;

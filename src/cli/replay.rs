@@ -456,7 +456,7 @@ pub fn run(args: Args) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cli::units::parse_reference;
+    use crate::control::reference_text::parse_reference;
     use crate::control::Mode;
     use crate::sim::{self, Plan, Sink};
     use clap::Parser;

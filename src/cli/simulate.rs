@@ -2,8 +2,8 @@
 //! allows, writing the daemon's MCAP and printing per-segment metrics.
 
 use crate::analysis::metrics;
-use crate::cli::units::parse_reference;
 use crate::config::Config;
+use crate::control::reference_text::parse_reference;
 use crate::control::Mode;
 use crate::sim::{self, NullSink, Plan};
 use std::path::PathBuf;

@@ -2,6 +2,7 @@
 //! parser for the socket, the event log and the replay.
 
 use super::controller::CommandError;
+use super::reference::{kind_spec, MAX_PARAMS};
 use super::{Command, Mode, Reference};
 use serde_json::{json, Map, Value};
 
@@ -13,12 +14,13 @@ impl Command {
             Command::Stop => json!({"cmd": "stop"}),
             Command::Gains { kp, ki } => json!({"cmd": "gains", "kp": kp, "ki": ki}),
             Command::Reference(r) => {
-                let mut v = serde_json::to_value(r).expect("reference serializes");
-                let obj = v.as_object_mut().expect("tagged enum is an object");
-                let kind = obj.remove("kind").expect("tag present");
                 let mut out = Map::new();
-                out.insert("cmd".into(), kind);
-                out.extend(std::mem::take(obj));
+                out.insert("cmd".into(), r.kind().into());
+                for (p, v) in r.spec().params.iter().zip(r.values()) {
+                    if let Some(v) = v {
+                        out.insert(p.key.into(), v.into());
+                    }
+                }
                 Value::Object(out)
             }
         }
@@ -32,17 +34,13 @@ impl Command {
         extra: &[&str],
     ) -> Option<Result<Command, CommandError>> {
         let cmd = obj.get("cmd")?.as_str()?;
-        let fields: &[&str] = match cmd {
-            "mode" => &["mode"],
-            "stop" | "hold" => &[],
-            "gains" => &["kp", "ki"],
-            "step" => &["value"],
-            "ramp" => &["value", "rate"],
-            "sine" | "triangle" => &["offset", "amplitude", "frequency", "cycles"],
-            "chirp" => &["offset", "amplitude", "f0", "f1", "duration"],
-            _ => return None,
+        let fields: Vec<&str> = match cmd {
+            "mode" => vec!["mode"],
+            "stop" => vec![],
+            "gains" => vec!["kp", "ki"],
+            _ => kind_spec(cmd)?.params.iter().map(|p| p.key).collect(),
         };
-        Some(parse(cmd, obj, fields, extra))
+        Some(parse(cmd, obj, &fields, extra))
     }
 }
 
@@ -81,12 +79,6 @@ fn parse(
             ))),
         }
     };
-    let opt = |key: &str| -> Result<Option<f64>, CommandError> {
-        match obj.get(key) {
-            None | Some(Value::Null) => Ok(None),
-            Some(_) => num(key).map(Some),
-        }
-    };
     Ok(match cmd {
         "mode" => match obj.get("mode") {
             Some(Value::String(s)) => Command::Mode(s.parse().map_err(CommandError::Invalid)?),
@@ -99,38 +91,23 @@ fn parse(
             None => return Err(CommandError::Invalid("`mode` needs `mode`".into())),
         },
         "stop" => Command::Stop,
-        "hold" => Command::Reference(Reference::Hold),
         "gains" => Command::Gains {
             kp: num("kp")?,
             ki: num("ki")?,
         },
-        "step" => Command::Reference(Reference::Step {
-            value: num("value")?,
-        }),
-        "ramp" => Command::Reference(Reference::Ramp {
-            value: num("value")?,
-            rate: num("rate")?,
-        }),
-        "sine" => Command::Reference(Reference::Sine {
-            offset: num("offset")?,
-            amplitude: num("amplitude")?,
-            frequency: num("frequency")?,
-            cycles: opt("cycles")?,
-        }),
-        "triangle" => Command::Reference(Reference::Triangle {
-            offset: num("offset")?,
-            amplitude: num("amplitude")?,
-            frequency: num("frequency")?,
-            cycles: opt("cycles")?,
-        }),
-        "chirp" => Command::Reference(Reference::Chirp {
-            offset: num("offset")?,
-            amplitude: num("amplitude")?,
-            f0: num("f0")?,
-            f1: num("f1")?,
-            duration: num("duration")?,
-        }),
-        _ => unreachable!("filtered by from_request"),
+        _ => {
+            let spec = kind_spec(cmd).expect("filtered by from_request");
+            let mut values = [None; MAX_PARAMS];
+            for (slot, p) in values.iter_mut().zip(spec.params) {
+                *slot = match obj.get(p.key) {
+                    None | Some(Value::Null) if !p.required => None,
+                    _ => Some(num(p.key)?),
+                };
+            }
+            let r = Reference::from_values(spec, &values)
+                .map_err(|e| CommandError::Invalid(e.to_string()))?;
+            Command::Reference(r)
+        }
     })
 }
 

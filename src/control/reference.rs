@@ -43,10 +43,130 @@ pub enum Reference {
     Hold,
 }
 
+/// What a reference parameter measures: it decides the units the command line accepts
+/// for it (docs/cli.md, Units) and the unit it is shown in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Quantity {
+    Position,
+    Current,
+    /// Position or current: the unit decides (bare = SI of the mode).
+    Value,
+    Frequency,
+    Duration,
+    /// Per second: m/s in position modes, A/s in `current`.
+    Rate,
+    Count,
+}
+
+/// One parameter of a reference kind: its key (the same in the socket's JSON, in serde's
+/// form and in the command-line grammar) and what it measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Param {
+    pub key: &'static str,
+    pub quantity: Quantity,
+    /// `false`: the parameter may be left out (`cycles`: run forever).
+    pub required: bool,
+}
+
+/// A reference kind and its parameters, in the order [`Reference::values`] returns them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KindSpec {
+    pub kind: &'static str,
+    pub params: &'static [Param],
+}
+
+impl KindSpec {
+    pub fn param(&self, key: &str) -> Option<&'static Param> {
+        self.params.iter().find(|p| p.key == key)
+    }
+
+    /// The keys, comma-separated, for messages.
+    pub fn keys(&self) -> String {
+        let keys: Vec<&str> = self.params.iter().map(|p| p.key).collect();
+        keys.join(", ")
+    }
+}
+
+const fn req(key: &'static str, quantity: Quantity) -> Param {
+    Param {
+        key,
+        quantity,
+        required: true,
+    }
+}
+
+const CYCLES: Param = Param {
+    key: "cycles",
+    quantity: Quantity::Count,
+    required: false,
+};
+
+/// The most parameters a kind has (chirp's five).
+pub const MAX_PARAMS: usize = 5;
+
+/// The reference kinds and their parameters (docs/control.md §7, docs/protocol.md): the one
+/// list the command-line grammar ([`super::reference_text`]), the socket's command parser
+/// ([`super::command_json`]), [`Reference::describe`] and [`lab_units`] read. Serde's form
+/// of [`Reference`] has the same keys (a test checks every kind).
+pub const KINDS: &[KindSpec] = &[
+    KindSpec {
+        kind: "step",
+        params: &[req("value", Quantity::Value)],
+    },
+    KindSpec {
+        kind: "ramp",
+        params: &[req("value", Quantity::Value), req("rate", Quantity::Rate)],
+    },
+    KindSpec {
+        kind: "sine",
+        params: &[
+            req("offset", Quantity::Value),
+            req("amplitude", Quantity::Value),
+            req("frequency", Quantity::Frequency),
+            CYCLES,
+        ],
+    },
+    KindSpec {
+        kind: "triangle",
+        params: &[
+            req("offset", Quantity::Value),
+            req("amplitude", Quantity::Value),
+            req("frequency", Quantity::Frequency),
+            CYCLES,
+        ],
+    },
+    KindSpec {
+        kind: "chirp",
+        params: &[
+            req("offset", Quantity::Value),
+            req("amplitude", Quantity::Value),
+            req("f0", Quantity::Frequency),
+            req("f1", Quantity::Frequency),
+            req("duration", Quantity::Duration),
+        ],
+    },
+    KindSpec {
+        kind: "hold",
+        params: &[],
+    },
+];
+
+/// The kind names, comma-separated, for messages.
+pub fn kind_names() -> String {
+    let names: Vec<&str> = KINDS.iter().map(|k| k.kind).collect();
+    names.join(", ")
+}
+
+/// The table entry of the kind called `kind`.
+pub fn kind_spec(kind: &str) -> Option<&'static KindSpec> {
+    KINDS.iter().find(|k| k.kind == kind)
+}
+
 /// A reference description ([`Reference::describe`], SI: `step value=2e-4`) in lab
 /// units (`step value=200.0 um`): positions in um, currents in A (`current`: the
-/// reference is a current), rates per second, frequencies in Hz, durations in s.
-/// Text that is not such a description is returned as it is.
+/// reference is a current), rates per second, frequencies in Hz, durations in s — the
+/// unit of each key from [`KINDS`]. Text that is not such a description is returned as
+/// it is.
 pub fn lab_units(desc: &str, current: bool) -> String {
     // A note in parentheses after the description stays as it is.
     if let Some(i) = desc.find(" (") {
@@ -56,26 +176,43 @@ pub fn lab_units(desc: &str, current: bool) -> String {
     let Some(kind) = words.next() else {
         return desc.to_string();
     };
+    let Some(spec) = kind_spec(kind) else {
+        return desc.to_string();
+    };
     let mut out = vec![kind.to_string()];
     for w in words {
         let Some((key, value)) = w.split_once('=') else {
             return desc.to_string();
         };
-        let Ok(v) = value.parse::<f64>() else {
+        let (Some(param), Ok(v)) = (spec.param(key), value.parse::<f64>()) else {
             return desc.to_string();
         };
-        let text = match key {
-            "value" | "offset" | "amplitude" if current => format!("{v:.3} A"),
-            "value" | "offset" | "amplitude" => format!("{:.1} um", v * 1e6),
-            "rate" if current => format!("{v} A/s"),
-            "rate" => format!("{:.1} um/s", v * 1e6),
-            "frequency" | "f0" | "f1" => format!("{v} Hz"),
-            "duration" => format!("{v} s"),
-            _ => value.to_string(),
-        };
-        out.push(format!("{key}={text}"));
+        out.push(format!("{key}={}", lab_value(v, param.quantity, current)));
     }
     out.join(" ")
+}
+
+/// One value in lab units: positions in um (1 decimal), currents in A (3 decimals), rates
+/// per second, frequencies in Hz, durations in s, counts bare.
+pub fn lab_value(v: f64, q: Quantity, current: bool) -> String {
+    match q {
+        Quantity::Value if current => format!("{v:.3} A"),
+        Quantity::Current => format!("{v:.3} A"),
+        Quantity::Value | Quantity::Position => format!("{:.1} um", v * 1e6),
+        Quantity::Rate if current => format!("{v} A/s"),
+        Quantity::Rate => format!("{:.1} um/s", v * 1e6),
+        Quantity::Frequency => format!("{v} Hz"),
+        Quantity::Duration => format!("{v} s"),
+        Quantity::Count => format!("{v}"),
+    }
+}
+
+/// A parameter a kind needs and was not given ([`Reference::from_values`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("`{kind}` needs `{key}`")]
+pub struct MissingParam {
+    pub kind: &'static str,
+    pub key: &'static str,
 }
 
 /// Why a reference was refused; maps onto the socket's error codes.
@@ -268,14 +405,96 @@ fn check_positive(field: &'static str, value: f64) -> Result<(), Violation> {
 
 impl Reference {
     pub fn kind(&self) -> &'static str {
-        match self {
-            Reference::Step { .. } => "step",
-            Reference::Ramp { .. } => "ramp",
-            Reference::Sine { .. } => "sine",
-            Reference::Triangle { .. } => "triangle",
-            Reference::Chirp { .. } => "chirp",
-            Reference::Hold => "hold",
+        self.spec().kind
+    }
+
+    /// This reference's entry in [`KINDS`].
+    pub fn spec(&self) -> &'static KindSpec {
+        let i = match self {
+            Reference::Step { .. } => 0,
+            Reference::Ramp { .. } => 1,
+            Reference::Sine { .. } => 2,
+            Reference::Triangle { .. } => 3,
+            Reference::Chirp { .. } => 4,
+            Reference::Hold => 5,
+        };
+        &KINDS[i]
+    }
+
+    /// The parameter values in the order of [`KindSpec::params`]; `None` for an optional
+    /// parameter left out and past the kind's last parameter.
+    pub fn values(&self) -> [Option<f64>; MAX_PARAMS] {
+        match *self {
+            Reference::Step { value } => [Some(value), None, None, None, None],
+            Reference::Ramp { value, rate } => [Some(value), Some(rate), None, None, None],
+            Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            }
+            | Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                cycles,
+            } => [Some(offset), Some(amplitude), Some(frequency), cycles, None],
+            Reference::Chirp {
+                offset,
+                amplitude,
+                f0,
+                f1,
+                duration,
+            } => [
+                Some(offset),
+                Some(amplitude),
+                Some(f0),
+                Some(f1),
+                Some(duration),
+            ],
+            Reference::Hold => [None; MAX_PARAMS],
         }
+    }
+
+    /// The reference of kind `spec` from its parameter values, given in the order of
+    /// `spec.params` (the inverse of [`Reference::values`]).
+    pub fn from_values(
+        spec: &'static KindSpec,
+        values: &[Option<f64>; MAX_PARAMS],
+    ) -> Result<Reference, MissingParam> {
+        let need = |i: usize| {
+            values[i].ok_or(MissingParam {
+                kind: spec.kind,
+                key: spec.params[i].key,
+            })
+        };
+        Ok(match spec.kind {
+            "step" => Reference::Step { value: need(0)? },
+            "ramp" => Reference::Ramp {
+                value: need(0)?,
+                rate: need(1)?,
+            },
+            "sine" => Reference::Sine {
+                offset: need(0)?,
+                amplitude: need(1)?,
+                frequency: need(2)?,
+                cycles: values[3],
+            },
+            "triangle" => Reference::Triangle {
+                offset: need(0)?,
+                amplitude: need(1)?,
+                frequency: need(2)?,
+                cycles: values[3],
+            },
+            "chirp" => Reference::Chirp {
+                offset: need(0)?,
+                amplitude: need(1)?,
+                f0: need(2)?,
+                f1: need(3)?,
+                duration: need(4)?,
+            },
+            _ => Reference::Hold,
+        })
     }
 
     /// The lowest and highest value the reference takes, or `None` for `hold`.
@@ -467,40 +686,21 @@ impl Reference {
         }
     }
 
-    /// A one-line description for `status` and the log.
+    /// A one-line description for `status` and the log: the kind, then `key=value` in SI
+    /// for each parameter given (positions, currents and rates in `{:e}` form).
     pub fn describe(&self) -> String {
-        match *self {
-            Reference::Step { value } => format!("step value={value:e}"),
-            Reference::Ramp { value, rate } => format!("ramp value={value:e} rate={rate:e}"),
-            Reference::Sine {
-                offset,
-                amplitude,
-                frequency,
-                cycles,
-            } => format!(
-                "sine offset={offset:e} amplitude={amplitude:e} frequency={frequency}{}",
-                cycles.map(|c| format!(" cycles={c}")).unwrap_or_default()
-            ),
-            Reference::Triangle {
-                offset,
-                amplitude,
-                frequency,
-                cycles,
-            } => format!(
-                "triangle offset={offset:e} amplitude={amplitude:e} frequency={frequency}{}",
-                cycles.map(|c| format!(" cycles={c}")).unwrap_or_default()
-            ),
-            Reference::Chirp {
-                offset,
-                amplitude,
-                f0,
-                f1,
-                duration,
-            } => format!(
-                "chirp offset={offset:e} amplitude={amplitude:e} f0={f0} f1={f1} duration={duration}"
-            ),
-            Reference::Hold => "hold".to_string(),
+        let spec = self.spec();
+        let mut out = spec.kind.to_string();
+        for (p, v) in spec.params.iter().zip(self.values()) {
+            let Some(v) = v else { continue };
+            match p.quantity {
+                Quantity::Value | Quantity::Position | Quantity::Current | Quantity::Rate => {
+                    out.push_str(&format!(" {}={v:e}", p.key))
+                }
+                _ => out.push_str(&format!(" {}={v}", p.key)),
+            }
         }
+        out
     }
 }
 
@@ -707,6 +907,93 @@ mod tests {
         assert_eq!(g.value(200), 1.0);
         g.set(Reference::Hold, 200);
         assert!((g.value(300) - 1.0).abs() < 1e-12);
+    }
+
+    fn examples() -> Vec<Reference> {
+        vec![
+            Reference::Step { value: 2e-4 },
+            Reference::Ramp {
+                value: 2e-4,
+                rate: 1e-3,
+            },
+            Reference::Sine {
+                offset: 2e-4,
+                amplitude: 1e-4,
+                frequency: 1.0,
+                cycles: Some(3.0),
+            },
+            Reference::Triangle {
+                offset: 2.5,
+                amplitude: 2.5,
+                frequency: 0.1,
+                cycles: Some(2.0),
+            },
+            Reference::Chirp {
+                offset: 2e-4,
+                amplitude: 1e-5,
+                f0: 1.0,
+                f1: 300.0,
+                duration: 10.0,
+            },
+            Reference::Hold,
+        ]
+    }
+
+    #[test]
+    fn serde_form_has_the_keys_of_the_kind_table() {
+        let examples = examples();
+        assert_eq!(examples.len(), KINDS.len(), "one example per kind");
+        for r in examples {
+            let v = serde_json::to_value(r).unwrap();
+            let obj = v.as_object().unwrap();
+            assert_eq!(obj["kind"], r.kind());
+            let mut keys: Vec<&str> = obj
+                .keys()
+                .map(String::as_str)
+                .filter(|k| *k != "kind")
+                .collect();
+            let mut table: Vec<&str> = r.spec().params.iter().map(|p| p.key).collect();
+            keys.sort_unstable();
+            table.sort_unstable();
+            assert_eq!(keys, table, "{r:?}");
+            assert_eq!(Reference::from_values(r.spec(), &r.values()), Ok(r));
+        }
+    }
+
+    #[test]
+    fn descriptions_keep_their_form() {
+        assert_eq!(
+            Reference::Sine {
+                offset: 2e-4,
+                amplitude: 1.5e-4,
+                frequency: 1.0,
+                cycles: None
+            }
+            .describe(),
+            "sine offset=2e-4 amplitude=1.5e-4 frequency=1"
+        );
+        assert_eq!(
+            Reference::Chirp {
+                offset: 2e-4,
+                amplitude: 1e-5,
+                f0: 1.0,
+                f1: 300.0,
+                duration: 10.0
+            }
+            .describe(),
+            "chirp offset=2e-4 amplitude=1e-5 f0=1 f1=300 duration=10"
+        );
+        assert_eq!(
+            Reference::Triangle {
+                offset: 2.5,
+                amplitude: 2.5,
+                frequency: 0.1,
+                cycles: Some(2.0)
+            }
+            .describe(),
+            "triangle offset=2.5e0 amplitude=2.5e0 frequency=0.1 cycles=2"
+        );
+        assert_eq!(Reference::Hold.describe(), "hold");
     }
 
     #[test]
