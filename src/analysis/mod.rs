@@ -3,11 +3,14 @@
 //! - [`metrics`]: per-segment tracking metrics shared by simulate, demo and replay,
 //! - [`margins`]: gain and phase margins of the loop of docs/control.md §6,
 //! - [`tune`]: PI gains for target margins,
+//! - [`excitation`]: the identification excitations and their plans, checked against a
+//!   daemon's limits,
 //! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
 //! - [`nnls`]: non-negative least squares used by the fits,
 //! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.
 
+pub mod excitation;
 pub mod frf;
 pub mod identify;
 pub mod margins;

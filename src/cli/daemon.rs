@@ -1,10 +1,14 @@
 //! `msmctl`'s daemon verbs (docs/cli.md): they speak to a running `msmd` over its
-//! socket (docs/protocol.md). Values in lab units (docs/README.md, Names and units); the unit decides whether a
+//! socket (docs/protocol.md); [`super::status_text`] prints `status`, [`super::watch`] is
+//! the live view. Values in lab units (docs/README.md, Names and units); the unit decides whether a
 //! value is a position or a current, and it must fit the daemon's mode.
 
+use super::status_text::format_status;
 use crate::cli::units::{self, Quantity};
+use crate::control::reference::lab_units;
 use crate::ipc::client::{socket_path, Client};
-use anyhow::{bail, Context as _};
+use crate::ipc::Status;
+use anyhow::bail;
 use serde_json::{json, Value};
 use std::path::PathBuf;
 
@@ -174,7 +178,7 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
                 bail!("--wait {wait} s: give 0 to 1 h");
             }
             let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(wait);
-            let s = loop {
+            let reply = loop {
                 let attempt = conn
                     .connect()
                     .and_then(|mut c| Ok(c.request(&json!({"cmd": "status"}))?));
@@ -187,9 +191,9 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
                 }
             };
             if json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
+                println!("{}", serde_json::to_string_pretty(&reply)?);
             } else {
-                print!("{}", format_status(&s));
+                print!("{}", format_status(&Status::from_reply(&reply)?));
             }
             Ok(())
         }
@@ -234,9 +238,9 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
             let mut c = conn.connect()?;
             let r = c.request(&json!({"cmd": "hold"}))?;
             // What is held is the reference's present value.
-            let s = c.request(&json!({"cmd": "status"}))?;
+            let s = c.status()?;
             let mode = r.get("mode").and_then(Value::as_str).unwrap_or("?");
-            let v = num(&s, &["reference_value"]);
+            let v = f64::from(s.reference_value);
             let held = if mode == "current" {
                 units::fmt_current(v)
             } else {
@@ -249,11 +253,10 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
         DaemonVerb::Gains { kp, ki, conn } => {
             let mut c = conn.connect()?;
             c.request(&json!({"cmd": "gains", "kp": kp, "ki": ki}))?;
-            let s = c.request(&json!({"cmd": "status"}))?;
+            let g = c.status()?.gains;
             println!(
                 "ok: gains in force: kp {:e} A/m, ki {:e} A/(m s)",
-                num(&s, &["gains", "kp"]),
-                num(&s, &["gains", "ki"])
+                g.kp, g.ki
             );
             Ok(())
         }
@@ -302,15 +305,9 @@ fn confirm(r: Value) -> anyhow::Result<()> {
     let reference = r.get("reference").and_then(Value::as_str).unwrap_or("?");
     println!(
         "ok: mode {mode}, reference {}",
-        lab_description(reference, mode == "current")
+        lab_units(reference, mode == "current")
     );
     Ok(())
-}
-
-/// A reference description of the socket in lab units
-/// ([`crate::control::reference::lab_units`]).
-pub fn lab_description(desc: &str, current_mode: bool) -> String {
-    crate::control::reference::lab_units(desc, current_mode)
 }
 
 fn periodic(kind: &str, w: &Periodic, conn: &Connection) -> anyhow::Result<()> {
@@ -331,32 +328,28 @@ fn periodic(kind: &str, w: &Periodic, conn: &Connection) -> anyhow::Result<()> {
     confirm(c.request(&req)?)
 }
 
-/// What a unit suffix says a value is.
+/// What a value's unit says it is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kind {
+enum ValueUnit {
     Position,
     Current,
     /// A bare number: SI of whatever the mode takes.
-    Bare,
+    SiOfTheMode,
 }
 
-fn kind_of(text: &str, position: Quantity, current: Quantity) -> Kind {
+fn kind_of(text: &str, position: Quantity, current: Quantity) -> ValueUnit {
     let p = units::parse(text, position).is_ok();
     let c = units::parse(text, current).is_ok();
     match (p, c) {
-        (true, true) => Kind::Bare,
-        (true, false) => Kind::Position,
-        (false, true) => Kind::Current,
-        (false, false) => Kind::Bare,
+        (true, true) => ValueUnit::SiOfTheMode,
+        (true, false) => ValueUnit::Position,
+        (false, true) => ValueUnit::Current,
+        (false, false) => ValueUnit::SiOfTheMode,
     }
 }
 
 fn daemon_mode(c: &mut Client) -> anyhow::Result<crate::control::Mode> {
-    let s = c.request(&json!({"cmd": "status"}))?;
-    s.get("mode")
-        .and_then(Value::as_str)
-        .and_then(|m| m.parse().ok())
-        .context("the daemon's status has no valid `mode`")
+    Ok(c.status()?.mode)
 }
 
 /// Parse reference values; a unit must fit the daemon's mode (docs/README.md, Names and units: positions
@@ -367,7 +360,7 @@ fn value_for_mode(c: &mut Client, values: &[(&str, &str)]) -> anyhow::Result<Vec
     for (name, text) in values {
         let v = arg(name, text, Quantity::Value)?;
         let kind = kind_of(text, Quantity::Position, Quantity::Current);
-        if kind != Kind::Bare {
+        if kind != ValueUnit::SiOfTheMode {
             let m = match mode {
                 Some(m) => m,
                 None => *mode.insert(daemon_mode(c)?),
@@ -384,11 +377,11 @@ fn rate_for_mode(c: &mut Client, text: &str) -> anyhow::Result<f64> {
     let is_current = text.trim_end().ends_with("A/s");
     let is_position = text.trim_end().ends_with("m/s");
     let kind = match (is_position, is_current) {
-        (true, _) => Kind::Position,
-        (_, true) => Kind::Current,
-        _ => Kind::Bare,
+        (true, _) => ValueUnit::Position,
+        (_, true) => ValueUnit::Current,
+        _ => ValueUnit::SiOfTheMode,
     };
-    if kind != Kind::Bare {
+    if kind != ValueUnit::SiOfTheMode {
         check_kind("--rate", text, kind, daemon_mode(c)?)?;
     }
     Ok(v)
@@ -397,209 +390,18 @@ fn rate_for_mode(c: &mut Client, text: &str) -> anyhow::Result<f64> {
 fn check_kind(
     name: &str,
     text: &str,
-    kind: Kind,
+    kind: ValueUnit,
     mode: crate::control::Mode,
 ) -> anyhow::Result<()> {
     use crate::control::Mode;
     match (kind, mode) {
-        (Kind::Position, Mode::Current) => {
+        (ValueUnit::Position, Mode::Current) => {
             bail!("{name} {text} is a position but the daemon is in current mode (give A or mA)")
         }
-        (Kind::Current, m) if m.is_position() => {
+        (ValueUnit::Current, m) if m.is_position() => {
             bail!("{name} {text} is a current but the daemon is in {m} mode (give m, mm or um)")
         }
         _ => Ok(()),
-    }
-}
-
-fn num(v: &Value, path: &[&str]) -> f64 {
-    let mut cur = v;
-    for p in path {
-        cur = &cur[*p];
-    }
-    cur.as_f64().unwrap_or(f64::NAN)
-}
-
-fn percentiles(v: &Value) -> String {
-    format!(
-        "p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1} us",
-        num(v, &["p50"]),
-        num(v, &["p99"]),
-        num(v, &["p999"]),
-        num(v, &["max"])
-    )
-}
-
-/// The `status` object in lab units.
-pub fn format_status(s: &Value) -> String {
-    let mode = s["mode"].as_str().unwrap_or("?");
-    let current_mode = mode == "current";
-    let mut out = String::new();
-    let mut line = |t: String| {
-        out.push_str(&t);
-        out.push('\n');
-    };
-    line(format!(
-        "mode        {mode}{}",
-        if s["safe_state"].as_bool() == Some(true) {
-            " (safe state)"
-        } else {
-            ""
-        }
-    ));
-    line(format!(
-        "reference   {}",
-        lab_description(s["reference"].as_str().unwrap_or("?"), current_mode)
-    ));
-    let r = num(s, &["reference_value"]);
-    if !r.is_nan() {
-        line(format!(
-            "  value     {}",
-            if current_mode {
-                units::fmt_current(r)
-            } else {
-                units::fmt_position(r)
-            }
-        ));
-    }
-    line(format!(
-        "position    {}",
-        units::fmt_position(num(s, &["position"]))
-    ));
-    line(format!(
-        "  filtered  {}",
-        units::fmt_position(num(s, &["position_filtered"]))
-    ));
-    line(format!(
-        "current     {}",
-        units::fmt_current(num(s, &["current"]))
-    ));
-    out.push_str(&format_stats(s));
-    out
-}
-
-/// The loop, log, DAQ and real-time lines of `status`.
-pub(super) fn format_stats(s: &Value) -> String {
-    let lp = &s["loop"];
-    let log = &s["log"];
-    let rt = &s["realtime"];
-    let daq = &s["daq"];
-    let mut out = String::new();
-    let mut line = |t: String| {
-        out.push_str(&t);
-        out.push('\n');
-    };
-    if s["gains"].is_object() {
-        line(format!(
-            "gains       kp {:e} A/m  ki {:e} A/(m s)",
-            num(s, &["gains", "kp"]),
-            num(s, &["gains", "ki"])
-        ));
-    }
-    line(format!(
-        "loop        {}, {} cycles, {} overruns, {} missed periods",
-        clock_text(lp),
-        lp["cycles"],
-        lp["overruns"],
-        lp["missed_periods"]
-    ));
-    line(format!("  wake      {}", wake_text(lp)));
-    line(format!("  cycle     {}", percentiles(&lp["cycle_time_us"])));
-    let file = log["file"].as_str().unwrap_or("-");
-    line(format!(
-        "log         {} ({}), {} samples, {} dropped{}",
-        file,
-        if log["recording"].as_bool() == Some(true) {
-            "recording"
-        } else {
-            "not recording"
-        },
-        log["samples"],
-        log["dropped"],
-        log["error"]
-            .as_str()
-            .map(|e| format!(", error: {e}"))
-            .unwrap_or_default()
-    ));
-    let faults = &daq["faults"];
-    line(format!(
-        "daq         {}, {} faults{}",
-        daq["backend"].as_str().unwrap_or("?"),
-        faults["faults"],
-        faults
-            .as_object()
-            .map(|f| f
-                .iter()
-                .filter(|(k, v)| *k != "faults" && v.as_u64().unwrap_or(0) > 0)
-                .map(|(k, v)| format!(", {k} {v}"))
-                .collect::<String>())
-            .unwrap_or_default()
-    ));
-    line(format!(
-        "realtime    {}, priority {}, {}, cpu {}",
-        if rt["fifo"].as_bool() == Some(true) {
-            "SCHED_FIFO"
-        } else {
-            "not SCHED_FIFO"
-        },
-        rt["priority"],
-        if rt["mlocked"].as_bool() == Some(true) {
-            "memory locked"
-        } else {
-            "memory not locked"
-        },
-        rt["cpu"]
-            .as_u64()
-            .map(|c| c.to_string())
-            .unwrap_or("any".into())
-    ));
-    out
-}
-
-pub(super) fn loop_text(s: &Value) -> String {
-    let lp = &s["loop"];
-    let wake = if lp["wake_latency_us"].is_object() {
-        format!(
-            "wake p99 {:.1} us max {:.1} us",
-            num(lp, &["wake_latency_us", "p99"]),
-            num(lp, &["wake_latency_us", "max"])
-        )
-    } else {
-        "wake n/a".to_string()
-    };
-    format!(
-        "loop {} | {} cycles, {} overruns | {wake} | cycle p99 {:.1} us | log {} samples, {} dropped",
-        clock_text(lp),
-        lp["cycles"],
-        lp["overruns"],
-        num(lp, &["cycle_time_us", "p99"]),
-        s["log"]["samples"],
-        s["log"]["dropped"],
-    )
-}
-
-/// Which clock drives the loop and the rate it really runs at.
-fn clock_text(lp: &Value) -> String {
-    let nominal = num(lp, &["rate_hz"]);
-    let measured = match lp["measured_rate_hz"].as_f64() {
-        Some(r) => format!("{r:.0} Hz measured"),
-        None => "rate not measured yet".to_string(),
-    };
-    match lp["clock"].as_str() {
-        Some("device") => format!("device-clocked ({nominal} Hz nominal, {measured})"),
-        Some("lockstep") => format!(
-            "lockstep with the device: as fast as it answers, {measured} ({nominal} Hz nominal)"
-        ),
-        _ => format!("own timer at {nominal} Hz ({measured})"),
-    }
-}
-
-/// Wake latency, or why there is none: a device-clocked loop waits on the device.
-fn wake_text(lp: &Value) -> String {
-    if lp["wake_latency_us"].is_object() {
-        percentiles(&lp["wake_latency_us"])
-    } else {
-        "n/a (device-clocked: the loop waits for the device's sample, not a timer)".to_string()
     }
 }
 
@@ -610,55 +412,30 @@ mod tests {
 
     #[test]
     fn replies_are_printed_in_lab_units() {
+        assert_eq!(lab_units("step value=2e-4", false), "step value=200.0 um");
         assert_eq!(
-            lab_description("step value=2e-4", false),
-            "step value=200.0 um"
-        );
-        assert_eq!(
-            lab_description("sine offset=2.5e0 amplitude=1e0 frequency=0.5", true),
+            lab_units("sine offset=2.5e0 amplitude=1e0 frequency=0.5", true),
             "sine offset=2.500 A amplitude=1.000 A frequency=0.5 Hz"
         );
         assert_eq!(
-            lab_description("ramp value=1e-4 rate=5e-5", false),
+            lab_units("ramp value=1e-4 rate=5e-5", false),
             "ramp value=100.0 um rate=50.0 um/s"
         );
-        assert_eq!(lab_description("hold", false), "hold");
-        assert_eq!(lab_description("off", false), "off");
+        assert_eq!(lab_units("hold", false), "hold");
+        assert_eq!(lab_units("off", false), "off");
     }
 
     #[test]
     fn units_decide_position_or_current() {
         let k = |t| kind_of(t, Quantity::Position, Quantity::Current);
-        assert_eq!(k("200um"), Kind::Position);
-        assert_eq!(k("0.2mm"), Kind::Position);
-        assert_eq!(k("1.5A"), Kind::Current);
-        assert_eq!(k("500mA"), Kind::Current);
-        assert_eq!(k("2e-4"), Kind::Bare);
-        assert!(check_kind("value", "1.5A", Kind::Current, Mode::TwoDof).is_err());
-        assert!(check_kind("value", "200um", Kind::Position, Mode::Current).is_err());
-        assert!(check_kind("value", "200um", Kind::Position, Mode::Pi).is_ok());
-        assert!(check_kind("value", "1A", Kind::Current, Mode::Current).is_ok());
-    }
-
-    #[test]
-    fn status_reads_in_lab_units() {
-        let s = json!({
-            "mode": "2dof", "reference": "step value=2e-4", "reference_value": 2e-4,
-            "position": 1.995e-4, "position_filtered": 2e-4, "current": 2.5,
-            "safe_state": false, "gains": {"kp": 1.13e4, "ki": 3.06e5},
-            "loop": {"rate_hz": 2000.0, "cycles": 10, "overruns": 0, "missed_periods": 0,
-                "wake_latency_us": {"p50": 5.0, "p99": 20.0, "p999": 30.0, "max": 40.0},
-                "cycle_time_us": {"p50": 1.0, "p99": 2.0, "p999": 3.0, "max": 4.0}},
-            "log": {"file": null, "samples": 0, "dropped": 0, "recording": false, "error": null},
-            "daq": {"backend": "mock", "faults": {"faults": 0, "timeouts": 2}},
-            "realtime": {"fifo": false, "priority": 0, "mlocked": false, "cpu": null}
-        });
-        let t = format_status(&s);
-        assert!(t.contains("position    199.5 um"), "{t}");
-        assert!(t.contains("value     200.0 um"), "{t}");
-        assert!(t.contains("current     2.500 A"), "{t}");
-        assert!(t.contains("p99 20.0"), "{t}");
-        assert!(t.contains("timeouts 2"), "{t}");
-        assert!(t.contains("cpu any"), "{t}");
+        assert_eq!(k("200um"), ValueUnit::Position);
+        assert_eq!(k("0.2mm"), ValueUnit::Position);
+        assert_eq!(k("1.5A"), ValueUnit::Current);
+        assert_eq!(k("500mA"), ValueUnit::Current);
+        assert_eq!(k("2e-4"), ValueUnit::SiOfTheMode);
+        assert!(check_kind("value", "1.5A", ValueUnit::Current, Mode::TwoDof).is_err());
+        assert!(check_kind("value", "200um", ValueUnit::Position, Mode::Current).is_err());
+        assert!(check_kind("value", "200um", ValueUnit::Position, Mode::Pi).is_ok());
+        assert!(check_kind("value", "1A", ValueUnit::Current, Mode::Current).is_ok());
     }
 }

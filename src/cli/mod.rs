@@ -10,6 +10,7 @@ pub mod log;
 pub mod margins;
 pub mod replay;
 pub mod simulate;
+pub mod status_text;
 pub mod tune;
 pub mod units;
 pub mod watch;

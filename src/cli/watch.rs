@@ -2,12 +2,13 @@
 //! position and of the two errors as plots beside the numbers (ratatui); elsewhere
 //! (a pipe, a file) one plain line per sample and a loop line every second.
 
-use super::daemon::{format_stats, loop_text, Connection};
+use super::daemon::Connection;
+use super::status_text::{format_stats, loop_text};
 use super::units;
 use crate::ipc::client::Client;
+use crate::ipc::Status;
 use crate::sample::Sample;
 use anyhow::bail;
-use serde_json::{json, Value};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
@@ -27,7 +28,7 @@ pub fn watch(
 ) -> anyhow::Result<()> {
     use std::io::IsTerminal;
     let mut status_client = conn.connect()?;
-    let first = status_client.request(&json!({"cmd": "status"}))?;
+    let first = status_client.status()?;
     let sub = conn.connect()?.subscribe(rate)?;
     let (tx, rx) = std::sync::mpsc::sync_channel::<Event>(4096);
     std::thread::spawn(move || {
@@ -52,7 +53,7 @@ pub fn watch(
 
 fn lines(
     status: &mut Client,
-    first: Value,
+    first: Status,
     rx: &std::sync::mpsc::Receiver<Event>,
     count: Option<u64>,
 ) -> anyhow::Result<()> {
@@ -82,7 +83,7 @@ fn lines(
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
             last_status = Instant::now();
-            let s = status.request(&json!({"cmd": "status"}))?;
+            let s = status.status()?;
             if writeln!(out, "{}", loop_text(&s)).is_err() {
                 return Ok(());
             }
@@ -209,7 +210,7 @@ mod terminal {
 
     pub(super) fn run(
         status: &mut Client,
-        first: Value,
+        first: Status,
         rx: &std::sync::mpsc::Receiver<Event>,
         window_s: f64,
         count: Option<u64>,
@@ -243,7 +244,7 @@ mod terminal {
                 }
                 if last_status.elapsed() >= Duration::from_secs(1) {
                     last_status = Instant::now();
-                    stat = status.request(&json!({"cmd": "status"}))?;
+                    stat = status.status()?;
                 }
                 term.draw(|f| draw(f, &history, &stat, worst_error))?;
                 if count.is_some_and(|n| seen >= n) {
@@ -266,7 +267,7 @@ mod terminal {
         result
     }
 
-    fn draw(f: &mut Frame, h: &History, stat: &Value, worst_error: f64) {
+    fn draw(f: &mut Frame, h: &History, stat: &Status, worst_error: f64) {
         let area = f.area();
         // Beside the numbers on a wide terminal, below them on a narrow one.
         let wide = area.width >= 110;
@@ -416,7 +417,7 @@ mod terminal {
         f.render_widget(chart, area);
     }
 
-    fn numbers(f: &mut Frame, area: Rect, h: &History, stat: &Value, worst_error: f64) {
+    fn numbers(f: &mut Frame, area: Rect, h: &History, stat: &Status, worst_error: f64) {
         let mut lines: Vec<Line> = Vec::new();
         lines.push(Line::from("msmctl watch — q or Ctrl-C quits"));
         match h.samples.back() {
@@ -437,10 +438,7 @@ mod terminal {
                 lines.push(Line::from(format!("reference   {}", v(s.reference as f64))));
                 lines.push(Line::from(format!(
                     "  running   {}",
-                    super::super::daemon::lab_description(
-                        stat["reference"].as_str().unwrap_or("?"),
-                        current_mode
-                    )
+                    crate::control::reference::lab_units(&stat.reference, current_mode)
                 )));
                 lines.push(Line::from(format!(
                     "position    {}",

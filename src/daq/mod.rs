@@ -65,7 +65,7 @@ impl fmt::Display for DaqFault {
 pub struct DaqError(pub String);
 
 /// Counters a backend keeps; shown by `status` under `daq.faults`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct DaqCounters {
     /// Failed reads or writes of any kind.
     pub faults: u64,

@@ -2,6 +2,7 @@
 //! and the experiment verbs.
 
 use super::protocol::{parse_sample, ErrorCode};
+use super::status::Status;
 use crate::config::{Config, SocketConfig, SYSTEM_CONFIG};
 use crate::sample::Sample;
 use serde_json::{Map, Value};
@@ -185,6 +186,12 @@ impl Client {
         }
         serde_json::from_str(&line)
             .map_err(|e| ClientError::Protocol(format!("{e}: {}", line.trim_end())))
+    }
+
+    /// `status`, read as the typed [`Status`] (docs/protocol.md, `status`).
+    pub fn status(&mut self) -> Result<Status, ClientError> {
+        let v = self.request(&serde_json::json!({"cmd": "status"}))?;
+        Status::from_reply(&v).map_err(|e| ClientError::Protocol(e.to_string()))
     }
 
     /// Start streaming samples at `rate_hz`; the connection is then the stream's.

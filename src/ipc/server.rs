@@ -9,6 +9,7 @@ use super::protocol::{
     error_response, ok_response, parse_request, read_line_bounded, sample_line, ErrorCode, Line,
     Refusal, MAX_LINE,
 };
+use super::status::{DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, Status};
 use crate::config::{Config, SocketConfig};
 use crate::control::{validate, Command, Limits, Mode};
 use crate::log::{RecordAction, RecorderControl};
@@ -1129,72 +1130,64 @@ async fn motion(
     Ok(m)
 }
 
-/// The `status` object.
+/// The `status` object (docs/protocol.md, `status`).
 fn status(ctx: &ServerContext) -> Map<String, Value> {
     let sh = &ctx.shared;
     let last = sh.last.load();
     let log = ctx.recorder.status();
     let (kp, ki) = *ctx.state.gains.lock().unwrap_or_else(|e| e.into_inner());
-    let realtime = match sh.realtime.get() {
-        Some(r) => json!({"fifo": r.fifo, "priority": r.priority, "mlocked": r.mlocked,
-                          "cpu": r.cpu, "dma_latency_held": r.dma_latency_held}),
-        None => json!({"fifo": false, "priority": 0, "mlocked": false, "cpu": null,
-                       "dma_latency_held": false}),
-    };
-    let fields = json!({
-        "mode": sh.mode().to_json(),
-        "reference": ctx.reference_description(),
-        "seq": last.seq,
-        "reference_value": last.reference,
-        "position": last.position,
-        "position_filtered": last.position_filtered,
-        "current": last.current,
-        "error": last.error,
-        "safe_state": sh.safe_state.load(Acquire),
-        "gains": {"kp": kp, "ki": ki},
-        "limits": {
-            "current_max": ctx.limits.current_max,
-            "position_min": ctx.limits.position_min,
-            "position_max": ctx.limits.position_max,
-            "kp_max": ctx.limits.kp_max,
-            "ki_max": ctx.limits.ki_max,
-            "ki_over_kp_max": ctx.limits.ki_over_kp_max,
-            "max_reference_hz": ctx.limits.max_reference_hz,
-            "slew_a_per_s": ctx.config.control.slew_a_per_s,
+    let clock = sh.clock();
+    Status {
+        mode: sh.mode(),
+        reference: ctx.reference_description(),
+        seq: last.seq,
+        reference_value: last.reference,
+        position: last.position,
+        position_filtered: last.position_filtered,
+        current: last.current,
+        error: last.error,
+        safe_state: sh.safe_state.load(Acquire),
+        gains: GainsStatus { kp, ki },
+        limits: LimitsStatus {
+            current_max: ctx.limits.current_max,
+            position_min: ctx.limits.position_min,
+            position_max: ctx.limits.position_max,
+            kp_max: ctx.limits.kp_max,
+            ki_max: ctx.limits.ki_max,
+            ki_over_kp_max: ctx.limits.ki_over_kp_max,
+            max_reference_hz: ctx.limits.max_reference_hz,
+            slew_a_per_s: ctx.config.control.slew_a_per_s,
         },
-        "loop": {
-            "rate_hz": sh.rate_hz,
-            "clock": sh.clock().as_str(),
-            "measured_rate_hz": sh.measured_rate_hz(),
-            "cycles": sh.cycles.load(Acquire),
-            "overruns": sh.overruns.load(Relaxed),
-            "missed_periods": sh.missed_periods.load(Relaxed),
+        loop_: LoopStatus {
+            rate_hz: sh.rate_hz,
+            clock,
+            measured_rate_hz: sh.measured_rate_hz(),
+            cycles: sh.cycles.load(Acquire),
+            overruns: sh.overruns.load(Relaxed),
+            missed_periods: sh.missed_periods.load(Relaxed),
             // A device-clocked loop does not sleep to a deadline: no wake latency.
-            "wake_latency_us": (sh.clock() == LoopClock::Timer).then(|| sh.wake_latency.percentiles_us()),
-            "cycle_time_us": sh.cycle_time.percentiles_us(),
-            "running": sh.running.load(Relaxed),
+            wake_latency_us: (clock == LoopClock::Timer).then(|| sh.wake_latency.percentiles_us()),
+            cycle_time_us: sh.cycle_time.percentiles_us(),
+            running: sh.running.load(Relaxed),
         },
-        "log": {
-            "file": log.file.map(|f| f.display().to_string()),
-            "samples": log.samples,
-            "dropped": log.dropped,
-            "recording": log.recording,
-            "error": log.error,
-            "total_samples": log.total_samples,
-            "samples_lost": sh.samples_lost.load(Relaxed),
+        log: LogStatus {
+            file: log.file.map(|f| f.display().to_string()),
+            samples: log.samples,
+            dropped: log.dropped,
+            recording: log.recording,
+            error: log.error,
+            total_samples: log.total_samples,
+            samples_lost: sh.samples_lost.load(Relaxed),
         },
-        "daq": {
-            "backend": sh.backend,
-            "faults": sh.daq.load(),
-            "consecutive_faults": sh.daq_consecutive_faults.load(Relaxed),
+        daq: DaqStatus {
+            backend: sh.backend.to_string(),
+            faults: sh.daq.load(),
+            consecutive_faults: sh.daq_consecutive_faults.load(Relaxed),
         },
-        "realtime": realtime,
-        "clients": ctx.clients(),
-    });
-    match fields {
-        Value::Object(m) => m,
-        _ => unreachable!("json! object"),
+        realtime: sh.realtime.get().copied().unwrap_or_default(),
+        clients: ctx.clients(),
     }
+    .to_map()
 }
 
 #[cfg(test)]

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, AtomicU8, Ordering::*}
 use std::sync::{Mutex, OnceLock};
 
 /// What the real-time setup achieved (docs/protocol.md `status.realtime`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct RealtimeInfo {
     pub fifo: bool,
     pub priority: i32,
@@ -266,7 +266,8 @@ pub struct LoopShared {
 }
 
 /// What drives the loop's pace, as `status` reports it (docs/protocol.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum LoopClock {
     /// The loop's own absolute-time sleep.
     Timer,

@@ -1,0 +1,262 @@
+//! The `status` reply (docs/protocol.md, `status`) as one typed value: the server builds it,
+//! the client reads it back, `msmctl status` and `watch` print it. Serialized, it is exactly
+//! the object the protocol page documents (the reply adds `ok` and `id`).
+//!
+//! To extend it, add a field here (a sub-object as its own struct) and to the page's table;
+//! a field a newer daemon adds and an older client does not know is ignored on reading, and
+//! one an older daemon does not send should be an `Option` with `#[serde(default)]`.
+
+use crate::control::Mode;
+use crate::daq::DaqCounters;
+use crate::rt::shared::{LoopClock, RealtimeInfo};
+use crate::rt::stats::Percentiles;
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+/// The whole `status` object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    /// The mode the loop runs.
+    pub mode: Mode,
+    /// The reference as text ([`crate::control::Reference::describe`], SI), `off` in mode
+    /// off and in the safe state.
+    pub reference: String,
+    /// Cycle index of the last sample.
+    pub seq: u64,
+    /// The reference value of that cycle, m (A in mode `current`).
+    pub reference_value: f32,
+    /// Measured position of that cycle, m.
+    pub position: f32,
+    /// F·x, m.
+    pub position_filtered: f32,
+    /// Commanded current after the limits, A.
+    pub current: f32,
+    /// The error the PI acts on, m.
+    pub error: f32,
+    /// Whether a DAQ fault rule put the loop in its safe state (docs/daq.md).
+    pub safe_state: bool,
+    pub gains: GainsStatus,
+    pub limits: LimitsStatus,
+    #[serde(rename = "loop")]
+    pub loop_: LoopStatus,
+    pub log: LogStatus,
+    pub daq: DaqStatus,
+    pub realtime: RealtimeInfo,
+    /// Connections open right now.
+    pub clients: usize,
+}
+
+/// `status.gains`: the gains last applied, A/m and A/(m·s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GainsStatus {
+    pub kp: f64,
+    pub ki: f64,
+}
+
+/// `status.limits`: what commands are checked against (docs/config.md, `[control]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LimitsStatus {
+    pub current_max: f64,
+    pub position_min: f64,
+    pub position_max: f64,
+    pub kp_max: f64,
+    pub ki_max: f64,
+    pub ki_over_kp_max: f64,
+    pub max_reference_hz: f64,
+    pub slew_a_per_s: f64,
+}
+
+/// `status.loop`: the control thread's pace and timing.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LoopStatus {
+    /// The nominal rate, Hz.
+    pub rate_hz: f64,
+    pub clock: LoopClock,
+    /// Cycles per second over the last whole second; `None` before the first.
+    pub measured_rate_hz: Option<f64>,
+    pub cycles: u64,
+    pub overruns: u64,
+    pub missed_periods: u64,
+    /// Wake latency percentiles, µs; `None` when the device paces the loop (it waits for
+    /// a sample, not for a timer).
+    pub wake_latency_us: Option<Percentiles>,
+    /// Cycle time percentiles, µs.
+    pub cycle_time_us: Percentiles,
+    pub running: bool,
+}
+
+/// `status.log`: the recorder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogStatus {
+    /// The file being written, if recording.
+    pub file: Option<String>,
+    pub samples: u64,
+    pub dropped: u64,
+    pub recording: bool,
+    /// Why recording stopped by itself, if it did.
+    pub error: Option<String>,
+    pub total_samples: u64,
+    /// Samples the control thread could not queue.
+    pub samples_lost: u64,
+}
+
+/// `status.daq`: the backend and its counters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DaqStatus {
+    /// `mock`, `iio` or `serial`.
+    pub backend: String,
+    pub faults: DaqCounters,
+    /// Failed cycles in a row right now.
+    pub consecutive_faults: u32,
+}
+
+/// Why a reply could not be read as a [`Status`].
+#[derive(Debug, thiserror::Error)]
+#[error("the daemon's status does not read: {0}")]
+pub struct StatusError(#[from] serde_json::Error);
+
+impl Status {
+    /// The reply's fields (the server adds `ok` and `id`).
+    pub fn to_map(&self) -> Map<String, Value> {
+        match serde_json::to_value(self) {
+            Ok(Value::Object(m)) => m,
+            // A struct of numbers, strings and options serializes to an object.
+            other => unreachable!("status serializes to an object, got {other:?}"),
+        }
+    }
+
+    /// A `status` reply (with or without `ok` and `id`).
+    pub fn from_reply(v: &Value) -> Result<Status, StatusError> {
+        Ok(Status::deserialize(v)?)
+    }
+
+    /// Whether the mode takes references in amperes.
+    pub fn current_mode(&self) -> bool {
+        self.mode == Mode::Current
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn example() -> Status {
+        let p = Percentiles {
+            p50: 24.7035,
+            p99: 48.8955,
+            p999: 205.8235,
+            max: 2196.075,
+        };
+        Status {
+            mode: Mode::TwoDof,
+            reference: "sine offset=2e-4 amplitude=1e-4 frequency=1".into(),
+            seq: 5258,
+            reference_value: 2e-4,
+            position: 6.162_783_4e-6,
+            position_filtered: -9.218_219e-7,
+            current: 1.25,
+            error: 9.218_219e-7,
+            safe_state: false,
+            gains: GainsStatus {
+                kp: 11300.0,
+                ki: 306000.0,
+            },
+            limits: LimitsStatus {
+                current_max: 5.0,
+                position_min: 0.0,
+                position_max: 4.5e-4,
+                kp_max: 1e5,
+                ki_max: 1e7,
+                ki_over_kp_max: 100.0,
+                max_reference_hz: 50.0,
+                slew_a_per_s: 1000.0,
+            },
+            loop_: LoopStatus {
+                rate_hz: 2000.0,
+                clock: LoopClock::Timer,
+                measured_rate_hz: None,
+                cycles: 5259,
+                overruns: 2,
+                missed_periods: 5,
+                wake_latency_us: Some(p),
+                cycle_time_us: p,
+                running: true,
+            },
+            log: LogStatus {
+                file: Some("/tmp/logs/msmd-20261215-061053.mcap".into()),
+                samples: 5258,
+                dropped: 0,
+                recording: true,
+                error: None,
+                total_samples: 5258,
+                samples_lost: 0,
+            },
+            daq: DaqStatus {
+                backend: "mock".into(),
+                faults: DaqCounters {
+                    timeouts: 3,
+                    ..DaqCounters::default()
+                },
+                consecutive_faults: 0,
+            },
+            realtime: RealtimeInfo {
+                cpu: Some(1),
+                ..RealtimeInfo::default()
+            },
+            clients: 2,
+        }
+    }
+
+    #[test]
+    fn status_round_trips_through_the_reply() {
+        let s = example();
+        let mut reply = s.to_map();
+        reply.insert("ok".into(), Value::Bool(true));
+        reply.insert("id".into(), Value::from(1));
+        let back = Status::from_reply(&Value::Object(reply)).unwrap();
+        assert_eq!(back, s);
+    }
+
+    #[test]
+    fn the_wire_form_has_the_documented_keys() {
+        let m = example().to_map();
+        let keys: Vec<&str> = m.keys().map(String::as_str).collect();
+        for k in [
+            "mode",
+            "reference",
+            "seq",
+            "reference_value",
+            "position",
+            "position_filtered",
+            "current",
+            "error",
+            "safe_state",
+            "gains",
+            "limits",
+            "loop",
+            "log",
+            "daq",
+            "realtime",
+            "clients",
+        ] {
+            assert!(keys.contains(&k), "no `{k}` in {keys:?}");
+        }
+        assert_eq!(keys.len(), 16, "{keys:?}");
+        assert_eq!(m["mode"], "2dof");
+        assert_eq!(m["loop"]["clock"], "timer");
+        assert_eq!(m["loop"]["measured_rate_hz"], Value::Null);
+        assert_eq!(m["loop"]["wake_latency_us"]["p99"], 48.8955);
+        assert_eq!(m["log"]["error"], Value::Null);
+        assert_eq!(m["daq"]["faults"]["timeouts"], 3);
+        assert_eq!(m["realtime"]["cpu"], 1);
+        assert_eq!(m["realtime"]["dma_latency_held"], false);
+    }
+
+    #[test]
+    fn a_reply_that_is_not_a_status_is_refused_with_the_reason() {
+        let mut m = example().to_map();
+        m.remove("loop");
+        let e = Status::from_reply(&Value::Object(m)).unwrap_err();
+        assert!(e.to_string().contains("loop"), "{e}");
+    }
+}
