@@ -4,8 +4,8 @@
 use std::path::Path;
 use std::process::Command;
 
+use msmd::analysis::current_run::read_current_run;
 use msmd::analysis::identify::{synthetic_run, triangle_sequence};
-use msmd::cli::identify::current_run::read_current_run;
 use msmd::config::ModelConfig;
 use msmd::model::{KpHysteresis, PlantModel};
 

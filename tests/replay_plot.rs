@@ -6,9 +6,9 @@
 
 use msmd::analysis::plot::{self, Layout, PlotData, PlotOptions, Rect};
 use msmd::analysis::replay::Summarizer;
-use msmd::cli::replay::open_log;
 use msmd::config::Config;
 use msmd::control::{Command, Mode, Reference};
+use msmd::log::open::{open_log, OpenedLog};
 use msmd::sample::{LoopEvent, Sample};
 use std::path::{Path, PathBuf};
 use std::process::Command as Process;
@@ -71,7 +71,12 @@ fn step_and_sine(dir: &Path) -> PathBuf {
 
 /// The log's figure, streamed as `msmctl replay` streams it.
 fn figure(log: &Path, opts: &PlotOptions, out: &Path) -> anyhow::Result<(PlotData, Layout)> {
-    let (cfg, events, samples) = open_log(log)?;
+    let OpenedLog {
+        config: cfg,
+        events,
+        samples,
+        ..
+    } = open_log(log)?;
     let mut data = PlotData::for_log(&cfg, &events, opts)?;
     for s in samples {
         data.push(&s?);
@@ -267,7 +272,12 @@ fn a_simulated_log_as_png_and_svg_ready_for_a_paper() {
     assert!(data.loop_points() > 1000, "{}", data.loop_points());
 
     // Segments as replay numbers them: same count and starts as its table.
-    let (cfg, events, samples) = open_log(&log).unwrap();
+    let OpenedLog {
+        config: cfg,
+        events,
+        samples,
+        ..
+    } = open_log(&log).unwrap();
     let mut summary = Summarizer::new(&events, &cfg, 1.0).unwrap();
     for s in samples {
         summary.push(&s.unwrap()).unwrap();

@@ -5,11 +5,13 @@
 //! - [`tune`]: PI gains for target margins,
 //! - [`excitation`]: the identification excitations and their plans, checked against a
 //!   daemon's limits,
+//! - [`current_run`]: the current-mode stretch of a log, the input of the identification,
 //! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
 //! - [`nnls`]: non-negative least squares used by the fits,
 //! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.
 
+pub mod current_run;
 pub mod excitation;
 pub mod frf;
 pub mod identify;

@@ -1,12 +1,15 @@
 //! `msmctl identify hysteresis|frf FILE` (docs/cli.md): KP hysteresis
 //! and plant FRF identification from a current-mode MCAP log (docs/mcap.md).
 //!
-//! The log is read with [`crate::log::reader::LogReader`] (complete or crashed files).
+//! The log is read to its current-mode run by [`crate::analysis::current_run`] (complete
+//! or crashed files); the fits are [`crate::analysis::identify`] and
+//! [`crate::analysis::frf`].
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::bail;
 
+use crate::analysis::current_run::{read_current_run, CurrentRun};
 use crate::analysis::frf;
 use crate::analysis::identify::{
     fit_grid, fit_operators, quasi_static, quasi_static_delay, QuasiStaticOptions,
@@ -14,19 +17,18 @@ use crate::analysis::identify::{
 };
 use crate::cli::units::{parse, Quantity};
 use crate::config::Config;
-use crate::control::Mode;
 use crate::model::{KpHysteresis, PlantModel};
 
 /// Arguments of `msmctl identify`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
     #[command(subcommand)]
-    pub what: What,
+    pub model: IdentifyVerb,
 }
 
 /// What to identify.
 #[derive(Debug, clap::Subcommand)]
-pub enum What {
+pub enum IdentifyVerb {
     /// Fit a KP model to a current-mode run (the seed: 0.1 Hz, 5 A triangles).
     Hysteresis(HysteresisArgs),
     /// Estimate the FRF of a current-mode sine sequence and fit G(s) with its delay.
@@ -106,10 +108,19 @@ pub struct FrfArgs {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    match args.what {
-        What::Hysteresis(a) => hysteresis(a),
-        What::Frf(a) => frf_cmd(a),
+    match args.model {
+        IdentifyVerb::Hysteresis(a) => hysteresis(a),
+        IdentifyVerb::Frf(a) => frf_cmd(a),
     }
+}
+
+/// The log's current-mode run; what the reader noticed about the file goes to stderr.
+fn read_run(path: &std::path::Path) -> anyhow::Result<CurrentRun> {
+    let run = read_current_run(path)?;
+    if let Some(w) = &run.warning {
+        eprintln!("msmctl: {w}");
+    }
+    Ok(run)
 }
 
 fn current(text: &Option<String>, what: &str) -> anyhow::Result<Option<f64>> {
@@ -120,7 +131,7 @@ fn current(text: &Option<String>, what: &str) -> anyhow::Result<Option<f64>> {
 
 fn hysteresis(a: HysteresisArgs) -> anyhow::Result<()> {
     let (cfg, _) = Config::resolve(a.config.as_deref())?;
-    let run = current_run::read_current_run(&a.file)?;
+    let run = read_run(&a.file)?;
     let plant = PlantModel::from_config(&cfg.model);
     let dc_gain = a.dc_gain.unwrap_or(cfg.model.dc_gain);
     let delay = a
@@ -198,7 +209,7 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
         parse(&a.settle, Quantity::Duration).map_err(|e| anyhow::anyhow!("--settle: {e}"))?;
     let max_delay =
         parse(&a.max_delay, Quantity::Duration).map_err(|e| anyhow::anyhow!("--max-delay: {e}"))?;
-    let run = current_run::read_current_run(&a.file)?;
+    let run = read_run(&a.file)?;
     let input: Vec<f64> = if a.raw_current {
         run.current.clone()
     } else {
@@ -280,75 +291,4 @@ fn frf_cmd(a: FrfArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// The current-mode part of a log.
-pub mod current_run {
-    use super::*;
-
-    /// The longest stretch of consecutive current-mode samples of a log.
-    #[derive(Debug, Clone, PartialEq)]
-    pub struct CurrentRun {
-        pub rate_hz: f64,
-        pub current: Vec<f64>,
-        pub position: Vec<f64>,
-    }
-
-    pub fn read_current_run(path: &Path) -> anyhow::Result<CurrentRun> {
-        let log = crate::log::reader::LogReader::open(path)?;
-        if let Some(w) = log.warning() {
-            eprintln!("msmctl: {w}");
-        }
-        let (mut seq, mut mode, mut cur, mut pos) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for s in log.samples() {
-            let s = s?;
-            seq.push(s.seq);
-            mode.push(s.mode);
-            pos.push(s.position as f64);
-            cur.push(s.current as f64);
-        }
-        if seq.is_empty() {
-            bail!("{}: no /msm/sample messages", path.display());
-        }
-        // The longest run of consecutive seq in current mode.
-        let (mut best, mut start) = ((0, 0), None::<usize>);
-        for i in 0..=seq.len() {
-            let ok = i < seq.len()
-                && mode[i] == Mode::Current as u8
-                && start.is_none_or(|_| seq[i] == seq[i - 1] + 1);
-            match (ok, start) {
-                (true, None) => start = Some(i),
-                (true, Some(_)) => {}
-                (false, Some(s)) => {
-                    if i - s > best.1 - best.0 {
-                        best = (s, i);
-                    }
-                    start = if i < seq.len() && mode[i] == Mode::Current as u8 {
-                        Some(i)
-                    } else {
-                        None
-                    };
-                }
-                (false, None) => {}
-            }
-        }
-        let (a, b) = best;
-        if b - a < 2 {
-            bail!(
-                "{}: no current-mode run ({} samples, none in mode `current`)",
-                path.display(),
-                seq.len()
-            );
-        }
-        let rate_hz = log.meta().rate_hz;
-        if !(rate_hz.is_finite() && rate_hz > 0.0) {
-            bail!("{}: the log's metadata holds no rate", path.display());
-        }
-        Ok(CurrentRun {
-            rate_hz,
-            current: cur[a..b].to_vec(),
-            position: pos[a..b].to_vec(),
-        })
-    }
 }

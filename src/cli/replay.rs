@@ -10,6 +10,7 @@ use crate::analysis::replay::{self, CsvWriter, Field, ParquetWriter, ReplayRepor
 use crate::analysis::resim::{self, Rerun, ResimReport, Resimulator};
 use crate::cli::units::{parse, Quantity};
 use crate::config::Config;
+use crate::log::open::OpenedLog;
 use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, Sample};
 use crate::sim::NullSink;
@@ -158,34 +159,14 @@ pub struct OtherRun {
     pub rerun: Rerun,
 }
 
-/// A log's config, events in order and streaming samples.
-pub type OpenedLog = (
-    Config,
-    Vec<LoopEvent>,
-    Box<dyn Iterator<Item = Result<Sample>>>,
-);
-
-/// Open an MCAP log (docs/mcap.md): its config (the `msmd` metadata's `config` TOML),
-/// its `/msm/event` events as [`LoopEvent`]s and its `/msm/sample` samples,
-/// streaming in constant memory (the iterator owns what it reads from).
-///
-/// The events must keep the order they were written in: several events of one
-/// cycle (a mode and a reference applied together) share a log time, and
-/// applying them swapped changes the run, which `--resim` then reports.
+/// The log at `path` opened for analysis ([`crate::log::open::open_log`]); what the reader
+/// noticed about the file goes to stderr.
 pub fn open_log(path: &Path) -> Result<OpenedLog> {
-    let log = crate::log::reader::LogReader::open(path)?;
-    if let Some(w) = log.warning() {
+    let log = crate::log::open::open_log(path)?;
+    if let Some(w) = &log.warning {
         eprintln!("msmctl: {w}");
     }
-    let cfg = Config::from_toml(&log.meta().config_toml)
-        .with_context(|| format!("{}: the config in its metadata", path.display()))?;
-    let events: Vec<LoopEvent> = log
-        .events()?
-        .iter()
-        .filter_map(|(_, v)| crate::log::schema::parse_event(v))
-        .collect();
-    let samples = log.samples().map(|s| s.map_err(anyhow::Error::from));
-    Ok((cfg, events, Box::new(samples)))
+    Ok(log)
 }
 
 /// Samples between progress updates.
@@ -391,7 +372,13 @@ pub fn run(args: Args) -> Result<()> {
     let mut reports = Vec::with_capacity(files.len());
     let all = (|| -> Result<()> {
         for path in &files {
-            let (cfg, events, samples) = open_log(path)?;
+            let OpenedLog {
+                config: cfg,
+                events,
+                samples,
+                ..
+            } = open_log(path)?;
+            let samples = samples.map(|s| s.map_err(anyhow::Error::from));
             let name = path.display().to_string();
             if let Some(w) = parquet.as_mut() {
                 w.set_run(&name);

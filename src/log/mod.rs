@@ -6,6 +6,7 @@
 
 pub mod info;
 pub mod journal;
+pub mod open;
 pub mod reader;
 pub mod recorder;
 mod records;

@@ -1,0 +1,57 @@
+//! A log opened for analysis (docs/mcap.md): the config it was recorded with, its events in
+//! the order they were written and its samples streaming in constant memory — what
+//! `msmctl replay`, its figures and the re-simulation read.
+
+use super::reader::{LogReader, Samples};
+use super::LogError;
+use crate::config::{Config, ConfigError};
+use crate::sample::LoopEvent;
+use std::path::{Path, PathBuf};
+
+/// An opened log.
+pub struct OpenedLog {
+    /// The config of the `msmd` metadata's `config` TOML.
+    pub config: Config,
+    /// The `/msm/event` events as [`LoopEvent`]s, in the order they were written: several
+    /// events of one cycle (a mode and a reference applied together) share a log time, and
+    /// applying them swapped changes the run.
+    pub events: Vec<LoopEvent>,
+    /// The `/msm/sample` samples, streaming (the iterator owns what it reads from).
+    pub samples: Samples,
+    /// What the reader noticed about the file (e.g. a crashed, unfinished log).
+    pub warning: Option<String>,
+}
+
+/// Why a log could not be opened for analysis.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenLogError {
+    #[error(transparent)]
+    Log(#[from] LogError),
+    #[error("{}: the config in its metadata: {source}", path.display())]
+    Config {
+        path: PathBuf,
+        #[source]
+        source: ConfigError,
+    },
+}
+
+/// Open the MCAP log at `path` (complete or crashed).
+pub fn open_log(path: &Path) -> Result<OpenedLog, OpenLogError> {
+    let log = LogReader::open(path)?;
+    let config =
+        Config::from_toml(&log.meta().config_toml).map_err(|source| OpenLogError::Config {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    let events = log
+        .events()?
+        .iter()
+        .filter_map(|(_, v)| super::schema::parse_event(v))
+        .collect();
+    Ok(OpenedLog {
+        config,
+        events,
+        warning: log.warning(),
+        samples: log.samples(),
+    })
+}
