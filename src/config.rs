@@ -390,6 +390,21 @@ impl Default for SocketConfig {
     }
 }
 
+impl SocketConfig {
+    /// `socket.mode` parsed as octal permission bits (docs/config.md, `[socket]`): the one
+    /// parser the config check and the socket's bind use.
+    pub fn mode_bits(&self) -> Result<u32, ConfigError> {
+        let txt = self.mode.trim_start_matches("0o");
+        match u32::from_str_radix(txt, 8) {
+            Ok(m) if m <= 0o777 => Ok(m),
+            _ => Err(invalid(
+                "socket.mode",
+                format!("`{}` is not an octal file mode like \"0660\"", self.mode),
+            )),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LogConfig {
@@ -698,7 +713,7 @@ impl Config {
                 ),
             ));
         }
-        let mode = self.socket_mode()?;
+        let mode = self.socket.mode_bits()?;
         if mode & 0o002 != 0 && !self.socket.allow_world_writable {
             return Err(invalid(
                 "socket.mode",
@@ -756,21 +771,6 @@ impl Config {
         )
         .map_err(|e| invalid(key, e.to_string()))?;
         Ok(Some(seg.reference))
-    }
-
-    /// `socket.mode` parsed as octal permission bits.
-    pub fn socket_mode(&self) -> Result<u32, ConfigError> {
-        let txt = self.socket.mode.trim_start_matches("0o");
-        match u32::from_str_radix(txt, 8) {
-            Ok(m) if m <= 0o777 => Ok(m),
-            _ => Err(invalid(
-                "socket.mode",
-                format!(
-                    "`{}` is not an octal file mode like \"0660\"",
-                    self.socket.mode
-                ),
-            )),
-        }
     }
 
     /// Control period Ts, s.

@@ -72,17 +72,25 @@ pub struct CaseResult {
     pub speedup: f64,
 }
 
+/// Why a demo case did not produce its two segments.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    /// The simulation itself failed: the simulator's error as it gives it ([`sim::run`]
+    /// and its [`Sink`] still return `anyhow` errors).
+    #[error(transparent)]
+    Simulation(#[from] anyhow::Error),
+    #[error("the demo run produced {0} segments, expected 2")]
+    Segments(usize),
+}
+
 /// Run one case on `base` (its mock rig and gains), writing to `sink`.
-pub fn run_case(base: &Config, case: &Case, sink: &mut dyn Sink) -> anyhow::Result<CaseResult> {
+pub fn run_case(base: &Config, case: &Case, sink: &mut dyn Sink) -> Result<CaseResult, DemoError> {
     let mut cfg = base.clone();
     cfg.control.filter_reference = case.filter_reference;
     let out = sim::run(&cfg, &plan(case.mode), SETTLE_S, sink)?;
     let mut m = out.metrics.clone().into_iter();
     let (Some(step), Some(sine)) = (m.next(), m.next()) else {
-        anyhow::bail!(
-            "the demo run produced {} segments, expected 2",
-            out.metrics.len()
-        );
+        return Err(DemoError::Segments(out.metrics.len()));
     };
     Ok(CaseResult {
         case: case.clone(),

@@ -53,12 +53,10 @@ pub enum ExcitationError {
         frequency: f64,
         bound: f64,
     },
-    #[error("{step}: {source}")]
-    Refused {
-        step: String,
-        #[source]
-        source: ReferenceError,
-    },
+    /// (The refusal is part of the message, not a separate source, so that a chain of
+    /// causes does not print it twice.)
+    #[error("{step}: {error}")]
+    Refused { step: String, error: ReferenceError },
     #[error("{0} never ends")]
     Endless(String),
 }
@@ -317,9 +315,9 @@ impl ExcitationPlan {
     pub fn validate(&self, lim: &DaemonLimits) -> Result<(), ExcitationError> {
         for r in self.steps.iter().chain([&self.return_ramp()]) {
             r.validate(0.0, lim.current_max, "A", lim.rate_hz)
-                .map_err(|source| ExcitationError::Refused {
+                .map_err(|error| ExcitationError::Refused {
                     step: describe(r),
-                    source,
+                    error,
                 })?;
             if r.duration(0.0).is_none() {
                 return Err(ExcitationError::Endless(describe(r)));

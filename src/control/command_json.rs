@@ -81,7 +81,10 @@ fn parse(
     };
     Ok(match cmd {
         "mode" => match obj.get("mode") {
-            Some(Value::String(s)) => Command::Mode(s.parse().map_err(CommandError::Invalid)?),
+            Some(Value::String(s)) => Command::Mode(
+                s.parse()
+                    .map_err(|e: super::UnknownMode| CommandError::Invalid(e.to_string()))?,
+            ),
             Some(other) => {
                 return Err(CommandError::Invalid(format!(
                     "`mode` must be a string (off, current, pi, ff, 2dof), got {}",

@@ -75,14 +75,19 @@ impl std::fmt::Display for Mode {
     }
 }
 
+/// A mode name that is none of [`Mode::ALL`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown mode `{0}` (off, current, pi, ff, 2dof)")]
+pub struct UnknownMode(pub String);
+
 impl std::str::FromStr for Mode {
-    type Err = String;
+    type Err = UnknownMode;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         Mode::ALL
             .iter()
             .copied()
             .find(|m| m.as_str() == s)
-            .ok_or_else(|| format!("unknown mode `{s}` (off, current, pi, ff, 2dof)"))
+            .ok_or_else(|| UnknownMode(s.to_string()))
     }
 }
 

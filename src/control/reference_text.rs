@@ -40,12 +40,10 @@ pub enum ReferenceTextError {
         kind: &'static str,
         key: &'static str,
     },
-    #[error("{key}: {source}")]
-    Value {
-        key: String,
-        #[source]
-        source: UnitError,
-    },
+    /// (The unit error is part of the message, not a separate source, so that a chain of
+    /// causes does not print it twice.)
+    #[error("{key}: {error}")]
+    Value { key: String, error: UnitError },
     #[error("for={0} s must be positive")]
     NotPositiveFor(f64),
 }
@@ -168,9 +166,9 @@ pub fn parse_reference(text: &str) -> Result<Segment, ReferenceTextError> {
         }
         seen.push(k);
         let value = |q| {
-            parse_quantity(v.trim(), q).map_err(|source| ReferenceTextError::Value {
+            parse_quantity(v.trim(), q).map_err(|error| ReferenceTextError::Value {
                 key: k.to_string(),
-                source,
+                error,
             })
         };
         if k == "for" {

@@ -57,6 +57,17 @@ impl Daq for PanicOnRead {
     }
 }
 
+/// Why `MSMD_FAULT_INJECT` was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum InjectionError {
+    #[error("MSMD_FAULT_INJECT=`{0}`: expected panic-control:N or panic-server:MS")]
+    Form(String),
+    #[error("MSMD_FAULT_INJECT=`{text}`: `{number}` is not a whole number")]
+    Number { text: String, number: String },
+    #[error("MSMD_FAULT_INJECT=`{text}`: unknown fault `{kind}` (panic-control, panic-server)")]
+    Kind { text: String, kind: String },
+}
+
 /// What `MSMD_FAULT_INJECT` asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Injection {
@@ -68,19 +79,49 @@ pub enum Injection {
 
 impl Injection {
     /// Parse `panic-control:N` or `panic-server:MS`.
-    pub fn parse(text: &str) -> Result<Self, String> {
-        let (kind, n) = text.split_once(':').ok_or_else(|| {
-            format!("MSMD_FAULT_INJECT=`{text}`: expected panic-control:N or panic-server:MS")
+    pub fn parse(text: &str) -> Result<Self, InjectionError> {
+        let (kind, n) = text
+            .split_once(':')
+            .ok_or_else(|| InjectionError::Form(text.into()))?;
+        let n: u64 = n.parse().map_err(|_| InjectionError::Number {
+            text: text.into(),
+            number: n.into(),
         })?;
-        let n: u64 = n
-            .parse()
-            .map_err(|_| format!("MSMD_FAULT_INJECT=`{text}`: `{n}` is not a whole number"))?;
         match kind {
             "panic-control" => Ok(Injection::PanicControl(n)),
             "panic-server" => Ok(Injection::PanicServer(n)),
-            other => Err(format!(
-                "MSMD_FAULT_INJECT=`{text}`: unknown fault `{other}` (panic-control, panic-server)"
-            )),
+            other => Err(InjectionError::Kind {
+                text: text.into(),
+                kind: other.into(),
+            }),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn injections_parse_and_bad_ones_say_what_is_wrong() {
+        assert_eq!(
+            Injection::parse("panic-control:5"),
+            Ok(Injection::PanicControl(5))
+        );
+        assert_eq!(
+            Injection::parse("panic-server:200"),
+            Ok(Injection::PanicServer(200))
+        );
+        assert!(matches!(
+            Injection::parse("panic-control"),
+            Err(InjectionError::Form(_))
+        ));
+        assert!(matches!(
+            Injection::parse("panic-control:soon"),
+            Err(InjectionError::Number { .. })
+        ));
+        let e = Injection::parse("hang:1").unwrap_err();
+        assert!(matches!(e, InjectionError::Kind { .. }));
+        assert!(e.to_string().contains("unknown fault `hang`"), "{e}");
     }
 }

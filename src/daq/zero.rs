@@ -10,8 +10,22 @@
 
 use std::path::{Path, PathBuf};
 
-use super::claim;
+use super::{claim, DaqError};
 use crate::config::{Backend, Config, IioConfig, SerialConfig};
+
+/// Why the output could not be located from the config.
+#[derive(Debug, thiserror::Error)]
+pub enum LocateError {
+    #[error("the config is not TOML, so the output cannot be located: {0}")]
+    NotToml(toml::de::Error),
+    #[error("daq.backend = {0} is not one of mock, iio, serial: the output cannot be located")]
+    Backend(toml::Value),
+    #[error("cannot read config {}: {error}", path.display())]
+    Read {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+}
 
 /// What the safety net did.
 #[derive(Debug, PartialEq, Eq)]
@@ -57,7 +71,7 @@ impl OutputTarget {
     /// `daq.iio.current_channel`, `daq.serial.port`, `daq.serial.baud` and
     /// `daq.serial.current_offset` are looked up, each falling back to its default.
     /// Fails only when the text is not TOML at all or `daq.backend` is unusable.
-    pub fn from_toml_lenient(text: &str) -> Result<Self, String> {
+    pub fn from_toml_lenient(text: &str) -> Result<Self, LocateError> {
         let mut warnings = Vec::new();
         match Config::from_toml(text) {
             Ok(cfg) => return Ok(Self::from_config(&cfg)),
@@ -65,9 +79,7 @@ impl OutputTarget {
                 "the config is not valid ({e}); using only the keys that locate the output"
             )),
         }
-        let table: toml::Table = text
-            .parse()
-            .map_err(|e| format!("the config is not TOML, so the output cannot be located: {e}"))?;
+        let table: toml::Table = text.parse().map_err(LocateError::NotToml)?;
         let get = |path: &[&str]| -> Option<&toml::Value> {
             let mut v = table.get(path[0])?;
             for k in &path[1..] {
@@ -81,11 +93,7 @@ impl OutputTarget {
                 Some("mock") => Backend::Mock,
                 Some("iio") => Backend::Iio,
                 Some("serial") => Backend::Serial,
-                _ => {
-                    return Err(format!(
-                        "daq.backend = {v} is not one of mock, iio, serial: the output cannot be located"
-                    ))
-                }
+                _ => return Err(LocateError::Backend(v.clone())),
             },
         };
         let iio = IioConfig::default();
@@ -156,12 +164,14 @@ impl OutputTarget {
     }
 
     /// From the file at `path` (or the defaults when there is none).
-    pub fn from_file_lenient(path: Option<&Path>) -> Result<Self, String> {
+    pub fn from_file_lenient(path: Option<&Path>) -> Result<Self, LocateError> {
         match path {
             None => Ok(Self::from_config(&Config::default())),
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| format!("cannot read config {}: {e}", p.display()))?;
+                let text = std::fs::read_to_string(p).map_err(|error| LocateError::Read {
+                    path: p.to_path_buf(),
+                    error,
+                })?;
                 Self::from_toml_lenient(&text)
             }
         }
@@ -169,7 +179,7 @@ impl OutputTarget {
 }
 
 /// Put the output of `target` at 0 A.
-pub fn zero_output(target: &OutputTarget) -> Result<ZeroOutcome, String> {
+pub fn zero_output(target: &OutputTarget) -> Result<ZeroOutcome, DaqError> {
     let result = match target.backend {
         Backend::Mock => {
             return Ok(ZeroOutcome::NothingToDo(
@@ -186,7 +196,7 @@ pub fn zero_output(target: &OutputTarget) -> Result<ZeroOutcome, String> {
     match result {
         Ok(done) => Ok(ZeroOutcome::Zeroed(done)),
         Err(e) if claim::is_held_elsewhere(&e) => Ok(ZeroOutcome::OwnedElsewhere(e.0)),
-        Err(e) => Err(e.0),
+        Err(e) => Err(e),
     }
 }
 
@@ -211,7 +221,8 @@ mod tests {
     fn a_config_that_is_not_toml_or_names_no_backend_is_an_error() {
         assert!(OutputTarget::from_toml_lenient("[daq\n").is_err());
         let e = OutputTarget::from_toml_lenient("[daq]\nbackend = \"usb\"\n").unwrap_err();
-        assert!(e.contains("daq.backend"), "{e}");
+        assert!(matches!(e, LocateError::Backend(_)), "{e}");
+        assert!(e.to_string().contains("daq.backend"), "{e}");
     }
 
     #[test]

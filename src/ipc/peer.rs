@@ -83,7 +83,7 @@ pub struct AccessPolicy {
 
 impl AccessPolicy {
     /// From `[socket]`: resolves `readonly_group`, naming it if it does not exist.
-    pub fn from_config(cfg: &SocketConfig) -> Result<Self, String> {
+    pub fn from_config(cfg: &SocketConfig) -> Result<Self, GroupError> {
         let readonly_gid = if cfg.readonly_group.is_empty() {
             None
         } else {
@@ -121,12 +121,32 @@ impl AccessPolicy {
     }
 }
 
+/// Why a group a config key names could not be resolved.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum GroupError {
+    #[error("{key}: group `{name}` does not exist")]
+    NoSuchGroup { key: String, name: String },
+    #[error("{key}: cannot look up group `{name}`: {errno}")]
+    Lookup {
+        key: String,
+        name: String,
+        errno: nix::errno::Errno,
+    },
+}
+
 /// A group's gid by name; the error names the group and the config key.
-pub fn lookup_group(name: &str, key: &str) -> Result<u32, String> {
+pub fn lookup_group(name: &str, key: &str) -> Result<u32, GroupError> {
     match nix::unistd::Group::from_name(name) {
         Ok(Some(g)) => Ok(g.gid.as_raw()),
-        Ok(None) => Err(format!("{key}: group `{name}` does not exist")),
-        Err(e) => Err(format!("{key}: cannot look up group `{name}`: {e}")),
+        Ok(None) => Err(GroupError::NoSuchGroup {
+            key: key.into(),
+            name: name.into(),
+        }),
+        Err(errno) => Err(GroupError::Lookup {
+            key: key.into(),
+            name: name.into(),
+            errno,
+        }),
     }
 }
 
@@ -160,7 +180,9 @@ mod tests {
 
     #[test]
     fn unknown_groups_are_named() {
-        let e = lookup_group("no-such-group-msmd", "socket.group").unwrap_err();
+        let e = lookup_group("no-such-group-msmd", "socket.group")
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("no-such-group-msmd") && e.contains("socket.group"),
             "{e}"

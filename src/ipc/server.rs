@@ -4,18 +4,17 @@
 //! reservation for full-access peers, eviction, the line timeout, subscribe rates,
 //! the record rate limit, duplicate keys) are in `docs/protocol-limits.md`.
 
-use super::peer::{lookup_group, Access, AccessPolicy, Peer};
+use super::peer::{lookup_group, Access, AccessPolicy, GroupError, Peer};
 use super::protocol::{
     error_response, ok_response, parse_request, read_line_bounded, sample_line, ErrorCode, Line,
     Refusal, MAX_LINE,
 };
 use super::status::{DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, Status};
-use crate::config::{Config, SocketConfig};
+use crate::config::{Config, ConfigError, SocketConfig};
 use crate::control::{validate, Command, Limits, Mode};
 use crate::log::{RecordAction, RecorderControl};
 use crate::rt::shared::{CommandSender, LoopClock, LoopShared};
 use crate::sample::Sample;
-use anyhow::{bail, Context as _};
 use serde_json::{json, Map, Value};
 use std::future::Future;
 use std::io;
@@ -119,8 +118,8 @@ impl ServerContext {
         commands: CommandSender,
         recorder: Arc<dyn RecorderControl>,
         live: broadcast::Sender<Sample>,
-    ) -> anyhow::Result<Self> {
-        let access = AccessPolicy::from_config(&config.socket).map_err(anyhow::Error::msg)?;
+    ) -> Result<Self, GroupError> {
+        let access = AccessPolicy::from_config(&config.socket)?;
         let gains = (config.control.kp, config.control.ki);
         let timeout = Duration::from_secs_f64((200.0 / config.loop_.rate_hz).max(1.0));
         Ok(Self {
@@ -219,6 +218,36 @@ impl Budget {
     }
 }
 
+/// Why the control socket could not be bound (docs/protocol.md, docs/service.md).
+#[derive(Debug, thiserror::Error)]
+pub enum BindError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Group(#[from] GroupError),
+    #[error("socket.path `{}` names no file", .0.display())]
+    NoFileName(PathBuf),
+    #[error("another daemon is live on {} (it accepted a connection); stop it first", .0.display())]
+    Live(PathBuf),
+    #[error("{} is a symbolic link (to {target}); refusing to follow or replace it", path.display())]
+    Symlink { path: PathBuf, target: String },
+    #[error("{} exists and is not a socket; refusing to replace it", .0.display())]
+    NotASocket(PathBuf),
+    #[error(
+        "{} appeared while the socket was being bound (another daemon starting?); refusing \
+         to replace it",
+        .0.display()
+    )]
+    Appeared(PathBuf),
+    /// A system call failed; `what` says which step (the error is part of the message).
+    #[error("{what}: {error}")]
+    Io { what: String, error: io::Error },
+}
+
+fn io_error(what: String, error: io::Error) -> BindError {
+    BindError::Io { what, error }
+}
+
 /// Bind the socket of `[socket]`: create the parent directory if missing, refuse if
 /// a live daemon answers on the path or if the path is anything but a socket (a
 /// symbolic link included: it is neither followed nor replaced), and put the socket
@@ -238,27 +267,26 @@ impl Budget {
 /// system lacks it). A stale socket is removed first; anything that appears at the
 /// path between the checks and the rename makes the bind fail instead of being
 /// overwritten — a second daemon starting at the same time included.
-pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListener> {
+pub fn bind(cfg: &SocketConfig) -> Result<std::os::unix::net::UnixListener, BindError> {
     use std::os::unix::fs::FileTypeExt;
     let path = cfg.path.as_path();
-    // The one parser of `socket.mode` is the config's.
-    let mode = Config {
-        socket: cfg.clone(),
-        ..Config::default()
-    }
-    .socket_mode()?;
+    let mode = cfg.mode_bits()?;
     let gid = if cfg.group.is_empty() {
         None
     } else {
-        Some(lookup_group(&cfg.group, "socket.group").map_err(anyhow::Error::msg)?)
+        Some(lookup_group(&cfg.group, "socket.group")?)
     };
     if path.file_name().is_none() {
-        bail!("socket.path `{}` names no file", path.display());
+        return Err(BindError::NoFileName(path.to_path_buf()));
     }
     let dir = match path.parent().filter(|d| !d.as_os_str().is_empty()) {
         Some(dir) => {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("cannot create the socket directory {}", dir.display()))?;
+            std::fs::create_dir_all(dir).map_err(|e| {
+                io_error(
+                    format!("cannot create the socket directory {}", dir.display()),
+                    e,
+                )
+            })?;
             dir
         }
         None => Path::new("."),
@@ -266,52 +294,55 @@ pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListen
     match std::fs::symlink_metadata(path) {
         Ok(meta) if meta.file_type().is_socket() => {
             match std::os::unix::net::UnixStream::connect(path) {
-                Ok(_) => bail!(
-                    "another daemon is live on {} (it accepted a connection); stop it first",
-                    path.display()
-                ),
+                Ok(_) => return Err(BindError::Live(path.to_path_buf())),
                 Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => {
                     match std::fs::remove_file(path) {
                         Ok(()) => {}
                         Err(e) if e.kind() == io::ErrorKind::NotFound => {}
                         Err(e) => {
-                            return Err(e).with_context(|| {
-                                format!("cannot remove the stale socket {}", path.display())
-                            })
+                            return Err(io_error(
+                                format!("cannot remove the stale socket {}", path.display()),
+                                e,
+                            ))
                         }
                     }
                     tracing::info!(path = %path.display(), "removed a stale socket");
                 }
-                Err(e) => bail!("cannot probe the existing socket {}: {e}", path.display()),
+                Err(e) => {
+                    return Err(io_error(
+                        format!("cannot probe the existing socket {}", path.display()),
+                        e,
+                    ))
+                }
             }
         }
         Ok(meta) if meta.file_type().is_symlink() => {
             let target = std::fs::read_link(path)
                 .map_or_else(|e| format!("unreadable: {e}"), |t| t.display().to_string());
-            bail!(
-                "{} is a symbolic link (to {target}); refusing to follow or replace it",
-                path.display()
-            )
+            return Err(BindError::Symlink {
+                path: path.to_path_buf(),
+                target,
+            });
         }
-        Ok(_) => bail!(
-            "{} exists and is not a socket; refusing to replace it",
-            path.display()
-        ),
+        Ok(_) => return Err(BindError::NotASocket(path.to_path_buf())),
         Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-        Err(e) => bail!("cannot inspect {}: {e}", path.display()),
+        Err(e) => return Err(io_error(format!("cannot inspect {}", path.display()), e)),
     }
     let private = PrivateDir::create(dir)?;
     let staged = private.0.join("s");
-    let listener = std::os::unix::net::UnixListener::bind(&staged).with_context(|| {
-        format!(
-            "cannot bind the socket {} (staged as {})",
-            path.display(),
-            staged.display()
+    let listener = std::os::unix::net::UnixListener::bind(&staged).map_err(|e| {
+        io_error(
+            format!(
+                "cannot bind the socket {} (staged as {})",
+                path.display(),
+                staged.display()
+            ),
+            e,
         )
     })?;
     listener
         .set_nonblocking(true)
-        .context("cannot make the socket non-blocking")?;
+        .map_err(|e| io_error("cannot make the socket non-blocking".into(), e))?;
     {
         use nix::fcntl::{open, AtFlags, OFlag};
         use nix::sys::stat::{fchmodat, FchmodatFlags, Mode as FileMode};
@@ -320,7 +351,7 @@ pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListen
             OFlag::O_DIRECTORY | OFlag::O_NOFOLLOW | OFlag::O_CLOEXEC | OFlag::O_RDONLY,
             FileMode::empty(),
         )
-        .with_context(|| format!("cannot open {}", private.0.display()))?;
+        .map_err(|e| io_error(format!("cannot open {}", private.0.display()), e.into()))?;
         let dirfd = unsafe_owned(dirfd);
         use std::os::fd::AsRawFd;
         if let Some(gid) = gid {
@@ -331,11 +362,14 @@ pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListen
                 Some(nix::unistd::Gid::from_raw(gid)),
                 AtFlags::AT_SYMLINK_NOFOLLOW,
             )
-            .with_context(|| {
-                format!(
-                    "cannot give {} to group `{}` (gid {gid})",
-                    path.display(),
-                    cfg.group
+            .map_err(|e| {
+                io_error(
+                    format!(
+                        "cannot give {} to group `{}` (gid {gid})",
+                        path.display(),
+                        cfg.group
+                    ),
+                    e.into(),
                 )
             })?;
         }
@@ -345,7 +379,12 @@ pub fn bind(cfg: &SocketConfig) -> anyhow::Result<std::os::unix::net::UnixListen
             FileMode::from_bits_truncate(mode),
             FchmodatFlags::FollowSymlink,
         )
-        .with_context(|| format!("cannot set mode {mode:o} on {}", path.display()))?;
+        .map_err(|e| {
+            io_error(
+                format!("cannot set mode {mode:o} on {}", path.display()),
+                e.into(),
+            )
+        })?;
     }
     place_without_replacing(&staged, path)?;
     Ok(listener)
@@ -359,30 +398,27 @@ fn unsafe_owned(fd: std::os::fd::RawFd) -> std::os::fd::OwnedFd {
 }
 
 /// Rename `from` onto `to` unless something is at `to` already.
-fn place_without_replacing(from: &Path, to: &Path) -> anyhow::Result<()> {
+fn place_without_replacing(from: &Path, to: &Path) -> Result<(), BindError> {
     use nix::fcntl::{renameat2, RenameFlags};
-    let taken = || {
-        format!(
-            "{} appeared while the socket was being bound (another daemon starting?); \
-             refusing to replace it",
-            to.display()
+    let taken = || BindError::Appeared(to.to_path_buf());
+    let failed = |e: io::Error| {
+        io_error(
+            format!("cannot put the socket in place at {}", to.display()),
+            e,
         )
     };
     match renameat2(None, from, None, to, RenameFlags::RENAME_NOREPLACE) {
         Ok(()) => Ok(()),
-        Err(nix::errno::Errno::EEXIST) => bail!(taken()),
+        Err(nix::errno::Errno::EEXIST) => Err(taken()),
         Err(nix::errno::Errno::EINVAL) | Err(nix::errno::Errno::ENOSYS) => {
             // A file system without RENAME_NOREPLACE: a hard link never replaces.
             match std::fs::hard_link(from, to) {
                 Ok(()) => Ok(()),
-                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => bail!(taken()),
-                Err(e) => Err(e)
-                    .with_context(|| format!("cannot put the socket in place at {}", to.display())),
+                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => Err(taken()),
+                Err(e) => Err(failed(e)),
             }
         }
-        Err(e) => {
-            Err(e).with_context(|| format!("cannot put the socket in place at {}", to.display()))
-        }
+        Err(e) => Err(failed(e.into())),
     }
 }
 
@@ -390,12 +426,15 @@ fn place_without_replacing(from: &Path, to: &Path) -> anyhow::Result<()> {
 struct PrivateDir(PathBuf);
 
 impl PrivateDir {
-    fn create(parent: &Path) -> anyhow::Result<PrivateDir> {
+    fn create(parent: &Path) -> Result<PrivateDir, BindError> {
         let template = parent.join(".msmd-XXXXXX");
-        let dir = nix::unistd::mkdtemp(&template).with_context(|| {
-            format!(
-                "cannot create a private directory in {} to bind the socket",
-                parent.display()
+        let dir = nix::unistd::mkdtemp(&template).map_err(|e| {
+            io_error(
+                format!(
+                    "cannot create a private directory in {} to bind the socket",
+                    parent.display()
+                ),
+                e.into(),
             )
         })?;
         Ok(PrivateDir(dir))

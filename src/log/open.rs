@@ -27,21 +27,19 @@ pub struct OpenedLog {
 pub enum OpenLogError {
     #[error(transparent)]
     Log(#[from] LogError),
-    #[error("{}: the config in its metadata: {source}", path.display())]
-    Config {
-        path: PathBuf,
-        #[source]
-        source: ConfigError,
-    },
+    /// (The config's error is part of the message, not a separate source, so that a
+    /// chain of causes does not print it twice.)
+    #[error("{}: the config in its metadata: {error}", path.display())]
+    Config { path: PathBuf, error: ConfigError },
 }
 
 /// Open the MCAP log at `path` (complete or crashed).
 pub fn open_log(path: &Path) -> Result<OpenedLog, OpenLogError> {
     let log = LogReader::open(path)?;
     let config =
-        Config::from_toml(&log.meta().config_toml).map_err(|source| OpenLogError::Config {
+        Config::from_toml(&log.meta().config_toml).map_err(|error| OpenLogError::Config {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
     let events = log
         .events()?
