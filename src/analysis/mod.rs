@@ -4,7 +4,7 @@
 //! - [`margins`]: gain and phase margins of the loop of docs/control.md §6,
 //! - [`tune`]: PI gains for target margins,
 //! - [`excitation`]: the identification excitations and their plans, checked against a
-//!   daemon's limits,
+//!   daemon's limits, and [`experiment`]: such a plan run on a daemon over its socket,
 //! - [`current_run`]: the current-mode stretch of a log, the input of the identification,
 //! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
@@ -13,6 +13,7 @@
 
 pub mod current_run;
 pub mod excitation;
+pub mod experiment;
 pub mod frf;
 pub mod identify;
 pub mod margins;

@@ -1,42 +1,25 @@
-//! `msmctl experiment hysteresis|frf` (docs/cli.md): drive a
-//! running `msmd` over its control socket (docs/protocol.md) through the seed's
-//! identification excitations (docs/control.md §7) in `current` mode, each excitation in a
-//! log file of its own (docs/mcap.md), then back to 0 A and mode `off`.
-//!
-//! - `hysteresis`: for each amplitude A a triangle spanning 0..A (offset A/2,
-//!   amplitude A/2), reached by a ramp to its offset, for `msmctl identify hysteresis`.
-//! - `frf`: a sine sequence at log-spaced frequencies around a bias current, for
-//!   `msmctl identify frf`.
-//!
-//! Every argument is checked before the first motion command; the daemon's limits
-//! come from its `status`. Each reference is waited for in controller time (the
-//! status `seq`, docs/mcap.md: t = seq / rate_hz), never the wall clock. Ctrl-C (SIGINT),
-//! SIGTERM and SIGHUP, a refusal or any other failure after the first motion
-//! command send `stop` (docs/protocol.md: mode off, 0 A) before exiting non-zero, unless
-//! another client has taken the daemon over.
+//! `msmctl experiment hysteresis|frf` (docs/cli.md): the seed's identification
+//! excitations run on a daemon in `current` mode. This module parses the arguments (lab
+//! units, signs, counts, the amplifier's limit), catches Ctrl-C (SIGINT), SIGTERM and
+//! SIGHUP, and shows the progress; the excitation design and its check against the
+//! daemon's limits are [`crate::analysis::excitation`], the run on the daemon (and the
+//! `stop` after a failure) [`crate::analysis::experiment`].
 
 use crate::analysis::excitation::{
-    cycles_of, describe, DaemonLimits, Excitation, ExcitationPlan, FrfExcitation,
-    HysteresisExcitation,
+    DaemonLimits, Excitation, ExcitationPlan, FrfExcitation, HysteresisExcitation,
 };
+use crate::analysis::experiment::{run_plan, RunObserver};
 use crate::cli::daemon::Connection;
 use crate::cli::units::{self, Quantity};
 use crate::config::CURRENT_LIMIT_A;
-use crate::control::{Command, Mode, Reference};
+
 use crate::ipc::client::Client;
 use crate::ipc::Status;
 use anyhow::{anyhow, bail, Context as _};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use serde_json::{json, Value};
+
 use std::io::IsTerminal as _;
 use std::sync::atomic::{AtomicI32, Ordering::SeqCst};
-use std::time::{Duration, Instant};
-
-/// How often the daemon's `status` is polled while a reference runs.
-const POLL: Duration = Duration::from_millis(20);
-
-/// A control loop whose `seq` does not advance for this long is not running.
-const STALL: Duration = Duration::from_secs(2);
 
 /// Arguments of `msmctl experiment`.
 #[derive(Debug, clap::Args)]
@@ -264,7 +247,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let lim = DaemonLimits::from_status(&status)?;
     let plan = excitation.plan(&lim)?;
     catch_interrupts()?;
-    let files = execute(&conn, client, &plan, &status, lim.rate_hz)?;
+    let files = execute(&conn, client, &plan, &status)?;
     for f in &files {
         println!("{f}");
     }
@@ -280,119 +263,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Run `plan` on the daemon behind `client`; returns the log file(s) holding the
-/// excitation. On failure after the first motion command, `stop` is sent.
-fn execute(
-    conn: &Connection,
-    client: Client,
-    plan: &ExcitationPlan,
-    status: &Status,
-    rate_hz: f64,
-) -> anyhow::Result<Vec<String>> {
-    let start = f64::from(if status.current_mode() {
-        status.reference_value
-    } else {
-        status.current
-    });
-    let cycles = plan.cycles(start, rate_hz);
-    let visible = std::io::stderr().is_terminal();
-    let target = if visible {
-        ProgressDrawTarget::stderr()
-    } else {
-        ProgressDrawTarget::hidden()
-    };
-    let bar = ProgressBar::with_draw_target(Some(cycles.iter().sum()), target);
-    bar.set_style(
-        ProgressStyle::with_template("{msg:60!} [{wide_bar}] {percent:>3}% eta {eta}")
-            .expect("a valid template")
-            .progress_chars("=> "),
-    );
-    let mut run = ExperimentDriver {
-        client,
-        rate_hz,
-        bar,
-        visible,
-        moved: false,
-        taken_over: false,
-        files: Vec::new(),
-        track_files: false,
-        done: 0,
-    };
-    let was_recording = status.log.recording;
-    let result = run.sequence(plan, &cycles, was_recording);
-    run.bar.finish_and_clear();
-    match result {
-        Ok(()) => Ok(run.files),
-        Err(e) => Err(run.abort(conn, e)),
-    }
-}
-
-/// The daemon as the experiment drives it: the connection, the progress bar and what
-/// must be undone if it fails.
-struct ExperimentDriver {
-    client: Client,
-    rate_hz: f64,
+/// The progress bar on a terminal, `experiment: ...` lines otherwise; interrupts from
+/// the signal handlers.
+struct Progress {
     bar: ProgressBar,
     visible: bool,
-    /// A motion command was sent: on failure the daemon must be stopped.
-    moved: bool,
-    /// Another client changed the mode or reference: leave the daemon to it.
-    taken_over: bool,
-    /// The excitation's log files, in order.
-    files: Vec<String>,
-    /// Whether `status.log.file` changes are the excitation's (size rotation).
-    track_files: bool,
-    /// Cycles of the steps done, for the progress bar.
-    done: u64,
 }
 
-impl ExperimentDriver {
-    fn sequence(
-        &mut self,
-        plan: &ExcitationPlan,
-        cycles: &[u64],
-        was_recording: bool,
-    ) -> anyhow::Result<()> {
-        self.interrupted()?;
-        self.moved = true;
-        self.command(Command::Mode(Mode::Current))?;
-        let action = if was_recording { "rotate" } else { "start" };
-        let file = self
-            .record(action)?
-            .with_context(|| format!("`record {action}` named no log file for the excitation"))?;
-        self.note(&format!("recording to {file}"));
-        self.files.push(file);
-        let dropped_before = self.dropped()?;
-        self.track_files = true;
-        let n = plan.steps.len();
-        for (i, (r, &c)) in plan.steps.iter().zip(cycles).enumerate() {
-            self.note(&format!("{}/{n} {}", i + 1, describe(r)));
-            self.reference(*r, c)?;
-        }
-        self.track_files = false;
-        let after = self.dropped()?;
-        // The recorder may already count the queue's losses in `dropped`: the larger
-        // change, so that nothing is counted twice.
-        let dropped = after
-            .0
-            .saturating_sub(dropped_before.0)
-            .max(after.1.saturating_sub(dropped_before.1));
-        self.record(if was_recording { "rotate" } else { "stop" })?;
-        let back = plan.return_ramp();
-        self.note(&format!("back: {}", describe(&back)));
-        self.reference(back, cycles[n])?;
-        self.command(Command::Mode(Mode::Off))?;
-        if dropped > 0 {
-            eprintln!(
-                "warning: {dropped} samples were dropped from the log during the experiment; \
-                 the file has gaps"
-            );
-        }
-        Ok(())
-    }
-
-    /// A step message: in the bar's message on a terminal, a line otherwise.
-    fn note(&self, text: &str) {
+impl RunObserver for Progress {
+    fn note(&mut self, text: &str) {
         if self.visible {
             self.bar.set_message(text.to_string());
         } else {
@@ -400,147 +279,58 @@ impl ExperimentDriver {
         }
     }
 
-    fn interrupted(&self) -> anyhow::Result<()> {
+    fn progress(&mut self, cycles_done: u64) {
+        self.bar.set_position(cycles_done);
+    }
+
+    fn interrupted(&self) -> Option<String> {
         let sig = INTERRUPTED.load(SeqCst);
-        if sig != 0 {
-            let name = nix::sys::signal::Signal::try_from(sig)
+        (sig != 0).then(|| {
+            nix::sys::signal::Signal::try_from(sig)
                 .map(|s| s.as_str())
-                .unwrap_or("a signal");
-            bail!("interrupted by {name}");
-        }
-        Ok(())
-    }
-
-    fn status(&mut self) -> anyhow::Result<Status> {
-        Ok(self.client.status()?)
-    }
-
-    /// `log.dropped` (the recorder's losses) and `log.samples_lost` (the loop's
-    /// queue to it), docs/protocol.md status.
-    fn dropped(&mut self) -> anyhow::Result<(u64, u64)> {
-        let log = self.status()?.log;
-        Ok((log.dropped, log.samples_lost))
-    }
-
-    /// Send a motion command; a refusal is an error carrying the daemon's message.
-    fn command(&mut self, cmd: Command) -> anyhow::Result<Value> {
-        let req = cmd.to_request();
-        self.client
-            .request(&req)
-            .map_err(|e| anyhow!("msmd refused {req}: {e}"))
-    }
-
-    fn record(&mut self, action: &str) -> anyhow::Result<Option<String>> {
-        let r = self
-            .client
-            .request(&json!({"cmd": "record", "action": action}))
-            .map_err(|e| anyhow!("msmd refused `record {action}`: {e}"))?;
-        Ok(r["file"].as_str().map(str::to_string))
-    }
-
-    /// Set `r` and wait, in controller time, the cycles it takes from the
-    /// reference in force (a ramp's length depends on it; `planned` is the plan's
-    /// estimate, for the progress bar). Every poll checks that the daemon still runs it.
-    fn reference(&mut self, r: Reference, planned: u64) -> anyhow::Result<()> {
-        self.interrupted()?;
-        let start = f64::from(self.status()?.reference_value);
-        let duration = r
-            .duration(start)
-            .with_context(|| format!("{} never ends", describe(&r)))?;
-        let cycles = cycles_of(duration, self.rate_hz);
-        self.command(Command::Reference(r))?;
-        let expected = r.describe();
-        let mut seq0 = None;
-        let mut last = (0u64, Instant::now());
-        loop {
-            let s = self.status()?;
-            let seq = s.seq;
-            let mode = s.mode;
-            if s.safe_state {
-                bail!(
-                    "the daemon went to its safe state (mode off, 0 A) during {}",
-                    describe(&r)
-                );
-            }
-            if mode != Mode::Current {
-                self.taken_over = true;
-                bail!(
-                    "the daemon's mode changed to `{mode}` during {} (another client?)",
-                    describe(&r)
-                );
-            }
-            let now = &s.reference;
-            if *now != expected {
-                self.taken_over = true;
-                bail!(
-                    "the daemon's reference changed to `{now}` during {} (another client?)",
-                    describe(&r)
-                );
-            }
-            if self.track_files {
-                if !s.log.recording {
-                    bail!(
-                        "the daemon stopped recording during the experiment{}",
-                        s.log
-                            .error
-                            .as_deref()
-                            .map(|e| format!(": {e}"))
-                            .unwrap_or_default()
-                    );
-                }
-                if let Some(f) = s.log.file {
-                    if !self.files.contains(&f) {
-                        self.files.push(f);
-                    }
-                }
-            }
-            let seq0 = *seq0.get_or_insert(seq);
-            let ran = seq - seq0;
-            self.bar.set_position(self.done + ran.min(planned));
-            if ran >= cycles {
-                break;
-            }
-            if seq != last.0 {
-                last = (seq, Instant::now());
-            } else if last.1.elapsed() > STALL {
-                bail!(
-                    "the control loop is not running: seq stuck at {seq} for {} s",
-                    STALL.as_secs()
-                );
-            }
-            self.interrupted()?;
-            std::thread::sleep(POLL);
-        }
-        self.done += planned;
-        Ok(())
-    }
-
-    /// The error to report for `e`, after making the daemon safe.
-    fn abort(&mut self, conn: &Connection, e: anyhow::Error) -> anyhow::Error {
-        let mut msg = format!("{e:#}");
-        if self.moved && !self.taken_over {
-            match stop(conn) {
-                Ok(()) => msg.push_str("; msmd stopped (mode off, 0 A)"),
-                Err(s) => msg.push_str(&format!(
-                    "; and `stop` failed too ({s:#}): stop the daemon by hand (msmctl stop)"
-                )),
-            }
-        } else if self.taken_over {
-            msg.push_str("; the daemon is left as the other client set it");
-        }
-        if !self.files.is_empty() {
-            msg.push_str(&format!("; partial log: {}", self.files.join(", ")));
-        }
-        anyhow!(msg)
+                .unwrap_or("a signal")
+                .to_string()
+        })
     }
 }
 
-/// `stop` on a connection of its own (the run's may be mid-request).
-fn stop(conn: &Connection) -> anyhow::Result<()> {
-    let mut c = conn.connect()?;
-    c.set_read_timeout(Some(Duration::from_secs(5)))?;
-    c.request(&json!({"cmd": "stop"}))?;
-    Ok(())
+/// Run `plan` with a progress bar sized to its cycles; returns the log file(s).
+fn execute(
+    conn: &Connection,
+    client: Client,
+    plan: &ExcitationPlan,
+    status: &Status,
+) -> anyhow::Result<Vec<String>> {
+    let start = f64::from(if status.current_mode() {
+        status.reference_value
+    } else {
+        status.current
+    });
+    let total: u64 = plan.cycles(start, status.loop_.rate_hz).iter().sum();
+    let visible = std::io::stderr().is_terminal();
+    let target = if visible {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    };
+    let bar = ProgressBar::with_draw_target(Some(total), target);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:60!} [{wide_bar}] {percent:>3}% eta {eta}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let mut progress = Progress { bar, visible };
+    let result = run_plan(&conn.path(), client, plan, status, &mut progress);
+    progress.bar.finish_and_clear();
+    let outcome = result?;
+    if outcome.dropped > 0 {
+        eprintln!(
+            "warning: {} samples were dropped from the log during the experiment; \
+             the file has gaps",
+            outcome.dropped
+        );
+    }
+    Ok(outcome.files)
 }
 
 #[cfg(test)]
