@@ -121,7 +121,7 @@ pub fn run_plan(
     plan: &ExcitationPlan,
     status: &Status,
     observer: &mut dyn RunObserver,
-) -> Result<ExperimentOutcome, ExperimentFailed> {
+) -> Result<ExperimentOutcome, Box<ExperimentFailed>> {
     let start = f64::from(if status.current_mode() {
         status.reference_value
     } else {
@@ -155,11 +155,11 @@ pub fn run_plan(
             } else {
                 DaemonLeft::Untouched
             };
-            Err(ExperimentFailed {
+            Err(Box::new(ExperimentFailed {
                 error,
                 daemon,
                 files: run.files,
-            })
+            }))
         }
     }
 }
