@@ -2,8 +2,8 @@
 //! ff and 2dof, `filter_reference` off (the seed's structure) and on.
 
 use crate::analysis::metrics::SegmentMetrics;
-use crate::cli::units::parse_reference;
 use crate::config::Config;
+use crate::control::reference_text::parse_reference;
 use crate::control::Mode;
 use crate::sim::{self, Plan, Sink};
 
@@ -72,17 +72,24 @@ pub struct CaseResult {
     pub speedup: f64,
 }
 
+/// Why a demo case did not produce its two segments.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    /// The simulation itself failed ([`sim::run`]).
+    #[error(transparent)]
+    Simulation(#[from] sim::SimError),
+    #[error("the demo run produced {0} segments, expected 2")]
+    Segments(usize),
+}
+
 /// Run one case on `base` (its mock rig and gains), writing to `sink`.
-pub fn run_case(base: &Config, case: &Case, sink: &mut dyn Sink) -> anyhow::Result<CaseResult> {
+pub fn run_case(base: &Config, case: &Case, sink: &mut dyn Sink) -> Result<CaseResult, DemoError> {
     let mut cfg = base.clone();
     cfg.control.filter_reference = case.filter_reference;
     let out = sim::run(&cfg, &plan(case.mode), SETTLE_S, sink)?;
     let mut m = out.metrics.clone().into_iter();
     let (Some(step), Some(sine)) = (m.next(), m.next()) else {
-        anyhow::bail!(
-            "the demo run produced {} segments, expected 2",
-            out.metrics.len()
-        );
+        return Err(DemoError::Segments(out.metrics.len()));
     };
     Ok(CaseResult {
         case: case.clone(),

@@ -3,6 +3,9 @@
 //! - [`metrics`]: per-segment tracking metrics shared by simulate, demo and replay,
 //! - [`margins`]: gain and phase margins of the loop of docs/control.md §6,
 //! - [`tune`]: PI gains for target margins,
+//! - [`excitation`]: the identification excitations and their plans, checked against a
+//!   daemon's limits, and [`experiment`]: such a plan run on a daemon over its socket,
+//! - [`current_run`]: the current-mode stretch of a log, the input of the identification,
 //! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`commission`]: the commissioning excitation and the choice among candidate models,
 //! - [`adapt`]: the online estimator of the KP weights that runs beside the loop,
@@ -12,6 +15,9 @@
 
 pub mod adapt;
 pub mod commission;
+pub mod current_run;
+pub mod excitation;
+pub mod experiment;
 pub mod frf;
 pub mod identify;
 pub mod margins;
