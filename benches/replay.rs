@@ -105,7 +105,7 @@ impl Iterator for Synthetic {
         Some(Ok(Sample {
             seq,
             t,
-            mode: Mode::TwoDof as u8,
+            mode: Mode::TwoDof,
             reference: r as f32,
             position: position as f32,
             position_filtered: self.xf as f32,
@@ -254,7 +254,7 @@ fn main() -> anyhow::Result<()> {
 
     reset_peak();
     let t0 = Instant::now();
-    let mut csv = CsvWriter::new(Counting(0), Field::DEFAULT.to_vec())?;
+    let mut csv = CsvWriter::new(Counting(0), Field::defaults())?;
     for sample in Synthetic::new(n) {
         csv.push(&sample?)?;
     }

@@ -11,8 +11,8 @@ use msmd::model::{KpHysteresis, PlantModel};
 
 const RATE: f64 = 2000.0;
 
-/// Write samples with the daemon's own MCAP writer (mode current = 1).
-fn write_log(path: &Path, current: &[f64], position: &[f64], mode: u8) {
+/// Write samples with the daemon's own MCAP writer, all in `mode`.
+fn write_log(path: &Path, current: &[f64], position: &[f64], mode: msmd::control::Mode) {
     let meta = msmd::log::LogMeta::for_config(&msmd::config::Config::default());
     let mut w = msmd::log::writer::McapLog::create(path, &meta).unwrap();
     for (k, (&u, &x)) in current.iter().zip(position).enumerate() {
@@ -59,7 +59,7 @@ fn identify_hysteresis_from_an_mcap_log() {
         8e-6,
         2,
     );
-    write_log(&path, &u, &x, 1);
+    write_log(&path, &u, &x, msmd::control::Mode::Current);
     let run = read_current_run(&path).unwrap();
     assert_eq!(run.current.len(), u.len());
     assert!((run.rate_hz - RATE).abs() < 1e-6);
@@ -82,7 +82,7 @@ fn foreign_and_wrong_mode_logs_are_refused_clearly() {
     let e = read_current_run(&junk).unwrap_err().to_string();
     assert!(e.contains("not an MCAP"), "{e}");
     let pi = dir.path().join("pi.mcap");
-    write_log(&pi, &[1.0; 100], &[1e-5; 100], 2);
+    write_log(&pi, &[1.0; 100], &[1e-5; 100], msmd::control::Mode::Pi);
     let e = read_current_run(&pi).unwrap_err().to_string();
     assert!(e.contains("current-mode"), "{e}");
     let (ok, _, err) = msmctl(&["identify", "frf", pi.to_str().unwrap()]);
@@ -129,7 +129,7 @@ fn sine_sequence_log(path: &Path, plant: &PlantModel) {
         0.0,
         1,
     );
-    write_log(path, &u, &x, 1);
+    write_log(path, &u, &x, msmd::control::Mode::Current);
 }
 
 #[test]
@@ -353,7 +353,7 @@ fn a_ramp_after_a_ramp_runs_from_where_the_first_one_left_off() {
     let refs: Vec<(f64, f64)> = reader
         .samples()
         .map(|s| s.unwrap())
-        .filter(|s| s.mode == msmd::control::Mode::Current as u8)
+        .filter(|s| s.mode == msmd::control::Mode::Current)
         .map(|s| (s.t, s.reference as f64))
         .collect();
     let peak = refs.iter().map(|r| r.1).fold(0.0, f64::max);
@@ -424,7 +424,7 @@ fn fits_that_explain_nothing_are_refused() {
     let u = triangle_sequence(0.0, &[5.0, 4.2, 3.4, 2.6], 10.0, RATE);
     let mut rng = msmd::model::rng::Rng::new(9);
     let x: Vec<f64> = u.iter().map(|_| 2e-4 + 5e-5 * rng.gaussian()).collect();
-    write_log(&noise, &u, &x, 1);
+    write_log(&noise, &u, &x, msmd::control::Mode::Current);
     let (ok, out, err) = msmctl(&["identify", "hysteresis", noise.to_str().unwrap()]);
     println!("{err}");
     assert!(!ok, "{out}");

@@ -170,7 +170,7 @@ fn sigterm_finishes_the_log_and_leaves_zero_amps() {
     let s = samples(file);
     assert!(s.iter().any(|x| x.current == 2.0));
     assert_eq!(s.last().unwrap().current, 0.0);
-    assert_eq!(s.last().unwrap().mode, 0);
+    assert_eq!(s.last().unwrap().mode, msmd::control::Mode::Off);
 }
 
 #[test]

@@ -175,7 +175,7 @@ impl Recording {
             let mut out = Vec::new();
             for s in sub {
                 let s = s.unwrap();
-                if s.mode == Mode::Current as u8 {
+                if s.mode == Mode::Current {
                     out.push((s.seq, s.reference as f64));
                 }
                 if flag.load(SeqCst) {

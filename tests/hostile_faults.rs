@@ -220,7 +220,9 @@ fn an_iio_file_that_vanishes_ends_in_the_safe_state_within_10_ms() {
         .collect();
     let last_ok = s
         .iter()
-        .rposition(|x| x.flags & msmd::control::flags::DAQ_FAULT == 0 && x.mode == 1)
+        .rposition(|x| {
+            x.flags & msmd::control::flags::DAQ_FAULT == 0 && x.mode == msmd::control::Mode::Current
+        })
         .unwrap();
     let safe = s
         .iter()

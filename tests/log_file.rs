@@ -176,7 +176,7 @@ fn the_python_mcap_reader_sees_the_same_log() {
         let row = &v[key];
         assert_eq!(row["seq"], s.seq);
         assert_eq!(row["t"].as_f64().unwrap(), s.t);
-        assert_eq!(row["mode"], s.mode);
+        assert_eq!(row["mode"], s.mode as u8);
         assert_eq!(row["flags"], s.flags);
         assert_eq!(row["log_time"], s.log_time_ns);
         for (f, want) in [

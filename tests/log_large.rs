@@ -20,7 +20,7 @@ fn synthetic(i: u64) -> Sample {
     Sample {
         seq: i,
         t,
-        mode: 4,
+        mode: msmd::control::Mode::TwoDof,
         reference: (2e-4 + 1.5e-4 * x) as f32,
         position: (2e-4 + 1.5e-4 * x + 8e-6 * ((i * 7919 % 1000) as f64 / 1000.0 - 0.5)) as f32,
         position_filtered: (2e-4 + 1.49e-4 * x) as f32,

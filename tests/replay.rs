@@ -197,7 +197,7 @@ fn resim_is_bit_identical_across_mode_switches_gains_and_stops() {
         .events
         .iter()
         .any(|e| matches!(e, LoopEvent::Dropped { .. })));
-    let modes: Vec<u8> = [500, 2000, 3200, 4500, 5500, 6200, 7000]
+    let modes: Vec<Mode> = [500, 2000, 3200, 4500, 5500, 6200, 7000]
         .iter()
         .map(|&k| log.samples[k].mode)
         .collect();
@@ -210,7 +210,7 @@ fn resim_is_bit_identical_across_mode_switches_gains_and_stops() {
         Mode::Off,
         Mode::Pi,
     ];
-    assert_eq!(modes, want.map(|m| m as u8));
+    assert_eq!(modes, want);
     assert!(log.events.iter().any(|e| matches!(
         e,
         LoopEvent::SafeState {

@@ -116,7 +116,7 @@ fn assert_rows(t: &serde_json::Value, from: usize, s: &[Sample]) {
             u64::from(x.flags),
             "row {i}"
         );
-        assert_eq!(t["mode"][i].as_u64().unwrap(), u64::from(x.mode), "row {i}");
+        assert_eq!(t["mode"][i].as_u64().unwrap(), x.mode as u64, "row {i}");
         assert_eq!(
             t["log_time_ns"][i].as_u64().unwrap(),
             x.log_time_ns,

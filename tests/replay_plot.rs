@@ -507,7 +507,7 @@ fn a_long_stretch_in_mode_off_and_the_segment_after_it() {
         if seq >= off {
             let since = t - off as f64 / rate;
             let x = 150e-6 * (1.0 - (-since / 0.05).exp());
-            s.mode = Mode::TwoDof as u8;
+            s.mode = Mode::TwoDof;
             s.reference = 150e-6;
             s.position = (x + 8e-6 * (seq as f64 * 1.7).sin()) as f32;
             s.position_filtered = x as f32;
@@ -640,7 +640,7 @@ fn a_slow_drift_in_the_loop_is_an_unbroken_line() {
         Sample {
             seq,
             t: seq as f64 / cfg.loop_.rate_hz,
-            mode: Mode::Current as u8,
+            mode: Mode::Current,
             reference: i as f32,
             current: i as f32,
             position: x as f32,

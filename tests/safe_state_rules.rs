@@ -112,7 +112,7 @@ impl Rig {
 }
 
 fn in_safe_state(s: &Sample) -> bool {
-    s.flags & flags::SAFE_STATE != 0 && s.current == 0.0 && s.mode == Mode::Off as u8
+    s.flags & flags::SAFE_STATE != 0 && s.current == 0.0 && s.mode == Mode::Off
 }
 
 #[test]

@@ -287,7 +287,7 @@ fn thirty_percent_corrupt_frames_end_in_the_safe_state_within_10_ms() {
     assert_eq!(samples[at].current, 0.0);
     assert!(samples[at..]
         .iter()
-        .all(|s| s.current == 0.0 && s.mode == 0));
+        .all(|s| s.current == 0.0 && s.mode == msmd::control::Mode::Off));
 }
 
 #[test]

@@ -43,10 +43,10 @@ pub enum Tracked {
 }
 
 impl Tracked {
-    fn of(mode: u8) -> Option<Tracked> {
-        match Mode::from_u8(mode) {
-            Some(Mode::Current) => Some(Tracked::Current),
-            Some(m) if m.is_position() => Some(Tracked::Position),
+    fn of(mode: Mode) -> Option<Tracked> {
+        match mode {
+            Mode::Current => Some(Tracked::Current),
+            m if m.is_position() => Some(Tracked::Position),
             _ => None,
         }
     }
@@ -118,7 +118,7 @@ struct Open {
     start_t: f64,
     last_t: f64,
     /// Mode of the first sample, and what it tracks.
-    mode: Option<(u8, Tracked)>,
+    mode: Option<(Mode, Tracked)>,
     n: u64,
     sum_sq: f64,
     max: f64,
@@ -198,7 +198,7 @@ impl Metrics {
         };
         if let Some((_, was)) = o.mode.filter(|&(m, _)| m != s.mode) {
             let (label, reference) = if was == tracks {
-                let name = Mode::from_u8(s.mode).map_or("?", Mode::as_str);
+                let name = s.mode.as_str();
                 (format!("{} (continued in {name})", o.label), o.reference)
             } else {
                 ("hold (after the mode change)".to_string(), Reference::Hold)
@@ -263,9 +263,7 @@ impl Metrics {
         });
         self.done.push(SegmentMetrics {
             label: o.label,
-            mode: Mode::from_u8(mode)
-                .map(|m| m.as_str().to_string())
-                .unwrap_or_default(),
+            mode: mode.as_str().to_string(),
             start_s: o.start_t,
             duration_s: duration,
             tracks,
@@ -425,7 +423,7 @@ mod tests {
         Sample {
             seq,
             t: seq as f64 / 1000.0,
-            mode: Mode::Pi as u8,
+            mode: Mode::Pi,
             reference: r,
             position: x,
             position_filtered: x,
@@ -478,7 +476,7 @@ mod tests {
     }
 
     fn in_mode(mut s: Sample, mode: Mode, current: f32) -> Sample {
-        s.mode = mode as u8;
+        s.mode = mode;
         s.current = current;
         s
     }

@@ -138,7 +138,7 @@ enum Window {
 struct Band {
     t0: f64,
     t1: f64,
-    mode: u8,
+    mode: Mode,
     /// The segment's number as `replay` prints it (none before the first reference).
     segment: Option<usize>,
     reference: Option<Reference>,
@@ -148,7 +148,7 @@ impl Band {
     fn label(&self) -> String {
         let mode = mode_name(self.mode);
         match (self.segment, self.reference) {
-            (Some(n), Some(r)) if Mode::from_u8(self.mode) != Some(Mode::Off) => {
+            (Some(n), Some(r)) if self.mode != Mode::Off => {
                 format!("{n} {mode}: {}", reference_label(&r, self.mode))
             }
             (Some(n), _) => format!("{n} {mode}"),
@@ -164,8 +164,8 @@ impl Band {
     }
 }
 
-fn mode_name(mode: u8) -> String {
-    Mode::from_u8(mode).map_or_else(|| format!("mode {mode}"), |m| m.as_str().to_string())
+fn mode_name(mode: Mode) -> &'static str {
+    mode.as_str()
 }
 
 /// A number for a label: at most 4 significant digits, no trailing zeros.
@@ -195,8 +195,8 @@ fn significant(v: f64, digits: i32) -> String {
 
 /// The reference in the units of the mode it ran in: µm in position modes, A in
 /// current mode.
-fn reference_label(r: &Reference, mode: u8) -> String {
-    let position = Mode::from_u8(mode).is_some_and(Mode::is_position);
+fn reference_label(r: &Reference, mode: Mode) -> String {
+    let position = mode.is_position();
     let (k, unit) = if position { (1e6, "µm") } else { (1.0, "A") };
     let v = |x: f64| num(x * k);
     let cycles = |c: Option<f64>| {
@@ -457,7 +457,7 @@ pub struct PlotData {
     /// Segments started so far (numbered as `replay` numbers them).
     segments: usize,
     reference: Option<Reference>,
-    mode: Option<u8>,
+    mode: Option<Mode>,
     /// When the present mode and reference took effect, s.
     since_t: f64,
     bands: Vec<Band>,
@@ -592,7 +592,7 @@ impl PlotData {
                 start_s: b.t0,
                 end_s: b.t1,
                 segment: b.segment,
-                mode: mode_name(b.mode),
+                mode: mode_name(b.mode).to_string(),
                 label: b.label(),
             })
             .collect()
@@ -644,7 +644,7 @@ impl PlotData {
             Some((a, _)) => (a, s.t + self.ts),
         });
         let off_in_a_segment_window =
-            matches!(self.window, Window::Segment(_)) && Mode::from_u8(s.mode) == Some(Mode::Off);
+            matches!(self.window, Window::Segment(_)) && s.mode == Mode::Off;
         if !self.inside(s.t) || off_in_a_segment_window {
             self.band_open = false;
             self.path.gap();
@@ -658,15 +658,14 @@ impl PlotData {
                 mode: s.mode,
                 // Mode off ends a segment in `replay`'s table: an off stretch belongs
                 // to none.
-                segment: (self.segments > 0 && Mode::from_u8(s.mode) != Some(Mode::Off))
-                    .then_some(self.segments),
+                segment: (self.segments > 0 && s.mode != Mode::Off).then_some(self.segments),
                 reference: self.reference,
             });
             self.band_open = true;
         } else if let Some(b) = self.bands.last_mut() {
             b.t1 = s.t + self.ts;
         }
-        let position_mode = Mode::from_u8(s.mode).is_some_and(Mode::is_position);
+        let position_mode = s.mode.is_position();
         let b = self.open.get_or_insert_with(|| Bucket::new(s.t));
         b.t1 = s.t;
         b.n += 1;
@@ -674,7 +673,7 @@ impl PlotData {
             b.add(REFERENCE, s.reference);
             b.add(TRACKING, s.reference - s.position);
             b.add(PI_ERROR, s.error);
-        } else if s.mode == Mode::Current as u8 {
+        } else if s.mode == Mode::Current {
             b.add(CURRENT_REFERENCE, s.reference);
         }
         b.add(POSITION, s.position);
@@ -699,7 +698,7 @@ impl PlotData {
             self.errors[1].add(s.error as f64);
         }
         // Mode off drives nothing (0 A): the loop leaves it out.
-        if s.mode == Mode::Off as u8 {
+        if s.mode == Mode::Off {
             self.path.gap();
         } else {
             self.path
@@ -1187,13 +1186,13 @@ const CURRENT_REF_C: RGBColor = RGBColor(150, 150, 150);
 const CLIP_C: RGBColor = RGBColor(120, 0, 0);
 
 /// The shading of a mode: off grey, current purple, pi orange, ff green, 2dof blue.
-fn mode_tint(mode: u8) -> RGBColor {
-    match Mode::from_u8(mode) {
-        Some(Mode::Off) | None => RGBColor(140, 140, 140),
-        Some(Mode::Current) => RGBColor(150, 100, 200),
-        Some(Mode::Pi) => RGBColor(255, 150, 40),
-        Some(Mode::Ff) => RGBColor(60, 170, 60),
-        Some(Mode::TwoDof) => RGBColor(40, 120, 200),
+fn mode_tint(mode: Mode) -> RGBColor {
+    match mode {
+        Mode::Off => RGBColor(140, 140, 140),
+        Mode::Current => RGBColor(150, 100, 200),
+        Mode::Pi => RGBColor(255, 150, 40),
+        Mode::Ff => RGBColor(60, 170, 60),
+        Mode::TwoDof => RGBColor(40, 120, 200),
     }
 }
 
@@ -1214,7 +1213,7 @@ fn band_colors(bands: &[Band]) -> Vec<RGBColor> {
     bands
         .iter()
         .map(|b| {
-            if Mode::from_u8(b.mode) == Some(Mode::Off) {
+            if b.mode == Mode::Off {
                 RGBColor(130, 130, 130)
             } else {
                 n += 1;
@@ -1644,11 +1643,7 @@ where
         area.draw(&Rectangle::new([(x0, top), (x1, bottom)], tint.mix(0.9)))?;
         let cy = (top + bottom) / 2;
         // Mode off has no line in the loop panel, so no swatch.
-        let swatch = if Mode::from_u8(b.mode) == Some(Mode::Off) {
-            0
-        } else {
-            swatch
-        };
+        let swatch = if b.mode == Mode::Off { 0 } else { swatch };
         for label in [b.label(), b.short_label()] {
             let (w, _) = area.estimate_text_size(&label, &text)?;
             let need = w as i32 + swatch + st.px(14.0);
@@ -1985,7 +1980,7 @@ mod tests {
         Sample {
             seq,
             t,
-            mode: Mode::TwoDof as u8,
+            mode: Mode::TwoDof,
             reference: 2e-4,
             position: (2e-4 + 1e-4 * (t * 3.0).sin()) as f32,
             position_filtered: (2e-4 + 1e-4 * (t * 3.0).sin()) as f32,
@@ -2018,7 +2013,7 @@ mod tests {
         for k in 0..100 {
             let mut s = sample(k);
             if (40..60).contains(&k) {
-                s.mode = Mode::Current as u8;
+                s.mode = Mode::Current;
             }
             q.push(&s);
         }
@@ -2123,7 +2118,7 @@ mod tests {
             cycles: None,
         };
         assert_eq!(
-            reference_label(&sine, Mode::TwoDof as u8),
+            reference_label(&sine, Mode::TwoDof),
             "sine 200 ± 150 µm, 1 Hz"
         );
         let tri = Reference::Triangle {
@@ -2133,7 +2128,7 @@ mod tests {
             cycles: None,
         };
         assert_eq!(
-            reference_label(&tri, Mode::Current as u8),
+            reference_label(&tri, Mode::Current),
             "triangle 2.5 ± 2.5 A, 0.5 Hz"
         );
     }

@@ -13,7 +13,7 @@ use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
 use crate::control::{flags, Command};
 use crate::log::schema::event_seq;
-use crate::sample::{LoopEvent, SafeReason, Sample};
+use crate::sample::{FieldType, LoopEvent, SafeReason, Sample};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use std::io::Write;
@@ -360,75 +360,41 @@ pub fn side_by_side(
     out
 }
 
-/// A field of [`Sample`] (docs/mcap.md names) for the CSV export.
+/// A field of [`Sample`] for the CSV export: an index into the field table
+/// [`Sample::FIELDS`] (docs/mcap.md names).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Field {
-    Seq,
-    T,
-    Mode,
-    Reference,
-    Position,
-    PositionFiltered,
-    Error,
-    UFf,
-    UPi,
-    Current,
-    Flags,
-    WakeLatencyUs,
-    CycleTimeUs,
-    LogTimeNs,
-}
+pub struct Field(usize);
+
+/// Left out of [`Field::DEFAULT`]: the timing fields.
+const NOT_BY_DEFAULT: [&str; 3] = ["wake_latency_us", "cycle_time_us", "log_time_ns"];
 
 impl Field {
-    pub const ALL: [Field; 14] = [
-        Field::Seq,
-        Field::T,
-        Field::Mode,
-        Field::Reference,
-        Field::Position,
-        Field::PositionFiltered,
-        Field::Error,
-        Field::UFf,
-        Field::UPi,
-        Field::Current,
-        Field::Flags,
-        Field::WakeLatencyUs,
-        Field::CycleTimeUs,
-        Field::LogTimeNs,
-    ];
+    /// Every field, in table order.
+    pub const ALL: [Field; Sample::COUNT] = {
+        let mut all = [Field(0); Sample::COUNT];
+        let mut i = 0;
+        while i < Sample::COUNT {
+            all[i] = Field(i);
+            i += 1;
+        }
+        all
+    };
 
     /// Exported when no `--fields` are given: everything but the timing fields.
-    pub const DEFAULT: [Field; 11] = [
-        Field::Seq,
-        Field::T,
-        Field::Mode,
-        Field::Reference,
-        Field::Position,
-        Field::PositionFiltered,
-        Field::Error,
-        Field::UFf,
-        Field::UPi,
-        Field::Current,
-        Field::Flags,
-    ];
+    pub fn defaults() -> Vec<Field> {
+        Field::ALL
+            .into_iter()
+            .filter(|f| !NOT_BY_DEFAULT.contains(&f.name()))
+            .collect()
+    }
+
+    /// The field called `name`.
+    pub fn by_name(name: &str) -> Option<Field> {
+        Sample::index_of(name).map(Field)
+    }
 
     pub fn name(self) -> &'static str {
-        match self {
-            Field::Seq => "seq",
-            Field::T => "t",
-            Field::Mode => "mode",
-            Field::Reference => "reference",
-            Field::Position => "position",
-            Field::PositionFiltered => "position_filtered",
-            Field::Error => "error",
-            Field::UFf => "u_ff",
-            Field::UPi => "u_pi",
-            Field::Current => "current",
-            Field::Flags => "flags",
-            Field::WakeLatencyUs => "wake_latency_us",
-            Field::CycleTimeUs => "cycle_time_us",
-            Field::LogTimeNs => "log_time_ns",
-        }
+        Sample::FIELDS[self.0].name
     }
 
     fn valid_names() -> String {
@@ -445,7 +411,7 @@ impl Field {
                     Field::valid_names()
                 );
             }
-            let Some(f) = Field::ALL.iter().copied().find(|f| f.name() == name) else {
+            let Some(f) = Field::by_name(name) else {
                 bail!(
                     "unknown field `{name}` in --fields (valid: {})",
                     Field::valid_names()
@@ -459,25 +425,15 @@ impl Field {
         Ok(out)
     }
 
-    /// The value as CSV text: integers exact, floats in their shortest
-    /// round-trip form (the f32 the log stores, not a widened f64).
+    /// The value as CSV text: integers exact (mode as its constant), floats in their
+    /// shortest round-trip form (the f32 the log stores, not a widened f64).
     #[inline]
     fn write(self, s: &Sample, out: &mut Vec<u8>) {
-        match self {
-            Field::Seq => write_int(out, s.seq),
-            Field::T => write_float(out, s.t),
-            Field::Mode => write_int(out, s.mode),
-            Field::Reference => write_float(out, s.reference),
-            Field::Position => write_float(out, s.position),
-            Field::PositionFiltered => write_float(out, s.position_filtered),
-            Field::Error => write_float(out, s.error),
-            Field::UFf => write_float(out, s.u_ff),
-            Field::UPi => write_float(out, s.u_pi),
-            Field::Current => write_float(out, s.current),
-            Field::Flags => write_int(out, s.flags),
-            Field::WakeLatencyUs => write_float(out, s.wake_latency_us),
-            Field::CycleTimeUs => write_float(out, s.cycle_time_us),
-            Field::LogTimeNs => write_int(out, s.log_time_ns),
+        let w = s.word(self.0);
+        match Sample::FIELDS[self.0].ty {
+            FieldType::U8 | FieldType::U64 => write_int(out, w),
+            FieldType::F32 => write_float(out, f32::from_bits(w as u32)),
+            FieldType::F64 => write_float(out, f64::from_bits(w)),
         }
     }
 }
@@ -545,49 +501,103 @@ impl<W: Write> CsvWriter<W> {
 /// Rows buffered per Parquet row group (about 20 MB of columns).
 const PARQUET_ROW_GROUP: usize = 1 << 18;
 
-/// The Parquet schema of the export: every [`Sample`] field (the log's names and types),
-/// the reference segment (number and label, as in the metrics table) and, when several
-/// logs go to one file, the log each row comes from.
+/// The Parquet schema of the export: the log each row comes from (when several logs go to
+/// one file), the reference segment (number and label, as in the metrics table), then
+/// every [`Sample`] field of the field table with the log's name and type.
 fn parquet_schema(with_run: bool) -> String {
-    format!(
-        "message msmd_sample {{
-            {}REQUIRED INT32 segment;
-            REQUIRED BYTE_ARRAY label (UTF8);
-            REQUIRED INT64 seq (INTEGER(64, false));
-            REQUIRED DOUBLE t;
-            REQUIRED INT32 mode (INTEGER(8, false));
-            REQUIRED FLOAT reference;
-            REQUIRED FLOAT position;
-            REQUIRED FLOAT position_filtered;
-            REQUIRED FLOAT error;
-            REQUIRED FLOAT u_ff;
-            REQUIRED FLOAT u_pi;
-            REQUIRED FLOAT current;
-            REQUIRED INT32 flags (INTEGER(8, false));
-            REQUIRED FLOAT wake_latency_us;
-            REQUIRED FLOAT cycle_time_us;
-            REQUIRED INT64 log_time_ns (INTEGER(64, false));
-        }}",
-        if with_run {
-            "REQUIRED BYTE_ARRAY run (UTF8);\n            "
-        } else {
-            ""
+    let mut s = String::from("message msmd_sample {\n");
+    if with_run {
+        s.push_str("REQUIRED BYTE_ARRAY run (UTF8);\n");
+    }
+    s.push_str("REQUIRED INT32 segment;\nREQUIRED BYTE_ARRAY label (UTF8);\n");
+    for f in Sample::FIELDS {
+        let ty = match f.ty {
+            FieldType::U8 => "INT32",
+            FieldType::U64 => "INT64",
+            FieldType::F32 => "FLOAT",
+            FieldType::F64 => "DOUBLE",
+        };
+        let logical = match f.ty {
+            FieldType::U8 => " (INTEGER(8, false))",
+            FieldType::U64 => " (INTEGER(64, false))",
+            FieldType::F32 | FieldType::F64 => "",
+        };
+        s.push_str(&format!("REQUIRED {ty} {}{logical};\n", f.name));
+    }
+    s.push('}');
+    s
+}
+
+/// The values of one [`Sample`] field in a row group, in its Parquet physical type.
+enum Column {
+    I32(Vec<i32>),
+    I64(Vec<i64>),
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+impl Column {
+    fn of(ty: FieldType) -> Column {
+        match ty {
+            FieldType::U8 => Column::I32(Vec::new()),
+            FieldType::U64 => Column::I64(Vec::new()),
+            FieldType::F32 => Column::F32(Vec::new()),
+            FieldType::F64 => Column::F64(Vec::new()),
         }
-    )
+    }
+
+    /// Append a field's word ([`Sample::word`]); u64 keeps its bits in the INT64.
+    #[inline]
+    fn push(&mut self, w: u64) {
+        match self {
+            Column::I32(v) => v.push(w as i32),
+            Column::I64(v) => v.push(w as i64),
+            Column::F32(v) => v.push(f32::from_bits(w as u32)),
+            Column::F64(v) => v.push(f64::from_bits(w)),
+        }
+    }
+
+    fn clear(&mut self) {
+        match self {
+            Column::I32(v) => v.clear(),
+            Column::I64(v) => v.clear(),
+            Column::F32(v) => v.clear(),
+            Column::F64(v) => v.clear(),
+        }
+    }
+
+    fn write(
+        &self,
+        col: &mut parquet::file::writer::SerializedColumnWriter<'_>,
+    ) -> parquet::errors::Result<usize> {
+        use parquet::data_type::{DoubleType, FloatType, Int32Type, Int64Type};
+        match self {
+            Column::I32(v) => col.typed::<Int32Type>().write_batch(v, None, None),
+            Column::I64(v) => col.typed::<Int64Type>().write_batch(v, None, None),
+            Column::F32(v) => col.typed::<FloatType>().write_batch(v, None, None),
+            Column::F64(v) => col.typed::<DoubleType>().write_batch(v, None, None),
+        }
+    }
 }
 
 /// The columns of one row group.
-#[derive(Default)]
 struct Columns {
     run: Vec<parquet::data_type::ByteArray>,
     segment: Vec<i32>,
     label: Vec<parquet::data_type::ByteArray>,
-    seq: Vec<i64>,
-    t: Vec<f64>,
-    mode: Vec<i32>,
-    f32s: [Vec<f32>; 9],
-    flags: Vec<i32>,
-    log_time_ns: Vec<i64>,
+    /// One per field of [`Sample::FIELDS`].
+    fields: Vec<Column>,
+}
+
+impl Default for Columns {
+    fn default() -> Self {
+        Self {
+            run: Vec::new(),
+            segment: Vec::new(),
+            label: Vec::new(),
+            fields: Sample::FIELDS.iter().map(|f| Column::of(f.ty)).collect(),
+        }
+    }
 }
 
 /// Parquet export (`replay --parquet`): one row per sample, zstd-compressed (level 1) columns,
@@ -623,22 +633,15 @@ impl ParquetWriter {
         for c in ["run", "label"] {
             props = props.set_column_dictionary_enabled(ColumnPath::from(c), true);
         }
-        for c in ["segment", "seq", "mode", "flags", "log_time_ns"] {
-            props = props.set_column_encoding(ColumnPath::from(c), Encoding::DELTA_BINARY_PACKED);
-        }
-        for c in [
-            "t",
-            "reference",
-            "position",
-            "position_filtered",
-            "error",
-            "u_ff",
-            "u_pi",
-            "current",
-            "wake_latency_us",
-            "cycle_time_us",
-        ] {
-            props = props.set_column_encoding(ColumnPath::from(c), Encoding::BYTE_STREAM_SPLIT);
+        props =
+            props.set_column_encoding(ColumnPath::from("segment"), Encoding::DELTA_BINARY_PACKED);
+        for f in Sample::FIELDS {
+            let encoding = if f.ty.is_float() {
+                Encoding::BYTE_STREAM_SPLIT
+            } else {
+                Encoding::DELTA_BINARY_PACKED
+            };
+            props = props.set_column_encoding(ColumnPath::from(f.name), encoding);
         }
         let out = parquet::file::writer::SerializedFileWriter::new(
             file,
@@ -672,66 +675,37 @@ impl ParquetWriter {
         }
         c.segment.push(segment.0 as i32);
         c.label.push(self.label.1.clone());
-        c.seq.push(s.seq as i64);
-        c.t.push(s.t);
-        c.mode.push(i32::from(s.mode));
-        for (v, x) in c.f32s.iter_mut().zip([
-            s.reference,
-            s.position,
-            s.position_filtered,
-            s.error,
-            s.u_ff,
-            s.u_pi,
-            s.current,
-            s.wake_latency_us,
-            s.cycle_time_us,
-        ]) {
-            v.push(x);
+        for (i, col) in c.fields.iter_mut().enumerate() {
+            col.push(s.word(i));
         }
-        c.flags.push(i32::from(s.flags));
-        c.log_time_ns.push(s.log_time_ns as i64);
         self.rows += 1;
-        if c.seq.len() >= PARQUET_ROW_GROUP {
+        if c.segment.len() >= PARQUET_ROW_GROUP {
             self.flush_group()?;
         }
         Ok(())
     }
 
     fn flush_group(&mut self) -> Result<()> {
-        use parquet::data_type::{ByteArrayType, DoubleType, FloatType, Int32Type, Int64Type};
-        if self.cols.seq.is_empty() {
+        use parquet::data_type::{ByteArrayType, Int32Type};
+        if self.cols.segment.is_empty() {
             return Ok(());
         }
         let c = std::mem::take(&mut self.cols);
         let mut rg = self.out.next_row_group().map_err(pq)?;
-        let mut i = 0;
-        // The columns in schema order (`run` first when there is one).
-        let skip = usize::from(!self.with_run);
+        // The columns in schema order: `run` when there is one, segment, label, the fields.
+        let mut k = usize::from(!self.with_run);
         while let Some(mut col) = rg.next_column().map_err(pq)? {
-            let k = i + skip;
-            i += 1;
             match k {
                 0 => col.typed::<ByteArrayType>().write_batch(&c.run, None, None),
                 1 => col.typed::<Int32Type>().write_batch(&c.segment, None, None),
                 2 => col
                     .typed::<ByteArrayType>()
                     .write_batch(&c.label, None, None),
-                3 => col.typed::<Int64Type>().write_batch(&c.seq, None, None),
-                4 => col.typed::<DoubleType>().write_batch(&c.t, None, None),
-                5 => col.typed::<Int32Type>().write_batch(&c.mode, None, None),
-                6..=12 => col
-                    .typed::<FloatType>()
-                    .write_batch(&c.f32s[k - 6], None, None),
-                13 => col.typed::<Int32Type>().write_batch(&c.flags, None, None),
-                14 | 15 => col
-                    .typed::<FloatType>()
-                    .write_batch(&c.f32s[k - 7], None, None),
-                _ => col
-                    .typed::<Int64Type>()
-                    .write_batch(&c.log_time_ns, None, None),
+                _ => c.fields[k - 3].write(&mut col),
             }
             .map_err(pq)?;
             col.close().map_err(pq)?;
+            k += 1;
         }
         rg.close().map_err(pq)?;
         // Keep the buffers' capacity for the next group.
@@ -739,12 +713,7 @@ impl ParquetWriter {
         c.run.clear();
         c.segment.clear();
         c.label.clear();
-        c.seq.clear();
-        c.t.clear();
-        c.mode.clear();
-        c.f32s.iter_mut().for_each(Vec::clear);
-        c.flags.clear();
-        c.log_time_ns.clear();
+        c.fields.iter_mut().for_each(Column::clear);
         self.cols = c;
         Ok(())
     }
@@ -771,7 +740,7 @@ mod tests {
         Sample {
             seq,
             t: seq as f64 / 2000.0,
-            mode: Mode::Pi as u8,
+            mode: Mode::Pi,
             reference: 1e-4,
             position: 0.9e-4,
             position_filtered: 0.9e-4,
@@ -857,7 +826,7 @@ mod tests {
     fn fields_parse_and_name_the_valid_ones() {
         assert_eq!(
             Field::parse_list("seq, t,current").unwrap(),
-            vec![Field::Seq, Field::T, Field::Current]
+            ["seq", "t", "current"].map(|n| Field::by_name(n).unwrap())
         );
         let e = Field::parse_list("seq,positon").unwrap_err().to_string();
         assert!(
@@ -899,7 +868,7 @@ mod tests {
         assert_eq!(row[4], "1700000000123456789");
         assert!(lines.next().is_none());
         // Every f32 comes back bit for bit; non-finite values stay readable.
-        let mut w = CsvWriter::new(Vec::new(), vec![Field::Position, Field::T]).unwrap();
+        let mut w = CsvWriter::new(Vec::new(), Field::parse_list("position,t").unwrap()).unwrap();
         let values: Vec<f32> = (0..2000u32)
             .map(|k| f32::from_bits(0x3000_0000 + k * 0x0012_3457))
             .chain([0.0, -0.0, 1e-38, f32::MAX, f32::NAN, f32::INFINITY])

@@ -3,7 +3,7 @@
 //! what the samples show: mode changes, the safe state entered and left, DAQ fault runs,
 //! overruns (summarised once a second) and cycles lost between the daemon and the bridge.
 
-use crate::control::{flags, Mode};
+use crate::control::flags;
 use crate::log::schema::Level;
 use crate::sample::Sample;
 
@@ -31,10 +31,6 @@ pub struct EventDeriver {
     fault_since: Option<u64>,
     /// Overruns seen since the last summary: count, first and last cycle.
     overruns: Option<(u64, u64, u64)>,
-}
-
-fn mode_name(m: u8) -> String {
-    Mode::from_u8(m).map_or_else(|| format!("mode {m}"), |m| m.as_str().to_string())
 }
 
 impl EventDeriver {
@@ -111,12 +107,7 @@ impl EventDeriver {
             out.push(ev(
                 Level::Info,
                 "mode",
-                format!(
-                    "mode {} → {} at cycle {}",
-                    mode_name(prev.mode),
-                    mode_name(s.mode),
-                    s.seq
-                ),
+                format!("mode {} → {} at cycle {}", prev.mode, s.mode, s.seq),
                 0,
             ));
         }
@@ -185,11 +176,12 @@ impl EventDeriver {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::Mode;
 
     fn s(seq: u64, mode: Mode, fl: u8) -> Sample {
         Sample {
             seq,
-            mode: mode as u8,
+            mode,
             flags: fl,
             ..Sample::default()
         }

@@ -1,7 +1,7 @@
 //! The bridge's two connections to the daemon's socket, as a client like `msmctl`: one
 //! `subscribe` stream of samples, one for requests (`status`, forwarded commands).
 
-use crate::ipc::protocol::{parse_sample, read_line_bounded, Line, SampleJson, MAX_LINE};
+use crate::ipc::protocol::{parse_sample, read_line_bounded, Line, MAX_LINE};
 use crate::sample::Sample;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -153,7 +153,7 @@ pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> R
         // The stream's lines straight into a sample (2000 a second); anything else through
         // the protocol's own parser, for its error.
         let s = match serde_json::from_slice::<SampleLine>(&conn.buf) {
-            Ok(line) => Sample::from(&line.sample),
+            Ok(line) => line.sample,
             Err(_) => match parse_sample(&conn.line_value()?) {
                 Some(Ok(s)) => s,
                 Some(Err(e)) => return Err(e),
@@ -168,7 +168,7 @@ pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> R
 
 #[derive(serde::Deserialize)]
 struct SampleLine {
-    sample: SampleJson,
+    sample: Sample,
 }
 
 #[cfg(test)]
@@ -181,7 +181,7 @@ mod tests {
         let s = Sample {
             seq: 7,
             t: 0.0035,
-            mode: 4,
+            mode: crate::control::Mode::TwoDof,
             reference: 2e-4,
             position: 1.9e-4,
             position_filtered: 1.95e-4,
@@ -196,7 +196,7 @@ mod tests {
         };
         let line = sample_line(&s);
         let fast: SampleLine = serde_json::from_str(&line).unwrap();
-        assert_eq!(Sample::from(&fast.sample), s);
+        assert_eq!(fast.sample, s);
         let slow = parse_sample(&serde_json::from_str(&line).unwrap())
             .unwrap()
             .unwrap();

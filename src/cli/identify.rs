@@ -315,7 +315,7 @@ pub mod current_run {
         let (mut best, mut start) = ((0, 0), None::<usize>);
         for i in 0..=seq.len() {
             let ok = i < seq.len()
-                && mode[i] == Mode::Current as u8
+                && mode[i] == Mode::Current
                 && start.is_none_or(|_| seq[i] == seq[i - 1] + 1);
             match (ok, start) {
                 (true, None) => start = Some(i),
@@ -324,7 +324,7 @@ pub mod current_run {
                     if i - s > best.1 - best.0 {
                         best = (s, i);
                     }
-                    start = if i < seq.len() && mode[i] == Mode::Current as u8 {
+                    start = if i < seq.len() && mode[i] == Mode::Current {
                         Some(i)
                     } else {
                         None

@@ -93,7 +93,7 @@ impl Options {
             Some(p) => {
                 let fields = match &a.fields {
                     Some(list) => Field::parse_list(list)?,
-                    None => Field::DEFAULT.to_vec(),
+                    None => Field::defaults(),
                 };
                 Some((p.clone(), fields))
             }

@@ -93,8 +93,8 @@ fn lines(
 /// One sample as a plain line: the reference, the measured position, both errors
 /// (`err` the filtered one the PI acts on, `meas` reference − measured position).
 pub fn sample_text(s: &Sample) -> String {
-    let current_mode = s.mode().is_some_and(|m| !m.is_position());
-    let mode = s.mode().map(|m| m.as_str()).unwrap_or("?");
+    let current_mode = !s.mode.is_position();
+    let mode = s.mode.as_str();
     let value = |v: f32| {
         if current_mode {
             units::fmt_current(v as f64)
@@ -117,16 +117,16 @@ pub fn sample_text(s: &Sample) -> String {
 
 /// The error the PI acts on (filtered), in lab units; only position modes have one.
 fn filtered_error(s: &Sample) -> String {
-    match s.mode() {
-        Some(m) if m.is_position() => units::fmt_position(s.error as f64),
+    match s.mode {
+        m if m.is_position() => units::fmt_position(s.error as f64),
         _ => "-".into(),
     }
 }
 
 /// Reference − measured position (sensor noise included); position modes only.
 fn measured_error(s: &Sample) -> String {
-    match s.mode() {
-        Some(m) if m.is_position() => units::fmt_position((s.reference - s.position) as f64),
+    match s.mode {
+        m if m.is_position() => units::fmt_position((s.reference - s.position) as f64),
         _ => "-".into(),
     }
 }
@@ -228,7 +228,7 @@ mod terminal {
                 loop {
                     match rx.try_recv() {
                         Ok(Event::Sample(s)) => {
-                            if s.mode().is_some_and(|m| m.is_position()) {
+                            if s.mode.is_position() {
                                 worst_error = worst_error.max((s.error as f64).abs());
                             }
                             history.push(s);
@@ -287,10 +287,7 @@ mod terminal {
             .direction(Direction::Vertical)
             .constraints([Constraint::Percentage(60), Constraint::Percentage(40)])
             .split(split[1]);
-        let current_mode = h
-            .samples
-            .back()
-            .is_some_and(|s| s.mode().is_some_and(|m| !m.is_position()));
+        let current_mode = h.samples.back().is_some_and(|s| !s.mode.is_position());
         let (unit, scale) = if current_mode {
             ("A", 1.0)
         } else {
@@ -333,14 +330,10 @@ mod terminal {
             unit,
             y,
         );
-        let err_f = h.series(|s| {
-            s.mode()
-                .is_some_and(|m| m.is_position())
-                .then_some(s.error as f64 * 1e6)
-        });
+        let err_f = h.series(|s| s.mode.is_position().then_some(s.error as f64 * 1e6));
         let err_m = h.series(|s| {
-            s.mode()
-                .is_some_and(|m| m.is_position())
+            s.mode
+                .is_position()
                 .then_some((s.reference - s.position) as f64 * 1e6)
         });
         let y = bounds([&err_f[..]]);
@@ -421,8 +414,8 @@ mod terminal {
         lines.push(Line::from("msmctl watch — q or Ctrl-C quits"));
         match h.samples.back() {
             Some(s) => {
-                let current_mode = s.mode().is_some_and(|m| !m.is_position());
-                let mode = s.mode().map(|m| m.as_str()).unwrap_or("?");
+                let current_mode = !s.mode.is_position();
+                let mode = s.mode.as_str();
                 let v = |x: f64| {
                     if current_mode {
                         units::fmt_current(x)

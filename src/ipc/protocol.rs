@@ -1,7 +1,7 @@
 //! The wire format of the control socket (docs/protocol.md): error codes, response objects,
 //! the `{"sample":{...}}` stream line, and the bounded line reader.
 
-use crate::control::{CommandError, Mode};
+use crate::control::CommandError;
 use crate::sample::Sample;
 use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Serialize};
@@ -211,80 +211,16 @@ pub fn error_response(id: Option<&Value>, refusal: &Refusal) -> Value {
     Value::Object(out)
 }
 
-/// One sample as streamed by `subscribe` (docs/protocol.md): every [`Sample`] field by name,
-/// `mode` as its name. Serialized straight to text so `f32`s print in their
-/// shortest form.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SampleJson {
-    pub seq: u64,
-    pub t: f64,
-    pub mode: Mode,
-    pub reference: f32,
-    pub position: f32,
-    pub position_filtered: f32,
-    pub error: f32,
-    pub u_ff: f32,
-    pub u_pi: f32,
-    pub current: f32,
-    pub flags: u8,
-    pub wake_latency_us: f32,
-    pub cycle_time_us: f32,
-    pub log_time_ns: u64,
-}
-
-impl From<&Sample> for SampleJson {
-    fn from(s: &Sample) -> Self {
-        Self {
-            seq: s.seq,
-            t: s.t,
-            mode: s.mode().unwrap_or(Mode::Off),
-            reference: s.reference,
-            position: s.position,
-            position_filtered: s.position_filtered,
-            error: s.error,
-            u_ff: s.u_ff,
-            u_pi: s.u_pi,
-            current: s.current,
-            flags: s.flags,
-            wake_latency_us: s.wake_latency_us,
-            cycle_time_us: s.cycle_time_us,
-            log_time_ns: s.log_time_ns,
-        }
-    }
-}
-
-impl From<&SampleJson> for Sample {
-    fn from(s: &SampleJson) -> Self {
-        Self {
-            seq: s.seq,
-            t: s.t,
-            mode: s.mode as u8,
-            reference: s.reference,
-            position: s.position,
-            position_filtered: s.position_filtered,
-            error: s.error,
-            u_ff: s.u_ff,
-            u_pi: s.u_pi,
-            current: s.current,
-            flags: s.flags,
-            wake_latency_us: s.wake_latency_us,
-            cycle_time_us: s.cycle_time_us,
-            log_time_ns: s.log_time_ns,
-        }
-    }
-}
-
 #[derive(Serialize)]
 struct SampleLine<'a> {
-    sample: &'a SampleJson,
+    sample: &'a Sample,
 }
 
-/// The `{"sample":{...}}` line for `s`, newline included.
+/// The `{"sample":{...}}` line for `s`, newline included: every field of the [`Sample`]
+/// field table by name, `mode` as its name (docs/protocol.md). Serialized straight to text
+/// so `f32`s print in their shortest form.
 pub fn sample_line(s: &Sample) -> String {
-    let mut text = serde_json::to_string(&SampleLine {
-        sample: &SampleJson::from(s),
-    })
-    .expect("a sample serializes");
+    let mut text = serde_json::to_string(&SampleLine { sample: s }).expect("a sample serializes");
     text.push('\n');
     text
 }
@@ -292,11 +228,7 @@ pub fn sample_line(s: &Sample) -> String {
 /// The sample in a `{"sample":{...}}` line, or `None` when the object is not one.
 pub fn parse_sample(v: &Value) -> Option<Result<Sample, String>> {
     let inner = v.as_object()?.get("sample")?;
-    Some(
-        serde_json::from_value::<SampleJson>(inner.clone())
-            .map(|s| Sample::from(&s))
-            .map_err(|e| format!("malformed sample line: {e}")),
-    )
+    Some(Sample::deserialize(inner).map_err(|e| format!("malformed sample line: {e}")))
 }
 
 /// What [`read_line_bounded`] found.
@@ -381,7 +313,7 @@ mod tests {
         let s = Sample {
             seq: 42,
             t: 0.021,
-            mode: Mode::TwoDof as u8,
+            mode: crate::control::Mode::TwoDof,
             reference: 2e-4,
             position: 1.9e-4,
             position_filtered: 1.95e-4,

@@ -4,12 +4,13 @@
 //! file order.
 
 use super::records::{self, default_workers, finish_raw, message, Pipeline, Raw, Scanner, Unit};
-use super::schema;
+use super::schema::{self, SampleLayout};
 use super::{LogError, LogMeta, Result};
 use crate::sample::Sample;
 use mcap::records::{op, Metadata, Record};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Which topic a channel carries, as far as msmd cares.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,29 +23,40 @@ pub(crate) enum Kind {
 /// Schemas and channels as they appear in the stream.
 #[derive(Debug, Default)]
 pub(crate) struct Channels {
-    schemas: HashMap<u16, Kind>,
+    /// The kind of each schema, with the layout of a sample schema (and its text, so a
+    /// schema repeated in every chunk is parsed once).
+    schemas: HashMap<u16, (Kind, Option<(Vec<u8>, Arc<SampleLayout>)>)>,
     /// Indexed by channel id (looked up once per message).
     channels: Vec<Kind>,
+    /// The sample layout of each sample channel, indexed by channel id.
+    layouts: Vec<Option<Arc<SampleLayout>>>,
 }
 
 impl Channels {
     pub fn observe(&mut self, r: &Record) {
         match r {
             Record::Schema { header, data } => {
-                let kind = if header.name == schema::SAMPLE_SCHEMA_NAME
-                    && header.encoding == schema::SAMPLE_SCHEMA_ENCODING
-                    && std::str::from_utf8(data).is_ok_and(schema::is_sample_schema)
-                {
-                    Kind::Sample
+                if let Some((Kind::Sample, Some((text, _)))) = self.schemas.get(&header.id) {
+                    if text[..] == data[..] {
+                        return;
+                    }
+                }
+                let entry = if header.name == schema::SAMPLE_SCHEMA_NAME {
+                    match SampleLayout::from_record(&header.encoding, data) {
+                        Ok(l) => (Kind::Sample, Some((data.to_vec(), Arc::new(l)))),
+                        Err(_) => (Kind::Other, None),
+                    }
                 } else if header.name == schema::EVENT_SCHEMA_NAME {
-                    Kind::Event
+                    (Kind::Event, None)
                 } else {
-                    Kind::Other
+                    (Kind::Other, None)
                 };
-                self.schemas.insert(header.id, kind);
+                self.schemas.insert(header.id, entry);
             }
             Record::Channel(c) => {
-                let kind = match self.schemas.get(&c.schema_id) {
+                let schema = self.schemas.get(&c.schema_id);
+                let layout = schema.and_then(|(_, l)| l.as_ref().map(|(_, l)| l.clone()));
+                let kind = match schema.map(|(k, _)| *k) {
                     Some(Kind::Sample)
                         if c.topic == schema::SAMPLE_TOPIC
                             && c.message_encoding == schema::SAMPLE_MESSAGE_ENCODING =>
@@ -62,8 +74,10 @@ impl Channels {
                 let i = usize::from(c.id);
                 if self.channels.len() <= i {
                     self.channels.resize(i + 1, Kind::Other);
+                    self.layouts.resize(i + 1, None);
                 }
                 self.channels[i] = kind;
+                self.layouts[i] = if kind == Kind::Sample { layout } else { None };
             }
             _ => {}
         }
@@ -75,6 +89,25 @@ impl Channels {
             .get(usize::from(channel))
             .copied()
             .unwrap_or(Kind::Other)
+    }
+
+    /// The layout of a sample channel's schema (`None` for other channels).
+    #[inline]
+    pub fn layout(&self, channel: u16) -> Option<&SampleLayout> {
+        self.layouts.get(usize::from(channel))?.as_deref()
+    }
+
+    /// Decode a payload of a sample channel by its file's schema.
+    #[inline]
+    pub fn decode_sample(
+        &self,
+        channel: u16,
+        data: &[u8],
+    ) -> std::result::Result<Sample, schema::DecodeError> {
+        match self.layout(channel) {
+            Some(l) => l.decode(data),
+            None => schema::decode(data),
+        }
     }
 }
 
@@ -145,21 +178,9 @@ impl LogReader {
                             Ok(Record::Schema { header, data }) => {
                                 names.push(header.name.clone());
                                 if header.name == schema::SAMPLE_SCHEMA_NAME {
-                                    if header.encoding != schema::SAMPLE_SCHEMA_ENCODING {
-                                        wrong = Some(format!(
-                                            "its msmd/Sample schema is encoded as {:?}, not ros1msg",
-                                            header.encoding
-                                        ));
-                                    } else if !std::str::from_utf8(&data)
-                                        .is_ok_and(schema::is_sample_schema)
-                                    {
-                                        wrong = Some(
-                                            "its msmd/Sample schema has other fields than this \
-                                             version's (docs/mcap.md)"
-                                                .into(),
-                                        );
-                                    } else {
-                                        sample_schema = true;
+                                    match SampleLayout::from_record(&header.encoding, &data) {
+                                        Ok(_) => sample_schema = true,
+                                        Err(e) => wrong = Some(e.to_string()),
                                     }
                                 }
                             }
@@ -584,7 +605,9 @@ impl Iterator for Samples {
                     }
                     self.pos = it.pos();
                     return Some(
-                        schema::decode(data)
+                        self.walk
+                            .channels
+                            .decode_sample(channel, data)
                             .map(|mut s| {
                                 s.log_time_ns = t;
                                 s

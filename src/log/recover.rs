@@ -4,7 +4,6 @@
 use super::info::{SampleTotals, TOTALS_METADATA_NAME};
 use super::reader::{Cut, Kind, LogReader};
 use super::records;
-use super::schema::SAMPLE_LEN;
 use super::writer::{create_new, write_options, CHUNK_SIZE};
 use super::{LogError, Result};
 use mcap::records::{MessageHeader, Record};
@@ -246,12 +245,10 @@ fn copy_chunks(
                     match walk.channels.kind(ch) {
                         Kind::Sample => {
                             report.samples += 1;
-                            if data.len() == SAMPLE_LEN {
-                                let seq =
-                                    u64::from_le_bytes(data[..8].try_into().expect("8 bytes"));
-                                report.first_seq.get_or_insert(seq);
-                                report.last_seq = Some(seq);
-                                totals.push(seq, data[45], t);
+                            if let Ok(s) = walk.channels.decode_sample(ch, data) {
+                                report.first_seq.get_or_insert(s.seq);
+                                report.last_seq = Some(s.seq);
+                                totals.push(s.seq, s.flags, t);
                             } else {
                                 totals_valid = false;
                             }
@@ -491,12 +488,10 @@ fn copy(
                     match walk.channels.kind(header.channel_id) {
                         Kind::Sample => {
                             report.samples += 1;
-                            if data.len() == SAMPLE_LEN {
-                                let seq =
-                                    u64::from_le_bytes(data[..8].try_into().expect("8 bytes"));
-                                report.first_seq.get_or_insert(seq);
-                                report.last_seq = Some(seq);
-                                totals.push(seq, data[45], header.log_time);
+                            if let Ok(s) = walk.channels.decode_sample(header.channel_id, &data) {
+                                report.first_seq.get_or_insert(s.seq);
+                                report.last_seq = Some(s.seq);
+                                totals.push(s.seq, s.flags, header.log_time);
                             } else {
                                 totals_valid = false;
                             }

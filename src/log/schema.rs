@@ -2,7 +2,7 @@
 //! its packed little-endian encoding, and the `foxglove.Log` JSON events on `/msm/event`.
 
 use crate::control::Command;
-use crate::sample::{LoopEvent, SafeReason, Sample};
+use crate::sample::{self, InvalidValue, LoopEvent, SafeReason, Sample};
 use serde_json::{json, Map, Value};
 
 /// Topic of the per-cycle samples (docs/mcap.md).
@@ -26,34 +26,34 @@ pub const METADATA_NAME: &str = "msmd";
 /// `name` of every event (the foxglove.Log field).
 pub const EVENT_NAME: &str = "msmd";
 
-/// The ros1msg definition of `msmd/Sample`, verbatim from docs/mcap.md.
-pub const SAMPLE_SCHEMA: &str = "\
+/// The constants at the head of the `msmd/Sample` schema: the [`crate::control::Mode`] values of the
+/// `mode` field (docs/mcap.md).
+pub const MODE_CONSTANTS: &str = "\
 uint8 MODE_OFF=0
 uint8 MODE_CURRENT=1
 uint8 MODE_PI=2
 uint8 MODE_FF=3
 uint8 MODE_2DOF=4
-uint64 seq                 # control cycle index since loop start, no gaps
-float64 t                  # controller time, s = seq / rate_hz
-uint8 mode
-float32 reference          # m (A in current mode)
-float32 position           # measured, m
-float32 position_filtered  # m
-float32 error              # m, the error the PI acts on
-float32 u_ff               # A
-float32 u_pi               # A
-float32 current            # A commanded, after limits
-uint8 flags                # bit0 saturated, bit1 overrun, bit2 daq_fault, bit3 safe_state
-float32 wake_latency_us
-float32 cycle_time_us
 ";
+
+const SAMPLE_SCHEMA_LEN: usize = sample::schema_len(MODE_CONSTANTS, Sample::FIELDS);
+const SAMPLE_SCHEMA_BYTES: [u8; SAMPLE_SCHEMA_LEN] =
+    sample::schema_bytes(MODE_CONSTANTS, Sample::FIELDS);
+
+/// The ros1msg definition of `msmd/Sample` (docs/mcap.md), generated at compile time from
+/// the field table of [`Sample`]: the constants, then one `type name  # comment` line per
+/// wire field.
+pub const SAMPLE_SCHEMA: &str = match std::str::from_utf8(&SAMPLE_SCHEMA_BYTES) {
+    Ok(s) => s,
+    Err(_) => panic!("the msmd/Sample schema text is not UTF-8"),
+};
 
 /// The JSON schema of `foxglove.Log`, with msmd's extra fields (`seq`, `event`, `command`)
 /// at the end (docs/mcap.md).
 pub const EVENT_SCHEMA: &str = r#"{"title":"foxglove.Log","description":"A log message","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}},"description":"Timestamp of the log message"},"level":{"title":"foxglove.LogLevel","description":"Log level","oneOf":[{"title":"UNKNOWN","const":0},{"title":"DEBUG","const":1},{"title":"INFO","const":2},{"title":"WARNING","const":3},{"title":"ERROR","const":4},{"title":"FATAL","const":5}]},"message":{"type":"string","description":"Log message"},"name":{"type":"string","description":"Process or node name"},"file":{"type":"string","description":"Filename"},"line":{"type":"integer","minimum":0,"description":"Line number in the file"},"seq":{"type":"integer","minimum":0,"description":"msmd: control cycle of the event"},"event":{"type":"string","description":"msmd: event kind"},"command":{"type":"object","description":"msmd: the command, as its socket request"}}}"#;
 
-/// Size of one encoded [`Sample`] payload, bytes.
-pub const SAMPLE_LEN: usize = 8 + 8 + 1 + 7 * 4 + 1 + 2 * 4;
+/// Size of one encoded [`Sample`] payload of this version, bytes (docs/mcap.md).
+pub const SAMPLE_LEN: usize = Sample::WIRE_LEN;
 
 /// foxglove.LogLevel of an event.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,70 +78,264 @@ impl Level {
     }
 }
 
-/// A payload that is not an `msmd/Sample`.
+/// A payload that is not an `msmd/Sample` of its file's schema.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("an msmd/Sample payload is {SAMPLE_LEN} bytes, this one is {0}")]
-pub struct DecodeError(pub usize);
-
-/// Append `s` to `out` in the field order of docs/mcap.md, packed little-endian
-/// (`log_time_ns` is the message's log time, not part of the payload).
-#[inline]
-pub fn encode(s: &Sample, out: &mut Vec<u8>) {
-    out.extend_from_slice(&s.seq.to_le_bytes());
-    out.extend_from_slice(&s.t.to_le_bytes());
-    out.push(s.mode);
-    for v in [
-        s.reference,
-        s.position,
-        s.position_filtered,
-        s.error,
-        s.u_ff,
-        s.u_pi,
-        s.current,
-    ] {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out.push(s.flags);
-    out.extend_from_slice(&s.wake_latency_us.to_le_bytes());
-    out.extend_from_slice(&s.cycle_time_us.to_le_bytes());
+pub enum DecodeError {
+    #[error("an msmd/Sample payload of this schema is {expected} bytes, this one is {got}")]
+    Length { expected: usize, got: usize },
+    #[error("an msmd/Sample payload holds an invalid value: {0}")]
+    Invalid(#[from] InvalidValue),
 }
 
-/// The inverse of [`encode`]; `log_time_ns` is left 0 (the caller has the message's log time).
+/// Append `s` to `out` as this version's `msmd/Sample` payload: the wire fields in the
+/// order of docs/mcap.md, packed little-endian (`log_time_ns` is the message's log time,
+/// not part of the payload).
+#[inline]
+pub fn encode(s: &Sample, out: &mut Vec<u8>) {
+    s.encode(out);
+}
+
+/// The inverse of [`encode`] (this version's schema); `log_time_ns` is left 0 (the
+/// caller has the message's log time). A file's own schema decodes with [`SampleLayout`].
 pub fn decode(b: &[u8]) -> Result<Sample, DecodeError> {
-    if b.len() != SAMPLE_LEN {
-        return Err(DecodeError(b.len()));
+    match Sample::decode_exact(b) {
+        Some(r) => Ok(r?),
+        None => Err(DecodeError::Length {
+            expected: SAMPLE_LEN,
+            got: b.len(),
+        }),
     }
-    let u64_at = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
-    let f32_at = |i: usize| f32::from_le_bytes(b[i..i + 4].try_into().expect("4 bytes"));
-    Ok(Sample {
-        seq: u64_at(0),
-        t: f64::from_bits(u64_at(8)),
-        mode: b[16],
-        reference: f32_at(17),
-        position: f32_at(21),
-        position_filtered: f32_at(25),
-        error: f32_at(29),
-        u_ff: f32_at(33),
-        u_pi: f32_at(37),
-        current: f32_at(41),
-        flags: b[45],
-        wake_latency_us: f32_at(46),
-        cycle_time_us: f32_at(50),
-        log_time_ns: 0,
+}
+
+/// An `msmd/Sample` schema text this version cannot read (docs/mcap.md, "Old and new logs").
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SchemaError {
+    #[error("line {line} `{text}` is not a ros1msg field or constant (`type name`)")]
+    Syntax { line: usize, text: String },
+    #[error(
+        "field `{field}` has type `{ty}`; only fixed-size primitives and fixed arrays of them \
+         can be read or skipped"
+    )]
+    Unsupported { field: String, ty: String },
+    #[error("field `{field}` is {found} in the file's schema, {expected} in this version's")]
+    Type {
+        field: String,
+        found: String,
+        expected: &'static str,
+    },
+    #[error("field `{field}` is declared twice")]
+    Duplicate { field: String },
+    #[error("it lacks field `{field}`, which every msmd/Sample has")]
+    Missing { field: &'static str },
+}
+
+/// An `msmd/Sample` schema record this version cannot read samples by.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SampleSchemaError {
+    #[error("its msmd/Sample schema is encoded as {0:?}, not ros1msg")]
+    Encoding(String),
+    #[error("its msmd/Sample schema is not UTF-8 text")]
+    NotUtf8,
+    #[error("its msmd/Sample schema cannot be read (docs/mcap.md): {0}")]
+    Schema(#[from] SchemaError),
+}
+
+/// Fields a schema must have: without them samples cannot be ordered or timed.
+const REQUIRED_FIELDS: [&str; 2] = ["seq", "t"];
+
+/// Size of a ros1msg primitive, bytes (`None`: not a fixed-size primitive).
+fn ros1_size(ty: &str) -> Option<usize> {
+    Some(match ty {
+        "bool" | "int8" | "uint8" | "byte" | "char" => 1,
+        "int16" | "uint16" => 2,
+        "int32" | "uint32" | "float32" => 4,
+        "int64" | "uint64" | "float64" | "time" | "duration" => 8,
+        _ => return None,
     })
 }
 
-/// Whether `text` is the `msmd/Sample` definition of this version: the same fields and
-/// constants in the same order (comments and spacing do not count).
-pub fn is_sample_schema(text: &str) -> bool {
-    fn fields(t: &str) -> Vec<String> {
-        t.lines()
-            .map(|l| l.split('#').next().unwrap_or(""))
-            .map(|l| l.split_whitespace().collect::<Vec<_>>().join(" "))
-            .filter(|l| !l.is_empty())
-            .collect()
+/// Size of a ros1msg field type that can be skipped: a primitive or a fixed array of one.
+fn fixed_size(ty: &str) -> Option<usize> {
+    match ty.split_once('[') {
+        None => ros1_size(ty),
+        Some((elem, rest)) => {
+            let n: usize = rest.strip_suffix(']')?.trim().parse().ok()?;
+            ros1_size(elem)?.checked_mul(n)
+        }
     }
-    fields(text) == fields(SAMPLE_SCHEMA)
+}
+
+/// How the payloads of one file's `msmd/Sample` schema map onto this version's [`Sample`]:
+/// fields are matched by name, so a log written before a field was added (fewer fields,
+/// a shorter payload) reads with that field missing (NaN, or 0 for integers), and a field
+/// this version does not know is skipped (docs/mcap.md, "Old and new logs").
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleLayout {
+    /// Payload bytes.
+    len: usize,
+    /// The schema has exactly this version's wire fields: [`Sample::decode_exact`].
+    exact: bool,
+    /// (offset, bytes, index in [`Sample::FIELDS`]) of each field this version knows.
+    known: Vec<(usize, usize, usize)>,
+    /// This version's wire fields the schema lacks.
+    missing: Vec<&'static str>,
+    /// The schema's fields this version does not know.
+    unknown: Vec<String>,
+    /// The sample the known fields are written into: missing fields already NaN or 0.
+    template: Sample,
+}
+
+impl SampleLayout {
+    /// Parse a ros1msg `msmd/Sample` definition. Comments, blank lines and constants do
+    /// not count; a `===` line ends the definition (what follows describes nested types).
+    pub fn parse(text: &str) -> Result<SampleLayout, SchemaError> {
+        let mut len = 0usize;
+        let mut known = Vec::new();
+        let mut unknown = Vec::new();
+        let mut seen: Vec<&str> = Vec::new();
+        let mut order = Vec::new();
+        for (n, raw) in text.lines().enumerate() {
+            let line = raw.split('#').next().unwrap_or("").trim();
+            if line.is_empty() {
+                continue;
+            }
+            if line.starts_with("===") {
+                break;
+            }
+            let mut words = line.split_whitespace();
+            let (Some(ty), Some(name)) = (words.next(), words.next()) else {
+                return Err(SchemaError::Syntax {
+                    line: n + 1,
+                    text: raw.trim().to_string(),
+                });
+            };
+            if line.contains('=') {
+                // A constant (`uint8 MODE_OFF=0`): not serialised.
+                continue;
+            }
+            if words.next().is_some() {
+                return Err(SchemaError::Syntax {
+                    line: n + 1,
+                    text: raw.trim().to_string(),
+                });
+            }
+            if seen.contains(&name) {
+                return Err(SchemaError::Duplicate { field: name.into() });
+            }
+            seen.push(name);
+            let Some(size) = fixed_size(ty) else {
+                return Err(SchemaError::Unsupported {
+                    field: name.into(),
+                    ty: ty.into(),
+                });
+            };
+            match Sample::index_of(name).filter(|&i| Sample::FIELDS[i].wire) {
+                Some(i) => {
+                    let expected = Sample::FIELDS[i].ty.ros1();
+                    if ty != expected {
+                        return Err(SchemaError::Type {
+                            field: name.into(),
+                            found: ty.into(),
+                            expected,
+                        });
+                    }
+                    known.push((len, size, i));
+                    order.push(i);
+                }
+                None => unknown.push(name.to_string()),
+            }
+            len = len
+                .checked_add(size)
+                .ok_or_else(|| SchemaError::Unsupported {
+                    field: name.into(),
+                    ty: ty.into(),
+                })?;
+        }
+        if let Some(field) = REQUIRED_FIELDS.into_iter().find(|f| !seen.contains(f)) {
+            return Err(SchemaError::Missing { field });
+        }
+        let mut template = Sample::default();
+        let mut missing = Vec::new();
+        for (i, f) in Sample::FIELDS.iter().enumerate() {
+            if f.wire && !order.contains(&i) {
+                missing.push(f.name);
+                // NaN or 0: valid for every field type.
+                let _ = template.set_word(i, f.ty.missing_word());
+            }
+        }
+        let ours: Vec<usize> = (0..Sample::COUNT)
+            .filter(|&i| Sample::FIELDS[i].wire)
+            .collect();
+        Ok(SampleLayout {
+            len,
+            exact: unknown.is_empty() && order == ours,
+            known,
+            missing,
+            unknown,
+            template,
+        })
+    }
+
+    /// The layout of an `msmd/Sample` schema record: its encoding and text.
+    pub fn from_record(encoding: &str, data: &[u8]) -> Result<SampleLayout, SampleSchemaError> {
+        if encoding != SAMPLE_SCHEMA_ENCODING {
+            return Err(SampleSchemaError::Encoding(encoding.to_string()));
+        }
+        let text = std::str::from_utf8(data).map_err(|_| SampleSchemaError::NotUtf8)?;
+        Ok(SampleLayout::parse(text)?)
+    }
+
+    /// The layout of this version's [`SAMPLE_SCHEMA`].
+    pub fn current() -> SampleLayout {
+        SampleLayout::parse(SAMPLE_SCHEMA).expect("this version's schema parses")
+    }
+
+    /// Bytes of one payload of this schema.
+    pub fn payload_len(&self) -> usize {
+        self.len
+    }
+
+    /// The schema is this version's (fields, types and order).
+    pub fn is_current(&self) -> bool {
+        self.exact
+    }
+
+    /// This version's fields the schema lacks (they read as NaN, or 0 for integers).
+    pub fn missing(&self) -> &[&'static str] {
+        &self.missing
+    }
+
+    /// The schema's fields this version does not know (skipped).
+    pub fn unknown(&self) -> &[String] {
+        &self.unknown
+    }
+
+    /// Decode one payload of this schema (`log_time_ns` left 0). Allocation-free.
+    #[inline]
+    pub fn decode(&self, b: &[u8]) -> Result<Sample, DecodeError> {
+        if b.len() != self.len {
+            return Err(DecodeError::Length {
+                expected: self.len,
+                got: b.len(),
+            });
+        }
+        if self.exact {
+            return decode(b);
+        }
+        let mut s = self.template;
+        for &(at, size, i) in &self.known {
+            let mut w = [0u8; 8];
+            w[..size].copy_from_slice(&b[at..at + size]);
+            s.set_word(i, u64::from_le_bytes(w))?;
+        }
+        Ok(s)
+    }
+}
+
+/// Whether this version can read samples of the `msmd/Sample` schema `text`
+/// ([`SampleLayout::parse`] accepts it).
+pub fn is_sample_schema(text: &str) -> bool {
+    SampleLayout::parse(text).is_ok()
 }
 
 /// The kind of a [`LoopEvent`], the `event` field of its JSON.
@@ -397,7 +591,7 @@ mod tests {
         Sample {
             seq: i,
             t: i as f64 / 2000.0,
-            mode: (i % 5) as u8,
+            mode: Mode::ALL[(i % 5) as usize],
             reference: 1e-4 + i as f32 * 1e-9,
             position: -3.5e-5,
             position_filtered: f32::MIN_POSITIVE,
@@ -425,6 +619,7 @@ mod tests {
             assert_eq!(back.t.to_bits(), s.t.to_bits());
             assert_eq!(back.error.to_bits(), s.error.to_bits());
             assert_eq!(back, s);
+            assert_eq!(SampleLayout::current().decode(&buf).unwrap(), s);
         }
         let mut nan = sample(3);
         nan.position = f32::NAN;
@@ -438,12 +633,13 @@ mod tests {
         let mut buf = Vec::new();
         let s = Sample {
             seq: 0x0102030405060708,
-            mode: 4,
+            mode: Mode::TwoDof,
             flags: 9,
             current: 1.0,
             ..Default::default()
         };
         encode(&s, &mut buf);
+        assert_eq!(SAMPLE_LEN, 54);
         assert_eq!(&buf[..8], &[8, 7, 6, 5, 4, 3, 2, 1]);
         assert_eq!(buf[16], 4);
         assert_eq!(&buf[41..45], &1.0f32.to_le_bytes());
@@ -451,24 +647,264 @@ mod tests {
     }
 
     #[test]
-    fn wrong_lengths_are_refused() {
-        assert_eq!(decode(&[0; 53]), Err(DecodeError(53)));
-        assert_eq!(decode(&[0; 55]), Err(DecodeError(55)));
+    fn wrong_lengths_and_modes_are_refused() {
+        let e = |got| DecodeError::Length { expected: 54, got };
+        assert_eq!(decode(&[0; 53]), Err(e(53)));
+        assert_eq!(decode(&[0; 55]), Err(e(55)));
+        assert_eq!(SampleLayout::current().decode(&[0; 53]), Err(e(53)));
         assert!(decode(&[]).is_err());
+        let mut buf = Vec::new();
+        encode(&sample(1), &mut buf);
+        buf[16] = 9;
+        let err = decode(&buf).unwrap_err().to_string();
+        assert!(err.contains("`mode` = 9"), "{err}");
     }
 
     #[test]
-    fn schema_check_ignores_comments_but_not_fields() {
+    fn schema_check_ignores_comments_but_not_types() {
         assert!(is_sample_schema(SAMPLE_SCHEMA));
+        assert!(SampleLayout::current().is_current());
         let no_comments: String = SAMPLE_SCHEMA
             .lines()
             .map(|l| format!("{}\n", l.split('#').next().unwrap().trim_end()))
             .collect();
-        assert!(is_sample_schema(&no_comments));
-        assert!(!is_sample_schema(
-            &SAMPLE_SCHEMA.replace("float32 u_pi", "float64 u_pi")
-        ));
-        assert!(!is_sample_schema("string data\n"));
+        assert!(SampleLayout::parse(&no_comments).unwrap().is_current());
+        let e = SampleLayout::parse(&SAMPLE_SCHEMA.replace("float32 u_pi", "float64 u_pi"));
+        assert_eq!(
+            e.unwrap_err().to_string(),
+            "field `u_pi` is float64 in the file's schema, float32 in this version's"
+        );
+        let e = SampleLayout::parse("string data\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`data`") && e.contains("`string`"), "{e}");
+    }
+
+    /// The schema of docs/mcap.md is the one generated from the field table, and the
+    /// page's byte-layout table and Python `struct` format agree with it.
+    #[test]
+    fn docs_mcap_md_matches_the_generated_schema() {
+        let doc = include_str!("../../docs/mcap.md");
+        let at = doc
+            .find("The schema text, exactly as stored")
+            .expect("docs/mcap.md has the schema block");
+        let block = &doc[at..];
+        let start = block.find("```\n").unwrap() + 4;
+        let end = start + block[start..].find("```").unwrap();
+        assert_eq!(&block[start..end], SAMPLE_SCHEMA);
+        let mut offset = 0;
+        for f in Sample::FIELDS.iter().filter(|f| f.wire) {
+            let row = format!(
+                "| {offset} | {} | `{}` | {} |",
+                f.ty.size(),
+                f.name,
+                f.ty.ros1()
+            );
+            assert!(doc.contains(&row), "docs/mcap.md lacks the row {row}");
+            offset += f.ty.size();
+        }
+        assert!(doc.contains(&format!("**{offset} bytes**")));
+        // struct's format: one letter per field, a run of n alike as `n` and the letter.
+        let letters: Vec<char> = Sample::FIELDS
+            .iter()
+            .filter(|f| f.wire)
+            .map(|f| match f.ty {
+                crate::sample::FieldType::U8 => 'B',
+                crate::sample::FieldType::U64 => 'Q',
+                crate::sample::FieldType::F32 => 'f',
+                crate::sample::FieldType::F64 => 'd',
+            })
+            .collect();
+        let mut fmt = String::from("<");
+        for run in letters.chunk_by(|a, b| a == b) {
+            if run.len() > 1 {
+                fmt.push_str(&run.len().to_string());
+            }
+            fmt.push(run[0]);
+        }
+        assert!(
+            doc.contains(&format!("struct.unpack(\"{fmt}\", payload)")),
+            "docs/mcap.md's Python example should unpack {fmt}"
+        );
+        for m in Mode::ALL {
+            let constant = format!("uint8 MODE_{}={}\n", m.as_str().to_uppercase(), m as u8);
+            assert!(MODE_CONSTANTS.contains(&constant), "{constant}");
+        }
+    }
+
+    /// The schema of a log written before `name` existed: this version's without its line.
+    fn schema_without(name: &str) -> String {
+        SAMPLE_SCHEMA
+            .lines()
+            .filter(|l| l.split_whitespace().nth(1) != Some(name))
+            .map(|l| format!("{l}\n"))
+            .collect()
+    }
+
+    #[test]
+    fn an_older_schema_reads_its_missing_fields_as_nan_or_zero() {
+        let s = sample(7);
+        let mut full = Vec::new();
+        encode(&s, &mut full);
+        // Without the last field: the payload is a prefix.
+        let old = SampleLayout::parse(&schema_without("cycle_time_us")).unwrap();
+        assert!(!old.is_current());
+        assert_eq!(old.missing(), ["cycle_time_us"]);
+        assert_eq!(old.payload_len(), SAMPLE_LEN - 4);
+        let back = old.decode(&full[..SAMPLE_LEN - 4]).unwrap();
+        assert!(back.cycle_time_us.is_nan());
+        assert_eq!(
+            Sample {
+                cycle_time_us: s.cycle_time_us,
+                ..back
+            },
+            s
+        );
+        // Without a middle field: the fields after it move up.
+        let old = SampleLayout::parse(&schema_without("flags")).unwrap();
+        let mut payload = full.clone();
+        payload.remove(45);
+        let back = old.decode(&payload).unwrap();
+        assert_eq!(back.flags, 0);
+        assert_eq!(
+            Sample {
+                flags: s.flags,
+                ..back
+            },
+            s
+        );
+        assert!(old.decode(&full).is_err());
+        // seq and t are required.
+        for name in ["seq", "t"] {
+            let e = SampleLayout::parse(&schema_without(name)).unwrap_err();
+            assert_eq!(e, SchemaError::Missing { field: name }, "{e}");
+            assert!(e.to_string().contains(&format!("`{name}`")));
+        }
+    }
+
+    #[test]
+    fn unknown_fields_are_skipped() {
+        let s = sample(9);
+        let text = SAMPLE_SCHEMA.replace(
+            "uint8 flags",
+            "float64[2] calibration  # a later version's\nint16 spare\nuint8 flags",
+        ) + "uint32 extra\n";
+        let l = SampleLayout::parse(&text).unwrap();
+        assert_eq!(l.unknown(), ["calibration", "spare", "extra"]);
+        assert!(l.missing().is_empty());
+        let mut full = Vec::new();
+        encode(&s, &mut full);
+        let mut payload = full[..45].to_vec();
+        payload.extend_from_slice(&[0xAA; 16 + 2]);
+        payload.extend_from_slice(&full[45..]);
+        payload.extend_from_slice(&7u32.to_le_bytes());
+        assert_eq!(l.payload_len(), payload.len());
+        assert_eq!(l.decode(&payload).unwrap(), s);
+    }
+
+    #[test]
+    fn unreadable_schemas_name_what_is_wrong() {
+        let cases = [
+            (format!("{SAMPLE_SCHEMA}string note\n"), "`note`"),
+            (format!("{SAMPLE_SCHEMA}float32[] trace\n"), "`trace`"),
+            (format!("{SAMPLE_SCHEMA}geometry_msgs/Point p\n"), "`p`"),
+            (
+                format!("{SAMPLE_SCHEMA}uint8 mode\n"),
+                "`mode` is declared twice",
+            ),
+            (format!("{SAMPLE_SCHEMA}float32\n"), "line 19 `float32`"),
+            (
+                format!("{SAMPLE_SCHEMA}float32 a b\n"),
+                "line 19 `float32 a b`",
+            ),
+            (
+                SAMPLE_SCHEMA.replace("uint8 mode", "uint16 mode"),
+                "`mode` is uint16",
+            ),
+        ];
+        for (text, what) in cases {
+            let e = SampleLayout::parse(&text).unwrap_err().to_string();
+            assert!(e.contains(what), "{what}: {e}");
+        }
+    }
+
+    /// A later version with one field appended: one entry at the end of the table.
+    mod later {
+        #![allow(dead_code)]
+        use crate::control::Mode;
+
+        crate::sample::sample_fields! {
+            /// This version's sample plus one field.
+            pub struct Extended {
+                /// seq
+                seq: u64, "", wire "control cycle index since loop start, no gaps";
+                /// t
+                t: f64, "s", wire "controller time, s = seq / rate_hz";
+                /// mode
+                mode: Mode, "", wire;
+                /// reference
+                reference: f32, "m", wire "m (A in current mode)";
+                /// position
+                position: f32, "m", wire "measured, m";
+                /// position_filtered
+                position_filtered: f32, "m", wire "m";
+                /// error
+                error: f32, "m", wire "m, the error the PI acts on";
+                /// u_ff
+                u_ff: f32, "A", wire "A";
+                /// u_pi
+                u_pi: f32, "A", wire "A";
+                /// current
+                current: f32, "A", wire "A commanded, after limits";
+                /// flags
+                flags: u8, "", wire "bit0 saturated, bit1 overrun, bit2 daq_fault, bit3 safe_state";
+                /// wake_latency_us
+                wake_latency_us: f32, "µs", wire;
+                /// cycle_time_us
+                cycle_time_us: f32, "µs", wire;
+                /// log_time_ns
+                log_time_ns: u64, "ns", log_time;
+                /// The added field.
+                correction: f32, "A", wire "A, the learned correction";
+            }
+        }
+    }
+    use later::Extended;
+
+    #[test]
+    fn a_field_appended_to_the_table_is_derived_everywhere() {
+        const N: usize = sample::schema_len(MODE_CONSTANTS, Extended::FIELDS);
+        const TEXT: [u8; N] = sample::schema_bytes(MODE_CONSTANTS, Extended::FIELDS);
+        let text = std::str::from_utf8(&TEXT).unwrap();
+        assert_eq!(
+            text,
+            format!("{SAMPLE_SCHEMA}float32 correction         # A, the learned correction\n")
+        );
+        assert_eq!(Extended::COUNT, Sample::COUNT + 1);
+        assert_eq!(Extended::WIRE_LEN, SAMPLE_LEN + 4);
+        let e = Extended {
+            seq: 3,
+            t: 0.25,
+            mode: Mode::Ff,
+            current: 2.0,
+            correction: -0.125,
+            ..Default::default()
+        };
+        let mut payload = Vec::new();
+        e.encode(&mut payload);
+        assert_eq!(Extended::decode_exact(&payload), Some(Ok(e)));
+        assert_eq!(
+            Extended::from_words(&e.to_words()),
+            e,
+            "the seqlock words round-trip"
+        );
+        let json = serde_json::to_value(e).unwrap();
+        assert_eq!(json["correction"], -0.125);
+        // This version reads the newer log, skipping the field it does not know.
+        let l = SampleLayout::parse(text).unwrap();
+        assert_eq!(l.unknown(), ["correction"]);
+        let s = l.decode(&payload).unwrap();
+        assert_eq!((s.seq, s.mode, s.current), (3, Mode::Ff, 2.0));
     }
 
     fn all_events(rng: &mut Rng) -> Vec<LoopEvent> {

@@ -208,7 +208,7 @@ impl ControlLoop {
         let sample = Sample {
             seq,
             t: seq as f64 / self.rate_hz,
-            mode: self.controller.mode() as u8,
+            mode: self.controller.mode(),
             reference: out.reference as f32,
             position: out.position as f32,
             position_filtered: out.position_filtered as f32,
@@ -257,7 +257,7 @@ impl ControlLoop {
         }
         let sh = &self.shared;
         sh.last.store(s);
-        sh.mode.store(s.mode, Relaxed);
+        sh.mode.store(s.mode as u8, Relaxed);
         sh.safe_state.store(self.safe_state, Relaxed);
         sh.daq_consecutive_faults
             .store(self.consecutive_faults, Relaxed);

@@ -65,50 +65,19 @@ impl<const N: usize> Seqlock<N> {
     }
 }
 
-/// The latest sample, behind a seqlock (single writer: the control thread).
+/// The latest sample, behind a seqlock (single writer: the control thread): one word per
+/// field of the [`Sample`] field table.
 #[derive(Default)]
-pub struct SampleCell(Seqlock<14>);
+pub struct SampleCell(Seqlock<{ Sample::COUNT }>);
 
 impl SampleCell {
     #[inline]
     pub fn store(&self, s: &Sample) {
-        self.0.store([
-            s.seq,
-            s.t.to_bits(),
-            s.mode as u64,
-            s.reference.to_bits() as u64,
-            s.position.to_bits() as u64,
-            s.position_filtered.to_bits() as u64,
-            s.error.to_bits() as u64,
-            s.u_ff.to_bits() as u64,
-            s.u_pi.to_bits() as u64,
-            s.current.to_bits() as u64,
-            s.flags as u64,
-            s.wake_latency_us.to_bits() as u64,
-            s.cycle_time_us.to_bits() as u64,
-            s.log_time_ns,
-        ]);
+        self.0.store(s.to_words());
     }
 
     pub fn load(&self) -> Sample {
-        let w = self.0.load();
-        let f = |i: usize| f32::from_bits(w[i] as u32);
-        Sample {
-            seq: w[0],
-            t: f64::from_bits(w[1]),
-            mode: w[2] as u8,
-            reference: f(3),
-            position: f(4),
-            position_filtered: f(5),
-            error: f(6),
-            u_ff: f(7),
-            u_pi: f(8),
-            current: f(9),
-            flags: w[10] as u8,
-            wake_latency_us: f(11),
-            cycle_time_us: f(12),
-            log_time_ns: w[13],
-        }
+        Sample::from_words(&self.0.load())
     }
 }
 

@@ -291,7 +291,7 @@ fn control_thread(
         let s = Sample {
             seq,
             t: seq as f64 / cfg.loop_.rate_hz,
-            mode: ctl.mode() as u8,
+            mode: ctl.mode(),
             reference: o.reference as f32,
             position: o.position as f32,
             position_filtered: o.position_filtered as f32,

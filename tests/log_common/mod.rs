@@ -43,10 +43,12 @@ pub fn realistic_samples(n: usize, seed: u64) -> Vec<Sample> {
             let wake = (8.0 + 3.0 * rng.gaussian()).abs() as f32;
             let cycle = (4.0 + rng.gaussian()).abs() as f32;
             let jitter = (wake * 1000.0) as u64;
+            // A field added to Sample later stays at its default here.
+            #[allow(clippy::needless_update)]
             Sample {
                 seq,
                 t: seq as f64 / cfg.loop_.rate_hz,
-                mode: ctl.mode() as u8,
+                mode: ctl.mode(),
                 reference: o.reference as f32,
                 position: o.position as f32,
                 position_filtered: o.position_filtered as f32,
@@ -58,6 +60,7 @@ pub fn realistic_samples(n: usize, seed: u64) -> Vec<Sample> {
                 wake_latency_us: wake,
                 cycle_time_us: cycle,
                 log_time_ns: T0_NS + i as u64 * period_ns + jitter,
+                ..Sample::default()
             }
         })
         .collect()
@@ -68,14 +71,11 @@ pub fn meta() -> msmd::log::LogMeta {
     msmd::log::LogMeta::for_config(&Config::default())
 }
 
-/// Bitwise equality of two samples (NaN-safe), with a readable message.
+/// Bitwise equality of two samples, every field of the field table (NaN-safe), with a
+/// readable message.
 pub fn assert_same(a: &Sample, b: &Sample) {
-    let mut x = Vec::new();
-    let mut y = Vec::new();
-    msmd::log::schema::encode(a, &mut x);
-    msmd::log::schema::encode(b, &mut y);
     assert!(
-        x == y && a.log_time_ns == b.log_time_ns,
+        a.to_words() == b.to_words(),
         "samples differ:\n{a:?}\n{b:?}"
     );
 }
