@@ -230,7 +230,7 @@ macro_rules! sample_fields {
 
                 /// Every field as a word (`FieldValue::to_word`), in order.
                 #[inline]
-                pub fn to_words(&self) -> [u64; $S::COUNT] {
+                pub fn to_words(self) -> [u64; $S::COUNT] {
                     [$( $crate::sample::FieldValue::to_word(self.$name), )+]
                 }
 
@@ -516,4 +516,103 @@ pub enum LoopEvent {
     Stopped {
         seq: u64,
     },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Sample {
+        Sample {
+            seq: u64::MAX - 3,
+            t: 12.5,
+            mode: Mode::TwoDof,
+            reference: 2e-4,
+            position: -0.0,
+            position_filtered: f32::NAN,
+            error: f32::MIN_POSITIVE,
+            u_ff: 4.75,
+            u_pi: -0.25,
+            current: 4.5,
+            flags: 0b1001,
+            wake_latency_us: f32::INFINITY,
+            cycle_time_us: 3.0,
+            log_time_ns: 1_765_600_000_123_456_789,
+        }
+    }
+
+    #[test]
+    fn the_table_lists_every_field_once_in_struct_order() {
+        let names: Vec<&str> = Sample::FIELDS.iter().map(|f| f.name).collect();
+        let json = serde_json::to_value(sample()).unwrap();
+        let keys: Vec<&str> = json
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        let mut sorted = names.clone();
+        sorted.sort_unstable();
+        assert_eq!(keys, sorted, "serde_json sorts its keys");
+        sorted.dedup();
+        assert_eq!(sorted.len(), Sample::COUNT);
+        assert_eq!(Sample::WIRE_LEN, 54);
+        assert_eq!(
+            Sample::FIELDS
+                .iter()
+                .filter(|f| !f.wire)
+                .map(|f| f.name)
+                .collect::<Vec<_>>(),
+            ["log_time_ns"]
+        );
+        for f in Sample::FIELDS {
+            assert!(!f.meaning().is_empty(), "{} has no meaning", f.name);
+        }
+        assert_eq!(json["mode"], "2dof");
+    }
+
+    #[test]
+    fn words_get_and_set_round_trip_bit_for_bit() {
+        let s = sample();
+        let w = s.to_words();
+        let back = Sample::from_words(&w);
+        assert_eq!(back.to_words(), w);
+        let mut rebuilt = Sample::default();
+        for (i, &wi) in w.iter().enumerate() {
+            assert_eq!(s.word(i), wi);
+            rebuilt.set_word(i, wi).unwrap();
+        }
+        assert_eq!(rebuilt.to_words(), w);
+        let i = Sample::index_of("current").unwrap();
+        assert_eq!(s.get_f64(i), 4.5);
+        let mut t = s;
+        t.set_f64(i, 1.25).unwrap();
+        assert_eq!(t.current, 1.25);
+        let m = Sample::index_of("mode").unwrap();
+        assert_eq!(s.get_f64(m), 4.0);
+        let e = t.set_f64(m, 7.0).unwrap_err();
+        assert_eq!(e.to_string(), "field `mode` = 7 is not a valid uint8");
+        assert_eq!(t.mode, Mode::TwoDof, "a refused value leaves the field");
+        assert!(Sample::index_of("positon").is_none());
+    }
+
+    #[test]
+    fn missing_fields_are_nan_or_zero() {
+        let m = Sample::missing();
+        assert_eq!(
+            (m.seq, m.flags, m.log_time_ns, m.mode),
+            (0, 0, 0, Mode::Off)
+        );
+        assert!(m.t.is_nan() && m.position.is_nan() && m.cycle_time_us.is_nan());
+    }
+
+    #[test]
+    fn subscribe_json_round_trips() {
+        let mut s = sample();
+        s.position_filtered = 1e-5;
+        s.wake_latency_us = 12.0;
+        let text = serde_json::to_string(&s).unwrap();
+        let back: Sample = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.to_words(), s.to_words());
+    }
 }

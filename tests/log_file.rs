@@ -263,11 +263,17 @@ fn foreign_mcap_files_are_not_msmd_logs() {
     assert!(e.to_string().contains("not an msmd log"), "{e}");
     assert!(e.to_string().contains("std_msgs/String"), "{e}");
 
+    // An msmd/Sample schema is read by field name (docs/mcap.md), but `t` must be a float64.
     let p = dir.path().join("impostor.mcap");
-    foreign(&p, schema::SAMPLE_SCHEMA_NAME, "uint64 seq\nfloat64 t\n");
+    foreign(&p, schema::SAMPLE_SCHEMA_NAME, "uint64 seq\nstring t\n");
     let e = LogReader::open(&p).err().unwrap();
     assert!(matches!(e, LogError::NotMsmd { .. }), "{e}");
-    assert!(e.to_string().contains("other fields"), "{e}");
+    assert!(e.to_string().contains("cannot be read"), "{e}");
+    assert!(e.to_string().contains("`t`"), "{e}");
+    // A readable schema without the metadata record is still no msmd log.
+    foreign(&p, schema::SAMPLE_SCHEMA_NAME, "uint64 seq\nfloat64 t\n");
+    let e = LogReader::open(&p).err().unwrap();
+    assert!(e.to_string().contains("no `msmd` metadata record"), "{e}");
 }
 
 #[test]

@@ -89,8 +89,16 @@ fn replay_metrics_equal_the_simulators() {
     ] {
         let cfg = Config::default();
         let (out, log) = simulate(&cfg, &plan(mode, refs), 0.5);
-        let rep =
-            replay::summarize(log.samples.iter().copied().map(Ok), &log.events, &cfg, 0.5).unwrap();
+        let rep = replay::summarize(
+            log.samples
+                .iter()
+                .copied()
+                .map(Ok::<_, msmd::log::LogError>),
+            &log.events,
+            &cfg,
+            0.5,
+        )
+        .unwrap();
         assert_eq!(rep.segments.len(), refs.len(), "{mode}");
         assert_eq!(json(&rep.segments), json(&out.metrics), "{mode}");
         let t = &rep.totals;
@@ -265,8 +273,16 @@ fn resim_is_bit_identical_with_daq_faults_and_the_safe_state() {
         }
         let r = resim::resimulate(log.samples.iter().copied().map(Ok), &log.events, &cfg).unwrap();
         assert!(r.is_exact(), "dropout {rate}: {}", r.text());
-        let rep =
-            replay::summarize(log.samples.iter().copied().map(Ok), &log.events, &cfg, 0.0).unwrap();
+        let rep = replay::summarize(
+            log.samples
+                .iter()
+                .copied()
+                .map(Ok::<_, msmd::log::LogError>),
+            &log.events,
+            &cfg,
+            0.0,
+        )
+        .unwrap();
         let t = &rep.totals;
         assert_eq!(t.daq_fault_cycles, faults as u64);
         let episodes = log
@@ -338,7 +354,7 @@ fn a_gap_in_the_log_is_reported_not_hidden() {
             .iter()
             .copied()
             .filter(|s| !(2000..2010).contains(&s.seq))
-            .map(Ok),
+            .map(Ok::<_, msmd::log::LogError>),
         &log.events,
         &cfg,
         0.0,

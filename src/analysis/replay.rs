@@ -14,9 +14,48 @@ use crate::config::Config;
 use crate::control::{flags, Command};
 use crate::log::schema::event_seq;
 use crate::sample::{FieldType, LoopEvent, SafeReason, Sample};
-use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use std::io::Write;
+
+/// What can go wrong replaying a log or exporting its samples.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(
+        "events are not in cycle order: an event of cycle {later} follows one of cycle {earlier}"
+    )]
+    EventsOutOfOrder { earlier: u64, later: u64 },
+    #[error("sample seq {seq} follows seq {last}: the samples are not in cycle order")]
+    SamplesOutOfOrder { seq: u64, last: u64 },
+    #[error("settle time must be a finite, non-negative duration, got {0} s")]
+    Settle(f64),
+    /// The sample source failed (a corrupt chunk, an unreadable file).
+    #[error("reading sample {index}: {source}")]
+    Sample {
+        index: u64,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    #[error("--fields `{0}` has an empty field name (valid: {valid})", valid = Field::valid_names())]
+    EmptyFieldName(String),
+    #[error("unknown field `{0}` in --fields (valid: {valid})", valid = Field::valid_names())]
+    UnknownField(String),
+    #[error("field `{0}` is given twice in --fields")]
+    FieldTwice(String),
+    #[error("no fields to export (valid: {valid})", valid = Field::valid_names())]
+    NoFields,
+    #[error("{what}: {source}")]
+    Io {
+        what: &'static str,
+        source: std::io::Error,
+    },
+    #[error("Parquet: {0}")]
+    Parquet(#[from] parquet::errors::ParquetError),
+}
+
+type Result<T, E = ReplayError> = std::result::Result<T, E>;
+
+fn io(what: &'static str) -> impl FnOnce(std::io::Error) -> ReplayError {
+    move |source| ReplayError::Io { what, source }
+}
 
 /// Totals of a whole run (docs/mcap.md `flags` and `/msm/event`).
 #[derive(Debug, Clone, PartialEq, Default, Serialize)]
@@ -68,7 +107,10 @@ pub fn check_events(events: &[LoopEvent]) -> Result<()> {
     for w in events.windows(2) {
         let (a, b) = (event_seq(&w[0]), event_seq(&w[1]));
         if b < a {
-            bail!("events are not in cycle order: an event of cycle {b} follows one of cycle {a}");
+            return Err(ReplayError::EventsOutOfOrder {
+                earlier: a,
+                later: b,
+            });
         }
     }
     Ok(())
@@ -95,7 +137,7 @@ impl<'a> Summarizer<'a> {
     /// (as `simulate` and `demo` compute them).
     pub fn new(events: &'a [LoopEvent], cfg: &Config, settle_s: f64) -> Result<Self> {
         if !settle_s.is_finite() || settle_s < 0.0 {
-            bail!("settle time must be a finite, non-negative duration, got {settle_s} s");
+            return Err(ReplayError::Settle(settle_s));
         }
         check_events(events)?;
         let rate_hz = cfg.loop_.rate_hz;
@@ -152,10 +194,7 @@ impl<'a> Summarizer<'a> {
     pub fn push(&mut self, s: &Sample) -> Result<()> {
         if let Some(last) = self.totals.last_seq {
             if s.seq <= last {
-                bail!(
-                    "sample seq {} follows seq {last}: the samples are not in cycle order",
-                    s.seq
-                );
+                return Err(ReplayError::SamplesOutOfOrder { seq: s.seq, last });
             }
             if s.seq > last + 1 {
                 self.totals.seq_gaps += 1;
@@ -215,15 +254,18 @@ impl<'a> Summarizer<'a> {
 
 /// Per-segment metrics and totals of a recorded run, streaming the samples once.
 /// `cfg` is the run's config (the log's metadata); `settle_s` as for `simulate`.
-pub fn summarize(
-    samples: impl Iterator<Item = Result<Sample>>,
+pub fn summarize<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
+    samples: impl Iterator<Item = Result<Sample, E>>,
     events: &[LoopEvent],
     cfg: &Config,
     settle_s: f64,
 ) -> Result<ReplayReport> {
     let mut s = Summarizer::new(events, cfg, settle_s)?;
     for (i, sample) in samples.enumerate() {
-        let sample = sample.with_context(|| format!("reading sample {}", i + 1))?;
+        let sample = sample.map_err(|e| ReplayError::Sample {
+            index: i as u64 + 1,
+            source: e.into(),
+        })?;
         s.push(&sample)?;
     }
     Ok(s.finish())
@@ -406,19 +448,13 @@ impl Field {
         let mut out = Vec::new();
         for name in text.split(',').map(str::trim) {
             if name.is_empty() {
-                bail!(
-                    "--fields `{text}` has an empty field name (valid: {})",
-                    Field::valid_names()
-                );
+                return Err(ReplayError::EmptyFieldName(text.to_string()));
             }
             let Some(f) = Field::by_name(name) else {
-                bail!(
-                    "unknown field `{name}` in --fields (valid: {})",
-                    Field::valid_names()
-                );
+                return Err(ReplayError::UnknownField(name.to_string()));
             };
             if out.contains(&f) {
-                bail!("field `{name}` is given twice in --fields");
+                return Err(ReplayError::FieldTwice(name.to_string()));
             }
             out.push(f);
         }
@@ -467,10 +503,10 @@ impl<W: Write> CsvWriter<W> {
     /// Writes the header. Wrap files in a `BufWriter`.
     pub fn new(mut out: W, fields: Vec<Field>) -> Result<Self> {
         if fields.is_empty() {
-            bail!("no fields to export (valid: {})", Field::valid_names());
+            return Err(ReplayError::NoFields);
         }
         let header: Vec<&str> = fields.iter().map(|f| f.name()).collect();
-        writeln!(out, "{}", header.join(",")).context("writing the CSV header")?;
+        writeln!(out, "{}", header.join(",")).map_err(io("writing the CSV header"))?;
         Ok(Self {
             out,
             fields,
@@ -487,13 +523,13 @@ impl<W: Write> CsvWriter<W> {
             f.write(s, &mut self.line);
         }
         self.line.push(b'\n');
-        self.out.write_all(&self.line).context("writing CSV")?;
+        self.out.write_all(&self.line).map_err(io("writing CSV"))?;
         Ok(())
     }
 
     /// Flush and hand back the writer.
     pub fn finish(mut self) -> Result<W> {
-        self.out.flush().context("flushing the CSV")?;
+        self.out.flush().map_err(io("flushing the CSV"))?;
         Ok(self.out)
     }
 }
@@ -612,19 +648,14 @@ pub struct ParquetWriter {
     rows: u64,
 }
 
-fn pq(e: parquet::errors::ParquetError) -> anyhow::Error {
-    anyhow::anyhow!("Parquet: {e}")
-}
-
 impl ParquetWriter {
     /// A new Parquet file on `file`; `with_run` adds the `run` column (several logs).
     pub fn new(file: std::fs::File, with_run: bool) -> Result<Self> {
         use parquet::basic::{Compression, Encoding, ZstdLevel};
         use parquet::schema::types::ColumnPath;
-        let schema =
-            parquet::schema::parser::parse_message_type(&parquet_schema(with_run)).map_err(pq)?;
+        let schema = parquet::schema::parser::parse_message_type(&parquet_schema(with_run))?;
         let mut props = parquet::file::properties::WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).map_err(pq)?))
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1)?))
             .set_dictionary_enabled(false)
             // Min/max per column chunk (what readers prune row groups by), not per page.
             .set_statistics_enabled(parquet::file::properties::EnabledStatistics::Chunk)
@@ -647,8 +678,7 @@ impl ParquetWriter {
             file,
             std::sync::Arc::new(schema),
             std::sync::Arc::new(props.build()),
-        )
-        .map_err(pq)?;
+        )?;
         Ok(Self {
             out,
             with_run,
@@ -691,10 +721,10 @@ impl ParquetWriter {
             return Ok(());
         }
         let c = std::mem::take(&mut self.cols);
-        let mut rg = self.out.next_row_group().map_err(pq)?;
+        let mut rg = self.out.next_row_group()?;
         // The columns in schema order: `run` when there is one, segment, label, the fields.
         let mut k = usize::from(!self.with_run);
-        while let Some(mut col) = rg.next_column().map_err(pq)? {
+        while let Some(mut col) = rg.next_column()? {
             match k {
                 0 => col.typed::<ByteArrayType>().write_batch(&c.run, None, None),
                 1 => col.typed::<Int32Type>().write_batch(&c.segment, None, None),
@@ -702,12 +732,11 @@ impl ParquetWriter {
                     .typed::<ByteArrayType>()
                     .write_batch(&c.label, None, None),
                 _ => c.fields[k - 3].write(&mut col),
-            }
-            .map_err(pq)?;
-            col.close().map_err(pq)?;
+            }?;
+            col.close()?;
             k += 1;
         }
-        rg.close().map_err(pq)?;
+        rg.close()?;
         // Keep the buffers' capacity for the next group.
         let mut c = c;
         c.run.clear();
@@ -726,7 +755,7 @@ impl ParquetWriter {
     /// Write the last row group and the footer.
     pub fn finish(mut self) -> Result<u64> {
         self.flush_group()?;
-        self.out.close().map_err(pq)?;
+        self.out.close()?;
         Ok(self.rows)
     }
 }
@@ -735,6 +764,8 @@ impl ParquetWriter {
 mod tests {
     use super::*;
     use crate::control::{Mode, Reference};
+
+    type Item = std::result::Result<Sample, crate::log::LogError>;
 
     fn sample(seq: u64, flags: u8) -> Sample {
         Sample {
@@ -775,7 +806,7 @@ mod tests {
                 9 => flags::SAFE_STATE | flags::OVERRUN,
                 _ => 0,
             };
-            Ok(sample(k, f))
+            Ok::<_, crate::log::LogError>(sample(k, f))
         });
         let rep = summarize(samples, &events, &cfg, 0.0).unwrap();
         let t = &rep.totals;
@@ -797,7 +828,7 @@ mod tests {
     fn out_of_order_samples_and_events_are_refused() {
         let cfg = Config::default();
         let e = summarize(
-            [Ok(sample(5, 0)), Ok(sample(5, 0))].into_iter(),
+            [Item::Ok(sample(5, 0)), Ok(sample(5, 0))].into_iter(),
             &[],
             &cfg,
             0.0,
@@ -805,15 +836,15 @@ mod tests {
         .unwrap_err();
         assert!(e.to_string().contains("not in cycle order"), "{e}");
         let events = [LoopEvent::Stopped { seq: 9 }, LoopEvent::Started { seq: 0 }];
-        let e = summarize(std::iter::empty(), &events, &cfg, 0.0).unwrap_err();
+        let e = summarize(std::iter::empty::<Item>(), &events, &cfg, 0.0).unwrap_err();
         assert!(
             e.to_string().contains("events are not in cycle order"),
             "{e}"
         );
-        let e = summarize(std::iter::empty(), &[], &cfg, -1.0).unwrap_err();
+        let e = summarize(std::iter::empty::<Item>(), &[], &cfg, -1.0).unwrap_err();
         assert!(e.to_string().contains("settle"), "{e}");
         let e = summarize(
-            [Ok(sample(0, 0)), Err(anyhow::anyhow!("chunk 3 is corrupt"))].into_iter(),
+            [Ok(sample(0, 0)), Err("chunk 3 is corrupt")].into_iter(),
             &[],
             &cfg,
             0.0,
@@ -840,6 +871,27 @@ mod tests {
             .contains("twice"));
         for f in Field::ALL {
             assert_eq!(Field::parse_list(f.name()).unwrap(), vec![f]);
+        }
+    }
+
+    #[test]
+    fn every_field_of_the_table_is_a_csv_and_parquet_column() {
+        let names: Vec<&str> = Field::ALL.iter().map(|f| f.name()).collect();
+        let table: Vec<&str> = Sample::FIELDS.iter().map(|f| f.name).collect();
+        assert_eq!(names, table);
+        let defaults: Vec<&str> = Field::defaults().iter().map(|f| f.name()).collect();
+        assert_eq!(defaults.len(), Sample::COUNT - NOT_BY_DEFAULT.len());
+        assert!(!defaults.contains(&"log_time_ns") && defaults.contains(&"position"));
+        for with_run in [false, true] {
+            let schema =
+                parquet::schema::parser::parse_message_type(&parquet_schema(with_run)).unwrap();
+            let cols: Vec<&str> = schema.get_fields().iter().map(|f| f.name()).collect();
+            let head = if with_run {
+                vec!["run", "segment", "label"]
+            } else {
+                vec!["segment", "label"]
+            };
+            assert_eq!(cols, [head, table.clone()].concat());
         }
     }
 
@@ -902,7 +954,7 @@ mod tests {
             seq: 0,
             command: Command::Reference(Reference::Step { value: 1e-4 }),
         }];
-        let rep = summarize((0..100).map(|k| Ok(sample(k, 0))), &events, &cfg, 0.0).unwrap();
+        let rep = summarize((0..100).map(|k| Item::Ok(sample(k, 0))), &events, &cfg, 0.0).unwrap();
         let t = comparison_table(&[("a.mcap", &rep.segments), ("bb.mcap", &rep.segments)]);
         let rows: Vec<&str> = t.lines().skip(2).collect();
         assert_eq!(rows.len(), 2);

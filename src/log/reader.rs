@@ -20,12 +20,15 @@ pub(crate) enum Kind {
     Other,
 }
 
+/// A sample schema's text (to recognise it when it is repeated) and its layout.
+type SampleSchema = (Vec<u8>, Arc<SampleLayout>);
+
 /// Schemas and channels as they appear in the stream.
 #[derive(Debug, Default)]
 pub(crate) struct Channels {
     /// The kind of each schema, with the layout of a sample schema (and its text, so a
     /// schema repeated in every chunk is parsed once).
-    schemas: HashMap<u16, (Kind, Option<(Vec<u8>, Arc<SampleLayout>)>)>,
+    schemas: HashMap<u16, (Kind, Option<SampleSchema>)>,
     /// Indexed by channel id (looked up once per message).
     channels: Vec<Kind>,
     /// The sample layout of each sample channel, indexed by channel id.
