@@ -32,7 +32,79 @@ use crate::config::Config;
 use crate::control::{Command, Mode, Reference};
 use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, Sample};
-use anyhow::{anyhow, bail, Context, Result};
+
+/// What can go wrong building or drawing a figure; each names the option or file.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("--segment {n}: the log has {applied} segment{s}", s = plural(*.applied))]
+    NoSuchSegment { n: usize, applied: usize },
+    #[error("a plot needs at least 16 columns, got {0}")]
+    TooFewColumns(usize),
+    #[error(transparent)]
+    Events(#[from] crate::analysis::replay::ReplayError),
+    #[error("plot size {0}x{1} is too small (at least 400x300)")]
+    TooSmall(u32, u32),
+    #[error("plot size {0}x{1} is too large (at most 20000x20000)")]
+    TooLarge(u32, u32),
+    #[error("{name} {value} s: a plot window's end must be a finite, non-negative time")]
+    WindowEnd { name: &'static str, value: f64 },
+    #[error("--from {0} s must be before --to {1} s")]
+    WindowOrder(f64, f64),
+    #[error("--segment 0: segments are numbered from 1, as replay prints them")]
+    SegmentZero,
+    #[error("--segment {0} and --from/--to both choose the plot window: give one")]
+    SegmentAndTime(usize),
+    #[error("settle time {0} s must be finite and not negative")]
+    Settle(f64),
+    #[error("plot file `{0}` must end in .png or .svg")]
+    Format(String),
+    /// The figures' font could not be loaded (which and why).
+    #[error("{0}")]
+    Font(String),
+    #[error("no samples to plot")]
+    NoSamples,
+    #[error("--segment {n}: the log has {segments} segment{s} with samples", s = plural(*.segments))]
+    NoSamplesInSegment { n: usize, segments: usize },
+    #[error("no samples in the plot window {from} .. {to} (the log spans {start} s .. {end} s)")]
+    NoSamplesInWindow {
+        from: String,
+        to: String,
+        start: String,
+        end: String,
+    },
+    /// plotters failed (its message).
+    #[error("{0}")]
+    Draw(String),
+    #[error("renaming {from} to {to}: {source}")]
+    Rename {
+        from: String,
+        to: String,
+        source: std::io::Error,
+    },
+    #[error("drawing {path}: {source}")]
+    Drawing {
+        path: String,
+        source: Box<PlotError>,
+    },
+}
+
+fn plural(n: usize) -> &'static str {
+    if n == 1 {
+        ""
+    } else {
+        "s"
+    }
+}
+
+impl<E: std::error::Error + Send + Sync> From<plotters::drawing::DrawingAreaErrorKind<E>>
+    for PlotError
+{
+    fn from(e: plotters::drawing::DrawingAreaErrorKind<E>) -> Self {
+        PlotError::Draw(e.to_string())
+    }
+}
+
+type Result<T, E = PlotError> = std::result::Result<T, E>;
 use plotters::coord::ranged1d::{BoldPoints, Ranged};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -508,10 +580,7 @@ impl PlotData {
                     })
                     .count();
                 if n > applied {
-                    bail!(
-                        "--segment {n}: the log has {applied} segment{}",
-                        if applied == 1 { "" } else { "s" }
-                    );
+                    return Err(PlotError::NoSuchSegment { n, applied });
                 }
                 Window::Segment(n)
             }
@@ -535,7 +604,7 @@ impl PlotData {
         settle_s: f64,
     ) -> Result<Self> {
         if columns < 16 {
-            bail!("a plot needs at least 16 columns, got {columns}");
+            return Err(PlotError::TooFewColumns(columns));
         }
         crate::analysis::replay::check_events(events)?;
         let c = &cfg.control;
@@ -868,44 +937,33 @@ impl PlotOptions {
     /// Every field checked, each error naming it.
     pub fn check(&self) -> Result<()> {
         if self.width < 400 || self.height < 300 {
-            bail!(
-                "plot size {}x{} is too small (at least 400x300)",
-                self.width,
-                self.height
-            );
+            return Err(PlotError::TooSmall(self.width, self.height));
         }
         if self.width > 20_000 || self.height > 20_000 {
-            bail!(
-                "plot size {}x{} is too large (at most 20000x20000)",
-                self.width,
-                self.height
-            );
+            return Err(PlotError::TooLarge(self.width, self.height));
         }
         for (name, v) in [("--from", self.from), ("--to", self.to)] {
             if let Some(v) = v {
                 if !v.is_finite() || v < 0.0 {
-                    bail!("{name} {v} s: a plot window's end must be a finite, non-negative time");
+                    return Err(PlotError::WindowEnd { name, value: v });
                 }
             }
         }
         if let (Some(a), Some(b)) = (self.from, self.to) {
             if a >= b {
-                bail!("--from {a} s must be before --to {b} s");
+                return Err(PlotError::WindowOrder(a, b));
             }
         }
         if let Some(n) = self.segment {
             if n == 0 {
-                bail!("--segment 0: segments are numbered from 1, as replay prints them");
+                return Err(PlotError::SegmentZero);
             }
             if self.from.is_some() || self.to.is_some() {
-                bail!("--segment {n} and --from/--to both choose the plot window: give one");
+                return Err(PlotError::SegmentAndTime(n));
             }
         }
         if !self.settle_s.is_finite() || self.settle_s < 0.0 {
-            bail!(
-                "settle time {} s must be finite and not negative",
-                self.settle_s
-            );
+            return Err(PlotError::Settle(self.settle_s));
         }
         Ok(())
     }
@@ -928,7 +986,7 @@ impl Format {
         {
             Some("png") => Ok(Format::Png),
             Some("svg") => Ok(Format::Svg),
-            _ => bail!("plot file `{}` must end in .png or .svg", path.display()),
+            _ => Err(PlotError::Format(path.display().to_string())),
         }
     }
 }
@@ -1037,7 +1095,7 @@ fn font() -> Result<&'static FontChoice> {
         }
     })
     .as_ref()
-    .map_err(|e| anyhow!("{e}"))
+    .map_err(|e| PlotError::Font(e.clone()))
 }
 
 /// Draw the four panels of `data` to `out` (`.png` or `.svg`). The window is
@@ -1047,20 +1105,22 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     opts.check()?;
     if data.samples == 0 {
         match (data.window, data.log_span) {
-            (_, None) => bail!("no samples to plot"),
-            (Window::Segment(n), _) => bail!(
-                "--segment {n}: the log has {} segment{} with samples",
-                data.segments,
-                if data.segments == 1 { "" } else { "s" }
-            ),
-            (Window::Time(from, to), Some((a, b))) => bail!(
-                "no samples in the plot window {} .. {} (the log spans {} s .. {} s)",
-                from.map_or("the start".into(), |v| format!("{v} s")),
-                to.map_or("the end".into(), |v| format!("{v} s")),
-                num(a),
-                num(b)
-            ),
-            (Window::All, _) => bail!("no samples to plot"),
+            (_, None) => return Err(PlotError::NoSamples),
+            (Window::Segment(n), _) => {
+                return Err(PlotError::NoSamplesInSegment {
+                    n,
+                    segments: data.segments,
+                })
+            }
+            (Window::Time(from, to), Some((a, b))) => {
+                return Err(PlotError::NoSamplesInWindow {
+                    from: from.map_or("the start".into(), |v| format!("{v} s")),
+                    to: to.map_or("the end".into(), |v| format!("{v} s")),
+                    start: num(a),
+                    end: num(b),
+                })
+            }
+            (Window::All, _) => return Err(PlotError::NoSamples),
         }
     }
     let font = font()?;
@@ -1077,7 +1137,6 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
         Format::Svg => "svg",
     };
     let partial = out.with_file_name(format!(".{name}.partial.{ext}"));
-    let context = || format!("drawing {}", out.display());
     let drawn = match format {
         Format::Png => {
             let root = BitMapBackend::new(&partial, size).into_drawing_area();
@@ -1092,14 +1151,20 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     };
     let layout = drawn
         .and_then(|l| {
-            std::fs::rename(&partial, out)
-                .with_context(|| format!("renaming {} to {}", partial.display(), out.display()))?;
+            std::fs::rename(&partial, out).map_err(|source| PlotError::Rename {
+                from: partial.display().to_string(),
+                to: out.display().to_string(),
+                source,
+            })?;
             Ok(l)
         })
         .inspect_err(|_| {
             let _ = std::fs::remove_file(&partial);
         })
-        .with_context(context)?;
+        .map_err(|e| PlotError::Drawing {
+            path: out.display().to_string(),
+            source: Box::new(e),
+        })?;
     Ok(layout)
 }
 
