@@ -355,7 +355,7 @@ async fn upstream_loop(hub: Arc<Hub>, tx: mpsc::Sender<Upstream>) {
     loop {
         let why = match upstream::stream(&path, hub.stream_rate_hz, &tx).await {
             Ok(()) => "msmd closed the sample stream".to_string(),
-            Err(e) => e,
+            Err(e) => e.to_string(),
         };
         if tx.send(Upstream::Lost(why)).await.is_err() {
             return;
@@ -480,7 +480,7 @@ async fn status_loop(hub: Arc<Hub>) {
                 Value::Null
             }
             Err(e) => {
-                daemon_error = Some(e);
+                daemon_error = Some(e.to_string());
                 Value::Null
             }
         };
@@ -768,7 +768,7 @@ async fn handle_text(hub: &Hub, c: &ClientShared, text: &str) {
 
 /// Forward one socket command with the bridge's own socket rights.
 async fn forward(hub: &Hub, c: &ClientShared, req: &Value) -> Result<Value, String> {
-    let resp = hub.requests.request(req).await?;
+    let resp = hub.requests.request(req).await.map_err(|e| e.to_string())?;
     let ok = resp.get("ok") == Some(&Value::Bool(true));
     let message = if ok {
         format!("client {} ({}) sent {req}: applied", c.id, c.peer)

@@ -15,6 +15,37 @@ use tokio::sync::mpsc;
 /// control thread applied it, within the daemon's own apply timeout).
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// Why a connection to the daemon failed; each says what was being done.
+#[derive(Debug, thiserror::Error)]
+pub enum UpstreamError {
+    #[error("cannot connect to msmd at {path}: {source}")]
+    Connect {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("reading from msmd: {0}")]
+    Read(std::io::Error),
+    #[error("writing to msmd: {0}")]
+    Write(std::io::Error),
+    #[error("msmd closed the connection")]
+    Closed,
+    #[error("a line from msmd is longer than {MAX_LINE} bytes")]
+    TooLong,
+    #[error("bad line from msmd: {0}")]
+    BadLine(serde_json::Error),
+    /// A line that is a `{"sample":...}` but not a valid sample (docs/protocol.md).
+    #[error("{0}")]
+    BadSample(String),
+    #[error("a request is a JSON object")]
+    NotAnObject,
+    #[error("msmd did not answer within {} s", REQUEST_TIMEOUT.as_secs())]
+    Timeout,
+    #[error("msmd refused the subscription: {0}")]
+    Refused(Value),
+}
+
+type Result<T, E = UpstreamError> = std::result::Result<T, E>;
+
 struct Conn {
     reader: BufReader<OwnedReadHalf>,
     writer: OwnedWriteHalf,
@@ -23,10 +54,13 @@ struct Conn {
 }
 
 impl Conn {
-    async fn connect(path: &Path) -> Result<Conn, String> {
+    async fn connect(path: &Path) -> Result<Conn> {
         let s = UnixStream::connect(path)
             .await
-            .map_err(|e| format!("cannot connect to msmd at {}: {e}", path.display()))?;
+            .map_err(|source| UpstreamError::Connect {
+                path: path.to_path_buf(),
+                source,
+            })?;
         let (r, w) = s.into_split();
         Ok(Conn {
             reader: BufReader::new(r),
@@ -36,31 +70,28 @@ impl Conn {
         })
     }
 
-    async fn read_line(&mut self) -> Result<(), String> {
+    async fn read_line(&mut self) -> Result<()> {
         match read_line_bounded(&mut self.reader, &mut self.buf, MAX_LINE)
             .await
-            .map_err(|e| format!("reading from msmd: {e}"))?
+            .map_err(UpstreamError::Read)?
         {
             Line::Complete => Ok(()),
-            Line::Eof => Err("msmd closed the connection".into()),
-            Line::TooLong => Err(format!("a line from msmd is longer than {MAX_LINE} bytes")),
+            Line::Eof => Err(UpstreamError::Closed),
+            Line::TooLong => Err(UpstreamError::TooLong),
         }
     }
 
-    fn line_value(&self) -> Result<Value, String> {
-        serde_json::from_slice(&self.buf).map_err(|e| format!("bad line from msmd: {e}"))
+    fn line_value(&self) -> Result<Value> {
+        serde_json::from_slice(&self.buf).map_err(UpstreamError::BadLine)
     }
 
-    async fn read_value(&mut self) -> Result<Value, String> {
+    async fn read_value(&mut self) -> Result<Value> {
         self.read_line().await?;
         self.line_value()
     }
 
-    async fn request(&mut self, req: &Value) -> Result<Value, String> {
-        let mut obj = req
-            .as_object()
-            .cloned()
-            .ok_or("a request is a JSON object")?;
+    async fn request(&mut self, req: &Value) -> Result<Value> {
+        let mut obj = req.as_object().cloned().ok_or(UpstreamError::NotAnObject)?;
         let id = Value::from(self.next_id);
         self.next_id += 1;
         obj.insert("id".into(), id.clone());
@@ -69,7 +100,7 @@ impl Conn {
         self.writer
             .write_all(line.as_bytes())
             .await
-            .map_err(|e| format!("writing to msmd: {e}"))?;
+            .map_err(UpstreamError::Write)?;
         loop {
             let v = self.read_value().await?;
             if v.get("id") == Some(&id) || (v.get("id").is_none() && v.get("ok").is_some()) {
@@ -99,7 +130,7 @@ impl Requests {
 
     /// Send `req` and return the daemon's response object (`ok` true or false); `Err` when
     /// the daemon cannot be reached or answered nothing valid.
-    pub async fn request(&self, req: &Value) -> Result<Value, String> {
+    pub async fn request(&self, req: &Value) -> Result<Value> {
         let mut guard = self.conn.lock().await;
         if guard.is_none() {
             *guard = Some(Conn::connect(&self.path).await?);
@@ -113,10 +144,7 @@ impl Requests {
             }
             Err(_) => {
                 *guard = None;
-                Err(format!(
-                    "msmd did not answer within {} s",
-                    REQUEST_TIMEOUT.as_secs()
-                ))
+                Err(UpstreamError::Timeout)
             }
         }
     }
@@ -137,13 +165,13 @@ pub enum Upstream {
 /// Subscribe at `rate_hz` and forward every sample to `tx` until the daemon closes or
 /// `tx` is dropped. A full `tx` waits: the daemon's own bounded queue then drops for us,
 /// never its loop.
-pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> Result<(), String> {
+pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> Result<()> {
     let mut conn = Conn::connect(path).await?;
     let resp = conn
         .request(&serde_json::json!({"cmd": "subscribe", "rate_hz": rate_hz}))
         .await?;
     if resp.get("ok") != Some(&Value::Bool(true)) {
-        return Err(format!("msmd refused the subscription: {}", resp["error"]));
+        return Err(UpstreamError::Refused(resp["error"].clone()));
     }
     if tx.send(Upstream::Connected { rate_hz }).await.is_err() {
         return Ok(());
@@ -156,7 +184,7 @@ pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> R
             Ok(line) => line.sample,
             Err(_) => match parse_sample(&conn.line_value()?) {
                 Some(Ok(s)) => s,
-                Some(Err(e)) => return Err(e),
+                Some(Err(e)) => return Err(UpstreamError::BadSample(e)),
                 None => continue,
             },
         };
