@@ -173,7 +173,7 @@ fn the_python_mcap_reader_sees_the_same_log() {
         let row = &v[key];
         assert_eq!(row["seq"], s.seq);
         assert_eq!(row["t"].as_f64().unwrap(), s.t);
-        assert_eq!(row["mode"], s.mode);
+        assert_eq!(row["mode"], s.mode as u8);
         assert_eq!(row["flags"], s.flags);
         assert_eq!(row["log_time"], s.log_time_ns);
         for (f, want) in [
@@ -260,11 +260,17 @@ fn foreign_mcap_files_are_not_msmd_logs() {
     assert!(e.to_string().contains("not an msmd log"), "{e}");
     assert!(e.to_string().contains("std_msgs/String"), "{e}");
 
+    // An msmd/Sample schema is read by field name (docs/mcap.md), but `t` must be a float64.
     let p = dir.path().join("impostor.mcap");
-    foreign(&p, schema::SAMPLE_SCHEMA_NAME, "uint64 seq\nfloat64 t\n");
+    foreign(&p, schema::SAMPLE_SCHEMA_NAME, "uint64 seq\nstring t\n");
     let e = LogReader::open(&p).err().unwrap();
     assert!(matches!(e, LogError::NotMsmd { .. }), "{e}");
-    assert!(e.to_string().contains("other fields"), "{e}");
+    assert!(e.to_string().contains("cannot be read"), "{e}");
+    assert!(e.to_string().contains("`t`"), "{e}");
+    // A readable schema without the metadata record is still no msmd log.
+    foreign(&p, schema::SAMPLE_SCHEMA_NAME, "uint64 seq\nfloat64 t\n");
+    let e = LogReader::open(&p).err().unwrap();
+    assert!(e.to_string().contains("no `msmd` metadata record"), "{e}");
 }
 
 #[test]

@@ -86,8 +86,16 @@ fn replay_metrics_equal_the_simulators() {
     ] {
         let cfg = Config::default();
         let (out, log) = simulate(&cfg, &plan(mode, refs), 0.5);
-        let rep =
-            replay::summarize(log.samples.iter().copied().map(Ok), &log.events, &cfg, 0.5).unwrap();
+        let rep = replay::summarize(
+            log.samples
+                .iter()
+                .copied()
+                .map(Ok::<_, msmd::log::LogError>),
+            &log.events,
+            &cfg,
+            0.5,
+        )
+        .unwrap();
         assert_eq!(rep.segments.len(), refs.len(), "{mode}");
         assert_eq!(json(&rep.segments), json(&out.metrics), "{mode}");
         let t = &rep.totals;
@@ -183,7 +191,7 @@ fn resim_is_bit_identical_across_mode_switches_gains_and_stops() {
         .events
         .iter()
         .any(|e| matches!(e, LoopEvent::Dropped { .. })));
-    let modes: Vec<u8> = [500, 2000, 3200, 4500, 5500, 6200, 7000]
+    let modes: Vec<Mode> = [500, 2000, 3200, 4500, 5500, 6200, 7000]
         .iter()
         .map(|&k| log.samples[k].mode)
         .collect();
@@ -196,7 +204,7 @@ fn resim_is_bit_identical_across_mode_switches_gains_and_stops() {
         Mode::Off,
         Mode::Pi,
     ];
-    assert_eq!(modes, want.map(|m| m as u8));
+    assert_eq!(modes, want);
     assert!(log.events.iter().any(|e| matches!(
         e,
         LoopEvent::SafeState {
@@ -251,8 +259,16 @@ fn resim_is_bit_identical_with_daq_faults_and_the_safe_state() {
         }
         let r = resim::resimulate(log.samples.iter().copied().map(Ok), &log.events, &cfg).unwrap();
         assert!(r.is_exact(), "dropout {rate}: {}", r.text());
-        let rep =
-            replay::summarize(log.samples.iter().copied().map(Ok), &log.events, &cfg, 0.0).unwrap();
+        let rep = replay::summarize(
+            log.samples
+                .iter()
+                .copied()
+                .map(Ok::<_, msmd::log::LogError>),
+            &log.events,
+            &cfg,
+            0.0,
+        )
+        .unwrap();
         let t = &rep.totals;
         assert_eq!(t.daq_fault_cycles, faults as u64);
         let episodes = log
@@ -338,7 +354,7 @@ fn a_gap_in_the_log_is_reported_not_hidden() {
             .iter()
             .copied()
             .filter(|s| !(2000..2010).contains(&s.seq))
-            .map(Ok),
+            .map(Ok::<_, msmd::log::LogError>),
         &log.events,
         &cfg,
         0.0,

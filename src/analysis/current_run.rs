@@ -32,8 +32,8 @@ pub enum CurrentRunError {
 }
 
 /// The longest run of consecutive `seq` in mode `current`, as `start..end` indices.
-fn longest_current_run(seq: &[u64], mode: &[u8]) -> (usize, usize) {
-    let current = Mode::Current as u8;
+fn longest_current_run(seq: &[u64], mode: &[Mode]) -> (usize, usize) {
+    let current = Mode::Current;
     let (mut best, mut start) = ((0, 0), None::<usize>);
     for i in 0..=seq.len() {
         let ok =
@@ -92,8 +92,8 @@ mod tests {
 
     #[test]
     fn the_longest_consecutive_current_mode_stretch_is_chosen() {
-        let c = Mode::Current as u8;
-        let p = Mode::Pi as u8;
+        let c = Mode::Current;
+        let p = Mode::Pi;
         // Two current-mode stretches, the second longer; a seq gap splits the first.
         let seq = [0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11];
         let mode = [c, c, c, c, p, c, c, c, c, c, p];

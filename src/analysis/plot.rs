@@ -32,7 +32,79 @@ use crate::config::Config;
 use crate::control::{Command, Mode, Reference};
 use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, Sample};
-use anyhow::{anyhow, bail, Context, Result};
+
+/// What can go wrong building or drawing a figure; each names the option or file.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("--segment {n}: the log has {applied} segment{s}", s = plural(*.applied))]
+    NoSuchSegment { n: usize, applied: usize },
+    #[error("a plot needs at least 16 columns, got {0}")]
+    TooFewColumns(usize),
+    #[error(transparent)]
+    Events(#[from] crate::analysis::replay::ReplayError),
+    #[error("plot size {0}x{1} is too small (at least 400x300)")]
+    TooSmall(u32, u32),
+    #[error("plot size {0}x{1} is too large (at most 20000x20000)")]
+    TooLarge(u32, u32),
+    #[error("{name} {value} s: a plot window's end must be a finite, non-negative time")]
+    WindowEnd { name: &'static str, value: f64 },
+    #[error("--from {0} s must be before --to {1} s")]
+    WindowOrder(f64, f64),
+    #[error("--segment 0: segments are numbered from 1, as replay prints them")]
+    SegmentZero,
+    #[error("--segment {0} and --from/--to both choose the plot window: give one")]
+    SegmentAndTime(usize),
+    #[error("settle time {0} s must be finite and not negative")]
+    Settle(f64),
+    #[error("plot file `{0}` must end in .png or .svg")]
+    Format(String),
+    /// The figures' font could not be loaded (which and why).
+    #[error("{0}")]
+    Font(String),
+    #[error("no samples to plot")]
+    NoSamples,
+    #[error("--segment {n}: the log has {segments} segment{s} with samples", s = plural(*.segments))]
+    NoSamplesInSegment { n: usize, segments: usize },
+    #[error("no samples in the plot window {from} .. {to} (the log spans {start} s .. {end} s)")]
+    NoSamplesInWindow {
+        from: String,
+        to: String,
+        start: String,
+        end: String,
+    },
+    /// plotters failed (its message).
+    #[error("{0}")]
+    Draw(String),
+    #[error("renaming {from} to {to}: {source}")]
+    Rename {
+        from: String,
+        to: String,
+        source: std::io::Error,
+    },
+    #[error("drawing {path}: {source}")]
+    Drawing {
+        path: String,
+        source: Box<PlotError>,
+    },
+}
+
+fn plural(n: usize) -> &'static str {
+    if n == 1 {
+        ""
+    } else {
+        "s"
+    }
+}
+
+impl<E: std::error::Error + Send + Sync> From<plotters::drawing::DrawingAreaErrorKind<E>>
+    for PlotError
+{
+    fn from(e: plotters::drawing::DrawingAreaErrorKind<E>) -> Self {
+        PlotError::Draw(e.to_string())
+    }
+}
+
+type Result<T, E = PlotError> = std::result::Result<T, E>;
 use plotters::coord::ranged1d::{BoldPoints, Ranged};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -138,7 +210,7 @@ enum Window {
 struct Band {
     t0: f64,
     t1: f64,
-    mode: u8,
+    mode: Mode,
     /// The segment's number as `replay` prints it (none before the first reference).
     segment: Option<usize>,
     reference: Option<Reference>,
@@ -148,7 +220,7 @@ impl Band {
     fn label(&self) -> String {
         let mode = mode_name(self.mode);
         match (self.segment, self.reference) {
-            (Some(n), Some(r)) if Mode::from_u8(self.mode) != Some(Mode::Off) => {
+            (Some(n), Some(r)) if self.mode != Mode::Off => {
                 format!("{n} {mode}: {}", reference_label(&r, self.mode))
             }
             (Some(n), _) => format!("{n} {mode}"),
@@ -164,8 +236,8 @@ impl Band {
     }
 }
 
-fn mode_name(mode: u8) -> String {
-    Mode::from_u8(mode).map_or_else(|| format!("mode {mode}"), |m| m.as_str().to_string())
+fn mode_name(mode: Mode) -> &'static str {
+    mode.as_str()
 }
 
 /// A number for a label: at most 4 significant digits, no trailing zeros.
@@ -195,8 +267,8 @@ fn significant(v: f64, digits: i32) -> String {
 
 /// The reference in the units of the mode it ran in: µm in position modes, A in
 /// current mode.
-fn reference_label(r: &Reference, mode: u8) -> String {
-    let position = Mode::from_u8(mode).is_some_and(Mode::is_position);
+fn reference_label(r: &Reference, mode: Mode) -> String {
+    let position = mode.is_position();
     let (k, unit) = if position { (1e6, "µm") } else { (1.0, "A") };
     let v = |x: f64| num(x * k);
     let cycles = |c: Option<f64>| {
@@ -457,7 +529,7 @@ pub struct PlotData {
     /// Segments started so far (numbered as `replay` numbers them).
     segments: usize,
     reference: Option<Reference>,
-    mode: Option<u8>,
+    mode: Option<Mode>,
     /// When the present mode and reference took effect, s.
     since_t: f64,
     bands: Vec<Band>,
@@ -508,10 +580,7 @@ impl PlotData {
                     })
                     .count();
                 if n > applied {
-                    bail!(
-                        "--segment {n}: the log has {applied} segment{}",
-                        if applied == 1 { "" } else { "s" }
-                    );
+                    return Err(PlotError::NoSuchSegment { n, applied });
                 }
                 Window::Segment(n)
             }
@@ -535,7 +604,7 @@ impl PlotData {
         settle_s: f64,
     ) -> Result<Self> {
         if columns < 16 {
-            bail!("a plot needs at least 16 columns, got {columns}");
+            return Err(PlotError::TooFewColumns(columns));
         }
         crate::analysis::replay::check_events(events)?;
         let c = &cfg.control;
@@ -592,7 +661,7 @@ impl PlotData {
                 start_s: b.t0,
                 end_s: b.t1,
                 segment: b.segment,
-                mode: mode_name(b.mode),
+                mode: mode_name(b.mode).to_string(),
                 label: b.label(),
             })
             .collect()
@@ -644,7 +713,7 @@ impl PlotData {
             Some((a, _)) => (a, s.t + self.ts),
         });
         let off_in_a_segment_window =
-            matches!(self.window, Window::Segment(_)) && Mode::from_u8(s.mode) == Some(Mode::Off);
+            matches!(self.window, Window::Segment(_)) && s.mode == Mode::Off;
         if !self.inside(s.t) || off_in_a_segment_window {
             self.band_open = false;
             self.path.gap();
@@ -658,15 +727,14 @@ impl PlotData {
                 mode: s.mode,
                 // Mode off ends a segment in `replay`'s table: an off stretch belongs
                 // to none.
-                segment: (self.segments > 0 && Mode::from_u8(s.mode) != Some(Mode::Off))
-                    .then_some(self.segments),
+                segment: (self.segments > 0 && s.mode != Mode::Off).then_some(self.segments),
                 reference: self.reference,
             });
             self.band_open = true;
         } else if let Some(b) = self.bands.last_mut() {
             b.t1 = s.t + self.ts;
         }
-        let position_mode = Mode::from_u8(s.mode).is_some_and(Mode::is_position);
+        let position_mode = s.mode.is_position();
         let b = self.open.get_or_insert_with(|| Bucket::new(s.t));
         b.t1 = s.t;
         b.n += 1;
@@ -674,7 +742,7 @@ impl PlotData {
             b.add(REFERENCE, s.reference);
             b.add(TRACKING, s.reference - s.position);
             b.add(PI_ERROR, s.error);
-        } else if s.mode == Mode::Current as u8 {
+        } else if s.mode == Mode::Current {
             b.add(CURRENT_REFERENCE, s.reference);
         }
         b.add(POSITION, s.position);
@@ -699,7 +767,7 @@ impl PlotData {
             self.errors[1].add(s.error as f64);
         }
         // Mode off drives nothing (0 A): the loop leaves it out.
-        if s.mode == Mode::Off as u8 {
+        if s.mode == Mode::Off {
             self.path.gap();
         } else {
             self.path
@@ -869,44 +937,33 @@ impl PlotOptions {
     /// Every field checked, each error naming it.
     pub fn check(&self) -> Result<()> {
         if self.width < 400 || self.height < 300 {
-            bail!(
-                "plot size {}x{} is too small (at least 400x300)",
-                self.width,
-                self.height
-            );
+            return Err(PlotError::TooSmall(self.width, self.height));
         }
         if self.width > 20_000 || self.height > 20_000 {
-            bail!(
-                "plot size {}x{} is too large (at most 20000x20000)",
-                self.width,
-                self.height
-            );
+            return Err(PlotError::TooLarge(self.width, self.height));
         }
         for (name, v) in [("--from", self.from), ("--to", self.to)] {
             if let Some(v) = v {
                 if !v.is_finite() || v < 0.0 {
-                    bail!("{name} {v} s: a plot window's end must be a finite, non-negative time");
+                    return Err(PlotError::WindowEnd { name, value: v });
                 }
             }
         }
         if let (Some(a), Some(b)) = (self.from, self.to) {
             if a >= b {
-                bail!("--from {a} s must be before --to {b} s");
+                return Err(PlotError::WindowOrder(a, b));
             }
         }
         if let Some(n) = self.segment {
             if n == 0 {
-                bail!("--segment 0: segments are numbered from 1, as replay prints them");
+                return Err(PlotError::SegmentZero);
             }
             if self.from.is_some() || self.to.is_some() {
-                bail!("--segment {n} and --from/--to both choose the plot window: give one");
+                return Err(PlotError::SegmentAndTime(n));
             }
         }
         if !self.settle_s.is_finite() || self.settle_s < 0.0 {
-            bail!(
-                "settle time {} s must be finite and not negative",
-                self.settle_s
-            );
+            return Err(PlotError::Settle(self.settle_s));
         }
         Ok(())
     }
@@ -929,7 +986,7 @@ impl Format {
         {
             Some("png") => Ok(Format::Png),
             Some("svg") => Ok(Format::Svg),
-            _ => bail!("plot file `{}` must end in .png or .svg", path.display()),
+            _ => Err(PlotError::Format(path.display().to_string())),
         }
     }
 }
@@ -1038,7 +1095,7 @@ fn font() -> Result<&'static FontChoice> {
         }
     })
     .as_ref()
-    .map_err(|e| anyhow!("{e}"))
+    .map_err(|e| PlotError::Font(e.clone()))
 }
 
 /// Draw the four panels of `data` to `out` (`.png` or `.svg`). The window is
@@ -1048,20 +1105,22 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     opts.check()?;
     if data.samples == 0 {
         match (data.window, data.log_span) {
-            (_, None) => bail!("no samples to plot"),
-            (Window::Segment(n), _) => bail!(
-                "--segment {n}: the log has {} segment{} with samples",
-                data.segments,
-                if data.segments == 1 { "" } else { "s" }
-            ),
-            (Window::Time(from, to), Some((a, b))) => bail!(
-                "no samples in the plot window {} .. {} (the log spans {} s .. {} s)",
-                from.map_or("the start".into(), |v| format!("{v} s")),
-                to.map_or("the end".into(), |v| format!("{v} s")),
-                num(a),
-                num(b)
-            ),
-            (Window::All, _) => bail!("no samples to plot"),
+            (_, None) => return Err(PlotError::NoSamples),
+            (Window::Segment(n), _) => {
+                return Err(PlotError::NoSamplesInSegment {
+                    n,
+                    segments: data.segments,
+                })
+            }
+            (Window::Time(from, to), Some((a, b))) => {
+                return Err(PlotError::NoSamplesInWindow {
+                    from: from.map_or("the start".into(), |v| format!("{v} s")),
+                    to: to.map_or("the end".into(), |v| format!("{v} s")),
+                    start: num(a),
+                    end: num(b),
+                })
+            }
+            (Window::All, _) => return Err(PlotError::NoSamples),
         }
     }
     let font = font()?;
@@ -1078,7 +1137,6 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
         Format::Svg => "svg",
     };
     let partial = out.with_file_name(format!(".{name}.partial.{ext}"));
-    let context = || format!("drawing {}", out.display());
     let drawn = match format {
         Format::Png => {
             let root = BitMapBackend::new(&partial, size).into_drawing_area();
@@ -1093,14 +1151,20 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     };
     let layout = drawn
         .and_then(|l| {
-            std::fs::rename(&partial, out)
-                .with_context(|| format!("renaming {} to {}", partial.display(), out.display()))?;
+            std::fs::rename(&partial, out).map_err(|source| PlotError::Rename {
+                from: partial.display().to_string(),
+                to: out.display().to_string(),
+                source,
+            })?;
             Ok(l)
         })
         .inspect_err(|_| {
             let _ = std::fs::remove_file(&partial);
         })
-        .with_context(context)?;
+        .map_err(|e| PlotError::Drawing {
+            path: out.display().to_string(),
+            source: Box::new(e),
+        })?;
     Ok(layout)
 }
 
@@ -1187,13 +1251,13 @@ const CURRENT_REF_C: RGBColor = RGBColor(150, 150, 150);
 const CLIP_C: RGBColor = RGBColor(120, 0, 0);
 
 /// The shading of a mode: off grey, current purple, pi orange, ff green, 2dof blue.
-fn mode_tint(mode: u8) -> RGBColor {
-    match Mode::from_u8(mode) {
-        Some(Mode::Off) | None => RGBColor(140, 140, 140),
-        Some(Mode::Current) => RGBColor(150, 100, 200),
-        Some(Mode::Pi) => RGBColor(255, 150, 40),
-        Some(Mode::Ff) => RGBColor(60, 170, 60),
-        Some(Mode::TwoDof) => RGBColor(40, 120, 200),
+fn mode_tint(mode: Mode) -> RGBColor {
+    match mode {
+        Mode::Off => RGBColor(140, 140, 140),
+        Mode::Current => RGBColor(150, 100, 200),
+        Mode::Pi => RGBColor(255, 150, 40),
+        Mode::Ff => RGBColor(60, 170, 60),
+        Mode::TwoDof => RGBColor(40, 120, 200),
     }
 }
 
@@ -1214,7 +1278,7 @@ fn band_colors(bands: &[Band]) -> Vec<RGBColor> {
     bands
         .iter()
         .map(|b| {
-            if Mode::from_u8(b.mode) == Some(Mode::Off) {
+            if b.mode == Mode::Off {
                 RGBColor(130, 130, 130)
             } else {
                 n += 1;
@@ -1644,11 +1708,7 @@ where
         area.draw(&Rectangle::new([(x0, top), (x1, bottom)], tint.mix(0.9)))?;
         let cy = (top + bottom) / 2;
         // Mode off has no line in the loop panel, so no swatch.
-        let swatch = if Mode::from_u8(b.mode) == Some(Mode::Off) {
-            0
-        } else {
-            swatch
-        };
+        let swatch = if b.mode == Mode::Off { 0 } else { swatch };
         for label in [b.label(), b.short_label()] {
             let (w, _) = area.estimate_text_size(&label, &text)?;
             let need = w as i32 + swatch + st.px(14.0);
@@ -1985,7 +2045,7 @@ mod tests {
         Sample {
             seq,
             t,
-            mode: Mode::TwoDof as u8,
+            mode: Mode::TwoDof,
             reference: 2e-4,
             position: (2e-4 + 1e-4 * (t * 3.0).sin()) as f32,
             position_filtered: (2e-4 + 1e-4 * (t * 3.0).sin()) as f32,
@@ -2018,7 +2078,7 @@ mod tests {
         for k in 0..100 {
             let mut s = sample(k);
             if (40..60).contains(&k) {
-                s.mode = Mode::Current as u8;
+                s.mode = Mode::Current;
             }
             q.push(&s);
         }
@@ -2123,7 +2183,7 @@ mod tests {
             cycles: None,
         };
         assert_eq!(
-            reference_label(&sine, Mode::TwoDof as u8),
+            reference_label(&sine, Mode::TwoDof),
             "sine 200 ± 150 µm, 1 Hz"
         );
         let tri = Reference::Triangle {
@@ -2133,7 +2193,7 @@ mod tests {
             cycles: None,
         };
         assert_eq!(
-            reference_label(&tri, Mode::Current as u8),
+            reference_label(&tri, Mode::Current),
             "triangle 2.5 ± 2.5 A, 0.5 Hz"
         );
     }

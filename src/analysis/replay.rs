@@ -13,10 +13,49 @@ use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
 use crate::control::{flags, Command};
 use crate::log::schema::event_seq;
-use crate::sample::{LoopEvent, SafeReason, Sample};
-use anyhow::{bail, Context, Result};
+use crate::sample::{FieldType, LoopEvent, SafeReason, Sample};
 use serde::Serialize;
 use std::io::Write;
+
+/// What can go wrong replaying a log or exporting its samples.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(
+        "events are not in cycle order: an event of cycle {later} follows one of cycle {earlier}"
+    )]
+    EventsOutOfOrder { earlier: u64, later: u64 },
+    #[error("sample seq {seq} follows seq {last}: the samples are not in cycle order")]
+    SamplesOutOfOrder { seq: u64, last: u64 },
+    #[error("settle time must be a finite, non-negative duration, got {0} s")]
+    Settle(f64),
+    /// The sample source failed (a corrupt chunk, an unreadable file).
+    #[error("reading sample {index}: {source}")]
+    Sample {
+        index: u64,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    #[error("--fields `{0}` has an empty field name (valid: {valid})", valid = Field::valid_names())]
+    EmptyFieldName(String),
+    #[error("unknown field `{0}` in --fields (valid: {valid})", valid = Field::valid_names())]
+    UnknownField(String),
+    #[error("field `{0}` is given twice in --fields")]
+    FieldTwice(String),
+    #[error("no fields to export (valid: {valid})", valid = Field::valid_names())]
+    NoFields,
+    #[error("{what}: {source}")]
+    Io {
+        what: &'static str,
+        source: std::io::Error,
+    },
+    #[error("Parquet: {0}")]
+    Parquet(#[from] parquet::errors::ParquetError),
+}
+
+type Result<T, E = ReplayError> = std::result::Result<T, E>;
+
+fn io(what: &'static str) -> impl FnOnce(std::io::Error) -> ReplayError {
+    move |source| ReplayError::Io { what, source }
+}
 
 /// Totals of a whole run (docs/mcap.md `flags` and `/msm/event`).
 #[derive(Debug, Clone, PartialEq, Default, Serialize)]
@@ -68,7 +107,10 @@ pub fn check_events(events: &[LoopEvent]) -> Result<()> {
     for w in events.windows(2) {
         let (a, b) = (event_seq(&w[0]), event_seq(&w[1]));
         if b < a {
-            bail!("events are not in cycle order: an event of cycle {b} follows one of cycle {a}");
+            return Err(ReplayError::EventsOutOfOrder {
+                earlier: a,
+                later: b,
+            });
         }
     }
     Ok(())
@@ -95,7 +137,7 @@ impl<'a> Summarizer<'a> {
     /// (as `simulate` and `demo` compute them).
     pub fn new(events: &'a [LoopEvent], cfg: &Config, settle_s: f64) -> Result<Self> {
         if !settle_s.is_finite() || settle_s < 0.0 {
-            bail!("settle time must be a finite, non-negative duration, got {settle_s} s");
+            return Err(ReplayError::Settle(settle_s));
         }
         check_events(events)?;
         let rate_hz = cfg.loop_.rate_hz;
@@ -152,10 +194,7 @@ impl<'a> Summarizer<'a> {
     pub fn push(&mut self, s: &Sample) -> Result<()> {
         if let Some(last) = self.totals.last_seq {
             if s.seq <= last {
-                bail!(
-                    "sample seq {} follows seq {last}: the samples are not in cycle order",
-                    s.seq
-                );
+                return Err(ReplayError::SamplesOutOfOrder { seq: s.seq, last });
             }
             if s.seq > last + 1 {
                 self.totals.seq_gaps += 1;
@@ -215,15 +254,18 @@ impl<'a> Summarizer<'a> {
 
 /// Per-segment metrics and totals of a recorded run, streaming the samples once.
 /// `cfg` is the run's config (the log's metadata); `settle_s` as for `simulate`.
-pub fn summarize(
-    samples: impl Iterator<Item = Result<Sample>>,
+pub fn summarize<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
+    samples: impl Iterator<Item = Result<Sample, E>>,
     events: &[LoopEvent],
     cfg: &Config,
     settle_s: f64,
 ) -> Result<ReplayReport> {
     let mut s = Summarizer::new(events, cfg, settle_s)?;
     for (i, sample) in samples.enumerate() {
-        let sample = sample.with_context(|| format!("reading sample {}", i + 1))?;
+        let sample = sample.map_err(|e| ReplayError::Sample {
+            index: i as u64 + 1,
+            source: e.into(),
+        })?;
         s.push(&sample)?;
     }
     Ok(s.finish())
@@ -360,75 +402,41 @@ pub fn side_by_side(
     out
 }
 
-/// A field of [`Sample`] (docs/mcap.md names) for the CSV export.
+/// A field of [`Sample`] for the CSV export: an index into the field table
+/// [`Sample::FIELDS`] (docs/mcap.md names).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Field {
-    Seq,
-    T,
-    Mode,
-    Reference,
-    Position,
-    PositionFiltered,
-    Error,
-    UFf,
-    UPi,
-    Current,
-    Flags,
-    WakeLatencyUs,
-    CycleTimeUs,
-    LogTimeNs,
-}
+pub struct Field(usize);
+
+/// Left out of [`Field::DEFAULT`]: the timing fields.
+const NOT_BY_DEFAULT: [&str; 3] = ["wake_latency_us", "cycle_time_us", "log_time_ns"];
 
 impl Field {
-    pub const ALL: [Field; 14] = [
-        Field::Seq,
-        Field::T,
-        Field::Mode,
-        Field::Reference,
-        Field::Position,
-        Field::PositionFiltered,
-        Field::Error,
-        Field::UFf,
-        Field::UPi,
-        Field::Current,
-        Field::Flags,
-        Field::WakeLatencyUs,
-        Field::CycleTimeUs,
-        Field::LogTimeNs,
-    ];
+    /// Every field, in table order.
+    pub const ALL: [Field; Sample::COUNT] = {
+        let mut all = [Field(0); Sample::COUNT];
+        let mut i = 0;
+        while i < Sample::COUNT {
+            all[i] = Field(i);
+            i += 1;
+        }
+        all
+    };
 
     /// Exported when no `--fields` are given: everything but the timing fields.
-    pub const DEFAULT: [Field; 11] = [
-        Field::Seq,
-        Field::T,
-        Field::Mode,
-        Field::Reference,
-        Field::Position,
-        Field::PositionFiltered,
-        Field::Error,
-        Field::UFf,
-        Field::UPi,
-        Field::Current,
-        Field::Flags,
-    ];
+    pub fn defaults() -> Vec<Field> {
+        Field::ALL
+            .into_iter()
+            .filter(|f| !NOT_BY_DEFAULT.contains(&f.name()))
+            .collect()
+    }
+
+    /// The field called `name`.
+    pub fn by_name(name: &str) -> Option<Field> {
+        Sample::index_of(name).map(Field)
+    }
 
     pub fn name(self) -> &'static str {
-        match self {
-            Field::Seq => "seq",
-            Field::T => "t",
-            Field::Mode => "mode",
-            Field::Reference => "reference",
-            Field::Position => "position",
-            Field::PositionFiltered => "position_filtered",
-            Field::Error => "error",
-            Field::UFf => "u_ff",
-            Field::UPi => "u_pi",
-            Field::Current => "current",
-            Field::Flags => "flags",
-            Field::WakeLatencyUs => "wake_latency_us",
-            Field::CycleTimeUs => "cycle_time_us",
-            Field::LogTimeNs => "log_time_ns",
-        }
+        Sample::FIELDS[self.0].name
     }
 
     fn valid_names() -> String {
@@ -440,44 +448,28 @@ impl Field {
         let mut out = Vec::new();
         for name in text.split(',').map(str::trim) {
             if name.is_empty() {
-                bail!(
-                    "--fields `{text}` has an empty field name (valid: {})",
-                    Field::valid_names()
-                );
+                return Err(ReplayError::EmptyFieldName(text.to_string()));
             }
-            let Some(f) = Field::ALL.iter().copied().find(|f| f.name() == name) else {
-                bail!(
-                    "unknown field `{name}` in --fields (valid: {})",
-                    Field::valid_names()
-                );
+            let Some(f) = Field::by_name(name) else {
+                return Err(ReplayError::UnknownField(name.to_string()));
             };
             if out.contains(&f) {
-                bail!("field `{name}` is given twice in --fields");
+                return Err(ReplayError::FieldTwice(name.to_string()));
             }
             out.push(f);
         }
         Ok(out)
     }
 
-    /// The value as CSV text: integers exact, floats in their shortest
-    /// round-trip form (the f32 the log stores, not a widened f64).
+    /// The value as CSV text: integers exact (mode as its constant), floats in their
+    /// shortest round-trip form (the f32 the log stores, not a widened f64).
     #[inline]
     fn write(self, s: &Sample, out: &mut Vec<u8>) {
-        match self {
-            Field::Seq => write_int(out, s.seq),
-            Field::T => write_float(out, s.t),
-            Field::Mode => write_int(out, s.mode),
-            Field::Reference => write_float(out, s.reference),
-            Field::Position => write_float(out, s.position),
-            Field::PositionFiltered => write_float(out, s.position_filtered),
-            Field::Error => write_float(out, s.error),
-            Field::UFf => write_float(out, s.u_ff),
-            Field::UPi => write_float(out, s.u_pi),
-            Field::Current => write_float(out, s.current),
-            Field::Flags => write_int(out, s.flags),
-            Field::WakeLatencyUs => write_float(out, s.wake_latency_us),
-            Field::CycleTimeUs => write_float(out, s.cycle_time_us),
-            Field::LogTimeNs => write_int(out, s.log_time_ns),
+        let w = s.word(self.0);
+        match Sample::FIELDS[self.0].ty {
+            FieldType::U8 | FieldType::U64 => write_int(out, w),
+            FieldType::F32 => write_float(out, f32::from_bits(w as u32)),
+            FieldType::F64 => write_float(out, f64::from_bits(w)),
         }
     }
 }
@@ -511,10 +503,10 @@ impl<W: Write> CsvWriter<W> {
     /// Writes the header. Wrap files in a `BufWriter`.
     pub fn new(mut out: W, fields: Vec<Field>) -> Result<Self> {
         if fields.is_empty() {
-            bail!("no fields to export (valid: {})", Field::valid_names());
+            return Err(ReplayError::NoFields);
         }
         let header: Vec<&str> = fields.iter().map(|f| f.name()).collect();
-        writeln!(out, "{}", header.join(",")).context("writing the CSV header")?;
+        writeln!(out, "{}", header.join(",")).map_err(io("writing the CSV header"))?;
         Ok(Self {
             out,
             fields,
@@ -531,13 +523,13 @@ impl<W: Write> CsvWriter<W> {
             f.write(s, &mut self.line);
         }
         self.line.push(b'\n');
-        self.out.write_all(&self.line).context("writing CSV")?;
+        self.out.write_all(&self.line).map_err(io("writing CSV"))?;
         Ok(())
     }
 
     /// Flush and hand back the writer.
     pub fn finish(mut self) -> Result<W> {
-        self.out.flush().context("flushing the CSV")?;
+        self.out.flush().map_err(io("flushing the CSV"))?;
         Ok(self.out)
     }
 }
@@ -545,49 +537,103 @@ impl<W: Write> CsvWriter<W> {
 /// Rows buffered per Parquet row group (about 20 MB of columns).
 const PARQUET_ROW_GROUP: usize = 1 << 18;
 
-/// The Parquet schema of the export: every [`Sample`] field (the log's names and types),
-/// the reference segment (number and label, as in the metrics table) and, when several
-/// logs go to one file, the log each row comes from.
+/// The Parquet schema of the export: the log each row comes from (when several logs go to
+/// one file), the reference segment (number and label, as in the metrics table), then
+/// every [`Sample`] field of the field table with the log's name and type.
 fn parquet_schema(with_run: bool) -> String {
-    format!(
-        "message msmd_sample {{
-            {}REQUIRED INT32 segment;
-            REQUIRED BYTE_ARRAY label (UTF8);
-            REQUIRED INT64 seq (INTEGER(64, false));
-            REQUIRED DOUBLE t;
-            REQUIRED INT32 mode (INTEGER(8, false));
-            REQUIRED FLOAT reference;
-            REQUIRED FLOAT position;
-            REQUIRED FLOAT position_filtered;
-            REQUIRED FLOAT error;
-            REQUIRED FLOAT u_ff;
-            REQUIRED FLOAT u_pi;
-            REQUIRED FLOAT current;
-            REQUIRED INT32 flags (INTEGER(8, false));
-            REQUIRED FLOAT wake_latency_us;
-            REQUIRED FLOAT cycle_time_us;
-            REQUIRED INT64 log_time_ns (INTEGER(64, false));
-        }}",
-        if with_run {
-            "REQUIRED BYTE_ARRAY run (UTF8);\n            "
-        } else {
-            ""
+    let mut s = String::from("message msmd_sample {\n");
+    if with_run {
+        s.push_str("REQUIRED BYTE_ARRAY run (UTF8);\n");
+    }
+    s.push_str("REQUIRED INT32 segment;\nREQUIRED BYTE_ARRAY label (UTF8);\n");
+    for f in Sample::FIELDS {
+        let ty = match f.ty {
+            FieldType::U8 => "INT32",
+            FieldType::U64 => "INT64",
+            FieldType::F32 => "FLOAT",
+            FieldType::F64 => "DOUBLE",
+        };
+        let logical = match f.ty {
+            FieldType::U8 => " (INTEGER(8, false))",
+            FieldType::U64 => " (INTEGER(64, false))",
+            FieldType::F32 | FieldType::F64 => "",
+        };
+        s.push_str(&format!("REQUIRED {ty} {}{logical};\n", f.name));
+    }
+    s.push('}');
+    s
+}
+
+/// The values of one [`Sample`] field in a row group, in its Parquet physical type.
+enum Column {
+    I32(Vec<i32>),
+    I64(Vec<i64>),
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+impl Column {
+    fn of(ty: FieldType) -> Column {
+        match ty {
+            FieldType::U8 => Column::I32(Vec::new()),
+            FieldType::U64 => Column::I64(Vec::new()),
+            FieldType::F32 => Column::F32(Vec::new()),
+            FieldType::F64 => Column::F64(Vec::new()),
         }
-    )
+    }
+
+    /// Append a field's word ([`Sample::word`]); u64 keeps its bits in the INT64.
+    #[inline]
+    fn push(&mut self, w: u64) {
+        match self {
+            Column::I32(v) => v.push(w as i32),
+            Column::I64(v) => v.push(w as i64),
+            Column::F32(v) => v.push(f32::from_bits(w as u32)),
+            Column::F64(v) => v.push(f64::from_bits(w)),
+        }
+    }
+
+    fn clear(&mut self) {
+        match self {
+            Column::I32(v) => v.clear(),
+            Column::I64(v) => v.clear(),
+            Column::F32(v) => v.clear(),
+            Column::F64(v) => v.clear(),
+        }
+    }
+
+    fn write(
+        &self,
+        col: &mut parquet::file::writer::SerializedColumnWriter<'_>,
+    ) -> parquet::errors::Result<usize> {
+        use parquet::data_type::{DoubleType, FloatType, Int32Type, Int64Type};
+        match self {
+            Column::I32(v) => col.typed::<Int32Type>().write_batch(v, None, None),
+            Column::I64(v) => col.typed::<Int64Type>().write_batch(v, None, None),
+            Column::F32(v) => col.typed::<FloatType>().write_batch(v, None, None),
+            Column::F64(v) => col.typed::<DoubleType>().write_batch(v, None, None),
+        }
+    }
 }
 
 /// The columns of one row group.
-#[derive(Default)]
 struct Columns {
     run: Vec<parquet::data_type::ByteArray>,
     segment: Vec<i32>,
     label: Vec<parquet::data_type::ByteArray>,
-    seq: Vec<i64>,
-    t: Vec<f64>,
-    mode: Vec<i32>,
-    f32s: [Vec<f32>; 9],
-    flags: Vec<i32>,
-    log_time_ns: Vec<i64>,
+    /// One per field of [`Sample::FIELDS`].
+    fields: Vec<Column>,
+}
+
+impl Default for Columns {
+    fn default() -> Self {
+        Self {
+            run: Vec::new(),
+            segment: Vec::new(),
+            label: Vec::new(),
+            fields: Sample::FIELDS.iter().map(|f| Column::of(f.ty)).collect(),
+        }
+    }
 }
 
 /// Parquet export (`replay --parquet`): one row per sample, zstd-compressed (level 1) columns,
@@ -602,19 +648,14 @@ pub struct ParquetWriter {
     rows: u64,
 }
 
-fn pq(e: parquet::errors::ParquetError) -> anyhow::Error {
-    anyhow::anyhow!("Parquet: {e}")
-}
-
 impl ParquetWriter {
     /// A new Parquet file on `file`; `with_run` adds the `run` column (several logs).
     pub fn new(file: std::fs::File, with_run: bool) -> Result<Self> {
         use parquet::basic::{Compression, Encoding, ZstdLevel};
         use parquet::schema::types::ColumnPath;
-        let schema =
-            parquet::schema::parser::parse_message_type(&parquet_schema(with_run)).map_err(pq)?;
+        let schema = parquet::schema::parser::parse_message_type(&parquet_schema(with_run))?;
         let mut props = parquet::file::properties::WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).map_err(pq)?))
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1)?))
             .set_dictionary_enabled(false)
             // Min/max per column chunk (what readers prune row groups by), not per page.
             .set_statistics_enabled(parquet::file::properties::EnabledStatistics::Chunk)
@@ -623,29 +664,21 @@ impl ParquetWriter {
         for c in ["run", "label"] {
             props = props.set_column_dictionary_enabled(ColumnPath::from(c), true);
         }
-        for c in ["segment", "seq", "mode", "flags", "log_time_ns"] {
-            props = props.set_column_encoding(ColumnPath::from(c), Encoding::DELTA_BINARY_PACKED);
-        }
-        for c in [
-            "t",
-            "reference",
-            "position",
-            "position_filtered",
-            "error",
-            "u_ff",
-            "u_pi",
-            "current",
-            "wake_latency_us",
-            "cycle_time_us",
-        ] {
-            props = props.set_column_encoding(ColumnPath::from(c), Encoding::BYTE_STREAM_SPLIT);
+        props =
+            props.set_column_encoding(ColumnPath::from("segment"), Encoding::DELTA_BINARY_PACKED);
+        for f in Sample::FIELDS {
+            let encoding = if f.ty.is_float() {
+                Encoding::BYTE_STREAM_SPLIT
+            } else {
+                Encoding::DELTA_BINARY_PACKED
+            };
+            props = props.set_column_encoding(ColumnPath::from(f.name), encoding);
         }
         let out = parquet::file::writer::SerializedFileWriter::new(
             file,
             std::sync::Arc::new(schema),
             std::sync::Arc::new(props.build()),
-        )
-        .map_err(pq)?;
+        )?;
         Ok(Self {
             out,
             with_run,
@@ -672,79 +705,44 @@ impl ParquetWriter {
         }
         c.segment.push(segment.0 as i32);
         c.label.push(self.label.1.clone());
-        c.seq.push(s.seq as i64);
-        c.t.push(s.t);
-        c.mode.push(i32::from(s.mode));
-        for (v, x) in c.f32s.iter_mut().zip([
-            s.reference,
-            s.position,
-            s.position_filtered,
-            s.error,
-            s.u_ff,
-            s.u_pi,
-            s.current,
-            s.wake_latency_us,
-            s.cycle_time_us,
-        ]) {
-            v.push(x);
+        for (i, col) in c.fields.iter_mut().enumerate() {
+            col.push(s.word(i));
         }
-        c.flags.push(i32::from(s.flags));
-        c.log_time_ns.push(s.log_time_ns as i64);
         self.rows += 1;
-        if c.seq.len() >= PARQUET_ROW_GROUP {
+        if c.segment.len() >= PARQUET_ROW_GROUP {
             self.flush_group()?;
         }
         Ok(())
     }
 
     fn flush_group(&mut self) -> Result<()> {
-        use parquet::data_type::{ByteArrayType, DoubleType, FloatType, Int32Type, Int64Type};
-        if self.cols.seq.is_empty() {
+        use parquet::data_type::{ByteArrayType, Int32Type};
+        if self.cols.segment.is_empty() {
             return Ok(());
         }
         let c = std::mem::take(&mut self.cols);
-        let mut rg = self.out.next_row_group().map_err(pq)?;
-        let mut i = 0;
-        // The columns in schema order (`run` first when there is one).
-        let skip = usize::from(!self.with_run);
-        while let Some(mut col) = rg.next_column().map_err(pq)? {
-            let k = i + skip;
-            i += 1;
+        let mut rg = self.out.next_row_group()?;
+        // The columns in schema order: `run` when there is one, segment, label, the fields.
+        let mut k = usize::from(!self.with_run);
+        while let Some(mut col) = rg.next_column()? {
             match k {
                 0 => col.typed::<ByteArrayType>().write_batch(&c.run, None, None),
                 1 => col.typed::<Int32Type>().write_batch(&c.segment, None, None),
                 2 => col
                     .typed::<ByteArrayType>()
                     .write_batch(&c.label, None, None),
-                3 => col.typed::<Int64Type>().write_batch(&c.seq, None, None),
-                4 => col.typed::<DoubleType>().write_batch(&c.t, None, None),
-                5 => col.typed::<Int32Type>().write_batch(&c.mode, None, None),
-                6..=12 => col
-                    .typed::<FloatType>()
-                    .write_batch(&c.f32s[k - 6], None, None),
-                13 => col.typed::<Int32Type>().write_batch(&c.flags, None, None),
-                14 | 15 => col
-                    .typed::<FloatType>()
-                    .write_batch(&c.f32s[k - 7], None, None),
-                _ => col
-                    .typed::<Int64Type>()
-                    .write_batch(&c.log_time_ns, None, None),
-            }
-            .map_err(pq)?;
-            col.close().map_err(pq)?;
+                _ => c.fields[k - 3].write(&mut col),
+            }?;
+            col.close()?;
+            k += 1;
         }
-        rg.close().map_err(pq)?;
+        rg.close()?;
         // Keep the buffers' capacity for the next group.
         let mut c = c;
         c.run.clear();
         c.segment.clear();
         c.label.clear();
-        c.seq.clear();
-        c.t.clear();
-        c.mode.clear();
-        c.f32s.iter_mut().for_each(Vec::clear);
-        c.flags.clear();
-        c.log_time_ns.clear();
+        c.fields.iter_mut().for_each(Column::clear);
         self.cols = c;
         Ok(())
     }
@@ -757,7 +755,7 @@ impl ParquetWriter {
     /// Write the last row group and the footer.
     pub fn finish(mut self) -> Result<u64> {
         self.flush_group()?;
-        self.out.close().map_err(pq)?;
+        self.out.close()?;
         Ok(self.rows)
     }
 }
@@ -767,11 +765,13 @@ mod tests {
     use super::*;
     use crate::control::{Mode, Reference};
 
+    type Item = std::result::Result<Sample, crate::log::LogError>;
+
     fn sample(seq: u64, flags: u8) -> Sample {
         Sample {
             seq,
             t: seq as f64 / 2000.0,
-            mode: Mode::Pi as u8,
+            mode: Mode::Pi,
             reference: 1e-4,
             position: 0.9e-4,
             position_filtered: 0.9e-4,
@@ -806,7 +806,7 @@ mod tests {
                 9 => flags::SAFE_STATE | flags::OVERRUN,
                 _ => 0,
             };
-            Ok(sample(k, f))
+            Ok::<_, crate::log::LogError>(sample(k, f))
         });
         let rep = summarize(samples, &events, &cfg, 0.0).unwrap();
         let t = &rep.totals;
@@ -828,7 +828,7 @@ mod tests {
     fn out_of_order_samples_and_events_are_refused() {
         let cfg = Config::default();
         let e = summarize(
-            [Ok(sample(5, 0)), Ok(sample(5, 0))].into_iter(),
+            [Item::Ok(sample(5, 0)), Ok(sample(5, 0))].into_iter(),
             &[],
             &cfg,
             0.0,
@@ -836,15 +836,15 @@ mod tests {
         .unwrap_err();
         assert!(e.to_string().contains("not in cycle order"), "{e}");
         let events = [LoopEvent::Stopped { seq: 9 }, LoopEvent::Started { seq: 0 }];
-        let e = summarize(std::iter::empty(), &events, &cfg, 0.0).unwrap_err();
+        let e = summarize(std::iter::empty::<Item>(), &events, &cfg, 0.0).unwrap_err();
         assert!(
             e.to_string().contains("events are not in cycle order"),
             "{e}"
         );
-        let e = summarize(std::iter::empty(), &[], &cfg, -1.0).unwrap_err();
+        let e = summarize(std::iter::empty::<Item>(), &[], &cfg, -1.0).unwrap_err();
         assert!(e.to_string().contains("settle"), "{e}");
         let e = summarize(
-            [Ok(sample(0, 0)), Err(anyhow::anyhow!("chunk 3 is corrupt"))].into_iter(),
+            [Ok(sample(0, 0)), Err("chunk 3 is corrupt")].into_iter(),
             &[],
             &cfg,
             0.0,
@@ -857,7 +857,7 @@ mod tests {
     fn fields_parse_and_name_the_valid_ones() {
         assert_eq!(
             Field::parse_list("seq, t,current").unwrap(),
-            vec![Field::Seq, Field::T, Field::Current]
+            ["seq", "t", "current"].map(|n| Field::by_name(n).unwrap())
         );
         let e = Field::parse_list("seq,positon").unwrap_err().to_string();
         assert!(
@@ -871,6 +871,27 @@ mod tests {
             .contains("twice"));
         for f in Field::ALL {
             assert_eq!(Field::parse_list(f.name()).unwrap(), vec![f]);
+        }
+    }
+
+    #[test]
+    fn every_field_of_the_table_is_a_csv_and_parquet_column() {
+        let names: Vec<&str> = Field::ALL.iter().map(|f| f.name()).collect();
+        let table: Vec<&str> = Sample::FIELDS.iter().map(|f| f.name).collect();
+        assert_eq!(names, table);
+        let defaults: Vec<&str> = Field::defaults().iter().map(|f| f.name()).collect();
+        assert_eq!(defaults.len(), Sample::COUNT - NOT_BY_DEFAULT.len());
+        assert!(!defaults.contains(&"log_time_ns") && defaults.contains(&"position"));
+        for with_run in [false, true] {
+            let schema =
+                parquet::schema::parser::parse_message_type(&parquet_schema(with_run)).unwrap();
+            let cols: Vec<&str> = schema.get_fields().iter().map(|f| f.name()).collect();
+            let head = if with_run {
+                vec!["run", "segment", "label"]
+            } else {
+                vec!["segment", "label"]
+            };
+            assert_eq!(cols, [head, table.clone()].concat());
         }
     }
 
@@ -899,7 +920,7 @@ mod tests {
         assert_eq!(row[4], "1700000000123456789");
         assert!(lines.next().is_none());
         // Every f32 comes back bit for bit; non-finite values stay readable.
-        let mut w = CsvWriter::new(Vec::new(), vec![Field::Position, Field::T]).unwrap();
+        let mut w = CsvWriter::new(Vec::new(), Field::parse_list("position,t").unwrap()).unwrap();
         let values: Vec<f32> = (0..2000u32)
             .map(|k| f32::from_bits(0x3000_0000 + k * 0x0012_3457))
             .chain([0.0, -0.0, 1e-38, f32::MAX, f32::NAN, f32::INFINITY])
@@ -933,7 +954,7 @@ mod tests {
             seq: 0,
             command: Command::Reference(Reference::Step { value: 1e-4 }),
         }];
-        let rep = summarize((0..100).map(|k| Ok(sample(k, 0))), &events, &cfg, 0.0).unwrap();
+        let rep = summarize((0..100).map(|k| Item::Ok(sample(k, 0))), &events, &cfg, 0.0).unwrap();
         let t = comparison_table(&[("a.mcap", &rep.segments), ("bb.mcap", &rep.segments)]);
         let rows: Vec<&str> = t.lines().skip(2).collect();
         assert_eq!(rows.len(), 2);
