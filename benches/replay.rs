@@ -117,6 +117,8 @@ impl Iterator for Synthetic {
             wake_latency_us: 3.0,
             cycle_time_us: 2.0,
             log_time_ns: 1_700_000_000_000_000_000 + seq * 500_000,
+            // Fields added later keep their defaults here.
+            ..Sample::default()
         }))
     }
 }

@@ -19,6 +19,7 @@ from mcap_ros1.decoder import DecoderFactory
 FIELDS = [
     "seq", "t", "mode", "reference", "position", "position_filtered", "error",
     "u_ff", "u_pi", "current", "flags", "wake_latency_us", "cycle_time_us",
+    "position_true",
 ]
 
 
@@ -56,7 +57,8 @@ def main(argv):
             ):
                 if schema.name != "msmd/Sample" or schema.encoding != "ros1msg":
                     raise ValueError("unexpected schema %r/%r" % (schema.name, schema.encoding))
-                row = {k: getattr(decoded, k) for k in FIELDS}
+                # A log older than a field has none (docs/mcap.md, "Old and new logs").
+                row = {k: getattr(decoded, k, None) for k in FIELDS}
                 row["log_time"] = message.log_time
                 if message.publish_time != message.log_time:
                     raise ValueError("publish_time != log_time at seq %d" % row["seq"])

@@ -110,6 +110,26 @@ pub trait FieldValue: Copy {
     fn put(self, out: &mut Vec<u8>);
     /// Read the ros1 form from the first [`FieldType::size`] bytes of `b`.
     fn get(b: &[u8]) -> Option<Self>;
+    /// The value a JSON `null` stands for: NaN for a float (JSON has no NaN, and
+    /// serde_json writes a non-finite float as `null`), none for the others.
+    fn from_null() -> Option<Self> {
+        None
+    }
+}
+
+/// serde's `deserialize_with` of every field: a value, or `null` where the type has a
+/// value for it ([`FieldValue::from_null`]) — `position_true` of a real rig is NaN, and a
+/// `subscribe` line carries it as `null` (docs/protocol.md).
+pub fn json_field<'de, D, T>(d: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: FieldValue + serde::Deserialize<'de>,
+{
+    use serde::{de::Error, Deserialize};
+    match Option::<T>::deserialize(d)? {
+        Some(v) => Ok(v),
+        None => T::from_null().ok_or_else(|| D::Error::custom("null is not a value of this field")),
+    }
 }
 
 macro_rules! field_value {
@@ -133,6 +153,12 @@ macro_rules! field_value {
             #[inline]
             fn get(b: &[u8]) -> Option<Self> {
                 Some(<$t>::from_le_bytes(b.get(..$n)?.try_into().ok()?))
+            }
+            #[inline]
+            fn from_null() -> Option<Self> {
+                // NaN for the floats; the integers have none (`0 as $t` is never NaN).
+                let nan = (0.0f64 / 0.0) as $t;
+                (nan != nan).then_some(nan)
             }
         }
     };
@@ -196,7 +222,11 @@ macro_rules! sample_fields {
         $(#[$smeta])*
         #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
         pub struct $S {
-            $( $(#[doc = $doc])+ pub $name: $ty, )+
+            $(
+                $(#[doc = $doc])+
+                #[serde(deserialize_with = "crate::sample::json_field")]
+                pub $name: $ty,
+            )+
         }
 
         impl Default for $S {
@@ -383,44 +413,64 @@ pub const fn schema_bytes<const N: usize>(prefix: &str, fields: &[FieldInfo]) ->
     out
 }
 
-sample_fields! {
+/// The one list of the sample's fields, in wire order (docs/mcap.md). A new field is
+/// one entry appended here — `/// meaning` and `name: Type, "unit", wire "schema comment";`
+/// — and a row of docs/mcap.md's table; everything else is derived by [`sample_fields!`].
+/// Invoked with a struct name and, for tests, extra entries to append.
+macro_rules! with_sample_fields {
+    ($(#[$smeta:meta])* pub struct $S:ident { $($extra:tt)* }) => {
+        $crate::sample::sample_fields! {
+            $(#[$smeta])*
+            pub struct $S {
+                /// Control cycle index since the loop started, 0, 1, 2, … without gaps.
+                seq: u64, "", wire "control cycle index since loop start, no gaps";
+                /// Controller time seq / rate_hz.
+                t: f64, "s", wire "controller time, s = seq / rate_hz";
+                /// The controller's mode; on the wire its `MODE_*` constant (0 off, 1 current, 2 pi,
+                /// 3 ff, 4 2dof).
+                mode: Mode, "", wire;
+                /// The reference of this cycle: m, or A in mode `current`.
+                reference: f32, "m", wire "m (A in current mode)";
+                /// Measured position (on a failed reading: the last good one, which the
+                /// controller used).
+                position: f32, "m", wire "measured, m";
+                /// The filtered position F·x (docs/control.md §4).
+                position_filtered: f32, "m", wire "m";
+                /// The error the PI acts on (docs/control.md §4).
+                error: f32, "m", wire "m, the error the PI acts on";
+                /// Feedforward command (docs/control.md §3).
+                u_ff: f32, "A", wire "A";
+                /// PI command (in mode `ff`, the fading difference of a bumpless transfer).
+                u_pi: f32, "A", wire "A";
+                /// Current commanded to the DAQ, after the limits.
+                current: f32, "A", wire "A commanded, after limits";
+                /// [`crate::control::flags`]: bit 0 saturated, bit 1 overrun, bit 2 daq_fault,
+                /// bit 3 safe_state.
+                flags: u8, "", wire "bit0 saturated, bit1 overrun, bit2 daq_fault, bit3 safe_state";
+                /// How late the control thread woke after its deadline (0 when device-clocked).
+                wake_latency_us: f32, "µs", wire;
+                /// Time from the wake-up to the end of the cycle's work.
+                cycle_time_us: f32, "µs", wire;
+                /// The mock rig's true position at this cycle's reading (the reading is this
+                /// plus the sensor noise); NaN on a backend that cannot know it (a real rig).
+                position_true: f32, "m", wire "m, mock rig only (NaN elsewhere)";
+                /// Wall clock when the sample was taken, ns since the Unix epoch: the MCAP
+                /// message's log time, not part of the payload.
+                log_time_ns: u64, "ns", log_time;
+                $($extra)*
+            }
+        }
+    };
+}
+// Tests build a longer sample from the same list (log::schema's `later`).
+#[cfg(test)]
+pub(crate) use with_sample_fields;
+
+with_sample_fields! {
     /// One control cycle, the payload of `/msm/sample` and a line of `subscribe`: the one
     /// list of its fields, from which the log schema and encoding, the JSON, the seqlock,
     /// the CSV and Parquet columns are derived (docs/mcap.md).
-    pub struct Sample {
-        /// Control cycle index since the loop started, 0, 1, 2, … without gaps.
-        seq: u64, "", wire "control cycle index since loop start, no gaps";
-        /// Controller time seq / rate_hz.
-        t: f64, "s", wire "controller time, s = seq / rate_hz";
-        /// The controller's mode; on the wire its `MODE_*` constant (0 off, 1 current, 2 pi,
-        /// 3 ff, 4 2dof).
-        mode: Mode, "", wire;
-        /// The reference of this cycle: m, or A in mode `current`.
-        reference: f32, "m", wire "m (A in current mode)";
-        /// Measured position (on a failed reading: the last good one, which the
-        /// controller used).
-        position: f32, "m", wire "measured, m";
-        /// The filtered position F·x (docs/control.md §4).
-        position_filtered: f32, "m", wire "m";
-        /// The error the PI acts on (docs/control.md §4).
-        error: f32, "m", wire "m, the error the PI acts on";
-        /// Feedforward command (docs/control.md §3).
-        u_ff: f32, "A", wire "A";
-        /// PI command (in mode `ff`, the fading difference of a bumpless transfer).
-        u_pi: f32, "A", wire "A";
-        /// Current commanded to the DAQ, after the limits.
-        current: f32, "A", wire "A commanded, after limits";
-        /// [`crate::control::flags`]: bit 0 saturated, bit 1 overrun, bit 2 daq_fault,
-        /// bit 3 safe_state.
-        flags: u8, "", wire "bit0 saturated, bit1 overrun, bit2 daq_fault, bit3 safe_state";
-        /// How late the control thread woke after its deadline (0 when device-clocked).
-        wake_latency_us: f32, "µs", wire;
-        /// Time from the wake-up to the end of the cycle's work.
-        cycle_time_us: f32, "µs", wire;
-        /// Wall clock when the sample was taken, ns since the Unix epoch: the MCAP
-        /// message's log time, not part of the payload.
-        log_time_ns: u64, "ns", log_time;
-    }
+    pub struct Sample {}
 }
 
 impl Sample {
@@ -538,6 +588,8 @@ mod tests {
             wake_latency_us: f32::INFINITY,
             cycle_time_us: 3.0,
             log_time_ns: 1_765_600_000_123_456_789,
+            // Fields added later keep their defaults here.
+            ..Sample::default()
         }
     }
 
@@ -556,7 +608,12 @@ mod tests {
         assert_eq!(keys, sorted, "serde_json sorts its keys");
         sorted.dedup();
         assert_eq!(sorted.len(), Sample::COUNT);
-        assert_eq!(Sample::WIRE_LEN, 54);
+        let sizes: usize = Sample::FIELDS
+            .iter()
+            .filter(|f| f.wire)
+            .map(|f| f.ty.size())
+            .sum();
+        assert_eq!(Sample::WIRE_LEN, sizes);
         assert_eq!(
             Sample::FIELDS
                 .iter()

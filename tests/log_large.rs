@@ -32,6 +32,8 @@ fn synthetic(i: u64) -> Sample {
         wake_latency_us: (5 + i % 17) as f32,
         cycle_time_us: (3 + i % 5) as f32,
         log_time_ns: 1_765_600_000_000_000_000 + i * 500_000,
+        // Fields added later keep their defaults here.
+        ..Sample::default()
     }
 }
 

@@ -21,8 +21,8 @@ use std::fmt;
 use super::identify::{FitError, HysteresisFit, IdentifyError, QuasiStatic};
 use crate::control::{Reference, ReferenceBounds, ReferenceGenerator, Violation};
 use crate::model::kp::grid_operators;
-use crate::rng::Rng;
 use crate::model::{KpHysteresis, KpOperator};
+use crate::rng::Rng;
 
 /// Most grid points a candidate may have: 60 points are 1830 operators, whose dense
 /// Gram matrix (27 MB) and coordinate-descent solve are the practical limit offline.

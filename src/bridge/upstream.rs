@@ -221,6 +221,8 @@ mod tests {
             wake_latency_us: 12.5,
             cycle_time_us: 3.25,
             log_time_ns: 1_700_000_000_000_000_000,
+            // Fields added later keep their defaults here.
+            ..Sample::default()
         };
         let line = sample_line(&s);
         let fast: SampleLine = serde_json::from_str(&line).unwrap();

@@ -55,4 +55,8 @@ impl Daq for MockDaq {
     fn counters(&self) -> DaqCounters {
         self.counters
     }
+
+    fn true_position(&self) -> Option<f64> {
+        Some(self.rig.true_position())
+    }
 }

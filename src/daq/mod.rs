@@ -111,6 +111,14 @@ pub trait Daq: Send {
 
     fn counters(&self) -> DaqCounters;
 
+    /// The true position of the sample the last [`Daq::read`] measured, m, where the
+    /// backend knows it: the mock rig does (its reading is this plus sensor noise), a
+    /// real rig does not. It goes into the sample's `position_true`, so that tracking
+    /// can be judged against the truth and not against the noisy sensor (docs/mcap.md).
+    fn true_position(&self) -> Option<f64> {
+        None
+    }
+
     /// A duplicate of the output's descriptor and the bytes that, written at offset 0
     /// with one `pwrite`, put it at 0 A — for the emergency path that runs in a
     /// panic or a fatal signal (`rt::guard`). `None` where there is no such write:

@@ -309,6 +309,28 @@ mod tests {
     }
 
     #[test]
+    fn a_nan_field_travels_as_null_and_reads_back_as_nan() {
+        // A real rig's sample has no true position.
+        let s = Sample {
+            seq: 3,
+            position_true: f32::NAN,
+            ..Sample::default()
+        };
+        let line = sample_line(&s);
+        assert!(line.contains(r#""position_true":null"#), "{line}");
+        let back = parse_sample(&serde_json::from_str(&line).unwrap())
+            .unwrap()
+            .unwrap();
+        assert!(back.position_true.is_nan());
+        assert_eq!(back.seq, 3);
+        // An integer field has no null.
+        let bad = line.replace(r#""seq":3"#, r#""seq":null"#);
+        assert!(parse_sample(&serde_json::from_str(&bad).unwrap())
+            .unwrap()
+            .is_err());
+    }
+
+    #[test]
     fn sample_lines_round_trip_with_the_mode_by_name() {
         let s = Sample {
             seq: 42,
@@ -325,6 +347,8 @@ mod tests {
             wake_latency_us: 12.5,
             cycle_time_us: 3.25,
             log_time_ns: 1_700_000_000_000_000_000,
+            // Fields added later keep their defaults here.
+            ..Sample::default()
         };
         let line = sample_line(&s);
         assert!(line.ends_with('\n'));

@@ -603,6 +603,8 @@ mod tests {
             wake_latency_us: 12.5,
             cycle_time_us: f32::INFINITY,
             log_time_ns: 0,
+            // Fields added later keep their defaults here.
+            ..Sample::default()
         }
     }
 
@@ -639,7 +641,13 @@ mod tests {
             ..Default::default()
         };
         encode(&s, &mut buf);
-        assert_eq!(SAMPLE_LEN, 54);
+        // Packed: the payload is the sum of its fields' sizes.
+        let sizes: usize = Sample::FIELDS
+            .iter()
+            .filter(|f| f.wire)
+            .map(|f| f.ty.size())
+            .sum();
+        assert_eq!(SAMPLE_LEN, sizes);
         assert_eq!(&buf[..8], &[8, 7, 6, 5, 4, 3, 2, 1]);
         assert_eq!(buf[16], 4);
         assert_eq!(&buf[41..45], &1.0f32.to_le_bytes());
@@ -648,10 +656,16 @@ mod tests {
 
     #[test]
     fn wrong_lengths_and_modes_are_refused() {
-        let e = |got| DecodeError::Length { expected: 54, got };
-        assert_eq!(decode(&[0; 53]), Err(e(53)));
-        assert_eq!(decode(&[0; 55]), Err(e(55)));
-        assert_eq!(SampleLayout::current().decode(&[0; 53]), Err(e(53)));
+        let e = |got| DecodeError::Length {
+            expected: SAMPLE_LEN,
+            got,
+        };
+        assert_eq!(decode(&[0; SAMPLE_LEN - 1]), Err(e(SAMPLE_LEN - 1)));
+        assert_eq!(decode(&[0; SAMPLE_LEN + 1]), Err(e(SAMPLE_LEN + 1)));
+        assert_eq!(
+            SampleLayout::current().decode(&[0; SAMPLE_LEN - 1]),
+            Err(e(SAMPLE_LEN - 1))
+        );
         assert!(decode(&[]).is_err());
         let mut buf = Vec::new();
         encode(&sample(1), &mut buf);
@@ -747,19 +761,20 @@ mod tests {
         let mut full = Vec::new();
         encode(&s, &mut full);
         // Without the last field: the payload is a prefix.
-        let old = SampleLayout::parse(&schema_without("cycle_time_us")).unwrap();
+        let last = Sample::FIELDS.iter().rposition(|f| f.wire).unwrap();
+        let (name, size) = (Sample::FIELDS[last].name, Sample::FIELDS[last].ty.size());
+        let old = SampleLayout::parse(&schema_without(name)).unwrap();
         assert!(!old.is_current());
-        assert_eq!(old.missing(), ["cycle_time_us"]);
-        assert_eq!(old.payload_len(), SAMPLE_LEN - 4);
-        let back = old.decode(&full[..SAMPLE_LEN - 4]).unwrap();
-        assert!(back.cycle_time_us.is_nan());
-        assert_eq!(
-            Sample {
-                cycle_time_us: s.cycle_time_us,
-                ..back
-            },
-            s
+        assert_eq!(old.missing(), [name]);
+        assert_eq!(old.payload_len(), SAMPLE_LEN - size);
+        let mut back = old.decode(&full[..SAMPLE_LEN - size]).unwrap();
+        let missing = back.get_f64(last);
+        assert!(
+            missing.is_nan() || missing == 0.0,
+            "{name} read as {missing}"
         );
+        back.set_f64(last, s.get_f64(last)).unwrap();
+        assert_eq!(back.to_words(), s.to_words());
         // Without a middle field: the fields after it move up.
         let old = SampleLayout::parse(&schema_without("flags")).unwrap();
         let mut payload = full.clone();
@@ -804,6 +819,9 @@ mod tests {
 
     #[test]
     fn unreadable_schemas_name_what_is_wrong() {
+        // An appended line is the line after the schema's own.
+        let line_after = |l: &str| format!("line {} `{l}`", SAMPLE_SCHEMA.lines().count() + 1);
+        let (bare, extra) = (line_after("float32"), line_after("float32 a b"));
         let cases = [
             (format!("{SAMPLE_SCHEMA}string note\n"), "`note`"),
             (format!("{SAMPLE_SCHEMA}float32[] trace\n"), "`trace`"),
@@ -812,11 +830,8 @@ mod tests {
                 format!("{SAMPLE_SCHEMA}uint8 mode\n"),
                 "`mode` is declared twice",
             ),
-            (format!("{SAMPLE_SCHEMA}float32\n"), "line 19 `float32`"),
-            (
-                format!("{SAMPLE_SCHEMA}float32 a b\n"),
-                "line 19 `float32 a b`",
-            ),
+            (format!("{SAMPLE_SCHEMA}float32\n"), bare.as_str()),
+            (format!("{SAMPLE_SCHEMA}float32 a b\n"), extra.as_str()),
             (
                 SAMPLE_SCHEMA.replace("uint8 mode", "uint16 mode"),
                 "`mode` is uint16",
@@ -833,37 +848,9 @@ mod tests {
         #![allow(dead_code)]
         use crate::control::Mode;
 
-        crate::sample::sample_fields! {
+        crate::sample::with_sample_fields! {
             /// This version's sample plus one field.
             pub struct Extended {
-                /// seq
-                seq: u64, "", wire "control cycle index since loop start, no gaps";
-                /// t
-                t: f64, "s", wire "controller time, s = seq / rate_hz";
-                /// mode
-                mode: Mode, "", wire;
-                /// reference
-                reference: f32, "m", wire "m (A in current mode)";
-                /// position
-                position: f32, "m", wire "measured, m";
-                /// position_filtered
-                position_filtered: f32, "m", wire "m";
-                /// error
-                error: f32, "m", wire "m, the error the PI acts on";
-                /// u_ff
-                u_ff: f32, "A", wire "A";
-                /// u_pi
-                u_pi: f32, "A", wire "A";
-                /// current
-                current: f32, "A", wire "A commanded, after limits";
-                /// flags
-                flags: u8, "", wire "bit0 saturated, bit1 overrun, bit2 daq_fault, bit3 safe_state";
-                /// wake_latency_us
-                wake_latency_us: f32, "µs", wire;
-                /// cycle_time_us
-                cycle_time_us: f32, "µs", wire;
-                /// log_time_ns
-                log_time_ns: u64, "ns", log_time;
                 /// The added field.
                 correction: f32, "A", wire "A, the learned correction";
             }

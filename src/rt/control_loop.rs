@@ -150,6 +150,7 @@ impl ControlLoop {
                 Err(DaqFault::NonFinite)
             }
         });
+        let position_true = self.daq.true_position().map_or(f32::NAN, |x| x as f32);
         match reading {
             Ok(x) => {
                 if self.consecutive_faults > 0 {
@@ -219,6 +220,7 @@ impl ControlLoop {
             flags: f,
             wake_latency_us: timing.wake_latency_ns as f32 / 1e3,
             cycle_time_us: cycle_ns as f32 / 1e3,
+            position_true,
             log_time_ns,
         };
         self.publish(&sample, timing.wake_latency_ns, cycle_ns);
