@@ -133,7 +133,7 @@ where
 }
 
 macro_rules! field_value {
-    ($t:ty, $ft:ident, $n:literal, |$w:ident| $from:expr, |$v:ident| $to:expr) => {
+    ($t:ty, $ft:ident, $n:literal, |$w:ident| $from:expr, |$v:ident| $to:expr, null $null:expr) => {
         impl FieldValue for $t {
             const TYPE: FieldType = FieldType::$ft;
             const ZERO: Self = 0 as $t;
@@ -156,19 +156,16 @@ macro_rules! field_value {
             }
             #[inline]
             fn from_null() -> Option<Self> {
-                // NaN for the floats; the integers have none (`0 as $t` is never NaN).
-                let nan = (0.0f64 / 0.0) as $t;
-                (nan != nan).then_some(nan)
+                $null
             }
         }
     };
 }
 
-field_value!(u8, U8, 1, |w| w as u8, |v| v as u64);
-field_value!(u64, U64, 8, |w| w, |v| v);
-field_value!(f32, F32, 4, |w| f32::from_bits(w as u32), |v| v.to_bits()
-    as u64);
-field_value!(f64, F64, 8, |w| f64::from_bits(w), |v| v.to_bits());
+field_value!(u8, U8, 1, |w| w as u8, |v| v as u64, null None);
+field_value!(u64, U64, 8, |w| w, |v| v, null None);
+field_value!(f32, F32, 4, |w| f32::from_bits(w as u32), |v| v.to_bits() as u64, null Some(f32::NAN));
+field_value!(f64, F64, 8, |w| f64::from_bits(w), |v| v.to_bits(), null Some(f64::NAN));
 
 impl FieldValue for Mode {
     const TYPE: FieldType = FieldType::U8;
