@@ -8,6 +8,7 @@ pub mod feedforward;
 pub mod filter;
 pub mod pi;
 pub mod reference;
+pub mod trajectory;
 
 pub use controller::{check, validate, CommandError, Controller, Limits, Output};
 pub use feedforward::Feedforward;

@@ -4,6 +4,7 @@
 pub mod clock;
 pub mod control_loop;
 pub mod guard;
+pub mod handoff;
 pub mod setup;
 pub mod shared;
 pub mod stats;
