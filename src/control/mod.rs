@@ -9,6 +9,7 @@ pub mod filter;
 pub mod pi;
 pub mod reference;
 pub mod reference_text;
+pub mod trajectory;
 
 pub use controller::{check, validate, CommandError, Controller, Limits, Output};
 pub use feedforward::Feedforward;
