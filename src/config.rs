@@ -83,6 +83,7 @@ pub struct Config {
     pub daq: DaqConfig,
     pub socket: SocketConfig,
     pub log: LogConfig,
+    pub learn: LearnConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -413,6 +414,49 @@ impl Default for LogConfig {
     }
 }
 
+/// Largest `learn.max_period_s` × `loop.rate_hz`: the learner's rings hold two
+/// periods of three f64 (48 MiB at this bound).
+pub const LEARN_PERIOD_SAMPLES_MAX: f64 = 1.0e6;
+
+/// `[learn]`: the learning feedforward for periodic references (docs/control.md §8).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnConfig {
+    /// Learn at start (else only after `learn on`).
+    pub enabled: bool,
+    /// Where the correction acts: "target" (the feedforward's position target) or
+    /// "current" (added to the command).
+    pub acts_on: crate::control::learn::ActsOn,
+    /// Longest period learned, s; the table is allocated for it at start.
+    pub max_period_s: f64,
+    /// Learning gain γ per period, in (0, 1].
+    pub gain: f64,
+    /// Phase lead, s; absent = derived from the model at the reference's frequency.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lead_s: Option<f64>,
+    /// Width of the zero-phase Q window (centred moving average), s; 0 = no Q.
+    pub q_window_s: f64,
+    /// Consecutive periods of growing error RMS before the monitor may switch learning off.
+    pub monitor_periods: u32,
+    /// Relative growth over those periods, beyond the noise allowance, that switches it off.
+    pub monitor_margin: f64,
+}
+
+impl Default for LearnConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            acts_on: crate::control::learn::ActsOn::Target,
+            max_period_s: 10.0,
+            gain: 0.5,
+            lead_s: None,
+            q_window_s: 0.02,
+            monitor_periods: 3,
+            monitor_margin: 0.2,
+        }
+    }
+}
+
 impl Config {
     /// Parse and validate TOML text.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
@@ -731,6 +775,65 @@ impl Config {
                 format!("{} is outside 1..={FLUSH_MS_MAX} ms", g.flush_ms),
             ));
         }
+        self.validate_learn()?;
+        Ok(())
+    }
+
+    /// The `[learn]` section, each check naming its key.
+    fn validate_learn(&self) -> Result<(), ConfigError> {
+        let l = &self.learn;
+        positive("learn.max_period_s", l.max_period_s)?;
+        let samples = l.max_period_s * self.loop_.rate_hz;
+        if samples > LEARN_PERIOD_SAMPLES_MAX {
+            return Err(invalid(
+                "learn.max_period_s",
+                format!(
+                    "{} s is {samples} samples at loop.rate_hz = {} Hz, above \
+                     {LEARN_PERIOD_SAMPLES_MAX} (the table is allocated at start)",
+                    l.max_period_s, self.loop_.rate_hz
+                ),
+            ));
+        }
+        positive("learn.gain", l.gain)?;
+        if l.gain > 1.0 {
+            return Err(invalid(
+                "learn.gain",
+                format!(
+                    "{} is above 1 (a period's error would be over-corrected)",
+                    l.gain
+                ),
+            ));
+        }
+        if let Some(lead) = l.lead_s {
+            finite("learn.lead_s", lead)?;
+            if lead.abs() > l.max_period_s {
+                return Err(invalid(
+                    "learn.lead_s",
+                    format!(
+                        "|{lead}| s is above learn.max_period_s = {} s",
+                        l.max_period_s
+                    ),
+                ));
+            }
+        }
+        finite_nonneg("learn.q_window_s", l.q_window_s)?;
+        if l.q_window_s > l.max_period_s / 2.0 {
+            return Err(invalid(
+                "learn.q_window_s",
+                format!(
+                    "{} s is above half of learn.max_period_s = {} s",
+                    l.q_window_s, l.max_period_s
+                ),
+            ));
+        }
+        let max = crate::control::learn::MONITOR_PERIODS_MAX;
+        if !(1..=max).contains(&l.monitor_periods) {
+            return Err(invalid(
+                "learn.monitor_periods",
+                format!("{} is outside 1..={max}", l.monitor_periods),
+            ));
+        }
+        finite_nonneg("learn.monitor_margin", l.monitor_margin)?;
         Ok(())
     }
 
@@ -956,6 +1059,46 @@ mod tests {
                 Config::from_toml(&ok)
             );
         }
+    }
+
+    #[test]
+    fn bad_learn_sections_name_the_key() {
+        for (text, needles) in [
+            (
+                "[learn]\nmax_period_s = 0\n",
+                &["learn.max_period_s", "positive"][..],
+            ),
+            (
+                "[learn]\nmax_period_s = 1e6\n",
+                &["learn.max_period_s", "samples"],
+            ),
+            ("[learn]\ngain = 1.5\n", &["learn.gain", "above 1"]),
+            ("[learn]\ngain = 0\n", &["learn.gain", "positive"]),
+            ("[learn]\nlead_s = 20\n", &["learn.lead_s", "max_period_s"]),
+            ("[learn]\nlead_s = nan\n", &["learn.lead_s", "finite"]),
+            (
+                "[learn]\nq_window_s = -1\n",
+                &["learn.q_window_s", "negative"],
+            ),
+            ("[learn]\nq_window_s = 6\n", &["learn.q_window_s", "half"]),
+            (
+                "[learn]\nmonitor_periods = 0\n",
+                &["learn.monitor_periods", "1..=16"],
+            ),
+            (
+                "[learn]\nmonitor_margin = inf\n",
+                &["learn.monitor_margin", "finite"],
+            ),
+            ("[learn]\nacts_on = \"pi\"\n", &["learn.acts_on"]),
+        ] {
+            let e = err(text);
+            for n in needles {
+                assert!(e.contains(n), "{text:?}: {e:?} lacks {n:?}");
+            }
+        }
+        let ok = "[learn]\nenabled = true\nacts_on = \"current\"\nlead_s = -0.1\n";
+        let cfg = Config::from_toml(ok).unwrap();
+        assert!(cfg.learn.enabled && cfg.learn.lead_s == Some(-0.1));
     }
 
     #[test]

@@ -1,9 +1,10 @@
 //! The control path must not allocate: a counting global allocator around
 //! `ControlLoop::cycle` — commands, DAQ read/write, `Controller::step`, the sample
-//! and event queues (also when full), the published statistics.
+//! and event queues (also when full), the published statistics, and the learning
+//! feedforward (learning, holding on faults, the monitor, reset and off).
 
 use msmd::config::Config;
-use msmd::control::{Command, Controller, Mode, Reference};
+use msmd::control::{Command, Controller, LearnCommand, Mode, Reference};
 use msmd::daq::mock::MockDaq;
 use msmd::rt::shared::LoopShared;
 use msmd::rt::{ControlLoop, CycleTiming};
@@ -51,6 +52,7 @@ fn counted<T>(f: impl FnOnce() -> T) -> (T, u64) {
 fn the_control_cycle_never_allocates() {
     let mut cfg = Config::default();
     cfg.daq.mock.dropout_rate = 0.2; // fault paths and safe-state events too
+    cfg.learn.enabled = true;
     for model_ops in [3usize, 1000] {
         let mut cfg = cfg.clone();
         if model_ops > 3 {
@@ -83,7 +85,18 @@ fn the_control_cycle_never_allocates() {
                 frequency: 1.0,
                 cycles: Some(2.0),
             }),
+            // 10 Hz: a period is 200 cycles, so the learned table is read back, the
+            // period RMS taken and the monitor run within the 300 cycles.
+            Command::Reference(Reference::Sine {
+                offset: 2e-4,
+                amplitude: 5e-5,
+                frequency: 10.0,
+                cycles: None,
+            }),
+            Command::Learn(LearnCommand::Reset),
             Command::Gains { kp: 1e4, ki: 2e5 },
+            Command::Learn(LearnCommand::Off),
+            Command::Learn(LearnCommand::On),
             Command::Mode(Mode::Ff),
             Command::Reference(Reference::Step { value: 1e-4 }),
             Command::Mode(Mode::Current),

@@ -2,7 +2,7 @@
 //! parser for the socket, the event log and the replay.
 
 use super::controller::CommandError;
-use super::{Command, Mode, Reference};
+use super::{Command, LearnCommand, Mode, Reference};
 use serde_json::{json, Map, Value};
 
 impl Command {
@@ -12,6 +12,7 @@ impl Command {
             Command::Mode(m) => json!({"cmd": "mode", "mode": m.as_str()}),
             Command::Stop => json!({"cmd": "stop"}),
             Command::Gains { kp, ki } => json!({"cmd": "gains", "kp": kp, "ki": ki}),
+            Command::Learn(a) => json!({"cmd": "learn", "action": a.as_str()}),
             Command::Reference(r) => {
                 let mut v = serde_json::to_value(r).expect("reference serializes");
                 let obj = v.as_object_mut().expect("tagged enum is an object");
@@ -36,6 +37,7 @@ impl Command {
             "mode" => &["mode"],
             "stop" | "hold" => &[],
             "gains" => &["kp", "ki"],
+            "learn" => &["action"],
             "step" => &["value"],
             "ramp" => &["value", "rate"],
             "sine" | "triangle" => &["offset", "amplitude", "frequency", "cycles"],
@@ -99,6 +101,18 @@ fn parse(
             None => return Err(CommandError::Invalid("`mode` needs `mode`".into())),
         },
         "stop" => Command::Stop,
+        "learn" => match obj.get("action") {
+            Some(Value::String(s)) => {
+                Command::Learn(s.parse::<LearnCommand>().map_err(CommandError::Invalid)?)
+            }
+            Some(other) => {
+                return Err(CommandError::Invalid(format!(
+                    "`action` must be a string (on, off, reset), got {}",
+                    type_name(other)
+                )))
+            }
+            None => return Err(CommandError::Invalid("`learn` needs `action`".into())),
+        },
         "hold" => Command::Reference(Reference::Hold),
         "gains" => Command::Gains {
             kp: num("kp")?,
@@ -169,6 +183,9 @@ mod tests {
         round_trip(Command::Mode(Mode::TwoDof));
         round_trip(Command::Stop);
         round_trip(Command::Gains { kp: 1.0, ki: 2.0 });
+        for a in [LearnCommand::On, LearnCommand::Off, LearnCommand::Reset] {
+            round_trip(Command::Learn(a));
+        }
         round_trip(Command::Reference(Reference::Hold));
         round_trip(Command::Reference(Reference::Step { value: 2e-4 }));
         round_trip(Command::Reference(Reference::Ramp {
@@ -217,6 +234,22 @@ mod tests {
             Some(Err(_))
         ));
         assert!(matches!(parse(r#"{"cmd":"mode","mode":2}"#), Some(Err(_))));
+        for bad in [
+            r#"{"cmd":"learn"}"#,
+            r#"{"cmd":"learn","action":"faster"}"#,
+            r#"{"cmd":"learn","action":1}"#,
+            r#"{"cmd":"learn","action":"on","gain":2}"#,
+        ] {
+            assert!(matches!(parse(bad), Some(Err(_))), "{bad}");
+        }
+        match parse(r#"{"cmd":"learn","action":"faster"}"#) {
+            Some(Err(CommandError::Invalid(m))) => assert!(m.contains("on, off, reset"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(
+            parse(r#"{"cmd":"learn","action":"reset","id":3}"#),
+            Some(Ok(Command::Learn(LearnCommand::Reset)))
+        );
         assert!(matches!(
             parse(r#"{"cmd":"step","value":1e-4,"id":7}"#),
             Some(Ok(_))

@@ -3,6 +3,9 @@
 
 use super::feedforward::Feedforward;
 use super::filter::LowPass;
+use super::learn::{
+    ActsOn, LeadModel, LearnParams, LearnReason, LearnStatus, Learner, LoopContext,
+};
 use super::pi::Pi;
 use super::reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerator, Violation};
 use super::{Command, Mode};
@@ -20,6 +23,10 @@ pub struct Output {
     pub error: f64,
     pub u_ff: f64,
     pub u_pi: f64,
+    /// The learned correction of this cycle (docs/control.md §8): m added to the
+    /// feedforward's target with `learn.acts_on = "target"`, A added to the command
+    /// with `"current"`; 0 when learning is off.
+    pub u_learn: f64,
     /// Commanded current after the limits, A.
     pub current: f64,
     pub saturated: bool,
@@ -110,7 +117,7 @@ impl From<Violation> for CommandError {
 /// safe to apply. Never allocates.
 pub fn check(cmd: &Command, mode: Mode, limits: &Limits) -> Result<(), Violation> {
     match *cmd {
-        Command::Mode(_) | Command::Stop => Ok(()),
+        Command::Mode(_) | Command::Stop | Command::Learn(_) => Ok(()),
         Command::Gains { kp, ki } => {
             for (field, value, unit, bound, key) in [
                 ("kp", kp, "A/m", limits.kp_max, "control.kp_max"),
@@ -170,6 +177,12 @@ pub struct Controller {
     /// Entering `ff` without a PI to track: the command blends from the last one.
     blend_pending: bool,
     blend_decay: f64,
+    /// The learning feedforward (docs/control.md §8), its rings allocated in `new`.
+    learner: Learner,
+    /// The loop reported a failed DAQ reading for the coming cycle.
+    daq_fault: bool,
+    /// κ, m/A (`model.dc_gain`): the PI's output in metres is the learning signal.
+    dc_gain: f64,
 }
 
 /// Time constant of the command blend when a mode without PI is entered, s.
@@ -209,6 +222,9 @@ impl Controller {
             track_pending: false,
             blend_pending: false,
             blend_decay: (-ts / TRANSFER_TIME_CONSTANT_S).exp(),
+            learner: Learner::new(LearnParams::from_config(cfg), LeadModel::from_config(cfg)),
+            daq_fault: false,
+            dc_gain: cfg.model.dc_gain,
         };
         ctl.apply(Command::Mode(c.mode));
         if let Ok(Some(r)) = cfg.start_reference() {
@@ -247,6 +263,17 @@ impl Controller {
         &self.ff
     }
 
+    /// The learner's status after the last cycle (docs/control.md §8).
+    pub fn learning(&self) -> LearnStatus {
+        self.learner.status()
+    }
+
+    /// The DAQ reading of the coming cycle failed (the loop steps on the last good
+    /// one): learning holds for that cycle (docs/control.md §8.4).
+    pub fn note_daq_fault(&mut self) {
+        self.daq_fault = true;
+    }
+
     /// Apply a command at the cycle boundary. Commands come validated (see
     /// [`validate`]); one that no longer fits the mode (a reference queued before a
     /// fault switched the loop off) is dropped and `false` returned.
@@ -257,10 +284,40 @@ impl Controller {
         match cmd {
             Command::Mode(m) => self.switch_mode(m),
             Command::Stop => self.switch_mode(Mode::Off),
-            Command::Reference(r) => self.reference.set(r, self.seq),
-            Command::Gains { kp, ki } => self.pi.set_gains(kp, ki, self.last.error),
+            Command::Reference(r) => {
+                self.reference.set(r, self.seq);
+                self.restart_learning();
+            }
+            Command::Gains { kp, ki } => {
+                self.pi.set_gains(kp, ki, self.last.error);
+                self.restart_learning();
+            }
+            Command::Learn(c) => {
+                self.learner.command(c);
+                self.restart_learning();
+            }
         }
         true
+    }
+
+    /// The learner starts over on the reference in force, for the loop of the present
+    /// mode and gains (docs/control.md §8.4).
+    fn restart_learning(&mut self) {
+        let ctx = LoopContext {
+            uses_pi: self.mode.uses_pi(),
+            uses_ff: self.mode.uses_ff(),
+            kp: self.pi.kp,
+            ki: self.pi.ki,
+        };
+        let fits = if !self.mode.is_position() {
+            Err(LearnReason::NotPositionMode)
+        } else if self.learner.acts_on() == ActsOn::Target && !self.mode.uses_ff() {
+            Err(LearnReason::NoFeedforward)
+        } else {
+            Ok(())
+        };
+        self.learner
+            .restart(self.reference.active().period(), ctx, fits);
     }
 
     fn switch_mode(&mut self, to: Mode) {
@@ -293,6 +350,11 @@ impl Controller {
             }
         }
         self.mode = to;
+        if to == Mode::Off {
+            self.learner.enter_safe_state();
+        } else {
+            self.restart_learning();
+        }
     }
 
     /// One control cycle on the measured position `x` (m); returns what to command.
@@ -312,6 +374,19 @@ impl Controller {
         };
         let rf = self.reference_filter.filter(r);
         let e = if self.filter_reference { rf } else { r } - xf;
+        let learning = self.mode.is_position();
+        if learning && self.reference.finished(self.seq) {
+            self.learner.finish();
+        }
+        let u_learn = if learning {
+            self.learner.correction()
+        } else {
+            0.0
+        };
+        let (target_learn, current_learn) = match self.learner.acts_on() {
+            ActsOn::Target => (u_learn, 0.0),
+            ActsOn::Current => (0.0, u_learn),
+        };
         let previous = self.last.current;
         let (lo, hi, slew) = (0.0, self.limits.current_max, self.slew_per_cycle);
         // `max`/`min` rather than `clamp`: they ignore a NaN operand and never panic.
@@ -323,7 +398,8 @@ impl Controller {
                 (0.0, 0.0, c, c != r)
             }
             Mode::Ff => {
-                let u = self.ff.step(r);
+                let u_ff = self.ff.step(r + target_learn);
+                let u = u_ff + current_learn;
                 let mut c = limit(u);
                 if self.blend_pending {
                     // First-order blend from the previous command; the fading
@@ -331,26 +407,45 @@ impl Controller {
                     c = limit(self.blend_decay * previous + (1.0 - self.blend_decay) * u);
                     self.blend_pending = (c - u).abs() > 1e-9;
                 }
-                (u, c - u, c, c != u && !self.blend_pending)
+                (u_ff, c - u, c, c != u && !self.blend_pending)
             }
             Mode::Pi | Mode::TwoDof => {
                 let u_ff = if self.mode.uses_ff() {
-                    self.ff.step(r)
+                    self.ff.step(r + target_learn)
                 } else {
                     0.0
                 };
+                let bias = u_ff + current_learn;
                 if self.track_pending {
-                    self.pi.track(previous, u_ff, e);
+                    self.pi.track(previous, bias, e);
                     self.track_pending = false;
                 }
                 let (u_pi, saturated) = if measured {
-                    self.pi.step(e, u_ff, limit)
+                    self.pi.step(e, bias, limit)
                 } else {
-                    self.pi.step_held(e, u_ff, limit)
+                    self.pi.step_held(e, bias, limit)
                 };
-                (u_ff, u_pi, limit(u_ff + u_pi), saturated)
+                (u_ff, u_pi, limit(bias + u_pi), saturated)
             }
         };
+        if learning {
+            let hold = if self.daq_fault || !measured {
+                Some(LearnReason::DaqFault)
+            } else if saturated {
+                Some(LearnReason::Saturated)
+            } else {
+                None
+            };
+            // Learn from the tracking error itself, x* − x (docs/control.md §8.1);
+            // the monitor watches the filtered error the PI acts on.
+            let signal = if self.mode.uses_pi() {
+                self.dc_gain * u_pi
+            } else {
+                e
+            };
+            self.learner.observe(signal, e, hold);
+        }
+        self.daq_fault = false;
         self.last = Output {
             reference: r,
             position: x,
@@ -358,6 +453,7 @@ impl Controller {
             error: e,
             u_ff,
             u_pi,
+            u_learn,
             current,
             saturated,
         };

@@ -6,12 +6,14 @@ pub mod command_json;
 pub mod controller;
 pub mod feedforward;
 pub mod filter;
+pub mod learn;
 pub mod pi;
 pub mod reference;
 
 pub use controller::{check, validate, CommandError, Controller, Limits, Output};
 pub use feedforward::Feedforward;
 pub use filter::LowPass;
+pub use learn::{ActsOn, LearnCommand, LearnReason, LearnState, LearnStatus, Learner};
 pub use pi::Pi;
 pub use reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerator, Violation};
 
@@ -97,6 +99,8 @@ pub enum Command {
     },
     /// Safe: mode off, 0 A.
     Stop,
+    /// Learning for periodic references on, off or reset (docs/control.md §8).
+    Learn(LearnCommand),
 }
 
 /// Per-sample flags of the MCAP `flags` field (docs/mcap.md).

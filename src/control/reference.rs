@@ -452,6 +452,17 @@ impl Reference {
         }
     }
 
+    /// The period of a periodic reference (sine, triangle: 1/frequency), s; `None` for
+    /// the others. Learning (docs/control.md §8) needs it.
+    pub fn period(&self) -> Option<f64> {
+        match *self {
+            Reference::Sine { frequency, .. } | Reference::Triangle { frequency, .. } => {
+                Some(1.0 / frequency)
+            }
+            _ => None,
+        }
+    }
+
     /// Time after which the value no longer changes, if finite.
     pub fn duration(&self, start: f64) -> Option<f64> {
         match *self {
@@ -627,6 +638,41 @@ mod tests {
         assert!((t.value_at(2.5, 0.0) - 5.0).abs() < 1e-12);
         assert!((t.value_at(7.5, 0.0) - 0.0).abs() < 1e-12);
         assert!((t.value_at(5.0, 0.0) - 2.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn only_sine_and_triangle_have_a_period() {
+        let sine = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 0.7,
+            cycles: Some(3.0),
+        };
+        assert_eq!(sine.period(), Some(1.0 / 0.7));
+        let tri = Reference::Triangle {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 0.1,
+            cycles: None,
+        };
+        assert_eq!(tri.period(), Some(10.0));
+        for r in [
+            Reference::Step { value: 1e-4 },
+            Reference::Ramp {
+                value: 1e-4,
+                rate: 1.0,
+            },
+            Reference::Chirp {
+                offset: 2e-4,
+                amplitude: 1e-5,
+                f0: 1.0,
+                f1: 2.0,
+                duration: 1.0,
+            },
+            Reference::Hold,
+        ] {
+            assert_eq!(r.period(), None, "{r:?}");
+        }
     }
 
     #[test]

@@ -163,6 +163,8 @@ impl ControlLoop {
             Err(fault) => {
                 self.consecutive_faults += 1;
                 f |= flags::DAQ_FAULT;
+                // Stepped on the last good reading: nothing to learn from it.
+                self.controller.note_daq_fault();
                 if self.consecutive_faults == 1 {
                     self.event(LoopEvent::DaqFault {
                         seq,

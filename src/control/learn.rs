@@ -1,0 +1,979 @@
+//! Learning feedforward for periodic references (docs/control.md §8): a repetitive
+//! controller that adds to each period what the last period's error says was missing.
+//!
+//! The law (docs/control.md §8.1), with T the reference's period, L the phase lead and
+//! Q a zero-phase centred moving average:
+//!
+//! ```text
+//! c(t) = Q[ c(· − T) + γ·e(· − T + L) ](t)
+//! ```
+//!
+//! It runs in time, not in whole samples: c(t − T) and the window sums are read at the
+//! fractional index k − T/Ts by linear interpolation, so a period that is not a whole
+//! number of samples stays in phase (docs/control.md §8.2). All storage is allocated in
+//! [`Learner::new`] for `learn.max_period_s`; nothing per cycle allocates.
+
+use crate::config::{Config, LearnConfig};
+use crate::model::lti::SecondOrder;
+use crate::model::PlantModel;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// Time constant with which a correction that is switched off, reset or replaced fades
+/// out, s (docs/control.md §8.4): fast against any period learning accepts, slow enough
+/// that the command does not jump.
+pub const FADE_TIME_CONSTANT_S: f64 = 0.02;
+
+/// Most consecutive periods the divergence monitor may be asked to watch.
+pub const MONITOR_PERIODS_MAX: u32 = 16;
+
+/// Where the learned correction acts (docs/control.md §8.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActsOn {
+    /// On the feedforward's position target, m: the inversion-free feedforward then
+    /// handles the hysteresis. Needs a mode with feedforward (ff, 2dof).
+    #[default]
+    Target,
+    /// A current added after the feedforward and the PI, A.
+    Current,
+}
+
+impl ActsOn {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ActsOn::Target => "target",
+            ActsOn::Current => "current",
+        }
+    }
+}
+
+/// The operator's learning commands (`{"cmd":"learn","action":"on"}`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LearnCommand {
+    /// Learn whenever the reference is periodic (also after the monitor switched it off).
+    On,
+    /// Stop learning; the correction fades out and the table is cleared.
+    Off,
+    /// Clear the table and start learning again from the next cycle.
+    Reset,
+}
+
+impl LearnCommand {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LearnCommand::On => "on",
+            LearnCommand::Off => "off",
+            LearnCommand::Reset => "reset",
+        }
+    }
+}
+
+impl std::str::FromStr for LearnCommand {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "on" => Ok(LearnCommand::On),
+            "off" => Ok(LearnCommand::Off),
+            "reset" => Ok(LearnCommand::Reset),
+            _ => Err(format!("unknown learn action `{s}` (on, off, reset)")),
+        }
+    }
+}
+
+/// What the learner does this cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LearnState {
+    /// Switched off (config, command or the divergence monitor): no correction.
+    #[default]
+    Off,
+    /// On, but nothing to learn (see the status's reason): no correction.
+    Waiting,
+    /// Learning from the error of the previous period.
+    Learning,
+    /// Keeping the table and applying it, not learning (saturation, a DAQ fault, the
+    /// safe state).
+    Holding,
+}
+
+impl LearnState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LearnState::Off => "off",
+            LearnState::Waiting => "waiting",
+            LearnState::Learning => "learning",
+            LearnState::Holding => "holding",
+        }
+    }
+}
+
+/// Why learning is off, waiting or holding; `Display` gives the event/status text.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LearnReason {
+    /// `learn.enabled = false` and no `learn on` since.
+    Disabled,
+    /// `learn off`.
+    Command,
+    /// The divergence monitor: the period RMS of the error grew from `from` to `to`, m,
+    /// over `periods` consecutive periods (docs/control.md §8.4).
+    Diverged { from: f64, to: f64, periods: u32 },
+    /// The reference is not periodic.
+    NotPeriodic,
+    /// The reference's period is above `learn.max_period_s`, s.
+    PeriodTooLong { period: f64, max: f64 },
+    /// The period is too short for the lead and the Q window, s.
+    PeriodTooShort { period: f64 },
+    /// `acts_on = "target"` in a mode without feedforward (pi).
+    NoFeedforward,
+    /// Not a position mode.
+    NotPositionMode,
+    /// The reference has ended (`cycles`).
+    Finished,
+    /// Held: the command was saturated.
+    Saturated,
+    /// Held: the DAQ reading failed.
+    DaqFault,
+    /// Held: the safe state (mode off).
+    SafeState,
+}
+
+impl std::fmt::Display for LearnReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            LearnReason::Disabled => f.write_str("learning off: learn.enabled is false"),
+            LearnReason::Command => f.write_str("learning off: switched off by command"),
+            LearnReason::Diverged { from, to, periods } => write!(
+                f,
+                "learning off: error grew from {:.1} to {:.1} µm over {periods} periods",
+                from * 1e6,
+                to * 1e6
+            ),
+            LearnReason::NotPeriodic => f.write_str("waiting: the reference is not periodic"),
+            LearnReason::PeriodTooLong { period, max } => write!(
+                f,
+                "waiting: the reference's period {period} s is above learn.max_period_s = {max} s"
+            ),
+            LearnReason::PeriodTooShort { period } => write!(
+                f,
+                "waiting: the reference's period {period} s is too short for the lead and the Q window"
+            ),
+            LearnReason::NoFeedforward => f.write_str(
+                "waiting: learn.acts_on = \"target\" needs a mode with feedforward (ff, 2dof)",
+            ),
+            LearnReason::NotPositionMode => f.write_str("waiting: not a position mode"),
+            LearnReason::Finished => f.write_str("waiting: the reference has ended"),
+            LearnReason::Saturated => f.write_str("holding: the command is saturated"),
+            LearnReason::DaqFault => f.write_str("holding: DAQ fault"),
+            LearnReason::SafeState => f.write_str("holding: safe state"),
+        }
+    }
+}
+
+/// The learner's status, for the status reply and events (plain data, `Copy`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LearnStatus {
+    pub state: LearnState,
+    /// Whole periods completed since the table was last cleared.
+    pub periods: u32,
+    /// RMS of the error over the last completed period, m (`None` before the first).
+    pub last_rms: Option<f64>,
+    /// The lead in use, s (derived from the model unless `learn.lead_s`).
+    pub lead_s: f64,
+    /// The worst phase the derived lead leaves over the Q band, degrees (below 90°
+    /// every harmonic there converges; docs/control.md §8.3).
+    pub worst_phase_deg: f64,
+    /// Why the state is not `Learning`; for `Off` after divergence, the monitor's finding.
+    pub reason: Option<LearnReason>,
+}
+
+/// The loop the correction enters, for the lead (docs/control.md §8.3): which parts
+/// run in the mode and the PI's present gains.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopContext {
+    pub uses_pi: bool,
+    pub uses_ff: bool,
+    pub kp: f64,
+    pub ki: f64,
+}
+
+/// The model the lead is derived from: plant, measurement filter, feedforward gain.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LeadModel {
+    pub plant: PlantModel,
+    pub filter: SecondOrder,
+    /// Integrator gain K of the feedforward, 1/s.
+    pub ff_gain: f64,
+    /// Control period, s.
+    pub ts: f64,
+}
+
+impl LeadModel {
+    pub fn from_config(cfg: &Config) -> Self {
+        Self {
+            plant: PlantModel::from_config(&cfg.model),
+            filter: SecondOrder::low_pass(cfg.control.filter_hz),
+            ff_gain: cfg.control.ff_gain,
+            ts: cfg.period_s(),
+        }
+    }
+
+    /// P(jω): from the correction to the learning signal it changes (sign reversed),
+    /// at a unit hysteresis slope, normalised to unit gain at DC — docs/control.md
+    /// §8.3. With a PI the signal is the PI's output in metres, κ·u_pi, and
+    /// P = C·G·F / (1 + C·G·F): the loop's complementary sensitivity, with the plant's
+    /// delay, the filter's lag and the PI's phase in it. Without a PI it is the
+    /// filtered error: P = G·e^(−jωT)/κ · F. With `acts_on = "target"` the
+    /// feedforward's lag 1/(1 + jω/K) comes first; the sampling adds one period (two
+    /// zero-order holds of half a period).
+    pub fn response(&self, omega: f64, ctx: LoopContext, acts_on: ActsOn) -> (f64, f64) {
+        let g = self.plant.frequency_response(omega);
+        let f = self.filter.frequency_response(omega);
+        let dc = self.plant.g.dc_gain();
+        let mut p = cmul((g.0 / dc, g.1 / dc), f);
+        if ctx.uses_pi {
+            // C(jω)·κ = (kp + ki/(jω))·κ; T = C·G·F / (1 + C·G·F).
+            let c = (ctx.kp * dc, -ctx.ki * dc / omega);
+            let l = cmul(c, p);
+            p = cdiv(l, (1.0 + l.0, l.1));
+        }
+        if acts_on == ActsOn::Target && ctx.uses_ff {
+            // The feedforward's integrator on a unit-slope flank: 1 / (1 + jω/K).
+            p = cdiv(p, (1.0, omega / self.ff_gain));
+        }
+        let (s, c) = (-omega * self.ts).sin_cos();
+        cmul(p, (c, s))
+    }
+
+    /// The lead for a reference of period `period` learned through a Q filter that
+    /// passes up to `band_hz` (docs/control.md §8.3): the time shift L that keeps
+    /// arg P(jω) + ω·L closest to 0 over the whole band the learner acts in, from the
+    /// fundamental 1/T to `band_hz` — the minimax of |arg P + ωL| over
+    /// [`LEAD_FREQUENCIES`] log-spaced frequencies, with the phase unwrapped along the
+    /// band. Returns the lead, s, and the worst phase left, rad: below π/2 every
+    /// harmonic in the band converges for a small enough gain. Allocation-free.
+    pub fn lead_s(
+        &self,
+        period: f64,
+        band_hz: f64,
+        ctx: LoopContext,
+        acts_on: ActsOn,
+    ) -> (f64, f64) {
+        let f0 = 1.0 / period;
+        let f1 = band_hz.max(f0);
+        let mut omega = [0.0; LEAD_FREQUENCIES];
+        let mut phase = [0.0; LEAD_FREQUENCIES];
+        let mut previous = 0.0;
+        for i in 0..LEAD_FREQUENCIES {
+            let f = f0 * (f1 / f0).powf(i as f64 / (LEAD_FREQUENCIES - 1) as f64);
+            omega[i] = 2.0 * PI * f;
+            let (re, im) = self.response(omega[i], ctx, acts_on);
+            let mut p = im.atan2(re);
+            if i > 0 {
+                p -= 2.0 * PI * ((p - previous) / (2.0 * PI)).round();
+            }
+            phase[i] = p;
+            previous = p;
+        }
+        let worst = |lead: f64| {
+            (0..LEAD_FREQUENCIES)
+                .map(|i| (phase[i] + omega[i] * lead).abs())
+                .fold(0.0, f64::max)
+        };
+        // A maximum of |affine| functions of L is convex: a ternary search finds it.
+        let (mut lo, mut hi) = (-period / 2.0, period / 2.0);
+        for _ in 0..100 {
+            let a = lo + (hi - lo) / 3.0;
+            let b = hi - (hi - lo) / 3.0;
+            if worst(a) <= worst(b) {
+                hi = b;
+            } else {
+                lo = a;
+            }
+        }
+        let lead = (lo + hi) / 2.0;
+        (lead, worst(lead))
+    }
+}
+
+/// Frequencies the lead is fitted on (docs/control.md §8.3).
+pub const LEAD_FREQUENCIES: usize = 32;
+
+/// The band a centred moving average of `width_s` passes, Hz: its half-power
+/// frequency, 0.443/width; without Q (width 0), a quarter of the loop rate.
+pub fn q_band_hz(width_s: f64, ts: f64) -> f64 {
+    if width_s > 0.0 {
+        (0.443 / width_s).min(0.25 / ts)
+    } else {
+        0.25 / ts
+    }
+}
+
+fn cmul(a: (f64, f64), b: (f64, f64)) -> (f64, f64) {
+    (a.0 * b.0 - a.1 * b.1, a.0 * b.1 + a.1 * b.0)
+}
+
+fn cdiv(a: (f64, f64), b: (f64, f64)) -> (f64, f64) {
+    let d = b.0 * b.0 + b.1 * b.1;
+    ((a.0 * b.0 + a.1 * b.1) / d, (a.1 * b.0 - a.0 * b.1) / d)
+}
+
+/// What the learner needs from the config, fixed at start.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearnParams {
+    pub enabled: bool,
+    pub acts_on: ActsOn,
+    pub max_period_s: f64,
+    /// γ, per period.
+    pub gain: f64,
+    pub lead_s: Option<f64>,
+    pub q_window_s: f64,
+    pub monitor_periods: u32,
+    pub monitor_margin: f64,
+    /// Equivalent noise bandwidth of the measurement filter, Hz (the monitor's noise
+    /// allowance, docs/control.md §8.4).
+    pub noise_bandwidth_hz: f64,
+    /// m of position per A of current (the model's κ), to scale γ for `acts_on = current`.
+    pub dc_gain: f64,
+    /// The correction never exceeds this in magnitude (m or A).
+    pub bound: f64,
+}
+
+impl LearnParams {
+    pub fn from_config(cfg: &Config) -> Self {
+        let l: &LearnConfig = &cfg.learn;
+        let bound = match l.acts_on {
+            ActsOn::Target => cfg.control.position_max - cfg.control.position_min,
+            ActsOn::Current => cfg.control.current_max,
+        };
+        // ∫|F(j2πf)|² df for F = (μs + 1)^-2: 1/(8μ) = π·f_c/4.
+        let noise_bandwidth_hz = PI * cfg.control.filter_hz / 4.0;
+        Self {
+            enabled: l.enabled,
+            acts_on: l.acts_on,
+            max_period_s: l.max_period_s,
+            gain: l.gain,
+            lead_s: l.lead_s,
+            q_window_s: l.q_window_s,
+            monitor_periods: l.monitor_periods,
+            monitor_margin: l.monitor_margin,
+            noise_bandwidth_hz,
+            dc_gain: cfg.model.dc_gain,
+            bound,
+        }
+    }
+}
+
+/// The repetitive learner of docs/control.md §8. Three rings in sample time: the
+/// correction applied (`c`), the scaled error (`e`, 0 where held) and the window sums
+/// of z_j = c_j + e_(j+L) (`r`). Everything is sized in [`Self::new`].
+#[derive(Debug, Clone)]
+pub struct Learner {
+    p: LearnParams,
+    model: LeadModel,
+    ts: f64,
+    cap: usize,
+    c: Vec<f64>,
+    e: Vec<f64>,
+    r: Vec<f64>,
+    /// Switched on (config or command) and not tripped.
+    on: bool,
+    /// A periodic reference in a fitting mode: the table is in use.
+    active: bool,
+    /// Safe state: the table is kept but not applied.
+    safe: bool,
+    /// Samples since the table was cleared; the present sample.
+    k: i64,
+    /// Period in samples (fractional).
+    m: f64,
+    /// Lead in whole samples.
+    lead: i64,
+    lead_s: f64,
+    /// The worst phase the derived lead leaves in the Q band, rad.
+    worst_phase: f64,
+    /// Half the Q window, samples.
+    half: i64,
+    /// Scaled gain: γ (target) or γ/κ (current).
+    gain: f64,
+    next_center: i64,
+    sum: f64,
+    /// The learned correction of this cycle (without the fade).
+    learned: f64,
+    fade: f64,
+    fade_decay: f64,
+    held: Option<LearnReason>,
+    // Per-period monitor.
+    next_boundary: f64,
+    period_sq: f64,
+    period_n: u32,
+    periods: u32,
+    last_rms: Option<f64>,
+    rising: u32,
+    run_start: f64,
+    reason: Option<LearnReason>,
+}
+
+impl Learner {
+    /// Allocates the rings for the longest period, `learn.max_period_s`.
+    pub fn new(p: LearnParams, model: LeadModel) -> Self {
+        let ts = model.ts;
+        let max_m = (p.max_period_s / ts).ceil() as usize;
+        // The window sums reach one period back, the lead at most half a period, the
+        // Q window at most a quarter period each side: two periods cover them all.
+        let cap = 2 * max_m + 8;
+        Self {
+            p,
+            model,
+            ts,
+            cap,
+            c: vec![0.0; cap],
+            e: vec![0.0; cap],
+            r: vec![0.0; cap],
+            on: p.enabled,
+            active: false,
+            safe: false,
+            k: 0,
+            m: 0.0,
+            lead: 0,
+            lead_s: 0.0,
+            worst_phase: 0.0,
+            half: 0,
+            gain: 0.0,
+            next_center: 0,
+            sum: 0.0,
+            learned: 0.0,
+            fade: 0.0,
+            fade_decay: (-ts / FADE_TIME_CONSTANT_S).exp(),
+            held: None,
+            next_boundary: f64::INFINITY,
+            period_sq: 0.0,
+            period_n: 0,
+            periods: 0,
+            last_rms: None,
+            rising: 0,
+            run_start: 0.0,
+            reason: Some(if p.enabled {
+                LearnReason::NotPositionMode
+            } else {
+                LearnReason::Disabled
+            }),
+        }
+    }
+
+    pub fn acts_on(&self) -> ActsOn {
+        self.p.acts_on
+    }
+
+    pub fn params(&self) -> &LearnParams {
+        &self.p
+    }
+
+    /// The status after the last cycle.
+    pub fn status(&self) -> LearnStatus {
+        let state = if !self.on {
+            LearnState::Off
+        } else if self.safe || (self.active && self.held.is_some()) {
+            LearnState::Holding
+        } else if self.active {
+            LearnState::Learning
+        } else {
+            LearnState::Waiting
+        };
+        let reason = match state {
+            LearnState::Holding if self.safe => Some(LearnReason::SafeState),
+            LearnState::Holding => self.held,
+            LearnState::Learning => None,
+            _ => self.reason,
+        };
+        LearnStatus {
+            state,
+            periods: self.periods,
+            last_rms: self.last_rms,
+            lead_s: self.lead_s,
+            worst_phase_deg: self.worst_phase.to_degrees(),
+            reason,
+        }
+    }
+
+    /// An operator's command; `restart` follows with the present reference.
+    pub fn command(&mut self, cmd: LearnCommand) {
+        match cmd {
+            LearnCommand::On | LearnCommand::Reset => {
+                self.on = true;
+                self.reason = None;
+            }
+            LearnCommand::Off => {
+                self.on = false;
+                self.reason = Some(LearnReason::Command);
+            }
+        }
+    }
+
+    /// The table is kept but not applied: the safe state (docs/control.md §8.4).
+    pub fn enter_safe_state(&mut self) {
+        self.safe = self.active;
+        if !self.active && self.on {
+            self.reason = Some(LearnReason::NotPositionMode);
+        }
+        self.fade = 0.0;
+        self.learned = 0.0;
+    }
+
+    /// Clear the table (the old correction fades out) and, when on and the reference
+    /// is periodic, start learning it: a new reference, a mode change, new gains, or a
+    /// command (docs/control.md §8.4). `period` is the reference's, s; `mode_fits`
+    /// says why the mode cannot take a correction. Allocation-free.
+    pub fn restart(
+        &mut self,
+        period: Option<f64>,
+        ctx: LoopContext,
+        mode_fits: Result<(), LearnReason>,
+    ) {
+        self.fade = match mode_fits {
+            // Modes without a position loop never apply a correction.
+            Err(LearnReason::NotPositionMode) => 0.0,
+            _ => self.fade + self.learned,
+        };
+        self.learned = 0.0;
+        self.safe = false;
+        self.active = false;
+        self.k = 0;
+        self.sum = 0.0;
+        self.periods = 0;
+        self.last_rms = None;
+        self.rising = 0;
+        self.period_sq = 0.0;
+        self.period_n = 0;
+        self.next_boundary = f64::INFINITY;
+        self.held = None;
+        if !self.on {
+            return;
+        }
+        let why = match (mode_fits, period) {
+            (Err(r), _) => Err(r),
+            (Ok(()), None) => Err(LearnReason::NotPeriodic),
+            (Ok(()), Some(t)) if t > self.p.max_period_s => Err(LearnReason::PeriodTooLong {
+                period: t,
+                max: self.p.max_period_s,
+            }),
+            (Ok(()), Some(t)) => self.configure(t, ctx),
+        };
+        match why {
+            Err(r) => self.reason = Some(r),
+            Ok(()) => {
+                self.reason = None;
+                self.active = true;
+                self.next_boundary = self.m;
+                self.next_center = -self.half;
+            }
+        }
+    }
+
+    fn configure(&mut self, period: f64, ctx: LoopContext) -> Result<(), LearnReason> {
+        let m = period / self.ts;
+        let half = ((self.p.q_window_s / self.ts / 2.0).round() as i64).min((m / 4.0) as i64);
+        let band = q_band_hz((2 * half + 1) as f64 * self.ts, self.ts);
+        let (derived, worst) = self.model.lead_s(period, band, ctx, self.p.acts_on);
+        self.worst_phase = worst;
+        let lead_s = self.p.lead_s.unwrap_or(derived);
+        // A lead is only defined modulo the period: take it in (−T/2, T/2].
+        let lead_s = lead_s - period * (lead_s / period).round();
+        let lead = (lead_s / self.ts).round() as i64;
+        if (half + lead.max(0) + 2) as f64 >= m {
+            return Err(LearnReason::PeriodTooShort { period });
+        }
+        self.m = m;
+        self.lead = lead;
+        self.lead_s = lead_s;
+        self.half = half;
+        self.gain = match self.p.acts_on {
+            ActsOn::Target => self.p.gain,
+            ActsOn::Current => self.p.gain / self.p.dc_gain,
+        };
+        Ok(())
+    }
+
+    #[inline]
+    fn slot(&self, j: i64) -> usize {
+        (j as u64 % self.cap as u64) as usize
+    }
+
+    #[inline]
+    fn z(&self, j: i64) -> f64 {
+        if j < 0 {
+            return 0.0;
+        }
+        let e = if j + self.lead < 0 {
+            0.0
+        } else {
+            self.e[self.slot(j + self.lead)]
+        };
+        self.c[self.slot(j)] + e
+    }
+
+    #[inline]
+    fn window(&self, j: i64) -> f64 {
+        if j < 0 {
+            0.0
+        } else {
+            self.r[self.slot(j)]
+        }
+    }
+
+    /// The correction for this cycle (m on the target, A on the current): the learned
+    /// value, plus what fades of a correction that was replaced. `hold` is known
+    /// before the cycle only for the safe state; the others are passed to
+    /// [`Self::observe`].
+    #[inline]
+    pub fn correction(&mut self) -> f64 {
+        self.fade *= self.fade_decay;
+        if self.fade.abs() < 1e-15 {
+            self.fade = 0.0;
+        }
+        self.learned = 0.0;
+        if self.active && !self.safe {
+            let x = self.k as f64 - self.m;
+            if x >= 0.0 {
+                let i = x.floor();
+                let f = x - i;
+                let i = i as i64;
+                let v = if self.held.is_some() {
+                    // Holding: repeat the table as it is, without Q.
+                    (1.0 - f) * self.z(i) + f * self.z(i + 1)
+                } else {
+                    let w = (2 * self.half + 1) as f64;
+                    ((1.0 - f) * self.window(i) + f * self.window(i + 1)) / w
+                };
+                self.learned = if v.is_finite() {
+                    v.max(-self.p.bound).min(self.p.bound)
+                } else {
+                    0.0
+                };
+            }
+        }
+        self.learned + self.fade
+    }
+
+    /// The reference has ended (`cycles`): stop learning, the correction fades out.
+    pub fn finish(&mut self) {
+        if self.active {
+            self.active = false;
+            self.reason = Some(LearnReason::Finished);
+            self.fade += self.learned;
+            self.learned = 0.0;
+        }
+    }
+
+    /// After the cycle: record the correction applied and the tracking error `e` =
+    /// x* − x (m, unfiltered: docs/control.md §8.1) it left; `monitored` is the PI's
+    /// filtered error, whose period RMS the divergence monitor watches (§8.4). `hold`
+    /// says why this cycle must not teach (saturation, a DAQ fault); the table is kept
+    /// and applied.
+    #[inline]
+    pub fn observe(&mut self, e: f64, monitored: f64, hold: Option<LearnReason>) {
+        self.held = hold;
+        if !self.active || self.safe {
+            return;
+        }
+        let k = self.k;
+        let s = self.slot(k);
+        self.c[s] = self.learned;
+        let teach = hold.is_none() && e.is_finite();
+        // Bounded like the correction, so the window sums stay finite whatever comes.
+        let bound = self.p.bound;
+        self.e[s] = if teach {
+            (self.gain * e).max(-bound).min(bound)
+        } else {
+            0.0
+        };
+        // Window sums whose last element is now known: z_(j+H) needs e at j + H + L.
+        while self.next_center + self.half + self.lead.max(0) <= k {
+            let j = self.next_center;
+            self.sum += self.z(j + self.half) - self.z(j - self.half - 1);
+            if j >= 0 {
+                let s = self.slot(j);
+                self.r[s] = self.sum;
+            }
+            self.next_center += 1;
+        }
+        if teach && monitored.is_finite() {
+            let monitored = monitored.max(-bound).min(bound);
+            self.period_sq += monitored * monitored;
+            self.period_n += 1;
+        }
+        self.k += 1;
+        if self.k as f64 >= self.next_boundary {
+            self.next_boundary += self.m;
+            self.end_of_period();
+        }
+    }
+
+    fn end_of_period(&mut self) {
+        let n = std::mem::take(&mut self.period_n);
+        let sq = std::mem::take(&mut self.period_sq);
+        self.periods = self.periods.saturating_add(1);
+        if n == 0 {
+            return;
+        }
+        let rms = (sq / n as f64).sqrt();
+        let previous = self.last_rms.replace(rms);
+        let Some(previous) = previous else { return };
+        if rms > previous {
+            if self.rising == 0 {
+                self.run_start = previous;
+            }
+            self.rising += 1;
+        } else {
+            self.rising = 0;
+        }
+        if self.rising >= self.p.monitor_periods && rms > self.trip_level(self.run_start) {
+            self.on = false;
+            self.active = false;
+            self.reason = Some(LearnReason::Diverged {
+                from: self.run_start,
+                to: rms,
+                periods: self.rising,
+            });
+            // This cycle's correction was applied; from the next one it fades out.
+            self.fade += self.learned;
+            self.learned = 0.0;
+        }
+    }
+
+    /// The RMS above which growth from `start` is not noise: the relative margin plus
+    /// three standard deviations of a period RMS of filtered white noise, whose
+    /// relative spread is 1/√(2·n_eff) with n_eff = 2·B·T independent samples per
+    /// period (B the filter's noise bandwidth) — docs/control.md §8.4.
+    pub fn trip_level(&self, start: f64) -> f64 {
+        let n_eff = (2.0 * self.p.noise_bandwidth_hz * self.m * self.ts).max(1.0);
+        start * (1.0 + self.p.monitor_margin + 3.0 / (2.0 * n_eff).sqrt())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const RATE: f64 = 2000.0;
+
+    fn params(lead_s: Option<f64>) -> LearnParams {
+        let mut cfg = Config::default();
+        cfg.learn.enabled = true;
+        cfg.learn.lead_s = lead_s;
+        LearnParams::from_config(&cfg)
+    }
+
+    fn learner(p: LearnParams) -> Learner {
+        Learner::new(p, LeadModel::from_config(&Config::default()))
+    }
+
+    const CTX: LoopContext = LoopContext {
+        uses_pi: false,
+        uses_ff: true,
+        kp: 0.0,
+        ki: 0.0,
+    };
+
+    /// A periodic disturbance d(t) with harmonics, seen through a pure delay of
+    /// `delay` samples: y_k = c_(k−delay) + d_k, e = −y. Returns per-period RMS of e.
+    /// `told` scales the period the learner is told (1: the true one).
+    fn delay_plant(
+        l: &mut Learner,
+        period: f64,
+        delay: usize,
+        periods: usize,
+        told: f64,
+    ) -> Vec<f64> {
+        l.restart(Some(period * told), CTX, Ok(()));
+        let mut past = vec![0.0; delay + 1];
+        let n = (period * RATE * periods as f64) as usize;
+        let per = period * RATE;
+        let mut out = vec![(0.0, 0); periods];
+        for k in 0..n {
+            let t = k as f64 / RATE;
+            let w = 2.0 * PI / period;
+            let d = 1e-5 * (w * t).sin()
+                + 4e-6 * (2.0 * w * t + 0.3).sin()
+                + 2e-6 * (3.0 * w * t).cos();
+            let c = l.correction();
+            past.rotate_right(1);
+            past[0] = c;
+            let e = -(past[delay] + d);
+            l.observe(e, e, None);
+            let p = ((k as f64 / per) as usize).min(periods - 1);
+            out[p].0 += e * e;
+            out[p].1 += 1;
+        }
+        out.iter().map(|&(s, n)| (s / n as f64).sqrt()).collect()
+    }
+
+    #[test]
+    fn learns_a_delayed_disturbance() {
+        let mut l = learner(params(Some(0.004)));
+        let rms = delay_plant(&mut l, 1.0, 8, 12, 1.0);
+        // γ = 0.5: the error halves each period until the Q window's leak.
+        assert!(rms[11] < 0.02 * rms[0], "{rms:?}");
+        assert!(rms.windows(2).all(|w| w[1] <= w[0]), "{rms:?}");
+        assert_eq!(l.status().state, LearnState::Learning);
+        assert_eq!(l.status().periods, 12);
+    }
+
+    #[test]
+    fn a_fractional_period_is_learned_in_phase() {
+        // 37 Hz: 54.05 samples per period, no Q. Indexed by t − T with interpolation
+        // the learner converges; told a period of round(T/Ts) = 54 samples it slips
+        // 0.05 samples a period and keeps an error of a few per cent.
+        let period = 1.0 / 37.0;
+        assert!((period * RATE).fract() > 0.04);
+        let mut p = params(Some(0.001));
+        p.q_window_s = 0.0;
+        let mut l = learner(p);
+        let exact = delay_plant(&mut l, period, 2, 60, 1.0);
+        let mut l = learner(p);
+        let told = (period * RATE).round() / (period * RATE);
+        let rounded = delay_plant(&mut l, period, 2, 60, told);
+        assert!(exact[59] < 0.005 * exact[0], "{exact:?}");
+        assert!(rounded[59] > 3.0 * exact[59], "{rounded:?} vs {exact:?}");
+    }
+
+    #[test]
+    fn a_reset_clears_the_table_and_the_correction_fades_out() {
+        let mut l = learner(params(Some(0.004)));
+        delay_plant(&mut l, 1.0, 8, 5, 1.0);
+        let before = l.correction();
+        l.observe(0.0, 0.0, None);
+        assert!(before.abs() > 1e-7, "{before}");
+        l.restart(Some(1.0), CTX, Ok(()));
+        assert_eq!(l.status().periods, 0);
+        // The old correction fades with FADE_TIME_CONSTANT_S, the new table starts at 0.
+        let mut last = l.correction();
+        // (One cycle of the fade: e^(−Ts/τ) = 0.975.)
+        assert!(
+            (last - before).abs() < 0.03 * before.abs(),
+            "{last} vs {before}"
+        );
+        for _ in 0..(10.0 * FADE_TIME_CONSTANT_S * RATE) as usize {
+            l.observe(0.0, 0.0, None);
+            let c = l.correction();
+            assert!(c.abs() <= last.abs() + 1e-18);
+            last = c;
+        }
+        assert!(last.abs() < 1e-4 * before.abs(), "{last}");
+    }
+
+    #[test]
+    fn holding_keeps_and_applies_the_table_without_learning() {
+        let mut l = learner(params(Some(0.004)));
+        delay_plant(&mut l, 0.5, 8, 6, 1.0);
+        // Two periods held with a huge error: the correction repeats itself.
+        let n = RATE as usize;
+        let mut first = Vec::with_capacity(n);
+        for k in 0..2 * n / 2 {
+            let c = l.correction();
+            if k < n / 2 {
+                first.push(c);
+            } else {
+                let d = (c - first[k - n / 2]).abs();
+                assert!(d < 1e-12, "sample {k}: moved by {d}");
+            }
+            l.observe(1.0, 1.0, Some(LearnReason::Saturated));
+            assert_eq!(l.status().state, LearnState::Holding);
+            assert_eq!(l.status().reason, Some(LearnReason::Saturated));
+        }
+        assert!(first.iter().any(|c| c.abs() > 1e-7));
+    }
+
+    #[test]
+    fn the_monitor_switches_off_on_a_wrong_lead_and_says_why() {
+        // The lead off by half a period: every harmonic is learned with the wrong sign.
+        let mut p = params(Some(0.004 + 0.25));
+        p.monitor_periods = 3;
+        let mut l = learner(p);
+        let rms = delay_plant(&mut l, 0.5, 8, 30, 1.0);
+        let s = l.status();
+        assert_eq!(s.state, LearnState::Off, "{rms:?}");
+        match s.reason {
+            Some(LearnReason::Diverged { from, to, periods }) => {
+                assert!(to > from && periods >= 3, "{from} {to} {periods}");
+                let text = s.reason.unwrap().to_string();
+                assert!(
+                    text.contains("error grew from") && text.contains("µm over"),
+                    "{text}"
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+        // Off, the correction has faded out: the error is the disturbance alone again.
+        let last = rms[29];
+        assert!((last - rms[0]).abs() < 0.05 * rms[0], "{rms:?}");
+    }
+
+    #[test]
+    fn never_nan_on_non_finite_errors_nor_beyond_the_bound() {
+        let mut l = learner(params(Some(0.004)));
+        l.restart(Some(0.1), CTX, Ok(()));
+        let bound = l.params().bound;
+        for k in 0..5000 {
+            let c = l.correction();
+            assert!(c.is_finite() && c.abs() <= bound + 1e-12, "{k}: {c}");
+            let e = match k % 4 {
+                0 => f64::NAN,
+                1 => f64::INFINITY,
+                2 => 1e300,
+                _ => -1e300,
+            };
+            l.observe(e, e, None);
+        }
+        assert!(l.status().last_rms.is_none_or(|r| r.is_finite()));
+    }
+
+    #[test]
+    fn waits_for_a_periodic_reference_that_fits() {
+        let mut l = learner(params(None));
+        l.restart(None, CTX, Ok(()));
+        assert_eq!(l.status().state, LearnState::Waiting);
+        assert_eq!(l.status().reason, Some(LearnReason::NotPeriodic));
+        l.restart(Some(11.0), CTX, Ok(()));
+        assert!(matches!(
+            l.status().reason,
+            Some(LearnReason::PeriodTooLong { .. })
+        ));
+        l.restart(Some(0.001), CTX, Ok(()));
+        assert!(matches!(
+            l.status().reason,
+            Some(LearnReason::PeriodTooShort { .. })
+        ));
+        l.restart(Some(1.0), CTX, Err(LearnReason::NoFeedforward));
+        assert_eq!(l.status().reason, Some(LearnReason::NoFeedforward));
+        l.command(LearnCommand::Off);
+        l.restart(Some(1.0), CTX, Ok(()));
+        assert_eq!(l.status().state, LearnState::Off);
+        assert_eq!(l.status().reason, Some(LearnReason::Command));
+        l.command(LearnCommand::On);
+        l.restart(Some(1.0), CTX, Ok(()));
+        assert_eq!(l.status().state, LearnState::Learning);
+    }
+
+    #[test]
+    fn the_derived_lead_keeps_the_phase_within_the_band() {
+        // The default loop in 2dof: the lead leaves well under 90° anywhere in the Q
+        // band, and it is positive (the plant's delay and the filter's lag dominate).
+        let cfg = Config::default();
+        let model = LeadModel::from_config(&cfg);
+        let ctx = LoopContext {
+            uses_pi: true,
+            uses_ff: true,
+            kp: cfg.control.kp,
+            ki: cfg.control.ki,
+        };
+        let band = q_band_hz(cfg.learn.q_window_s, cfg.period_s());
+        for period in [1.0, 10.0, 0.2] {
+            let (lead, worst) = model.lead_s(period, band, ctx, ActsOn::Target);
+            assert!(lead > 0.0 && lead < 0.05, "{period}: {lead}");
+            assert!(
+                worst.to_degrees() < 45.0,
+                "{period}: {}",
+                worst.to_degrees()
+            );
+        }
+    }
+}

@@ -1,0 +1,226 @@
+//! The learning feedforward (docs/control.md §8) against the mock rig — the pure core
+//! only: `Controller` and `MockRig` stepped together, no daemon. Errors are x* minus
+//! the rig's *true* position (`MockRig::true_position`), RMS period by period.
+
+use msmd::config::Config;
+use msmd::control::{
+    ActsOn, Command, Controller, LearnCommand, LearnReason, LearnState, Mode, Reference,
+};
+use msmd::model::MockRig;
+
+struct Run {
+    /// Per-period RMS of x* − x_true, m.
+    rms: Vec<f64>,
+    controller: Controller,
+}
+
+/// `periods` periods of `reference` in 2dof on the default rig (seed `seed`, sensor
+/// noise `noise_m`), after two seconds on a step to its offset. `learn`: None = no
+/// learning; `lead_s` overrides the derived lead.
+fn run(
+    learn: Option<ActsOn>,
+    reference: Reference,
+    periods: usize,
+    seed: u64,
+    noise_m: f64,
+    lead_s: Option<f64>,
+) -> Run {
+    let mut cfg = Config::default();
+    cfg.control.mode = Mode::TwoDof;
+    cfg.daq.mock.seed = seed;
+    cfg.daq.mock.noise_m = noise_m;
+    if let Some(a) = learn {
+        cfg.learn.enabled = true;
+        cfg.learn.acts_on = a;
+        cfg.learn.lead_s = lead_s;
+    }
+    cfg.validate().unwrap();
+    let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+    let mut c = Controller::new(&cfg);
+    let offset = reference.span().map(|(lo, hi)| (lo + hi) / 2.0).unwrap();
+    assert!(c.apply(Command::Reference(Reference::Step { value: offset })));
+    for _ in 0..4000 {
+        let o = c.step(rig.read().unwrap());
+        rig.apply(o.current);
+    }
+    assert!(c.apply(Command::Reference(reference)));
+    let per = reference.period().unwrap() * cfg.loop_.rate_hz;
+    let mut rms = Vec::with_capacity(periods);
+    let mut k = 0usize;
+    for p in 0..periods {
+        let (mut sq, mut n) = (0.0, 0);
+        while (k as f64) < (p + 1) as f64 * per {
+            let truth = rig.true_position();
+            let o = c.step(rig.read().unwrap());
+            assert!(o.u_learn.is_finite() && o.current.is_finite(), "{o:?}");
+            sq += (o.reference - truth).powi(2);
+            n += 1;
+            rig.apply(o.current);
+            k += 1;
+        }
+        rms.push((sq / n as f64).sqrt());
+    }
+    Run { rms, controller: c }
+}
+
+fn sine() -> Reference {
+    Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 1.0,
+        cycles: None,
+    }
+}
+
+fn um(v: &[f64]) -> String {
+    v.iter()
+        .map(|x| format!("{:.2}", x * 1e6))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+/// The rig's noise-free error is all repeatable: learning on the target meets the
+/// project's figure, a third of the run without learning after 20 periods, and from
+/// the third period on no period is worse than the one before.
+#[test]
+fn learning_on_the_target_cuts_the_repeatable_error_to_a_third() {
+    let none = run(None, sine(), 20, 1, 0.0, None).rms;
+    let target = run(Some(ActsOn::Target), sine(), 20, 1, 0.0, None);
+    let current = run(Some(ActsOn::Current), sine(), 20, 1, 0.0, None).rms;
+    println!("noise-free, truth RMS per period (um)");
+    println!("none    {}", um(&none));
+    println!("target  {}", um(&target.rms));
+    println!("current {}", um(&current));
+    let s = target.controller.learning();
+    println!("{s:?}");
+    assert_eq!(s.state, LearnState::Learning);
+    assert_eq!(s.periods, 20);
+    assert!(
+        target.rms[19] <= none[19] / 3.0,
+        "after 20 periods {} vs {} without learning",
+        target.rms[19],
+        none[19]
+    );
+    for w in target.rms[2..].windows(2) {
+        assert!(w[1] <= w[0] * 1.01, "grew: {}", um(&target.rms));
+    }
+    // Acting on the current learns too, less well (docs/control.md §8.5).
+    assert!(current[19] < 0.5 * none[19], "{}", um(&current));
+    assert!(target.rms[19] < current[19]);
+}
+
+/// With the default rig's 8 µm sensor noise part of the error is not repeatable (the
+/// PI feeds the filtered noise back); learning removes the repeatable part, for
+/// every seed, and never makes a period much worse than the one before.
+#[test]
+fn with_sensor_noise_learning_removes_the_repeatable_part_for_every_seed() {
+    for seed in [1, 2, 3] {
+        let none = run(None, sine(), 20, seed, 8e-6, None).rms;
+        let target = run(Some(ActsOn::Target), sine(), 20, seed, 8e-6, None).rms;
+        println!("seed {seed}, 8 um noise, truth RMS per period (um)");
+        println!("none    {}", um(&none));
+        println!("target  {}", um(&target));
+        let (l, n) = (mean(&target[15..]), mean(&none[15..]));
+        assert!(l < 0.75 * n, "seed {seed}: last five {l} vs {n}");
+        for w in target[2..].windows(2) {
+            assert!(w[1] < 1.5 * w[0] + 1e-6, "seed {seed}: {}", um(&target));
+        }
+    }
+}
+
+/// Triangles: at 1 Hz the corners leave an error to learn; at 0.1 Hz — the longest
+/// period of the default table, 10 s — the PI alone is already at 0.3 µm and
+/// learning must not make it worse.
+#[test]
+fn triangles_are_learned() {
+    let tri = |frequency| Reference::Triangle {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency,
+        cycles: None,
+    };
+    let none = run(None, tri(1.0), 20, 1, 0.0, None).rms;
+    let target = run(Some(ActsOn::Target), tri(1.0), 20, 1, 0.0, None).rms;
+    println!("triangle 1 Hz, noise-free (um)");
+    println!("none    {}", um(&none));
+    println!("target  {}", um(&target));
+    assert!(target[19] < 0.5 * none[19], "{}", um(&target));
+    let none = run(None, tri(0.1), 6, 1, 0.0, None).rms;
+    let slow = run(Some(ActsOn::Target), tri(0.1), 6, 1, 0.0, None);
+    println!("triangle 0.1 Hz, noise-free (um)");
+    println!("none    {}", um(&none));
+    println!("target  {}", um(&slow.rms));
+    let s = slow.controller.learning();
+    assert_eq!((s.state, s.periods), (LearnState::Learning, 6), "{s:?}");
+    assert!(slow.rms[5] < 1.5 * none[5], "{}", um(&slow.rms));
+}
+
+/// A lead half a period off: the monitor switches learning off, says why, and the
+/// correction is gone.
+#[test]
+fn a_wrong_lead_trips_the_monitor_and_the_correction_fades() {
+    let r = run(Some(ActsOn::Target), sine(), 20, 1, 8e-6, Some(0.5));
+    let s = r.controller.learning();
+    println!("lead 0.5 s: {} — {s:?}", um(&r.rms));
+    assert_eq!(s.state, LearnState::Off);
+    match s.reason {
+        Some(LearnReason::Diverged { from, to, periods }) => {
+            assert!(to > from && periods >= 3);
+            assert!(s.reason.unwrap().to_string().contains("error grew from"));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(r.controller.last().u_learn, 0.0);
+}
+
+#[test]
+fn commands_switch_learning_and_a_new_reference_resets_it() {
+    let mut cfg = Config::default();
+    cfg.control.mode = Mode::TwoDof;
+    cfg.daq.mock.noise_m = 0.0;
+    let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+    let mut c = Controller::new(&cfg);
+    assert_eq!(c.learning().state, LearnState::Off);
+    assert_eq!(c.learning().reason, Some(LearnReason::Disabled));
+    let mut go = |c: &mut Controller, n: usize| {
+        for _ in 0..n {
+            let o = c.step(rig.read().unwrap());
+            rig.apply(o.current);
+        }
+    };
+    assert!(c.apply(Command::Reference(sine())));
+    go(&mut c, 4000);
+    assert_eq!(c.last().u_learn, 0.0);
+    assert!(c.apply(Command::Learn(LearnCommand::On)));
+    assert_eq!(c.learning().state, LearnState::Learning);
+    go(&mut c, 6000);
+    assert_eq!(c.learning().periods, 3);
+    assert!(c.last().u_learn != 0.0);
+    // A step is not periodic: waiting, the correction fades out.
+    assert!(c.apply(Command::Reference(Reference::Step { value: 2e-4 })));
+    go(&mut c, 2000);
+    assert_eq!(c.learning().state, LearnState::Waiting);
+    assert_eq!(c.learning().reason, Some(LearnReason::NotPeriodic));
+    assert!(c.last().u_learn.abs() < 1e-12);
+    // Pi has no feedforward to take a target correction.
+    assert!(c.apply(Command::Reference(sine())));
+    assert!(c.apply(Command::Mode(Mode::Pi)));
+    assert_eq!(c.learning().reason, Some(LearnReason::NoFeedforward));
+    assert!(c.apply(Command::Mode(Mode::TwoDof)));
+    assert_eq!(c.learning().state, LearnState::Learning);
+    assert_eq!(c.learning().periods, 0);
+    go(&mut c, 3000);
+    // The safe state holds the table; a mode off is what the loop applies.
+    assert!(c.apply(Command::Stop));
+    go(&mut c, 10);
+    assert_eq!(c.learning().state, LearnState::Holding);
+    assert_eq!(c.learning().reason, Some(LearnReason::SafeState));
+    assert_eq!(c.last().current, 0.0);
+    assert!(c.apply(Command::Learn(LearnCommand::Off)));
+    assert_eq!(c.learning().state, LearnState::Off);
+    assert_eq!(c.learning().reason, Some(LearnReason::Command));
+}
