@@ -1,6 +1,7 @@
 //! Per-cycle costs: one `Controller::step` (filter + PI + feedforward) with the
-//! seed's N = 3 model and with N = 1000 operators, and one sample pushed onto the
-//! control thread's queue.
+//! seed's N = 3 model and with N = 1000 operators, without and with the learning
+//! feedforward (docs/control.md §8), and one sample pushed onto the control thread's
+//! queue.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use msmd::config::Config;
@@ -22,8 +23,9 @@ fn config_with_operators(n: usize) -> Config {
 
 fn controller_cycle(c: &mut Criterion) {
     let mut g = c.benchmark_group("controller_cycle");
-    for n in [3usize, 1000] {
-        let cfg = config_with_operators(n);
+    for (n, learn) in [(3usize, false), (1000, false), (3, true), (1000, true)] {
+        let mut cfg = config_with_operators(n);
+        cfg.learn.enabled = learn;
         // Measurements of a real closed-loop run, replayed so the feedforward moves
         // through flanks and play-slots as it does on the rig.
         let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
@@ -43,7 +45,8 @@ fn controller_cycle(c: &mut Criterion) {
             })
             .collect();
         let mut k = 0;
-        g.bench_with_input(BenchmarkId::new("2dof", n), &n, |b, _| {
+        let name = if learn { "2dof_learn" } else { "2dof" };
+        g.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| {
             b.iter(|| {
                 k = (k + 1) % xs.len();
                 black_box(ctl.step(black_box(xs[k])))
@@ -51,6 +54,23 @@ fn controller_cycle(c: &mut Criterion) {
         });
     }
     g.finish();
+}
+
+/// What a new periodic reference costs on the control thread with learning on: the
+/// learner's restart, whose lead fit (docs/control.md §8.3) runs inside `apply`.
+fn learn_restart(c: &mut Criterion) {
+    let mut cfg = config_with_operators(3);
+    cfg.learn.enabled = true;
+    let mut ctl = Controller::new(&cfg);
+    let sine = Reference::Sine {
+        offset: 2e-4,
+        amplitude: 1.5e-4,
+        frequency: 1.0,
+        cycles: None,
+    };
+    c.bench_function("learn_restart", |b| {
+        b.iter(|| black_box(ctl.apply(black_box(Command::Reference(sine)))))
+    });
 }
 
 fn queue_push(c: &mut Criterion) {
@@ -80,5 +100,5 @@ fn queue_push(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, controller_cycle, queue_push);
+criterion_group!(benches, controller_cycle, learn_restart, queue_push);
 criterion_main!(benches);

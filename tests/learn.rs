@@ -223,4 +223,15 @@ fn commands_switch_learning_and_a_new_reference_resets_it() {
     assert!(c.apply(Command::Learn(LearnCommand::Off)));
     assert_eq!(c.learning().state, LearnState::Off);
     assert_eq!(c.learning().reason, Some(LearnReason::Command));
+    // A reset does not switch learning on; on, it clears the table.
+    assert!(c.apply(Command::Mode(Mode::TwoDof)));
+    assert!(c.apply(Command::Reference(sine())));
+    assert!(c.apply(Command::Learn(LearnCommand::Reset)));
+    assert_eq!(c.learning().state, LearnState::Off);
+    assert!(c.apply(Command::Learn(LearnCommand::On)));
+    go(&mut c, 4000);
+    assert_eq!(c.learning().periods, 2);
+    assert!(c.apply(Command::Learn(LearnCommand::Reset)));
+    assert_eq!(c.learning().state, LearnState::Learning);
+    assert_eq!(c.learning().periods, 0);
 }

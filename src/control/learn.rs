@@ -55,7 +55,8 @@ pub enum LearnCommand {
     On,
     /// Stop learning; the correction fades out and the table is cleared.
     Off,
-    /// Clear the table and start learning again from the next cycle.
+    /// Clear the table and start learning again from the next cycle (when on; a
+    /// reset does not switch learning on).
     Reset,
 }
 
@@ -497,10 +498,11 @@ impl Learner {
     /// An operator's command; `restart` follows with the present reference.
     pub fn command(&mut self, cmd: LearnCommand) {
         match cmd {
-            LearnCommand::On | LearnCommand::Reset => {
+            LearnCommand::On => {
                 self.on = true;
                 self.reason = None;
             }
+            LearnCommand::Reset => {}
             LearnCommand::Off => {
                 self.on = false;
                 self.reason = Some(LearnReason::Command);
