@@ -1,11 +1,12 @@
 //! Learning feedforward for periodic references (docs/control.md §8): a repetitive
 //! controller that adds to each period what the last period's error says was missing.
 //!
-//! The law (docs/control.md §8.1), with T the reference's period, L the phase lead and
-//! Q a zero-phase centred moving average:
+//! The law (docs/control.md §8.1), with T the reference's period, L the phase lead, Q a
+//! zero-phase centred moving average and ψ the learning signal (the PI's output in
+//! metres, or the filtered error where there is no PI):
 //!
 //! ```text
-//! c(t) = Q[ c(· − T) + γ·e(· − T + L) ](t)
+//! c(t) = Q[ c(· − T) + γ·ψ(· − T + L) ](t)
 //! ```
 //!
 //! It runs in time, not in whole samples: c(t − T) and the window sums are read at the
@@ -365,8 +366,8 @@ impl LearnParams {
 }
 
 /// The repetitive learner of docs/control.md §8. Three rings in sample time: the
-/// correction applied (`c`), the scaled error (`e`, 0 where held) and the window sums
-/// of z_j = c_j + e_(j+L) (`r`). Everything is sized in [`Self::new`].
+/// correction applied (`c`), the scaled learning signal γ·ψ (`e`, 0 where held) and the
+/// window sums of z_j = c_j + e_(j+L) (`r`). Everything is sized in [`Self::new`].
 #[derive(Debug, Clone)]
 pub struct Learner {
     p: LearnParams,
@@ -395,12 +396,16 @@ pub struct Learner {
     half: i64,
     /// Scaled gain: γ (target) or γ/κ (current).
     gain: f64,
+    /// The next window centre j whose sum R_j is to be formed.
     next_center: i64,
+    /// R_(next_center − 1), the running window sum.
     sum: f64,
     /// The learned correction of this cycle (without the fade).
     learned: f64,
+    /// What is left of replaced corrections, fading out.
     fade: f64,
     fade_decay: f64,
+    /// Why the last cycle did not teach.
     held: Option<LearnReason>,
     // Per-period monitor.
     next_boundary: f64,
@@ -687,7 +692,7 @@ impl Learner {
         } else {
             0.0
         };
-        // Window sums whose last element is now known: z_(j+H) needs e at j + H + L.
+        // Window sums whose last element is now known: z_(j+H) needs ψ at j + H + L.
         while self.next_center + self.half + self.lead.max(0) <= k {
             let j = self.next_center;
             self.sum += self.z(j + self.half) - self.z(j - self.half - 1);
@@ -705,8 +710,16 @@ impl Learner {
         self.k += 1;
         if self.k as f64 >= self.next_boundary {
             self.next_boundary += self.m;
+            self.resum();
             self.end_of_period();
         }
+    }
+
+    /// The running window sum formed afresh, once a period, so its rounding cannot
+    /// accumulate over a long run (2·H + 1 additions, 41 at the default).
+    fn resum(&mut self) {
+        let j = self.next_center - 1;
+        self.sum = (j - self.half..=j + self.half).map(|i| self.z(i)).sum();
     }
 
     fn end_of_period(&mut self) {
