@@ -28,6 +28,9 @@ pub const FADE_TIME_CONSTANT_S: f64 = 0.02;
 /// Most consecutive periods the divergence monitor may be asked to watch.
 pub const MONITOR_PERIODS_MAX: u32 = 16;
 
+/// Period RMS values the monitor keeps: the growth and the baseline before it.
+const HISTORY: usize = 2 * MONITOR_PERIODS_MAX as usize;
+
 /// Where the learned correction acts (docs/control.md §8.5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -414,7 +417,9 @@ pub struct Learner {
     periods: u32,
     last_rms: Option<f64>,
     rising: u32,
-    run_start: f64,
+    /// The period RMS values since the reset, newest at `history_n − 1` (a ring).
+    history: [f64; HISTORY],
+    history_n: usize,
     reason: Option<LearnReason>,
 }
 
@@ -456,7 +461,8 @@ impl Learner {
             periods: 0,
             last_rms: None,
             rising: 0,
-            run_start: 0.0,
+            history: [0.0; HISTORY],
+            history_n: 0,
             reason: Some(if p.enabled {
                 LearnReason::NotPositionMode
             } else {
@@ -548,6 +554,7 @@ impl Learner {
         self.periods = 0;
         self.last_rms = None;
         self.rising = 0;
+        self.history_n = 0;
         self.period_sq = 0.0;
         self.period_n = 0;
         self.next_boundary = f64::INFINITY;
@@ -730,37 +737,53 @@ impl Learner {
             return;
         }
         let rms = (sq / n as f64).sqrt();
+        self.history[self.history_n % HISTORY] = rms;
+        self.history_n += 1;
         let previous = self.last_rms.replace(rms);
         let Some(previous) = previous else { return };
         if rms > previous {
-            if self.rising == 0 {
-                self.run_start = previous;
-            }
             self.rising += 1;
         } else {
             self.rising = 0;
         }
-        if self.rising >= self.p.monitor_periods && rms > self.trip_level(self.run_start) {
-            self.on = false;
-            self.active = false;
-            self.reason = Some(LearnReason::Diverged {
-                from: self.run_start,
-                to: rms,
-                periods: self.rising,
-            });
-            // This cycle's correction was applied; from the next one it fades out.
-            self.fade += self.learned;
-            self.learned = 0.0;
+        let p = self.p.monitor_periods as usize;
+        if self.rising as usize >= p && self.history_n > p {
+            // The baseline: up to P periods before the last P.
+            let count = p.min(self.history_n - p);
+            let first = self.history_n - p - count;
+            let value = |i: usize| self.history[(first + i) % HISTORY];
+            let mean = (0..count).map(value).sum::<f64>() / count as f64;
+            let var = (0..count).map(|i| (value(i) - mean).powi(2)).sum::<f64>() / count as f64;
+            if rms > self.trip_level(mean, var.sqrt()) {
+                self.trip(mean, rms);
+            }
         }
     }
 
-    /// The RMS above which growth from `start` is not noise: the relative margin plus
-    /// three standard deviations of a period RMS of filtered white noise, whose
-    /// relative spread is 1/√(2·n_eff) with n_eff = 2·B·T independent samples per
-    /// period (B the filter's noise bandwidth) — docs/control.md §8.4.
-    pub fn trip_level(&self, start: f64) -> f64 {
+    /// Learning off: the correction fades out, the reason is kept.
+    fn trip(&mut self, from: f64, to: f64) {
+        self.on = false;
+        self.active = false;
+        self.reason = Some(LearnReason::Diverged {
+            from,
+            to,
+            periods: self.rising,
+        });
+        // This cycle's correction was applied; from the next one it fades out.
+        self.fade += self.learned;
+        self.learned = 0.0;
+    }
+
+    /// The period RMS above which growth from a baseline of mean `mean` and spread
+    /// `spread` (the periods before the growth) is not noise: the relative margin plus
+    /// three standard deviations of the period RMS — the spread measured over the
+    /// baseline, and at least that of filtered white noise, whose relative spread is
+    /// 1/√(2·n_eff) with n_eff = 2·B·T independent samples per period (B the filter's
+    /// noise bandwidth) — docs/control.md §8.4.
+    pub fn trip_level(&self, mean: f64, spread: f64) -> f64 {
         let n_eff = (2.0 * self.p.noise_bandwidth_hz * self.m * self.ts).max(1.0);
-        start * (1.0 + self.p.monitor_margin + 3.0 / (2.0 * n_eff).sqrt())
+        let noise = spread.max(mean / (2.0 * n_eff).sqrt());
+        mean * (1.0 + self.p.monitor_margin) + 3.0 * noise
     }
 }
 
