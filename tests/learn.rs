@@ -120,7 +120,15 @@ fn learning_on_the_target_cuts_the_repeatable_error_to_a_third() {
 fn with_sensor_noise_learning_removes_the_repeatable_part_for_every_seed() {
     for seed in [1, 2, 3] {
         let none = run(None, sine(), 20, seed, 8e-6, None).rms;
-        let target = run(Some(ActsOn::Target), sine(), 20, seed, 8e-6, None).rms;
+        let learned = run(Some(ActsOn::Target), sine(), 20, seed, 8e-6, None);
+        // The noise alone never trips the divergence monitor.
+        assert_eq!(
+            learned.controller.learning().state,
+            LearnState::Learning,
+            "seed {seed}: {:?}",
+            learned.controller.learning()
+        );
+        let target = learned.rms;
         println!("seed {seed}, 8 um noise, truth RMS per period (um)");
         println!("none    {}", um(&none));
         println!("target  {}", um(&target));
