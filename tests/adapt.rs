@@ -1,4 +1,4 @@
-//! The online weight estimator (docs/control.md §8) on the mock rig: a warming rig, a
+//! The online weight estimator (docs/control.md §9) on the mock rig: a warming rig, a
 //! constant input, hostile numbers.
 
 use msmd::analysis::adapt::{AdaptOptions, Adaptation, Outcome};

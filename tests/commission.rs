@@ -1,4 +1,4 @@
-//! Commissioning on the default mock rig (docs/control.md §8): the rig's true hysteresis
+//! Commissioning on the default mock rig (docs/control.md §9): the rig's true hysteresis
 //! is not the model's, the fits see only its noisy readings, the check uses its truth.
 
 use msmd::analysis::commission::{

@@ -1,4 +1,4 @@
-//! Online adaptation of the KP weights (docs/control.md §8): a windowed least-squares
+//! Online adaptation of the KP weights (docs/control.md §9): a windowed least-squares
 //! estimator that runs beside the control loop, on a thread of lower priority. The
 //! control thread only hands it (applied current, measured position) pairs.
 //!
@@ -39,7 +39,7 @@ fn bad(what: &'static str, why: impl Into<String>) -> AdaptError {
     }
 }
 
-/// The estimator's rules (docs/control.md §8).
+/// The estimator's rules (docs/control.md §9).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdaptOptions {
     /// Samples averaged into one row.

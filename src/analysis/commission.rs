@@ -1,4 +1,4 @@
-//! Commissioning a KP model on a rig (docs/control.md §8): an excitation that reaches the
+//! Commissioning a KP model on a rig (docs/control.md §9): an excitation that reaches the
 //! interior of the Preisach plane, a separate validation excitation, and a choice among
 //! candidate models by their error on the validation run the fits never see.
 //!
@@ -53,7 +53,7 @@ fn bad(what: &'static str, why: impl Into<String>) -> CommissionError {
     }
 }
 
-/// What a commissioning excitation is made of (docs/control.md §8). All currents in
+/// What a commissioning excitation is made of (docs/control.md §9). All currents in
 /// `0 ..= current_max`, every move a ramp at `rate_a_per_s`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExcitationSpec {
@@ -452,7 +452,7 @@ pub struct CommissionReport {
 }
 
 /// Fit every candidate on `train`, score it on `valid` (rows of a run the fits never
-/// see) and choose (docs/control.md §8). `seed` is scored on both for comparison.
+/// see) and choose (docs/control.md §9). `seed` is scored on both for comparison.
 pub fn commission(
     train: &QuasiStatic,
     valid: &QuasiStatic,

@@ -229,7 +229,7 @@ impl QuasiStatic {
 
     /// The NNLS problem for operators `ops` with unknown weights γ ≥ 0 on these rows
     /// (the rows' positions against each operator's output times κ), for fits that add
-    /// their own penalty rows (the commissioning candidates, docs/control.md §8).
+    /// their own penalty rows (the commissioning candidates, docs/control.md §9).
     pub fn normal_equations_for(&self, ops: &[KpOperator]) -> NormalEquations {
         self.normal_equations(ops)
     }

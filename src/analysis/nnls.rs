@@ -56,7 +56,7 @@ impl NormalEquations {
 
     /// Add the penalty `w·(x_i − x_j)²`: one stacked Tikhonov row √w·(e_i − e_j) ≈ 0,
     /// written straight into the Gram matrix. The smoothness penalty on neighbouring
-    /// weights of a Preisach grid (docs/control.md §8).
+    /// weights of a Preisach grid (docs/control.md §9).
     pub fn add_difference(&mut self, i: usize, j: usize, w: f64) {
         debug_assert!(i < self.n && j < self.n && i != j);
         let (a, b) = (i.min(j), i.max(j));
@@ -86,7 +86,7 @@ impl NormalEquations {
     /// Least squares with every unknown in its box `lo[i] ..= hi[i]`, by projected
     /// coordinate descent from `start` (projected into the box first), at most `sweeps`
     /// passes, until no coordinate moves by more than `tol` relative to the largest.
-    /// The boxes bound the weights of the online adaptation (docs/control.md §8).
+    /// The boxes bound the weights of the online adaptation (docs/control.md §9).
     pub fn solve_bounded(
         &self,
         lo: &[f64],

@@ -3,7 +3,7 @@
 
 use super::controller::CommandError;
 use super::reference::{kind_spec, MAX_PARAMS};
-use super::{Command, Mode, Reference};
+use super::{Command, LearnCommand, Mode, Reference};
 use serde_json::{json, Map, Value};
 
 impl Command {
@@ -13,6 +13,7 @@ impl Command {
             Command::Mode(m) => json!({"cmd": "mode", "mode": m.as_str()}),
             Command::Stop => json!({"cmd": "stop"}),
             Command::Gains { kp, ki } => json!({"cmd": "gains", "kp": kp, "ki": ki}),
+            Command::Learn(a) => json!({"cmd": "learn", "action": a.as_str()}),
             Command::Reference(r) => {
                 let mut out = Map::new();
                 out.insert("cmd".into(), r.kind().into());
@@ -38,6 +39,7 @@ impl Command {
             "mode" => vec!["mode"],
             "stop" => vec![],
             "gains" => vec!["kp", "ki"],
+            "learn" => vec!["action"],
             _ => kind_spec(cmd)?.params.iter().map(|p| p.key).collect(),
         };
         Some(parse(cmd, obj, &fields, extra))
@@ -94,6 +96,18 @@ fn parse(
             None => return Err(CommandError::Invalid("`mode` needs `mode`".into())),
         },
         "stop" => Command::Stop,
+        "learn" => match obj.get("action") {
+            Some(Value::String(s)) => {
+                Command::Learn(s.parse::<LearnCommand>().map_err(CommandError::Invalid)?)
+            }
+            Some(other) => {
+                return Err(CommandError::Invalid(format!(
+                    "`action` must be a string (on, off, reset), got {}",
+                    type_name(other)
+                )))
+            }
+            None => return Err(CommandError::Invalid("`learn` needs `action`".into())),
+        },
         "gains" => Command::Gains {
             kp: num("kp")?,
             ki: num("ki")?,
@@ -149,6 +163,9 @@ mod tests {
         round_trip(Command::Mode(Mode::TwoDof));
         round_trip(Command::Stop);
         round_trip(Command::Gains { kp: 1.0, ki: 2.0 });
+        for a in [LearnCommand::On, LearnCommand::Off, LearnCommand::Reset] {
+            round_trip(Command::Learn(a));
+        }
         round_trip(Command::Reference(Reference::Hold));
         round_trip(Command::Reference(Reference::Step { value: 2e-4 }));
         round_trip(Command::Reference(Reference::Ramp {
@@ -197,6 +214,22 @@ mod tests {
             Some(Err(_))
         ));
         assert!(matches!(parse(r#"{"cmd":"mode","mode":2}"#), Some(Err(_))));
+        for bad in [
+            r#"{"cmd":"learn"}"#,
+            r#"{"cmd":"learn","action":"faster"}"#,
+            r#"{"cmd":"learn","action":1}"#,
+            r#"{"cmd":"learn","action":"on","gain":2}"#,
+        ] {
+            assert!(matches!(parse(bad), Some(Err(_))), "{bad}");
+        }
+        match parse(r#"{"cmd":"learn","action":"faster"}"#) {
+            Some(Err(CommandError::Invalid(m))) => assert!(m.contains("on, off, reset"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(
+            parse(r#"{"cmd":"learn","action":"reset","id":3}"#),
+            Some(Ok(Command::Learn(LearnCommand::Reset)))
+        );
         assert!(matches!(
             parse(r#"{"cmd":"step","value":1e-4,"id":7}"#),
             Some(Ok(_))
