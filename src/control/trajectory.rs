@@ -255,7 +255,8 @@ impl Trajectory {
         let ts = 1.0 / b.rate_hz;
         let line = |i: usize| p.lines.get(i).copied().unwrap_or(i + 1);
         for i in 1..pts.len() {
-            if !(pts[i].0 > pts[i - 1].0) {
+            // NaN times fail this too.
+            if pts[i].0.partial_cmp(&pts[i - 1].0) != Some(std::cmp::Ordering::Greater) {
                 return Err(TrajectoryError::TimeNotIncreasing {
                     line: line(i),
                     t: pts[i].0,
@@ -355,7 +356,8 @@ impl Trajectory {
     /// samples, and between the last one and the end point. O(1), no allocation.
     #[inline]
     pub fn value_at(&self, t: f64) -> f64 {
-        if !(t > 0.0) {
+        // Before the start, and NaN, read the first value.
+        if t.is_nan() || t <= 0.0 {
             return self.values[0];
         }
         if t >= self.duration {
