@@ -158,27 +158,10 @@ fn parquet_export_matches_the_log_sample_for_sample() {
         .iter()
         .map(|c| c.as_str().unwrap())
         .collect();
-    assert_eq!(
-        cols,
-        [
-            "segment",
-            "label",
-            "seq",
-            "t",
-            "mode",
-            "reference",
-            "position",
-            "position_filtered",
-            "error",
-            "u_ff",
-            "u_pi",
-            "current",
-            "flags",
-            "wake_latency_us",
-            "cycle_time_us",
-            "log_time_ns"
-        ]
-    );
+    // The segment and its label, then every field of the one field table.
+    let mut want = vec!["segment", "label"];
+    want.extend(msmd::sample::Sample::FIELDS.iter().map(|f| f.name));
+    assert_eq!(cols, want);
     assert_eq!(t["types"]["seq"], "uint64");
     assert_eq!(t["types"]["reference"], "float");
     assert_rows(&t, 0, &expected);
