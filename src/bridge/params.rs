@@ -61,12 +61,42 @@ pub fn values(status: &Value, names: &[String]) -> Vec<(String, Value)> {
         .collect()
 }
 
+/// Why a `setParameters` was refused (nothing was sent); each names the parameter.
+#[derive(Debug, thiserror::Error)]
+pub enum SetParametersError {
+    #[error("setParameters with no parameters")]
+    Empty,
+    /// A gain that is not a finite number.
+    #[error("parameter {name} must be a finite number (float64), got {got}")]
+    NotFinite { name: String, got: Value },
+    #[error("parameter {MODE} must be a string (off, current, pi, ff, 2dof), got {0}")]
+    ModeNotAString(Value),
+    #[error("parameter {MODE}: unknown mode {0:?} (off, current, pi, ff, 2dof)")]
+    UnknownMode(String),
+    #[error("parameter {0} is read-only (writable: {writable})", writable = WRITABLE.join(", "))]
+    ReadOnly(String),
+    #[error("unknown parameter {0:?} (known: {known})", known = ALL.join(", "))]
+    Unknown(String),
+    /// The mode and a gain in one set: two daemon commands that could not apply as one.
+    #[error(
+        "set {MODE} apart from {KP}/{KI}: they are two daemon commands and would not apply \
+         together"
+    )]
+    ModeWithGains,
+    /// One gain was set and the daemon's status does not give the other.
+    #[error("the daemon's status has no {0}; set both gains")]
+    NoCurrentGain(&'static str),
+}
+
 /// The one socket command a `setParameters` asks for, checked whole before anything is
 /// sent: unknown and read-only names, wrong types, and the gains and the mode together
 /// (two daemon commands that could not apply as one) are refused naming the parameter.
-pub fn command_for(params: &[(String, Value)], status: &Value) -> Result<Value, String> {
+pub fn command_for(
+    params: &[(String, Value)],
+    status: &Value,
+) -> Result<Value, SetParametersError> {
     if params.is_empty() {
-        return Err("setParameters with no parameters".into());
+        return Err(SetParametersError::Empty);
     }
     let mut kp = None;
     let mut ki = None;
@@ -75,7 +105,10 @@ pub fn command_for(params: &[(String, Value)], status: &Value) -> Result<Value, 
         match name.as_str() {
             KP | KI => {
                 let x = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
-                    format!("parameter {name} must be a finite number (float64), got {v}")
+                    SetParametersError::NotFinite {
+                        name: name.clone(),
+                        got: v.clone(),
+                    }
                 })?;
                 if name == KP {
                     kp = Some(x);
@@ -84,41 +117,26 @@ pub fn command_for(params: &[(String, Value)], status: &Value) -> Result<Value, 
                 }
             }
             MODE => {
-                let s = v.as_str().ok_or_else(|| {
-                    format!(
-                        "parameter {MODE} must be a string (off, current, pi, ff, 2dof), got {v}"
-                    )
-                })?;
-                let m: Mode = s.parse().map_err(|_| {
-                    format!("parameter {MODE}: unknown mode {s:?} (off, current, pi, ff, 2dof)")
-                })?;
+                let s = v
+                    .as_str()
+                    .ok_or_else(|| SetParametersError::ModeNotAString(v.clone()))?;
+                let m: Mode = s
+                    .parse()
+                    .map_err(|_| SetParametersError::UnknownMode(s.to_string()))?;
                 mode = Some(m);
             }
-            n if ALL.contains(&n) => {
-                return Err(format!(
-                    "parameter {n} is read-only (writable: {})",
-                    WRITABLE.join(", ")
-                ))
-            }
-            n => {
-                return Err(format!(
-                    "unknown parameter {n:?} (known: {})",
-                    ALL.join(", ")
-                ))
-            }
+            n if ALL.contains(&n) => return Err(SetParametersError::ReadOnly(n.to_string())),
+            n => return Err(SetParametersError::Unknown(n.to_string())),
         }
     }
     match (mode, kp.is_some() || ki.is_some()) {
-        (Some(_), true) => Err(format!(
-            "set {MODE} apart from {KP}/{KI}: they are two daemon commands and would not \
-             apply together"
-        )),
+        (Some(_), true) => Err(SetParametersError::ModeWithGains),
         (Some(m), false) => Ok(json!({"cmd": "mode", "mode": m.as_str()})),
         (None, _) => {
-            let current = |n: &str| {
+            let current = |n: &'static str| {
                 value(status, n)
                     .and_then(|v| v.as_f64())
-                    .ok_or_else(|| format!("the daemon's status has no {n}; set both gains"))
+                    .ok_or(SetParametersError::NoCurrentGain(n))
             };
             let kp = match kp {
                 Some(x) => x,
@@ -165,19 +183,44 @@ mod tests {
             command_for(&p(MODE, json!("pi")), &s).unwrap(),
             json!({"cmd": "mode", "mode": "pi"})
         );
-        let e = command_for(&p(CURRENT_MAX, json!(6.0)), &s).unwrap_err();
-        assert!(e.contains(CURRENT_MAX) && e.contains("read-only"), "{e}");
-        let e = command_for(&p("/gains/kd", json!(1)), &s).unwrap_err();
-        assert!(e.contains("/gains/kd"), "{e}");
-        let e = command_for(&p(KI, json!("fast")), &s).unwrap_err();
-        assert!(e.contains(KI), "{e}");
-        let e = command_for(&p(MODE, json!("turbo")), &s).unwrap_err();
-        assert!(e.contains("turbo"), "{e}");
+        let refusal = |params: &[(String, Value)], status: &Value| {
+            command_for(params, status).unwrap_err().to_string()
+        };
+        assert_eq!(
+            refusal(&p(CURRENT_MAX, json!(6.0)), &s),
+            "parameter /limits/current_max is read-only (writable: /gains/kp, /gains/ki, /mode)"
+        );
+        assert_eq!(
+            refusal(&p("/gains/kd", json!(1)), &s),
+            "unknown parameter \"/gains/kd\" (known: /gains/kp, /gains/ki, /mode, \
+             /limits/current_max, /limits/position_min, /limits/position_max, /loop/rate_hz, \
+             /reference)"
+        );
+        assert_eq!(
+            refusal(&p(KI, json!("fast")), &s),
+            "parameter /gains/ki must be a finite number (float64), got \"fast\""
+        );
+        assert_eq!(
+            refusal(&p(MODE, json!("turbo")), &s),
+            "parameter /mode: unknown mode \"turbo\" (off, current, pi, ff, 2dof)"
+        );
+        assert_eq!(
+            refusal(&p(MODE, json!(1)), &s),
+            "parameter /mode must be a string (off, current, pi, ff, 2dof), got 1"
+        );
+        assert_eq!(
+            refusal(&p(KP, json!(1.0)), &json!({})),
+            "the daemon's status has no /gains/ki; set both gains"
+        );
         let both = vec![
             (KP.to_string(), json!(1.0)),
             (MODE.to_string(), json!("pi")),
         ];
-        assert!(command_for(&both, &s).unwrap_err().contains("apart"));
-        assert!(command_for(&[], &s).is_err());
+        assert_eq!(
+            refusal(&both, &s),
+            "set /mode apart from /gains/kp//gains/ki: they are two daemon commands and would \
+             not apply together"
+        );
+        assert_eq!(refusal(&[], &s), "setParameters with no parameters");
     }
 }

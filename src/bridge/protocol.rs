@@ -219,105 +219,187 @@ pub struct ServiceCall {
     pub payload: Vec<u8>,
 }
 
-fn field<'a>(obj: &'a Map<String, Value>, op: &str, key: &str) -> Result<&'a Value, String> {
-    obj.get(key).ok_or_else(|| format!("`{op}` needs `{key}`"))
+/// Why a client's text message was refused; the message names the op and the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientTextError {
+    #[error("not valid JSON: {0}")]
+    NotJson(serde_json::Error),
+    #[error("a message is a JSON object with `op`")]
+    NotAnObject,
+    #[error("`op` must be a string, got {0}")]
+    OpNotAString(Value),
+    #[error("a message needs `op`")]
+    NoOp,
+    #[error("unknown op `{0}`")]
+    UnknownOp(String),
+    /// A required field of the op is absent.
+    #[error("`{op}` needs `{key}`")]
+    Missing { op: String, key: &'static str },
+    #[error("`{op}`: `{key}` must be an array")]
+    NotAnArray { op: String, key: &'static str },
+    #[error("`{op}`: `parameterNames` must be an array of strings")]
+    NamesNotAnArray { op: String },
+    #[error("`{op}`: parameterNames[{index}] must be a string, got {got}")]
+    NameNotAString {
+        op: String,
+        index: usize,
+        got: Value,
+    },
+    #[error("`{op}`: `id` must be a string, got {got}")]
+    IdNotAString { op: String, got: Value },
+    /// `subscriptions[index]` lacks `key` (`id` or `channelId`).
+    #[error("`subscribe`: subscriptions[{index}] needs `{key}`")]
+    SubscriptionField { index: usize, key: &'static str },
+    #[error("`setParameters`: parameters[{index}] needs a string `name`")]
+    ParameterName { index: usize },
+    /// An id that is not a u32; `what` is its path in the message.
+    #[error("{what} must be an integer in 0..=4294967295, got {got}")]
+    NotAU32 { what: String, got: Value },
 }
 
-fn u32_at(v: &Value, what: &str) -> Result<u32, String> {
+/// Why a client's binary message was refused; the message names the byte offset.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientBinaryError {
+    #[error("empty binary message (byte 0: no opcode)")]
+    Empty,
+    #[error(
+        "client message data (opcode 0x01 at byte 0) refused: the bridge does not offer \
+         clientPublish; call the /msm/command service"
+    )]
+    ClientPublish,
+    #[error("unknown binary opcode 0x{0:02x} at byte 0")]
+    UnknownOpcode(u8),
+    /// The request ends (at byte `len`) before its `what` at bytes `start..end`.
+    #[error("service call request ends at byte {len} before its {what} (bytes {start}..{end})")]
+    Truncated {
+        len: usize,
+        what: &'static str,
+        start: usize,
+        end: usize,
+    },
+    #[error(
+        "service call request: encoding length {encoding_len} at byte 9 runs past the end \
+         (byte {len})"
+    )]
+    EncodingPastEnd { encoding_len: usize, len: usize },
+    #[error("service call request: encoding at byte 13 is not UTF-8: {0}")]
+    EncodingNotUtf8(std::str::Utf8Error),
+}
+
+type TextResult<T> = Result<T, ClientTextError>;
+
+fn field<'a>(obj: &'a Map<String, Value>, op: &str, key: &'static str) -> TextResult<&'a Value> {
+    obj.get(key).ok_or_else(|| ClientTextError::Missing {
+        op: op.to_string(),
+        key,
+    })
+}
+
+fn array<'a>(
+    obj: &'a Map<String, Value>,
+    op: &str,
+    key: &'static str,
+) -> TextResult<&'a Vec<Value>> {
+    field(obj, op, key)?
+        .as_array()
+        .ok_or_else(|| ClientTextError::NotAnArray {
+            op: op.to_string(),
+            key,
+        })
+}
+
+fn u32_at(v: &Value, what: impl FnOnce() -> String) -> TextResult<u32> {
     v.as_u64()
         .and_then(|n| u32::try_from(n).ok())
-        .ok_or_else(|| format!("{what} must be an integer in 0..=4294967295, got {v}"))
+        .ok_or_else(|| ClientTextError::NotAU32 {
+            what: what(),
+            got: v.clone(),
+        })
 }
 
-fn names(obj: &Map<String, Value>, op: &str) -> Result<Vec<String>, String> {
+fn names(obj: &Map<String, Value>, op: &str) -> TextResult<Vec<String>> {
     let Some(v) = obj.get("parameterNames") else {
         return Ok(vec![]);
     };
     let arr = v
         .as_array()
-        .ok_or_else(|| format!("`{op}`: `parameterNames` must be an array of strings"))?;
+        .ok_or_else(|| ClientTextError::NamesNotAnArray { op: op.to_string() })?;
     arr.iter()
         .enumerate()
-        .map(|(i, n)| {
+        .map(|(index, n)| {
             n.as_str()
                 .map(str::to_string)
-                .ok_or_else(|| format!("`{op}`: parameterNames[{i}] must be a string, got {n}"))
+                .ok_or_else(|| ClientTextError::NameNotAString {
+                    op: op.to_string(),
+                    index,
+                    got: n.clone(),
+                })
         })
         .collect()
 }
 
-fn request_id(obj: &Map<String, Value>, op: &str) -> Result<Option<String>, String> {
+fn request_id(obj: &Map<String, Value>, op: &str) -> TextResult<Option<String>> {
     match obj.get("id") {
         None | Some(Value::Null) => Ok(None),
         Some(Value::String(s)) => Ok(Some(s.clone())),
-        Some(other) => Err(format!("`{op}`: `id` must be a string, got {other}")),
+        Some(other) => Err(ClientTextError::IdNotAString {
+            op: op.to_string(),
+            got: other.clone(),
+        }),
     }
 }
 
 /// Parse a client's text message.
-pub fn parse_client_text(text: &str) -> Result<ClientOp, String> {
-    let v: Value = serde_json::from_str(text).map_err(|e| format!("not valid JSON: {e}"))?;
-    let obj = v
-        .as_object()
-        .ok_or_else(|| "a message is a JSON object with `op`".to_string())?;
+pub fn parse_client_text(text: &str) -> Result<ClientOp, ClientTextError> {
+    let v: Value = serde_json::from_str(text).map_err(ClientTextError::NotJson)?;
+    let obj = v.as_object().ok_or(ClientTextError::NotAnObject)?;
     let op = match obj.get("op") {
         Some(Value::String(s)) => s.as_str(),
-        Some(other) => return Err(format!("`op` must be a string, got {other}")),
-        None => return Err("a message needs `op`".into()),
+        Some(other) => return Err(ClientTextError::OpNotAString(other.clone())),
+        None => return Err(ClientTextError::NoOp),
     };
     match op {
-        "subscribe" => {
-            let subs = field(obj, op, "subscriptions")?
-                .as_array()
-                .ok_or("`subscribe`: `subscriptions` must be an array")?;
-            subs.iter()
-                .enumerate()
-                .map(|(i, s)| {
-                    let id = s
-                        .get("id")
-                        .ok_or_else(|| format!("`subscribe`: subscriptions[{i}] needs `id`"))?;
-                    let ch = s.get("channelId").ok_or_else(|| {
-                        format!("`subscribe`: subscriptions[{i}] needs `channelId`")
-                    })?;
-                    Ok((
-                        u32_at(id, &format!("subscriptions[{i}].id"))?,
-                        u32_at(ch, &format!("subscriptions[{i}].channelId"))?,
-                    ))
-                })
-                .collect::<Result<_, String>>()
-                .map(ClientOp::Subscribe)
-        }
-        "unsubscribe" => {
-            let ids = field(obj, op, "subscriptionIds")?
-                .as_array()
-                .ok_or("`unsubscribe`: `subscriptionIds` must be an array")?;
-            ids.iter()
-                .enumerate()
-                .map(|(i, v)| u32_at(v, &format!("subscriptionIds[{i}]")))
-                .collect::<Result<_, String>>()
-                .map(ClientOp::Unsubscribe)
-        }
+        "subscribe" => array(obj, op, "subscriptions")?
+            .iter()
+            .enumerate()
+            .map(|(index, s)| {
+                let get = |key| {
+                    s.get(key)
+                        .ok_or(ClientTextError::SubscriptionField { index, key })
+                };
+                let (id, ch) = (get("id")?, get("channelId")?);
+                Ok((
+                    u32_at(id, || format!("subscriptions[{index}].id"))?,
+                    u32_at(ch, || format!("subscriptions[{index}].channelId"))?,
+                ))
+            })
+            .collect::<TextResult<_>>()
+            .map(ClientOp::Subscribe),
+        "unsubscribe" => array(obj, op, "subscriptionIds")?
+            .iter()
+            .enumerate()
+            .map(|(i, v)| u32_at(v, || format!("subscriptionIds[{i}]")))
+            .collect::<TextResult<_>>()
+            .map(ClientOp::Unsubscribe),
         "getParameters" => Ok(ClientOp::GetParameters {
             names: names(obj, op)?,
             id: request_id(obj, op)?,
         }),
         "setParameters" => {
-            let list = field(obj, op, "parameters")?
-                .as_array()
-                .ok_or("`setParameters`: `parameters` must be an array")?;
-            let params = list
+            let params = array(obj, op, "parameters")?
                 .iter()
                 .enumerate()
-                .map(|(i, p)| {
-                    let name = p.get("name").and_then(Value::as_str).ok_or_else(|| {
-                        format!("`setParameters`: parameters[{i}] needs a string `name`")
-                    })?;
+                .map(|(index, p)| {
+                    let name = p
+                        .get("name")
+                        .and_then(Value::as_str)
+                        .ok_or(ClientTextError::ParameterName { index })?;
                     Ok((
                         name.to_string(),
                         p.get("value").cloned().unwrap_or(Value::Null),
                     ))
                 })
-                .collect::<Result<_, String>>()?;
+                .collect::<TextResult<_>>()?;
             Ok(ClientOp::SetParameters {
                 params,
                 id: request_id(obj, op)?,
@@ -330,47 +412,42 @@ pub fn parse_client_text(text: &str) -> Result<ClientOp, String> {
         | "subscribeConnectionGraph"
         | "unsubscribeConnectionGraph"
         | "fetchAsset" => Ok(ClientOp::Unsupported(op.to_string())),
-        other => Err(format!("unknown op `{other}`")),
+        other => Err(ClientTextError::UnknownOp(other.to_string())),
     }
 }
 
 /// Parse a client's binary message: only service calls are accepted.
-pub fn parse_client_binary(b: &[u8]) -> Result<ServiceCall, String> {
+pub fn parse_client_binary(b: &[u8]) -> Result<ServiceCall, ClientBinaryError> {
     let Some(&opcode) = b.first() else {
-        return Err("empty binary message (byte 0: no opcode)".into());
+        return Err(ClientBinaryError::Empty);
     };
     if opcode == OP_CLIENT_MESSAGE_DATA {
-        return Err(
-            "client message data (opcode 0x01 at byte 0) refused: the bridge does not offer \
-             clientPublish; call the /msm/command service"
-                .into(),
-        );
+        return Err(ClientBinaryError::ClientPublish);
     }
     if opcode != OP_SERVICE_CALL_REQUEST {
-        return Err(format!("unknown binary opcode 0x{opcode:02x} at byte 0"));
+        return Err(ClientBinaryError::UnknownOpcode(opcode));
     }
-    let u32_at = |i: usize, what: &str| -> Result<u32, String> {
-        b.get(i..i + 4)
+    let u32_at = |start: usize, what: &'static str| {
+        b.get(start..start + 4)
             .map(|s| u32::from_le_bytes(s.try_into().expect("4 bytes")))
-            .ok_or_else(|| {
-                format!(
-                    "service call request ends at byte {} before its {what} (bytes {i}..{})",
-                    b.len(),
-                    i + 4
-                )
+            .ok_or(ClientBinaryError::Truncated {
+                len: b.len(),
+                what,
+                start,
+                end: start + 4,
             })
     };
     let service_id = u32_at(1, "service id")?;
     let call_id = u32_at(5, "call id")?;
     let len = u32_at(9, "encoding length")? as usize;
-    let enc = b.get(13..13 + len).ok_or_else(|| {
-        format!(
-            "service call request: encoding length {len} at byte 9 runs past the end (byte {})",
-            b.len()
-        )
-    })?;
+    let enc = b
+        .get(13..13 + len)
+        .ok_or(ClientBinaryError::EncodingPastEnd {
+            encoding_len: len,
+            len: b.len(),
+        })?;
     let encoding = std::str::from_utf8(enc)
-        .map_err(|e| format!("service call request: encoding at byte 13 is not UTF-8: {e}"))?
+        .map_err(ClientBinaryError::EncodingNotUtf8)?
         .to_string();
     Ok(ServiceCall {
         service_id,
@@ -412,35 +489,89 @@ mod tests {
 
     #[test]
     fn client_messages_parse_and_bad_ones_name_the_field() {
+        let text = |t: &str| parse_client_text(t).unwrap();
+        let refusal = |t: &str| parse_client_text(t).unwrap_err().to_string();
         assert_eq!(
-            parse_client_text(r#"{"op":"subscribe","subscriptions":[{"id":3,"channelId":1}]}"#),
-            Ok(ClientOp::Subscribe(vec![(3, 1)]))
+            text(r#"{"op":"subscribe","subscriptions":[{"id":3,"channelId":1}]}"#),
+            ClientOp::Subscribe(vec![(3, 1)])
         );
-        let e =
-            parse_client_text(r#"{"op":"subscribe","subscriptions":[{"id":-1,"channelId":1}]}"#)
-                .unwrap_err();
+        let e = refusal(r#"{"op":"subscribe","subscriptions":[{"id":-1,"channelId":1}]}"#);
         assert!(e.contains("subscriptions[0].id"), "{e}");
-        let e = parse_client_text(r#"{"op":"subscribe","subscriptions":[{"id":1}]}"#).unwrap_err();
+        let e = refusal(r#"{"op":"subscribe","subscriptions":[{"id":1}]}"#);
         assert!(e.contains("channelId"), "{e}");
         assert_eq!(
-            parse_client_text(
+            text(
                 r#"{"op":"setParameters","parameters":[{"name":"/gains/kp","value":2}],"id":"a"}"#
             ),
-            Ok(ClientOp::SetParameters {
+            ClientOp::SetParameters {
                 params: vec![("/gains/kp".into(), json!(2))],
                 id: Some("a".into())
-            })
+            }
         );
-        let e = parse_client_text(r#"{"op":"getParameters","parameterNames":[1]}"#).unwrap_err();
+        let e = refusal(r#"{"op":"getParameters","parameterNames":[1]}"#);
         assert!(e.contains("parameterNames[0]"), "{e}");
-        assert!(parse_client_text(r#"{"op":"nope"}"#)
-            .unwrap_err()
-            .contains("`nope`"));
+        assert!(refusal(r#"{"op":"nope"}"#).contains("`nope`"));
         assert!(parse_client_text("[1]").is_err());
         assert_eq!(
-            parse_client_text(r#"{"op":"advertise","channels":[]}"#),
-            Ok(ClientOp::Unsupported("advertise".into()))
+            text(r#"{"op":"advertise","channels":[]}"#),
+            ClientOp::Unsupported("advertise".into())
         );
+    }
+
+    /// The refusals word for word, as clients see them in a status message.
+    #[test]
+    fn client_text_refusals_read_as_before() {
+        let refusal = |t: &str| parse_client_text(t).unwrap_err().to_string();
+        for (text, message) in [
+            ("[1]", "a message is a JSON object with `op`"),
+            (r#"{"op":3}"#, "`op` must be a string, got 3"),
+            ("{}", "a message needs `op`"),
+            (r#"{"op":"nope"}"#, "unknown op `nope`"),
+            (r#"{"op":"subscribe"}"#, "`subscribe` needs `subscriptions`"),
+            (
+                r#"{"op":"subscribe","subscriptions":{}}"#,
+                "`subscribe`: `subscriptions` must be an array",
+            ),
+            (
+                r#"{"op":"subscribe","subscriptions":[{"channelId":1}]}"#,
+                "`subscribe`: subscriptions[0] needs `id`",
+            ),
+            (
+                r#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":4294967296}]}"#,
+                "subscriptions[0].channelId must be an integer in 0..=4294967295, got 4294967296",
+            ),
+            (
+                r#"{"op":"unsubscribe","subscriptionIds":7}"#,
+                "`unsubscribe`: `subscriptionIds` must be an array",
+            ),
+            (
+                r#"{"op":"unsubscribe","subscriptionIds":[1,"x"]}"#,
+                r#"subscriptionIds[1] must be an integer in 0..=4294967295, got "x""#,
+            ),
+            (
+                r#"{"op":"getParameters","parameterNames":"kp"}"#,
+                "`getParameters`: `parameterNames` must be an array of strings",
+            ),
+            (
+                r#"{"op":"subscribeParameterUpdates","parameterNames":[null]}"#,
+                "`subscribeParameterUpdates`: parameterNames[0] must be a string, got null",
+            ),
+            (
+                r#"{"op":"getParameters","id":1}"#,
+                "`getParameters`: `id` must be a string, got 1",
+            ),
+            (
+                r#"{"op":"setParameters"}"#,
+                "`setParameters` needs `parameters`",
+            ),
+            (
+                r#"{"op":"setParameters","parameters":[{"value":1}]}"#,
+                "`setParameters`: parameters[0] needs a string `name`",
+            ),
+        ] {
+            assert_eq!(refusal(text), message, "{text}");
+        }
+        assert!(refusal("{").starts_with("not valid JSON: EOF"));
     }
 
     #[test]
@@ -455,14 +586,30 @@ mod tests {
         assert_eq!(call.call_id, 42);
         assert_eq!(call.encoding, "json");
         assert_eq!(call.payload, b"{}");
-        let e = parse_client_binary(&b[..7]).unwrap_err();
-        assert!(e.contains("byte 7") && e.contains("call id"), "{e}");
-        let e = parse_client_binary(&b[..15]).unwrap_err();
-        assert!(e.contains("encoding length 4"), "{e}");
-        assert!(parse_client_binary(&[1, 0, 0, 0, 0])
-            .unwrap_err()
-            .contains("clientPublish"));
-        assert!(parse_client_binary(&[]).unwrap_err().contains("byte 0"));
+        let refusal = |b: &[u8]| parse_client_binary(b).unwrap_err().to_string();
+        assert_eq!(
+            refusal(&b[..7]),
+            "service call request ends at byte 7 before its call id (bytes 5..9)"
+        );
+        assert_eq!(
+            refusal(&b[..15]),
+            "service call request: encoding length 4 at byte 9 runs past the end (byte 15)"
+        );
+        assert_eq!(
+            refusal(&[1, 0, 0, 0, 0]),
+            "client message data (opcode 0x01 at byte 0) refused: the bridge does not offer \
+             clientPublish; call the /msm/command service"
+        );
+        assert_eq!(refusal(&[]), "empty binary message (byte 0: no opcode)");
+        assert_eq!(refusal(&[0x0a]), "unknown binary opcode 0x0a at byte 0");
+        let mut bad = b[..13].to_vec();
+        bad[9] = 1;
+        bad.push(0xff);
+        assert_eq!(
+            refusal(&bad),
+            "service call request: encoding at byte 13 is not UTF-8: invalid utf-8 sequence of \
+             1 bytes from index 0"
+        );
         let resp = service_call_response(1, 42, "json", b"{}");
         assert_eq!(resp[0], OP_SERVICE_CALL_RESPONSE);
         assert_eq!(&resp[13..17], b"json");
