@@ -11,7 +11,9 @@ pub mod protocol;
 mod server;
 mod upstream;
 
+pub use upstream::UpstreamError;
+
 pub use server::{
-    run, BridgeConfig, DEFAULT_BATCH_MS, DEFAULT_CLIENT_QUEUE, DEFAULT_LISTEN, DEFAULT_MAX_CLIENTS,
-    STATUS_PERIOD, STUCK_TIMEOUT,
+    run, BridgeConfig, BridgeError, DEFAULT_BATCH_MS, DEFAULT_CLIENT_QUEUE, DEFAULT_LISTEN,
+    DEFAULT_MAX_CLIENTS, STATUS_PERIOD, STUCK_TIMEOUT,
 };

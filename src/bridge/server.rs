@@ -5,11 +5,10 @@
 use super::events::EventDeriver;
 use super::params;
 use super::protocol::{self as fx, ClientOp, StatusLevel};
-use super::upstream::{self, Requests, Upstream};
+use super::upstream::{self, Requests, Upstream, UpstreamError};
 use crate::log::schema::{self, Level, SAMPLE_LEN};
 use crate::rt::clock::wall_ns;
 use crate::sample::Sample;
-use anyhow::{bail, Context as _};
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use std::net::SocketAddr;
@@ -22,7 +21,7 @@ use tokio::sync::mpsc;
 use tokio_tungstenite::tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tokio_tungstenite::tungstenite::http::HeaderValue;
 use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
-use tokio_tungstenite::tungstenite::{Bytes, Message};
+use tokio_tungstenite::tungstenite::{self, Bytes, Message};
 
 /// Default `--listen`.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:8765";
@@ -67,6 +66,68 @@ pub struct BridgeConfig {
     pub max_clients: usize,
     /// A client whose socket takes no data for this long is disconnected.
     pub stuck_timeout: Duration,
+}
+
+/// Why the bridge could not start; msmctl prints it with its source (`a: b`).
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    /// The first `status` request failed (the daemon is not there, or did not answer);
+    /// shown as its message alone, which names the cause already.
+    #[error("{0}")]
+    Status(UpstreamError),
+    /// The daemon answered `status` with an error (the error object).
+    #[error("msmd refused `status`: {0}")]
+    StatusRefused(Value),
+    /// The daemon's status (shown whole) gives no usable loop rate.
+    #[error("msmd's status has no loop.rate_hz: {0}")]
+    NoLoopRate(Value),
+    #[error("--rate {rate} Hz must be in (0, {loop_rate_hz}] Hz (the daemon's loop rate)")]
+    Rate { rate: f64, loop_rate_hz: f64 },
+    #[error("--max-clients must be at least 1")]
+    MaxClients,
+    #[error("--client-queue must be at least 1 sample")]
+    ClientQueue,
+    #[error("--stuck-timeout {seconds} s must be in 1..=3600 s")]
+    StuckTimeout { seconds: f64 },
+    #[error("--batch-ms {0} must be in 1..=1000 ms")]
+    BatchMs(u64),
+    #[error("cannot listen on {addr}")]
+    Listen {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    /// The bound listener has no local address.
+    #[error(transparent)]
+    LocalAddr(std::io::Error),
+    /// SIGTERM cannot be waited for.
+    #[error(transparent)]
+    Signal(std::io::Error),
+}
+
+/// Why a client's connection ended (logged, never sent).
+#[derive(Debug, thiserror::Error)]
+enum ConnectionError {
+    #[error("WebSocket handshake")]
+    Handshake(#[source] tungstenite::Error),
+    #[error(transparent)]
+    WebSocket(#[from] tungstenite::Error),
+    /// The client's socket took nothing for `--stuck-timeout`.
+    #[error("took no data for {0:?}; disconnected")]
+    Stuck(Duration),
+}
+
+/// Why a forwarded socket command did not apply; sent to the client that asked.
+#[derive(Debug, thiserror::Error)]
+enum ForwardError {
+    #[error(transparent)]
+    Upstream(#[from] UpstreamError),
+    /// The daemon refused `req` with this error message and code.
+    #[error("msmd refused {req}: {message} ({code})")]
+    Refused {
+        req: Value,
+        message: String,
+        code: String,
+    },
 }
 
 /// Samples gathered for one write: their log times and packed payloads.
@@ -273,45 +334,44 @@ impl Hub {
 }
 
 /// Run the bridge until SIGINT or SIGTERM. `ready` gets the bound address.
-pub async fn run(cfg: BridgeConfig, ready: impl FnOnce(SocketAddr)) -> anyhow::Result<()> {
+pub async fn run(cfg: BridgeConfig, ready: impl FnOnce(SocketAddr)) -> Result<(), BridgeError> {
     let requests = Requests::new(cfg.socket.clone());
     let status = requests
         .request(&json!({"cmd": "status"}))
         .await
-        .map_err(anyhow::Error::msg)?;
+        .map_err(BridgeError::Status)?;
     if status.get("ok") != Some(&Value::Bool(true)) {
-        bail!("msmd refused `status`: {}", status["error"]);
+        return Err(BridgeError::StatusRefused(status["error"].clone()));
     }
-    let loop_rate_hz = status["loop"]["rate_hz"]
-        .as_f64()
-        .filter(|r| *r > 0.0)
-        .with_context(|| format!("msmd's status has no loop.rate_hz: {status}"))?;
+    let Some(loop_rate_hz) = status["loop"]["rate_hz"].as_f64().filter(|r| *r > 0.0) else {
+        return Err(BridgeError::NoLoopRate(status));
+    };
     let stream_rate_hz = match cfg.rate_hz {
         None => loop_rate_hz,
         Some(r) if r.is_finite() && r > 0.0 && r <= loop_rate_hz => r,
-        Some(r) => {
-            bail!("--rate {r} Hz must be in (0, {loop_rate_hz}] Hz (the daemon's loop rate)")
-        }
+        Some(rate) => return Err(BridgeError::Rate { rate, loop_rate_hz }),
     };
     if cfg.max_clients == 0 {
-        bail!("--max-clients must be at least 1");
+        return Err(BridgeError::MaxClients);
     }
     if cfg.client_queue == 0 {
-        bail!("--client-queue must be at least 1 sample");
+        return Err(BridgeError::ClientQueue);
     }
     if cfg.stuck_timeout < Duration::from_secs(1) || cfg.stuck_timeout > Duration::from_secs(3600) {
-        bail!(
-            "--stuck-timeout {} s must be in 1..=3600 s",
-            cfg.stuck_timeout.as_secs_f64()
-        );
+        return Err(BridgeError::StuckTimeout {
+            seconds: cfg.stuck_timeout.as_secs_f64(),
+        });
     }
     if cfg.batch_ms == 0 || cfg.batch_ms > 1000 {
-        bail!("--batch-ms {} must be in 1..=1000 ms", cfg.batch_ms);
+        return Err(BridgeError::BatchMs(cfg.batch_ms));
     }
     let listener = TcpListener::bind(cfg.listen)
         .await
-        .with_context(|| format!("cannot listen on {}", cfg.listen))?;
-    let bound = listener.local_addr()?;
+        .map_err(|source| BridgeError::Listen {
+            addr: cfg.listen,
+            source,
+        })?;
+    let bound = listener.local_addr().map_err(BridgeError::LocalAddr)?;
     let hub = Arc::new(Hub {
         cfg: BridgeConfig {
             listen: bound,
@@ -339,7 +399,8 @@ pub async fn run(cfg: BridgeConfig, ready: impl FnOnce(SocketAddr)) -> anyhow::R
         tokio::spawn(status_loop(hub.clone())),
         tokio::spawn(accept_loop(hub.clone(), listener)),
     ];
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .map_err(BridgeError::Signal)?;
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term.recv() => {}
@@ -520,7 +581,7 @@ fn http_error(status: u16, body: String) -> ErrorResponse {
     r
 }
 
-async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> anyhow::Result<()> {
+async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> Result<(), ConnectionError> {
     let _ = stream.set_nodelay(true);
     let _ =
         nix::sys::socket::setsockopt(&stream, nix::sys::socket::sockopt::SndBuf, &CLIENT_SNDBUF);
@@ -562,7 +623,7 @@ async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> anyhow::R
         Some(config),
     )
     .await
-    .context("WebSocket handshake")?;
+    .map_err(ConnectionError::Handshake)?;
     let subprotocol = chosen.expect("the handshake chose a subprotocol");
     let (sink, mut source) = ws.split();
     let (tx, rx) = mpsc::channel::<Out>(CLIENT_QUEUE_ENTRIES);
@@ -605,7 +666,7 @@ async fn client(hub: Arc<Hub>, stream: TcpStream, peer: SocketAddr) -> anyhow::R
                 _ => {}
             }
         }
-        Ok::<(), anyhow::Error>(())
+        Ok::<(), ConnectionError>(())
     };
     // A writer that gave up on a stuck client ends the connection too.
     let result = tokio::select! {
@@ -638,10 +699,10 @@ async fn writer(mut sink: Sink, mut rx: mpsc::Receiver<Out>, c: Arc<ClientShared
             }
             match tokio::time::timeout(c.stuck_timeout, sink.flush()).await {
                 Ok(r) => r?,
-                Err(_) => anyhow::bail!("took no data for {:?}; disconnected", c.stuck_timeout),
+                Err(_) => return Err(ConnectionError::Stuck(c.stuck_timeout)),
             }
         }
-        Ok(())
+        Ok::<(), ConnectionError>(())
     }
     .await;
     if let Err(e) = result {
@@ -651,14 +712,14 @@ async fn writer(mut sink: Sink, mut rx: mpsc::Receiver<Out>, c: Arc<ClientShared
     let _ = tokio::time::timeout(Duration::from_secs(1), sink.close()).await;
 }
 
-async fn feed_one(sink: &mut Sink, m: Message, c: &ClientShared) -> anyhow::Result<()> {
+async fn feed_one(sink: &mut Sink, m: Message, c: &ClientShared) -> Result<(), ConnectionError> {
     match tokio::time::timeout(c.stuck_timeout, sink.feed(m)).await {
         Ok(r) => Ok(r?),
-        Err(_) => anyhow::bail!("took no data for {:?}; disconnected", c.stuck_timeout),
+        Err(_) => Err(ConnectionError::Stuck(c.stuck_timeout)),
     }
 }
 
-async fn feed(sink: &mut Sink, out: Out, c: &ClientShared) -> anyhow::Result<()> {
+async fn feed(sink: &mut Sink, out: Out, c: &ClientShared) -> Result<(), ConnectionError> {
     match out {
         Out::Samples(batch) => {
             c.queued_samples.fetch_sub(batch.len(), AcqRel);
@@ -767,8 +828,8 @@ async fn handle_text(hub: &Hub, c: &ClientShared, text: &str) {
 }
 
 /// Forward one socket command with the bridge's own socket rights.
-async fn forward(hub: &Hub, c: &ClientShared, req: &Value) -> Result<Value, String> {
-    let resp = hub.requests.request(req).await.map_err(|e| e.to_string())?;
+async fn forward(hub: &Hub, c: &ClientShared, req: &Value) -> Result<Value, ForwardError> {
+    let resp = hub.requests.request(req).await?;
     let ok = resp.get("ok") == Some(&Value::Bool(true));
     let message = if ok {
         format!("client {} ({}) sent {req}: applied", c.id, c.peer)
@@ -786,11 +847,11 @@ async fn forward(hub: &Hub, c: &ClientShared, req: &Value) -> Result<Value, Stri
     if ok {
         Ok(resp)
     } else {
-        Err(format!(
-            "msmd refused {req}: {} ({})",
-            resp["error"]["message"].as_str().unwrap_or("?"),
-            resp["error"]["code"].as_str().unwrap_or("?")
-        ))
+        Err(ForwardError::Refused {
+            req: req.clone(),
+            message: resp["error"]["message"].as_str().unwrap_or("?").to_string(),
+            code: resp["error"]["code"].as_str().unwrap_or("?").to_string(),
+        })
     }
 }
 
@@ -915,6 +976,6 @@ async fn handle_binary(hub: &Hub, c: &ClientShared, b: &[u8]) {
             let status = refresh_status(hub).await;
             hub.publish_parameters(&status);
         }
-        Err(e) => fail(e),
+        Err(e) => fail(e.to_string()),
     }
 }

@@ -82,5 +82,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             socket.display(),
             if allow { "allowed" } else { "refused" }
         );
-    }))
+    }))?;
+    Ok(())
 }
