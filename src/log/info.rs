@@ -49,6 +49,18 @@ const TOTAL_KEYS: [&str; 11] = [
     "last_log_time_ns",
 ];
 
+/// Why a `msmd.totals` record cannot be read back: the key that is missing or not a count.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TotalsError {
+    #[error("its {TOTALS_METADATA_NAME} record has no key `{0}`")]
+    MissingKey(&'static str),
+    #[error("its {TOTALS_METADATA_NAME} record's `{key}` = {value:?} is not a count")]
+    NotACount { key: &'static str, value: String },
+    /// A count that is never absent is empty.
+    #[error("its {TOTALS_METADATA_NAME} record's `{0}` is empty")]
+    Empty(&'static str),
+}
+
 impl SampleTotals {
     /// Count one sample (in file order).
     #[inline]
@@ -97,22 +109,18 @@ impl SampleTotals {
     }
 
     /// Read a `msmd.totals` record back; the key that is missing or not a count.
-    pub fn from_metadata(m: &Metadata) -> std::result::Result<Self, String> {
-        let get = |k: &str| -> std::result::Result<Option<u64>, String> {
-            let v = m
-                .metadata
-                .get(k)
-                .ok_or_else(|| format!("its {TOTALS_METADATA_NAME} record has no key `{k}`"))?;
+    pub fn from_metadata(m: &Metadata) -> std::result::Result<Self, TotalsError> {
+        let get = |k: &'static str| -> std::result::Result<Option<u64>, TotalsError> {
+            let v = m.metadata.get(k).ok_or(TotalsError::MissingKey(k))?;
             if v.is_empty() {
                 return Ok(None);
             }
-            v.parse().map(Some).map_err(|_| {
-                format!("its {TOTALS_METADATA_NAME} record's `{k}` = {v:?} is not a count")
+            v.parse().map(Some).map_err(|_| TotalsError::NotACount {
+                key: k,
+                value: v.clone(),
             })
         };
-        let req = |k: &str| {
-            get(k)?.ok_or_else(|| format!("its {TOTALS_METADATA_NAME} record's `{k}` is empty"))
-        };
+        let req = |k: &'static str| get(k)?.ok_or(TotalsError::Empty(k));
         Ok(SampleTotals {
             samples: req("samples")?,
             first_seq: get("first_seq")?,
@@ -179,7 +187,7 @@ impl LogInfo {
         let why = if r.is_complete() {
             match from_summary(&r)? {
                 Ok(info) => return Ok(info),
-                Err(why) => why,
+                Err(why) => why.to_string(),
             }
         } else {
             "unfinished, no summary".to_string()
@@ -476,11 +484,35 @@ impl SummarySection {
     }
 }
 
+/// Why a finished file's summary does not give its counts (the file is then scanned,
+/// and `log info` says why: `read_from` is `scan: ` and this).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub(crate) enum UnusableSummary {
+    #[error("it is too short to have a summary")]
+    TooShort,
+    #[error("its footer points to no summary section")]
+    NoSummarySection,
+    #[error(
+        "its summary section is {bytes} bytes, more than the {mib} MiB read whole",
+        mib = MAX_SUMMARY_BYTES >> 20
+    )]
+    TooLarge { bytes: u64 },
+    #[error("its summary has no {TOTALS_METADATA_NAME} record (not written by this msmd)")]
+    NoTotals,
+    #[error("its summary has no statistics record")]
+    NoStatistics,
+    #[error("its statistics count {statistics} samples, its totals {totals}")]
+    SampleCounts { statistics: u64, totals: u64 },
+    /// The statistics' event count against the events in the indexed chunks.
+    #[error("its statistics count {statistics} events, its indexed chunks hold {chunks}")]
+    EventCounts { statistics: u64, chunks: u64 },
+}
+
 /// The summary section of a finished file (`Ok(Err(why))` when there is none to use).
 pub(crate) fn read_summary(
     path: &Path,
     len: u64,
-) -> Result<std::result::Result<SummarySection, String>> {
+) -> Result<std::result::Result<SummarySection, UnusableSummary>> {
     let io = |e| LogError::io(path, e);
     let corrupt = |offset: u64, reason: String| LogError::Corrupt {
         path: path.to_path_buf(),
@@ -489,7 +521,7 @@ pub(crate) fn read_summary(
     };
     let mut f = std::fs::File::open(path).map_err(io)?;
     if len < 8 + 29 + 8 {
-        return Ok(Err("it is too short to have a summary".into()));
+        return Ok(Err(UnusableSummary::TooShort));
     }
     // Footer: opcode, length, summary_start, summary_offset_start, crc; then the magic.
     let footer_at = len - 8 - 29;
@@ -498,7 +530,7 @@ pub(crate) fn read_summary(
     f.read_exact(&mut footer).map_err(io)?;
     let summary_start = u64::from_le_bytes(footer[..8].try_into().expect("8 bytes"));
     if summary_start == 0 {
-        return Ok(Err("its footer points to no summary section".into()));
+        return Ok(Err(UnusableSummary::NoSummarySection));
     }
     if summary_start < 8 || summary_start > footer_at {
         return Err(corrupt(
@@ -507,11 +539,9 @@ pub(crate) fn read_summary(
         ));
     }
     if footer_at - summary_start > MAX_SUMMARY_BYTES {
-        return Ok(Err(format!(
-            "its summary section is {} bytes, more than the {} MiB read whole",
-            footer_at - summary_start,
-            MAX_SUMMARY_BYTES >> 20
-        )));
+        return Ok(Err(UnusableSummary::TooLarge {
+            bytes: footer_at - summary_start,
+        }));
     }
     let mut summary = vec![0u8; (footer_at - summary_start) as usize];
     f.seek(SeekFrom::Start(summary_start)).map_err(io)?;
@@ -573,7 +603,7 @@ pub(crate) fn read_summary(
 
 /// [`LogInfo`] of a finished file from its totals record and summary: `Ok(Err(why))`
 /// when the file does not have what it takes (then it is scanned instead).
-fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
+fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, UnusableSummary>> {
     let path = r.path();
     let len = r.len();
     let io = |e| LogError::io(path, e);
@@ -589,13 +619,11 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
     let totals_at = sum.totals_at;
     let mut f = std::fs::File::open(path).map_err(io)?;
     let Some((t_off, t_len)) = totals_at else {
-        return Ok(Err(format!(
-            "its summary has no {TOTALS_METADATA_NAME} record (not written by this msmd)"
-        )));
+        return Ok(Err(UnusableSummary::NoTotals));
     };
     let (Some(samples), Some(events_expected)) = (sum.count(Kind::Sample), sum.count(Kind::Event))
     else {
-        return Ok(Err("its summary has no statistics record".into()));
+        return Ok(Err(UnusableSummary::NoStatistics));
     };
     if !(9..=records::MAX_RECORD_BYTES).contains(&t_len) || t_off.saturating_add(t_len) > len {
         return Err(corrupt(
@@ -608,7 +636,7 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
     f.read_exact(&mut rec).map_err(io)?;
     let totals = match mcap::parse_record(rec[0], &rec[9..]) {
         Ok(Record::Metadata(m)) if rec[0] == op::METADATA => {
-            SampleTotals::from_metadata(&m).map_err(|e| corrupt(t_off, e))?
+            SampleTotals::from_metadata(&m).map_err(|e| corrupt(t_off, e.to_string()))?
         }
         _ => {
             return Err(corrupt(
@@ -619,10 +647,10 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
     };
     // The totals must agree with the MCAP statistics, or the file is scanned.
     if samples != totals.samples {
-        return Ok(Err(format!(
-            "its statistics count {samples} samples, its totals {}",
-            totals.samples
-        )));
+        return Ok(Err(UnusableSummary::SampleCounts {
+            statistics: samples,
+            totals: totals.samples,
+        }));
     }
     let mut info = LogInfo::empty(r, "summary".into());
     info.set_totals(&totals);
@@ -638,10 +666,82 @@ fn from_summary(r: &LogReader) -> Result<std::result::Result<LogInfo, String>> {
         info.count_event(v);
     }
     if info.events != events_expected {
-        return Ok(Err(format!(
-            "its statistics count {events_expected} events, its indexed chunks hold {}",
-            info.events
-        )));
+        return Ok(Err(UnusableSummary::EventCounts {
+            statistics: events_expected,
+            chunks: info.events,
+        }));
     }
     Ok(Ok(info))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn totals_refusal(m: &Metadata) -> String {
+        SampleTotals::from_metadata(m).unwrap_err().to_string()
+    }
+
+    /// The refusals word for word: `log info` reports them as the file's corruption.
+    #[test]
+    fn totals_refusals_read_as_before() {
+        let t = SampleTotals {
+            samples: 3,
+            first_seq: Some(7),
+            last_seq: Some(9),
+            ..SampleTotals::default()
+        };
+        let m = t.to_metadata();
+        assert_eq!(SampleTotals::from_metadata(&m).unwrap(), t);
+        let with = |k: &str, v: &str| {
+            let mut m = m.clone();
+            m.metadata.insert(k.into(), v.into());
+            m
+        };
+        assert_eq!(
+            totals_refusal(&Metadata {
+                name: TOTALS_METADATA_NAME.into(),
+                metadata: Default::default(),
+            }),
+            "its msmd.totals record has no key `samples`"
+        );
+        assert_eq!(
+            totals_refusal(&with("seq_gaps", "x")),
+            "its msmd.totals record's `seq_gaps` = \"x\" is not a count"
+        );
+        assert_eq!(
+            totals_refusal(&with("samples", "")),
+            "its msmd.totals record's `samples` is empty"
+        );
+    }
+
+    /// Why the summary is not used, word for word: `log info` shows it after `scan: `.
+    #[test]
+    fn unusable_summaries_read_as_before() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.mcap");
+        let why = |len: u64| match read_summary(&path, len).unwrap() {
+            Ok(_) => panic!("a summary"),
+            Err(why) => why.to_string(),
+        };
+        std::fs::write(&path, [0; 10]).unwrap();
+        assert_eq!(why(10), "it is too short to have a summary");
+        std::fs::write(&path, [0; 64]).unwrap();
+        assert_eq!(why(64), "its footer points to no summary section");
+        // A sparse file with a footer whose summary starts at byte 8.
+        let len = 600u64 << 20;
+        let f = std::fs::File::create(&path).unwrap();
+        f.set_len(len).unwrap();
+        let mut f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.seek(SeekFrom::Start(len - 8 - 29 + 9)).unwrap();
+        std::io::Write::write_all(&mut f, &8u64.to_le_bytes()).unwrap();
+        drop(f);
+        assert_eq!(
+            why(len),
+            format!(
+                "its summary section is {} bytes, more than the 512 MiB read whole",
+                len - 8 - 29 - 8
+            )
+        );
+    }
 }

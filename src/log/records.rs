@@ -185,38 +185,113 @@ pub(crate) fn message(body: &[u8]) -> (u16, u64, &[u8]) {
     (channel, log_time, &body[MESSAGE_HEAD..])
 }
 
+/// Why a record body read as a whole is unusable.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum RecordError {
+    #[error("a message record of {len} bytes is shorter than its {MESSAGE_HEAD}-byte header")]
+    ShortMessage { len: usize },
+    /// A header, schema, channel or metadata record (`kind`, its [`op_name`]) that the
+    /// mcap crate cannot parse.
+    #[error("its {kind} record does not parse: {cause}")]
+    Parse {
+        kind: &'static str,
+        cause: mcap::McapError,
+    },
+}
+
 /// Check a record body that is read as a whole (outside or inside a chunk).
-fn check_record(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
+fn check_record(opcode: u8, body: &[u8]) -> std::result::Result<(), RecordError> {
     match opcode {
-        op::MESSAGE if body.len() < MESSAGE_HEAD => Err(format!(
-            "a message record of {} bytes is shorter than its {MESSAGE_HEAD}-byte header",
-            body.len()
-        )),
+        op::MESSAGE if body.len() < MESSAGE_HEAD => {
+            Err(RecordError::ShortMessage { len: body.len() })
+        }
         op::MESSAGE => Ok(()),
         op::HEADER | op::SCHEMA | op::CHANNEL | op::METADATA => mcap::parse_record(opcode, body)
             .map(|_| ())
-            .map_err(|e| format!("its {} record does not parse: {e}", op_name(opcode))),
+            .map_err(|cause| RecordError::Parse {
+                kind: op_name(opcode),
+                cause,
+            }),
         _ => Ok(()),
     }
 }
 
+/// Why a chunk is unusable; inner records are named by their uncompressed offset in the
+/// chunk (and the file offset of the chunk's data).
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum ChunkError {
+    #[error("an uncompressed chunk holds {holds} bytes of records but declares {declared}")]
+    UncompressedSize { holds: usize, declared: usize },
+    #[error("zstd cannot start: {0}")]
+    ZstdStart(std::io::Error),
+    #[error("its zstd data does not decompress to its declared {declared} bytes: {cause}")]
+    Decompress {
+        declared: usize,
+        cause: std::io::Error,
+    },
+    #[error("its zstd data decompresses to {got} bytes, not its declared {declared}")]
+    DecompressedSize { got: usize, declared: usize },
+    #[error("a chunk is corrupt: its CRC is {crc:#010x}, not the {declared:#010x} it declares")]
+    Crc { crc: u32, declared: u32 },
+    /// Fewer than the 9 bytes of an opcode and a length are left at uncompressed offset
+    /// `at`.
+    #[error(
+        "a record's opcode and length are cut after {left} bytes at the end of the chunk's \
+         records (uncompressed offset {at})"
+    )]
+    RecordHeaderCut { left: usize, at: usize },
+    #[error(
+        "a {kind} record inside the chunk (uncompressed offset {at}, the chunk's data starts \
+         at byte {data_offset}) declares {len} bytes, more than the {left} bytes left in the \
+         chunk"
+    )]
+    RecordTooLong {
+        kind: &'static str,
+        at: usize,
+        data_offset: u64,
+        len: u64,
+        left: usize,
+    },
+    /// A chunk, header, footer, data end or zero opcode among the chunk's records.
+    #[error(
+        "a {kind} record (opcode {opcode:#04x}) inside the chunk at uncompressed offset {at}, \
+         where only schemas, channels and messages belong"
+    )]
+    Misplaced {
+        kind: &'static str,
+        opcode: u8,
+        at: usize,
+    },
+    /// An inner record at uncompressed offset `at` is unusable; `byte` is the chunk's
+    /// data offset plus `at`.
+    #[error(
+        "{record} (inside the chunk, uncompressed offset {at}; compressed data from byte \
+         {byte})"
+    )]
+    Record {
+        record: RecordError,
+        at: usize,
+        byte: u64,
+    },
+}
+
 /// Decompress and check a chunk into `out` (cleared first; its capacity is reused).
-/// On error `out` is left empty and the message says what is wrong, with the file
+/// On error `out` is left empty and the error says what is wrong, with the file
 /// offset of an inner record where there is one.
 pub(crate) fn decode_chunk(
     raw: &mut RawChunk,
     out: &mut Vec<u8>,
     zstd: &mut Option<zstd::bulk::Decompressor<'static>>,
-) -> std::result::Result<(), String> {
+) -> std::result::Result<(), ChunkError> {
     out.clear();
     let size = raw.uncompressed_size as usize;
     match raw.compression {
         Compression::None => {
             if raw.data.len() != size {
-                return Err(format!(
-                    "an uncompressed chunk holds {} bytes of records but declares {size}",
-                    raw.data.len()
-                ));
+                return Err(ChunkError::UncompressedSize {
+                    holds: raw.data.len(),
+                    declared: size,
+                });
             }
             std::mem::swap(out, &mut raw.data);
         }
@@ -226,21 +301,22 @@ pub(crate) fn decode_chunk(
             }
             let d = match zstd {
                 Some(d) => d,
-                None => zstd.insert(
-                    zstd::bulk::Decompressor::new()
-                        .map_err(|e| format!("zstd cannot start: {e}"))?,
-                ),
+                None => {
+                    zstd.insert(zstd::bulk::Decompressor::new().map_err(ChunkError::ZstdStart)?)
+                }
             };
             let n = d
                 .decompress_to_buffer(&raw.data[..], &mut BoundedBuf { v: out, cap: size })
-                .map_err(|e| {
-                    format!("its zstd data does not decompress to its declared {size} bytes: {e}")
+                .map_err(|cause| ChunkError::Decompress {
+                    declared: size,
+                    cause,
                 })?;
             if n != size {
                 out.clear();
-                return Err(format!(
-                    "its zstd data decompresses to {n} bytes, not its declared {size}"
-                ));
+                return Err(ChunkError::DecompressedSize {
+                    got: n,
+                    declared: size,
+                });
             }
         }
     }
@@ -248,10 +324,10 @@ pub(crate) fn decode_chunk(
         let crc = crc32fast::hash(out);
         if crc != raw.uncompressed_crc {
             out.clear();
-            return Err(format!(
-                "a chunk is corrupt: its CRC is {crc:#010x}, not the {:#010x} it declares",
-                raw.uncompressed_crc
-            ));
+            return Err(ChunkError::Crc {
+                crc,
+                declared: raw.uncompressed_crc,
+            });
         }
     }
     // Every inner record must lie within the chunk: Inner relies on it.
@@ -261,41 +337,39 @@ pub(crate) fn decode_chunk(
         let left = out.len() - at;
         if left < 9 {
             out.clear();
-            return Err(format!(
-                "a record's opcode and length are cut after {left} bytes at the end of the \
-                 chunk's records (uncompressed offset {at})"
-            ));
+            return Err(ChunkError::RecordHeaderCut { left, at });
         }
         let opcode = out[at];
         let len = u64::from_le_bytes(out[at + 1..at + 9].try_into().expect("8 bytes"));
         if len > (left - 9) as u64 {
             out.clear();
-            return Err(format!(
-                "a {} record inside the chunk (uncompressed offset {at}, the chunk's data \
-                 starts at byte {}) declares {len} bytes, more than the {} bytes left in \
-                 the chunk",
-                op_name(opcode),
-                raw.data_offset,
-                left - 9
-            ));
+            return Err(ChunkError::RecordTooLong {
+                kind: op_name(opcode),
+                at,
+                data_offset: raw.data_offset,
+                len,
+                left: left - 9,
+            });
         }
         match opcode {
             op::CHUNK | op::HEADER | op::FOOTER | op::DATA_END | 0 => {
                 out.clear();
-                return Err(format!(
-                    "a {} record (opcode {opcode:#04x}) inside the chunk at uncompressed \
-                     offset {at}, where only schemas, channels and messages belong",
-                    op_name(opcode)
-                ));
+                return Err(ChunkError::Misplaced {
+                    kind: op_name(opcode),
+                    opcode,
+                    at,
+                });
             }
             _ => {}
         }
         let body = &out[at + 9..at + 9 + len as usize];
-        if let Err(e) = check_record(opcode, body) {
+        if let Err(record) = check_record(opcode, body) {
             out.clear();
-            return Err(format!(
-                "{e} (inside the chunk, uncompressed offset {at}; compressed data from byte {where_})"
-            ));
+            return Err(ChunkError::Record {
+                record,
+                at,
+                byte: where_,
+            });
         }
         at += 9 + len as usize;
     }
@@ -546,10 +620,10 @@ impl Scanner {
                     let mut body = vec![0u8; rec_len as usize];
                     self.file.read_exact(&mut body).map_err(|e| self.io(e))?;
                     self.offset += 9 + rec_len;
-                    if let Err(what) = check_record(opcode, &body) {
+                    if let Err(e) = check_record(opcode, &body) {
                         return Ok(Raw::Stop {
                             offset: start,
-                            what,
+                            what: e.to_string(),
                         });
                     }
                     self.good_until = self.offset;
@@ -689,9 +763,9 @@ pub(crate) fn finish_raw(raw: Raw, zstd: &mut Option<zstd::bulk::Decompressor<'s
                     offset: c.offset,
                     data,
                 },
-                Err(what) => Unit::BadChunk {
+                Err(e) => Unit::BadChunk {
                     offset: c.offset,
-                    what,
+                    what: e.to_string(),
                 },
             }
         }
@@ -903,4 +977,113 @@ fn has_footer(f: &mut File, len: u64) -> std::io::Result<bool> {
     Ok(tail[0] == op::FOOTER
         && tail[1..9] == 20u64.to_le_bytes()
         && tail[FOOTER_RECORD_LEN as usize..] == *mcap::MAGIC)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A record: opcode, length, body.
+    fn rec(opcode: u8, body: &[u8]) -> Vec<u8> {
+        let mut v = vec![opcode];
+        v.extend_from_slice(&(body.len() as u64).to_le_bytes());
+        v.extend_from_slice(body);
+        v
+    }
+
+    fn chunk(compression: Compression, data: Vec<u8>, size: usize, crc: u32) -> RawChunk {
+        RawChunk {
+            offset: 100,
+            data_offset: 180,
+            uncompressed_size: size as u64,
+            uncompressed_crc: crc,
+            compression,
+            data,
+        }
+    }
+
+    /// Why `decode_chunk` refuses the chunk of these records (uncompressed, no CRC).
+    fn refusal(records: Vec<u8>) -> String {
+        let size = records.len();
+        refusal_of(chunk(Compression::None, records, size, 0))
+    }
+
+    fn refusal_of(mut raw: RawChunk) -> String {
+        let mut out = vec![1, 2, 3];
+        let e = decode_chunk(&mut raw, &mut out, &mut None).unwrap_err();
+        assert!(out.is_empty(), "{e}");
+        e.to_string()
+    }
+
+    /// The refusals word for word, as `log info` and `log recover` show them.
+    #[test]
+    fn chunk_refusals_read_as_before() {
+        let message = rec(op::MESSAGE, &[0; MESSAGE_HEAD]);
+        let mut raw = chunk(Compression::None, message.clone(), message.len(), 0);
+        let mut out = Vec::new();
+        decode_chunk(&mut raw, &mut out, &mut None).unwrap();
+        assert_eq!(out, message);
+
+        assert_eq!(
+            refusal_of(chunk(Compression::None, vec![0; 5], 6, 0)),
+            "an uncompressed chunk holds 5 bytes of records but declares 6"
+        );
+        let crc = crc32fast::hash(&message);
+        assert_eq!(
+            refusal_of(chunk(
+                Compression::None,
+                message.clone(),
+                message.len(),
+                crc ^ 1
+            )),
+            format!(
+                "a chunk is corrupt: its CRC is {crc:#010x}, not the {:#010x} it declares",
+                crc ^ 1
+            )
+        );
+        assert_eq!(
+            refusal(vec![op::MESSAGE, 1, 2, 3]),
+            "a record's opcode and length are cut after 4 bytes at the end of the chunk's \
+             records (uncompressed offset 0)"
+        );
+        let mut long = rec(op::MESSAGE, &[0; 3]);
+        long[1..9].copy_from_slice(&100u64.to_le_bytes());
+        assert_eq!(
+            refusal(long),
+            "a message record inside the chunk (uncompressed offset 0, the chunk's data starts \
+             at byte 180) declares 100 bytes, more than the 3 bytes left in the chunk"
+        );
+        assert_eq!(
+            refusal([message.clone(), rec(op::FOOTER, &[])].concat()),
+            "a footer record (opcode 0x02) inside the chunk at uncompressed offset 31, where \
+             only schemas, channels and messages belong"
+        );
+        assert_eq!(
+            refusal([message.clone(), rec(op::MESSAGE, &[0; 5])].concat()),
+            "a message record of 5 bytes is shorter than its 22-byte header (inside the chunk, \
+             uncompressed offset 31; compressed data from byte 211)"
+        );
+        let e = refusal(rec(op::SCHEMA, &[1]));
+        assert!(e.starts_with("its schema record does not parse: "), "{e}");
+        assert!(
+            e.ends_with(
+                " (inside the chunk, uncompressed offset 0; compressed data from byte 180)"
+            ),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn zstd_refusals_read_as_before() {
+        let e = refusal_of(chunk(Compression::Zstd, vec![1, 2, 3], 10, 0));
+        assert!(
+            e.starts_with("its zstd data does not decompress to its declared 10 bytes: "),
+            "{e}"
+        );
+        let five = zstd::bulk::compress(&[7u8; 5], 0).unwrap();
+        assert_eq!(
+            refusal_of(chunk(Compression::Zstd, five, 10, 0)),
+            "its zstd data decompresses to 5 bytes, not its declared 10"
+        );
+    }
 }
