@@ -272,7 +272,11 @@ fn a_log_dir_that_vanishes_stops_recording_and_start_resumes() {
     let saved = dir.path().join("saved.mcap");
     std::fs::rename(&first, &saved).unwrap();
     std::fs::remove_dir(&logdir).unwrap();
-    let e = rig.rec.request(RecordAction::Rotate).unwrap_err();
+    let e = rig
+        .rec
+        .request(RecordAction::Rotate)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("logs"), "{e}");
     let st = rig.rec.status();
     assert!(!st.recording);

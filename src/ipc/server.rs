@@ -1087,7 +1087,7 @@ fn record(
             m.insert("file".into(), json!(file.map(|f| f.display().to_string())));
             Ok(m)
         }
-        Err(msg) => Err(Refusal::new(ErrorCode::Internal, msg)),
+        Err(e) => Err(Refusal::new(ErrorCode::Internal, e.to_string())),
     }
 }
 

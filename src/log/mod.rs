@@ -132,11 +132,28 @@ pub struct RecorderStatus {
     pub error: Option<String>,
 }
 
+/// Why the recorder could not start, stop or rotate (the socket's `record` refusal).
+#[derive(Debug, thiserror::Error)]
+pub enum RecorderError {
+    /// The recorder thread has ended.
+    #[error("the recorder has stopped")]
+    Stopped,
+    /// The recorder thread did not answer in time.
+    #[error("the recorder did not answer")]
+    NoAnswer,
+    /// `rotate` with no file open; the text says what to do instead.
+    #[error("not recording: {0}")]
+    NotRecording(&'static str),
+    /// Opening a file, writing its first note, or finishing it failed (recording stopped).
+    #[error(transparent)]
+    Log(#[from] LogError),
+}
+
 /// The daemon's recorder as the socket server sees it.
 pub trait RecorderControl: Send + Sync {
-    /// Start, stop or rotate; returns the file now being written (if any) or a message
-    /// saying why it could not.
-    fn request(&self, action: RecordAction) -> std::result::Result<Option<PathBuf>, String>;
+    /// Start, stop or rotate; returns the file now being written (if any) or why it
+    /// could not.
+    fn request(&self, action: RecordAction) -> std::result::Result<Option<PathBuf>, RecorderError>;
     fn status(&self) -> RecorderStatus;
     /// A text event for the log's `/msm/event` (e.g. who sent which command).
     fn note(&self, _message: &str) {}

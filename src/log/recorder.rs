@@ -9,7 +9,7 @@
 use super::journal::Journal;
 use super::schema::Level;
 use super::writer::McapLog;
-use super::{LogError, LogMeta, RecordAction, RecorderControl, RecorderStatus};
+use super::{LogError, LogMeta, RecordAction, RecorderControl, RecorderError, RecorderStatus};
 use crate::config::Config;
 use crate::rt::shared::LoopShared;
 use crate::sample::{LoopEvent, Sample};
@@ -26,7 +26,7 @@ const IDLE: Duration = Duration::from_millis(1);
 /// How long [`Recorder::request`] waits for the thread's answer.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
-type Reply = std::result::Result<Option<PathBuf>, String>;
+type Reply = std::result::Result<Option<PathBuf>, RecorderError>;
 
 enum Msg {
     Request(RecordAction, mpsc::SyncSender<Reply>),
@@ -211,11 +211,11 @@ impl RecorderControl for Recorder {
         {
             let tx = self.ctl.tx.lock().unwrap_or_else(|e| e.into_inner());
             tx.send(Msg::Request(action, reply_tx))
-                .map_err(|_| "the recorder has stopped".to_string())?;
+                .map_err(|_| RecorderError::Stopped)?;
         }
         reply_rx
             .recv_timeout(REQUEST_TIMEOUT)
-            .map_err(|_| "the recorder did not answer".to_string())?
+            .map_err(|_| RecorderError::NoAnswer)?
     }
 
     fn note(&self, message: &str) {
@@ -396,7 +396,7 @@ impl Worker {
                     self.error = Some(format!("recording stopped: {msg}"));
                     self.journal
                         .recorder_failed(&format!("recording stopped: {msg}"));
-                    return Err(msg);
+                    return Err(e.into());
                 }
                 self.journal.file_opened(&path, previous);
                 self.log = Some(log);
@@ -410,14 +410,14 @@ impl Worker {
                 self.error = Some(format!("recording stopped: {msg}"));
                 self.journal
                     .recorder_failed(&format!("recording stopped: {msg}"));
-                Err(msg)
+                Err(e.into())
             }
         }
     }
 
     /// Finish the current file; `Err` if finishing failed (the samples since the last
     /// flush are then counted as dropped).
-    fn close(&mut self) -> std::result::Result<Option<PathBuf>, String> {
+    fn close(&mut self) -> Reply {
         let Some(log) = self.log.take() else {
             return Ok(None);
         };
@@ -436,7 +436,7 @@ impl Worker {
                 self.error = Some(format!("recording stopped: {msg}"));
                 self.journal
                     .recorder_failed(&format!("recording stopped: {msg}"));
-                Err(msg)
+                Err(e.into())
             }
         }
     }
@@ -475,7 +475,7 @@ impl Worker {
                 if self.log.is_some() {
                     self.rotate()
                 } else {
-                    Err("not recording: `record start` first".into())
+                    Err(RecorderError::NotRecording("`record start` first"))
                 }
             }
         };

@@ -9,7 +9,7 @@ use msmd::config::Config;
 use msmd::daq::mock::MockDaq;
 use msmd::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
 use msmd::ipc::server::{bind, serve, ServerContext};
-use msmd::log::{RecordAction, RecorderControl, RecorderStatus};
+use msmd::log::{RecordAction, RecorderControl, RecorderError, RecorderStatus};
 use msmd::rt::control_loop::{self, RtSettings};
 use msmd::rt::shared::{CommandSender, LoopShared};
 use msmd::rt::{LoopHarness, PortSizes};
@@ -31,12 +31,12 @@ pub struct TestRecorder {
 }
 
 impl RecorderControl for TestRecorder {
-    fn request(&self, action: RecordAction) -> Result<Option<PathBuf>, String> {
+    fn request(&self, action: RecordAction) -> Result<Option<PathBuf>, RecorderError> {
         let mut s = self.state.lock().unwrap();
         match action {
             RecordAction::Start | RecordAction::Rotate => {
                 if action == RecordAction::Rotate && !s.recording {
-                    return Err("not recording: nothing to rotate".into());
+                    return Err(RecorderError::NotRecording("nothing to rotate"));
                 }
                 let n = self.files.fetch_add(1, SeqCst);
                 let f = self.dir.join(format!("run-{n}.mcap"));
