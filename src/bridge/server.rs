@@ -979,3 +979,54 @@ async fn handle_binary(hub: &Hub, c: &ClientShared, b: &[u8]) {
         Err(e) => fail(e.to_string()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// msmctl prints a start failure with its sources (`{:#}`): the same chain as the
+    /// anyhow contexts gave, each cause once.
+    #[test]
+    fn start_failures_print_as_before() {
+        let chain = |e: BridgeError| format!("{:#}", anyhow::Error::from(e));
+        let listen: SocketAddr = "127.0.0.1:8765".parse().unwrap();
+        assert_eq!(
+            chain(BridgeError::Listen {
+                addr: listen,
+                source: std::io::Error::other("address in use"),
+            }),
+            "cannot listen on 127.0.0.1:8765: address in use"
+        );
+        assert_eq!(
+            chain(BridgeError::Status(UpstreamError::Connect {
+                path: "/run/msmd/msmd.sock".into(),
+                source: std::io::Error::other("no such file"),
+            })),
+            "cannot connect to msmd at /run/msmd/msmd.sock: no such file"
+        );
+        assert_eq!(
+            chain(BridgeError::StatusRefused(json!({"code": "busy"}))),
+            r#"msmd refused `status`: {"code":"busy"}"#
+        );
+        assert_eq!(
+            chain(BridgeError::Rate {
+                rate: 5000.0,
+                loop_rate_hz: 2000.0
+            }),
+            "--rate 5000 Hz must be in (0, 2000] Hz (the daemon's loop rate)"
+        );
+        assert_eq!(
+            chain(BridgeError::StuckTimeout { seconds: 0.5 }),
+            "--stuck-timeout 0.5 s must be in 1..=3600 s"
+        );
+        assert_eq!(
+            ForwardError::Refused {
+                req: json!({"cmd": "stop"}),
+                message: "not now".into(),
+                code: "busy".into(),
+            }
+            .to_string(),
+            r#"msmd refused {"cmd":"stop"}: not now (busy)"#
+        );
+    }
+}
