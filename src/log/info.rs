@@ -718,6 +718,32 @@ mod tests {
     /// Why the summary is not used, word for word: `log info` shows it after `scan: `.
     #[test]
     fn unusable_summaries_read_as_before() {
+        for (why, text) in [
+            (
+                UnusableSummary::NoTotals,
+                "its summary has no msmd.totals record (not written by this msmd)",
+            ),
+            (
+                UnusableSummary::NoStatistics,
+                "its summary has no statistics record",
+            ),
+            (
+                UnusableSummary::SampleCounts {
+                    statistics: 500,
+                    totals: 501,
+                },
+                "its statistics count 500 samples, its totals 501",
+            ),
+            (
+                UnusableSummary::EventCounts {
+                    statistics: 4,
+                    chunks: 3,
+                },
+                "its statistics count 4 events, its indexed chunks hold 3",
+            ),
+        ] {
+            assert_eq!(why.to_string(), text);
+        }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("x.mcap");
         let why = |len: u64| match read_summary(&path, len).unwrap() {
