@@ -19,7 +19,7 @@ from mcap_ros1.decoder import DecoderFactory
 FIELDS = [
     "seq", "t", "mode", "reference", "position", "position_filtered", "error",
     "u_ff", "u_pi", "current", "flags", "wake_latency_us", "cycle_time_us",
-    "position_true",
+    "position_true", "u_learn",
 ]
 
 

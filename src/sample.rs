@@ -451,6 +451,10 @@ macro_rules! with_sample_fields {
                 /// The mock rig's true position at this cycle's reading (the reading is this
                 /// plus the sensor noise); NaN on a backend that cannot know it (a real rig).
                 position_true: f32, "m", wire "m, mock rig only (NaN elsewhere)";
+                /// The learned correction of this cycle (docs/control.md §8): m added to the
+                /// feedforward's target with `learn.acts_on = "target"`, A added to the command
+                /// with `"current"`; 0 while learning is off.
+                u_learn: f32, "m", wire "m on the target, A on the current (learn.acts_on)";
                 /// Wall clock when the sample was taken, ns since the Unix epoch: the MCAP
                 /// message's log time, not part of the payload.
                 log_time_ns: u64, "ns", log_time;
@@ -558,6 +562,15 @@ pub enum LoopEvent {
     SamplesLost {
         seq: u64,
         samples: u64,
+    },
+    /// The divergence monitor switched learning off at the end of the period ending at
+    /// cycle `seq` (docs/control.md §8.4): the period RMS of the filtered error grew from
+    /// `from` to `to`, m, over `periods` periods; the correction fades out.
+    LearningOff {
+        seq: u64,
+        from: f64,
+        to: f64,
+        periods: u32,
     },
     /// The loop stopped after cycle `seq`.
     Stopped {

@@ -184,6 +184,7 @@ impl<'a> Summarizer<'a> {
                     t.samples_lost = t.samples_lost.max(samples)
                 }
                 LoopEvent::Started { .. }
+                | LoopEvent::LearningOff { .. }
                 | LoopEvent::DaqRecovered { .. }
                 | LoopEvent::Stopped { .. } => {}
             }

@@ -6,6 +6,7 @@ pub mod emulate;
 pub mod experiment;
 pub mod foxglove;
 pub mod identify;
+pub mod learn;
 pub mod log;
 pub mod margins;
 pub mod replay;

@@ -116,7 +116,15 @@ pub fn format_stats(s: &Status) -> String {
         },
         rt.cpu.map_or_else(|| "any".to_string(), |c| c.to_string())
     ));
+    if let Some(l) = learn_text(s) {
+        line(l);
+    }
     out
+}
+
+/// The `learn` line (docs/control.md §8); `None` from a daemon without learning.
+pub fn learn_text(s: &Status) -> Option<String> {
+    s.learn.as_ref().map(|l| format!("learn       {}", l.line()))
 }
 
 /// The DAQ counters other than `faults` that are not zero, as `, name n`, by their
@@ -212,6 +220,19 @@ mod tests {
         assert!(t.contains("timeouts 2"), "{t}");
         assert!(!t.contains("late"), "{t}");
         assert!(t.contains("cpu any"), "{t}");
+        assert!(!t.contains("learn"), "an older daemon has no learn line: {t}");
+        let mut v = v;
+        v["learn"] = json!({"state": "off", "acts_on": "target", "periods": 7,
+            "last_rms_um": 6.04, "lead_s": 0.5, "worst_phase_deg": 13.0,
+            "reason": "learning off: error grew from 1.8 to 6.0 µm over 5 periods"});
+        let t = format_status(&Status::from_reply(&v).unwrap());
+        assert!(
+            t.contains(
+                "learn       off on the target, 7 periods, last period 6.04 µm, lead 500.0 ms \
+                 (worst phase 13.0°) — learning off: error grew from 1.8 to 6.0 µm over 5 periods"
+            ),
+            "{t}"
+        );
         assert!(
             t.contains("own timer at 2000 Hz (rate not measured yet)"),
             "{t}"

@@ -3,7 +3,7 @@
 //! (a pipe, a file) one plain line per sample and a loop line every second.
 
 use super::daemon::Connection;
-use super::status_text::{format_stats, loop_text};
+use super::status_text::{format_stats, learn_text, loop_text};
 use super::units;
 use crate::ipc::client::Client;
 use crate::ipc::Status;
@@ -62,6 +62,9 @@ fn lines(
     let mut seen = 0u64;
     let mut last_status = Instant::now();
     writeln!(out, "{}", loop_text(&first))?;
+    if let Some(l) = learn_text(&first) {
+        writeln!(out, "{l}")?;
+    }
     loop {
         match rx.recv_timeout(Duration::from_secs(1)) {
             Ok(Event::Sample(s)) => {
@@ -86,6 +89,11 @@ fn lines(
             let s = status.status()?;
             if writeln!(out, "{}", loop_text(&s)).is_err() {
                 return Ok(());
+            }
+            if let Some(l) = learn_text(&s) {
+                if writeln!(out, "{l}").is_err() {
+                    return Ok(());
+                }
             }
         }
     }

@@ -9,7 +9,9 @@ use super::protocol::{
     error_response, ok_response, parse_request, read_line_bounded, sample_line, ErrorCode, Line,
     Refusal, MAX_LINE,
 };
-use super::status::{DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, Status};
+use super::status::{
+    DaqStatus, GainsStatus, LearnView, LimitsStatus, LogStatus, LoopStatus, Status,
+};
 use crate::config::{Config, ConfigError, SocketConfig};
 use crate::control::{validate, Command, Limits, Mode};
 use crate::log::{RecordAction, RecorderControl};
@@ -987,7 +989,7 @@ async fn dispatch(
             ErrorCode::UnknownCommand,
             format!(
                 "unknown command `{other}` (status, mode, step, ramp, sine, triangle, chirp, \
-                 hold, stop, gains, record, subscribe)"
+                 hold, stop, gains, learn, record, subscribe)"
             ),
         )),
     }
@@ -1225,6 +1227,7 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         },
         realtime: sh.realtime.get().copied().unwrap_or_default(),
         clients: ctx.clients(),
+        learn: Some(LearnView::new(&sh.learn.load(), ctx.config.learn.acts_on)),
     }
     .to_map()
 }

@@ -6,6 +6,7 @@
 //! a field a newer daemon adds and an older client does not know is ignored on reading, and
 //! one an older daemon does not send should be an `Option` with `#[serde(default)]`.
 
+use crate::control::learn::{ActsOn, LearnState, LearnStatus};
 use crate::control::Mode;
 use crate::daq::DaqCounters;
 use crate::rt::shared::{LoopClock, RealtimeInfo};
@@ -44,6 +45,94 @@ pub struct Status {
     pub realtime: RealtimeInfo,
     /// Connections open right now.
     pub clients: usize,
+    /// The learning feedforward (docs/control.md §8); absent from daemons before it.
+    #[serde(default)]
+    pub learn: Option<LearnView>,
+}
+
+/// What the learner does (`status.learn.state`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LearnStateName {
+    Off,
+    Waiting,
+    Learning,
+    Holding,
+}
+
+impl From<LearnState> for LearnStateName {
+    fn from(s: LearnState) -> Self {
+        match s {
+            LearnState::Off => LearnStateName::Off,
+            LearnState::Waiting => LearnStateName::Waiting,
+            LearnState::Learning => LearnStateName::Learning,
+            LearnState::Holding => LearnStateName::Holding,
+        }
+    }
+}
+
+impl LearnStateName {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LearnStateName::Off => "off",
+            LearnStateName::Waiting => "waiting",
+            LearnStateName::Learning => "learning",
+            LearnStateName::Holding => "holding",
+        }
+    }
+}
+
+/// `status.learn`: the learner's state (docs/protocol.md, docs/control.md §8).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnView {
+    pub state: LearnStateName,
+    /// Where the correction acts (`learn.acts_on`): the unit of `u_learn`.
+    pub acts_on: ActsOn,
+    /// Whole periods learned since the table was last cleared.
+    pub periods: u32,
+    /// RMS of the filtered error over the last completed period, µm (`None` before one).
+    pub last_rms_um: Option<f64>,
+    /// The phase lead in use, s.
+    pub lead_s: f64,
+    /// The worst phase the lead leaves over the learning band, degrees.
+    pub worst_phase_deg: f64,
+    /// Why the state is not `learning` (off, waiting, holding), as text; after the
+    /// divergence monitor, its finding ("learning off: error grew from …").
+    pub reason: Option<String>,
+}
+
+impl LearnView {
+    pub fn new(l: &LearnStatus, acts_on: ActsOn) -> Self {
+        Self {
+            state: l.state.into(),
+            acts_on,
+            periods: l.periods,
+            last_rms_um: l.last_rms.map(|r| r * 1e6),
+            lead_s: l.lead_s,
+            worst_phase_deg: l.worst_phase_deg,
+            reason: l.reason.map(|r| r.to_string()),
+        }
+    }
+
+    /// One line: `learning, 12 periods, last 1.52 µm, lead 23.9 ms (13.0°)`, and the
+    /// reason when there is one.
+    pub fn line(&self) -> String {
+        let rms = self
+            .last_rms_um
+            .map_or("no period yet".to_string(), |r| format!("last period {r:.2} µm"));
+        let mut s = format!(
+            "{} on the {}, {} periods, {rms}, lead {:.1} ms (worst phase {:.1}°)",
+            self.state.as_str(),
+            self.acts_on.as_str(),
+            self.periods,
+            self.lead_s * 1e3,
+            self.worst_phase_deg
+        );
+        if let Some(r) = &self.reason {
+            s += &format!(" — {r}");
+        }
+        s
+    }
 }
 
 /// `status.gains`: the gains last applied, A/m and A/(m·s).
@@ -204,6 +293,15 @@ mod tests {
                 ..RealtimeInfo::default()
             },
             clients: 2,
+            learn: Some(LearnView {
+                state: LearnStateName::Off,
+                acts_on: ActsOn::Target,
+                periods: 7,
+                last_rms_um: Some(6.0),
+                lead_s: 0.5,
+                worst_phase_deg: 13.0,
+                reason: Some("learning off: error grew from 1.8 to 6.0 µm over 5 periods".into()),
+            }),
         }
     }
 
@@ -238,10 +336,14 @@ mod tests {
             "daq",
             "realtime",
             "clients",
+            "learn",
         ] {
             assert!(keys.contains(&k), "no `{k}` in {keys:?}");
         }
-        assert_eq!(keys.len(), 16, "{keys:?}");
+        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(m["learn"]["state"], "off");
+        assert_eq!(m["learn"]["acts_on"], "target");
+        assert_eq!(m["learn"]["last_rms_um"], 6.0);
         assert_eq!(m["mode"], "2dof");
         assert_eq!(m["loop"]["clock"], "timer");
         assert_eq!(m["loop"]["measured_rate_hz"], Value::Null);
@@ -250,6 +352,14 @@ mod tests {
         assert_eq!(m["daq"]["faults"]["timeouts"], 3);
         assert_eq!(m["realtime"]["cpu"], 1);
         assert_eq!(m["realtime"]["dma_latency_held"], false);
+    }
+
+    #[test]
+    fn a_status_without_learn_reads_as_an_older_daemon() {
+        let mut m = example().to_map();
+        m.remove("learn");
+        let s = Status::from_reply(&Value::Object(m)).unwrap();
+        assert_eq!(s.learn, None);
     }
 
     #[test]

@@ -12,7 +12,7 @@
 
 use std::time::{Duration, Instant};
 
-use crate::control::{Command, Mode};
+use crate::control::{Command, LearnCommand, LearnReason, Mode};
 use crate::sample::{LoopEvent, SafeReason};
 
 /// Overrun lines after the first of an episode: at most one per this interval.
@@ -90,7 +90,33 @@ impl Journal {
                     "safe state left at cycle {seq}: mode {m} by a command"
                 );
             }
+            LoopEvent::Applied {
+                seq,
+                command: Command::Learn(a),
+            } => tracing::info!(
+                event = "learn",
+                seq,
+                action = a.as_str(),
+                "{} at cycle {seq} by a command (docs/control.md §8.4)",
+                match a {
+                    LearnCommand::On => "learning on: starting afresh on the reference in force",
+                    LearnCommand::Off => "learning off: the correction fades out",
+                    LearnCommand::Reset => "learning reset: the table is cleared",
+                }
+            ),
             LoopEvent::Applied { .. } => {}
+            LoopEvent::LearningOff {
+                seq,
+                from,
+                to,
+                periods,
+            } => tracing::warn!(
+                event = "learning_off",
+                seq,
+                "{} at cycle {seq} (the divergence monitor, docs/control.md §8.4); \
+                 the correction fades out, `learn on` starts afresh",
+                LearnReason::Diverged { from, to, periods }
+            ),
             LoopEvent::Dropped { seq, command } => tracing::warn!(
                 event = "dropped",
                 seq,

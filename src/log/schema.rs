@@ -1,7 +1,7 @@
 //! The message formats of the MCAP log (docs/mcap.md): the `msmd/Sample` ros1msg schema and
 //! its packed little-endian encoding, and the `foxglove.Log` JSON events on `/msm/event`.
 
-use crate::control::Command;
+use crate::control::{Command, LearnReason};
 use crate::sample::{self, InvalidValue, LoopEvent, SafeReason, Sample};
 use serde_json::{json, Map, Value};
 
@@ -350,6 +350,7 @@ pub fn event_kind(ev: &LoopEvent) -> &'static str {
         LoopEvent::Overruns { .. } => "overruns",
         LoopEvent::SamplesLost { .. } => "samples_lost",
         LoopEvent::Stopped { .. } => "stopped",
+        LoopEvent::LearningOff { .. } => "learning_off",
     }
 }
 
@@ -364,6 +365,7 @@ pub fn event_seq(ev: &LoopEvent) -> u64 {
         | LoopEvent::SafeState { seq, .. }
         | LoopEvent::Overruns { seq, .. }
         | LoopEvent::SamplesLost { seq, .. }
+        | LoopEvent::LearningOff { seq, .. }
         | LoopEvent::Stopped { seq } => seq,
     }
 }
@@ -481,6 +483,20 @@ pub fn event_fields(ev: &LoopEvent, log_time_ns: u64) -> Fields {
             format!("{samples} samples lost up to cycle {seq}: the recorder queue was full"),
             vec![("samples", json!(samples))],
         ),
+        LoopEvent::LearningOff {
+            from, to, periods, ..
+        } => (
+            Level::Warning,
+            format!(
+                "{} at cycle {seq}; the correction fades out",
+                LearnReason::Diverged { from, to, periods }
+            ),
+            vec![
+                ("from_m", json!(from)),
+                ("to_m", json!(to)),
+                ("periods", json!(periods)),
+            ],
+        ),
     };
     let mut f = base(level, message, log_time_ns);
     f.push(("seq", json!(seq)));
@@ -576,6 +592,12 @@ pub fn parse_event(v: &Value) -> Option<LoopEvent> {
         "samples_lost" => LoopEvent::SamplesLost {
             seq,
             samples: u64_of("samples")?,
+        },
+        "learning_off" => LoopEvent::LearningOff {
+            seq,
+            from: o.get("from_m")?.as_f64()?,
+            to: o.get("to_m")?.as_f64()?,
+            periods: u32_of("periods")?,
         },
         _ => return None,
     })
@@ -959,6 +981,12 @@ mod tests {
                 seq: 11,
                 samples: 1 << 40,
             },
+            LoopEvent::LearningOff {
+                seq: 12,
+                from: rng.uniform() * 1e-5 + 1e-7,
+                to: rng.uniform() * 1e-4 + 1e-5,
+                periods: 5,
+            },
         ];
         for (i, c) in cmds.into_iter().enumerate() {
             evs.push(LoopEvent::Applied {
@@ -992,6 +1020,19 @@ mod tests {
                 assert_eq!(back["event"], event_kind(&ev));
             }
         }
+        let off = LoopEvent::LearningOff {
+            seq: 14000,
+            from: 1.8e-6,
+            to: 6.0e-6,
+            periods: 5,
+        };
+        let j = event_json(&off, 0);
+        assert_eq!(
+            j["message"],
+            "learning off: error grew from 1.8 to 6.0 µm over 5 periods at cycle 14000; \
+             the correction fades out"
+        );
+        assert_eq!(j["level"], Level::Warning as u8);
     }
 
     #[test]

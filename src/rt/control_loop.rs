@@ -8,7 +8,7 @@ use super::clock::{monotonic_ns, sleep_until, wall_ns};
 use super::harness::LoopEnds;
 use super::setup::{self, SetupError, SetupReport};
 use super::shared::LoopShared;
-use crate::control::{flags, Command, Controller, Mode};
+use crate::control::{flags, Command, Controller, LearnReason, LearnState, LearnStatus, Mode};
 use crate::daq::{Clocking, Daq, DaqError, DaqFault};
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use std::sync::atomic::{AtomicBool, Ordering::*};
@@ -42,6 +42,9 @@ pub struct ControlLoop {
     /// Simulation: log times are `epoch + seq·Ts` and cycle times 0, so the samples
     /// depend on nothing but the config, the seed and the commands.
     virtual_epoch_ns: Option<u64>,
+    /// The learner's status last published (docs/control.md §8): stored again only
+    /// when it changes, and a switch-off by the divergence monitor is an event.
+    learn_last: LearnStatus,
 }
 
 /// Real-time settings of the thread (from `[loop]`).
@@ -73,6 +76,8 @@ impl ControlLoop {
         ends.shared
             .device_clocked
             .store(daq.clocking() == Clocking::Device, Relaxed);
+        let learn_last = controller.learning();
+        ends.shared.learn.store(&learn_last);
         Self {
             controller,
             daq,
@@ -89,6 +94,7 @@ impl ControlLoop {
             non_finite: 0,
             rate_window: (0, 0),
             virtual_epoch_ns: None,
+            learn_last,
         }
     }
 
@@ -223,9 +229,11 @@ impl ControlLoop {
             wake_latency_us: timing.wake_latency_ns as f32 / 1e3,
             cycle_time_us: cycle_ns as f32 / 1e3,
             position_true,
+            u_learn: out.u_learn as f32,
             log_time_ns,
         };
         self.publish(&sample, timing.wake_latency_ns, cycle_ns);
+        self.publish_learning(seq);
         if self.virtual_epoch_ns.is_none() {
             self.measure_rate(seq, wake_ns);
         }
@@ -273,6 +281,30 @@ impl ControlLoop {
         sh.daq.store(&counters);
         sh.reference.store(self.controller.reference());
         sh.cycles.store(s.seq + 1, Release);
+    }
+
+    /// Publish the learner's status when it changed; the divergence monitor's
+    /// switch-off is an event, with its finding (docs/control.md §8.4).
+    #[inline]
+    fn publish_learning(&mut self, seq: u64) {
+        let now = self.controller.learning();
+        if now == self.learn_last {
+            return;
+        }
+        if let (LearnState::Off, Some(LearnReason::Diverged { from, to, periods })) =
+            (now.state, now.reason)
+        {
+            if self.learn_last.state != LearnState::Off {
+                self.event(LoopEvent::LearningOff {
+                    seq,
+                    from,
+                    to,
+                    periods,
+                });
+            }
+        }
+        self.ends.shared.learn.store(&now);
+        self.learn_last = now;
     }
 
     /// Count an overrun and report it, rate-limited.

@@ -2,6 +2,7 @@
 //! atomics: the control thread never locks. Plus the command path into the loop.
 
 use super::stats::Histogram;
+use crate::control::learn::{LearnReason, LearnState, LearnStatus};
 use crate::control::{Command, Mode, Reference};
 use crate::daq::DaqCounters;
 use crate::sample::Sample;
@@ -205,6 +206,99 @@ impl ReferenceCell {
     }
 }
 
+/// The learner's status (docs/control.md §8), behind a seqlock (single writer: the
+/// control thread, which stores it only when it changed).
+#[derive(Default)]
+pub struct LearnCell(Seqlock<9>);
+
+/// A reason as words: its kind (0 none), then up to three numbers.
+fn reason_words(r: Option<LearnReason>) -> (u64, [f64; 3]) {
+    use LearnReason as R;
+    match r {
+        None => (0, [0.0; 3]),
+        Some(R::Disabled) => (1, [0.0; 3]),
+        Some(R::Command) => (2, [0.0; 3]),
+        Some(R::Diverged { from, to, periods }) => (3, [from, to, periods as f64]),
+        Some(R::NotPeriodic) => (4, [0.0; 3]),
+        Some(R::PeriodTooLong { period, max }) => (5, [period, max, 0.0]),
+        Some(R::PeriodTooShort { period }) => (6, [period, 0.0, 0.0]),
+        Some(R::NoFeedforward) => (7, [0.0; 3]),
+        Some(R::NotPositionMode) => (8, [0.0; 3]),
+        Some(R::Finished) => (9, [0.0; 3]),
+        Some(R::Saturated) => (10, [0.0; 3]),
+        Some(R::DaqFault) => (11, [0.0; 3]),
+        Some(R::SafeState) => (12, [0.0; 3]),
+    }
+}
+
+fn reason_of(kind: u64, v: [f64; 3]) -> Option<LearnReason> {
+    use LearnReason as R;
+    Some(match kind {
+        1 => R::Disabled,
+        2 => R::Command,
+        3 => R::Diverged {
+            from: v[0],
+            to: v[1],
+            periods: v[2] as u32,
+        },
+        4 => R::NotPeriodic,
+        5 => R::PeriodTooLong {
+            period: v[0],
+            max: v[1],
+        },
+        6 => R::PeriodTooShort { period: v[0] },
+        7 => R::NoFeedforward,
+        8 => R::NotPositionMode,
+        9 => R::Finished,
+        10 => R::Saturated,
+        11 => R::DaqFault,
+        12 => R::SafeState,
+        _ => return None,
+    })
+}
+
+impl LearnCell {
+    #[inline]
+    pub fn store(&self, l: &LearnStatus) {
+        let state = match l.state {
+            LearnState::Off => 0,
+            LearnState::Waiting => 1,
+            LearnState::Learning => 2,
+            LearnState::Holding => 3,
+        };
+        let (kind, v) = reason_words(l.reason);
+        self.0.store([
+            state,
+            l.periods as u64,
+            l.last_rms.unwrap_or(f64::NAN).to_bits(),
+            l.lead_s.to_bits(),
+            l.worst_phase_deg.to_bits(),
+            kind,
+            v[0].to_bits(),
+            v[1].to_bits(),
+            v[2].to_bits(),
+        ]);
+    }
+
+    pub fn load(&self) -> LearnStatus {
+        let w = self.0.load();
+        let f = |i: usize| f64::from_bits(w[i]);
+        LearnStatus {
+            state: match w[0] {
+                1 => LearnState::Waiting,
+                2 => LearnState::Learning,
+                3 => LearnState::Holding,
+                _ => LearnState::Off,
+            },
+            periods: w[1] as u32,
+            last_rms: Some(f(2)).filter(|x| !x.is_nan()),
+            lead_s: f(3),
+            worst_phase_deg: f(4),
+            reason: reason_of(w[5], [f(6), f(7), f(8)]),
+        }
+    }
+}
+
 /// Everything the control thread publishes.
 pub struct LoopShared {
     pub rate_hz: f64,
@@ -226,6 +320,8 @@ pub struct LoopShared {
     pub daq: DaqCells,
     /// The reference the controller runs.
     pub reference: ReferenceCell,
+    /// The learner's status (docs/control.md §8).
+    pub learn: LearnCell,
     /// Whether the device paces the loop (set once, before the first cycle).
     pub device_clocked: AtomicBool,
     /// Cycles per second over the last whole second of cycles (f64 bits; 0 until
@@ -300,6 +396,7 @@ impl LoopShared {
             cycle_time: Histogram::new(),
             daq: DaqCells::default(),
             reference: ReferenceCell::default(),
+            learn: LearnCell::default(),
             device_clocked: AtomicBool::new(false),
             measured_rate_hz: AtomicU64::new(0),
             realtime: OnceLock::new(),
@@ -328,5 +425,34 @@ impl CommandSender {
     pub fn send(&self, cmd: Command) -> Result<(), Command> {
         let mut p = self.producer.lock().unwrap_or_else(|e| e.into_inner());
         p.push(cmd).map_err(|rtrb::PushError::Full(c)| c)
+    }
+}
+
+#[cfg(test)]
+mod learn_cell_tests {
+    use super::*;
+
+    #[test]
+    fn the_learn_status_round_trips_through_the_cell() {
+        let c = LearnCell::default();
+        for (state, reason) in [
+            (LearnState::Off, Some(LearnReason::Diverged { from: 1.8e-6, to: 6.0e-6, periods: 5 })),
+            (LearnState::Waiting, Some(LearnReason::PeriodTooLong { period: 20.0, max: 10.0 })),
+            (LearnState::Holding, Some(LearnReason::DaqFault)),
+            (LearnState::Learning, None),
+        ] {
+            let l = LearnStatus {
+                state,
+                periods: 17,
+                last_rms: Some(1.25e-6),
+                lead_s: 0.0239,
+                worst_phase_deg: 13.0,
+                reason,
+            };
+            c.store(&l);
+            assert_eq!(c.load(), l);
+        }
+        c.store(&LearnStatus::default());
+        assert_eq!(c.load().last_rms, None);
     }
 }
