@@ -108,6 +108,53 @@ pub struct SegmentMetrics {
     pub saturated_s: f64,
     pub overruns: u64,
     pub daq_faults: u64,
+    /// RMS of reference − the mock rig's true position (`position_true`) after the
+    /// settle window, m; `None` where the log has no truth (a real rig) or in mode current.
+    pub rms_truth: Option<f64>,
+    /// Periodic references in a position mode: the RMS of each whole period (the
+    /// learning curve, docs/control.md §8).
+    pub periods: Option<PeriodCurve>,
+}
+
+/// What a per-period RMS measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CurveBasis {
+    /// reference − `position_true`: the mock rig's truth, free of the sensor noise.
+    Truth,
+    /// The filtered error the PI acts on (`error`): where the log has no truth.
+    FilteredError,
+}
+
+impl CurveBasis {
+    pub fn describe(self) -> &'static str {
+        match self {
+            CurveBasis::Truth => "reference − true position (position_true, the mock rig's truth)",
+            CurveBasis::FilteredError => {
+                "the filtered error e (no true position in this log: a real rig)"
+            }
+        }
+    }
+}
+
+/// The RMS error of each whole period of a periodic segment, from the segment's start
+/// (where the reference took effect, as the learner counts periods).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PeriodCurve {
+    /// The reference's period, s.
+    pub period_s: f64,
+    pub basis: CurveBasis,
+    /// RMS per whole period, m; the first period carries the start transient.
+    pub rms: Vec<f64>,
+}
+
+/// Per-period sums: Σe² and n for the truth and the filtered error.
+#[derive(Debug, Clone, Copy, Default)]
+struct PeriodSums {
+    truth_sq: f64,
+    truth_n: u64,
+    error_sq: f64,
+    n: u64,
 }
 
 struct Open {
@@ -129,6 +176,11 @@ struct Open {
     saturated: u64,
     overruns: u64,
     faults: u64,
+    truth_sq: f64,
+    truth_n: u64,
+    /// The reference's period when the segment starts with it (not a continuation).
+    period: Option<f64>,
+    sums: Vec<PeriodSums>,
 }
 
 /// Feed samples in order; call [`Metrics::segment`] where a reference takes effect.
@@ -158,10 +210,17 @@ impl Metrics {
             Reference::Step { value } => Some((self.last_reference, value)),
             _ => None,
         };
-        self.open(reference.describe(), reference, step);
+        let period = reference.period().filter(|p| p.is_finite() && *p > 0.0);
+        self.open(reference.describe(), reference, step, period);
     }
 
-    fn open(&mut self, label: String, reference: Reference, step: Option<(f64, f64)>) {
+    fn open(
+        &mut self,
+        label: String,
+        reference: Reference,
+        step: Option<(f64, f64)>,
+        period: Option<f64>,
+    ) {
         let tail_len = ((STEADY_WINDOW_S * self.rate_hz) as usize).max(1);
         self.open = Some(Open {
             label,
@@ -180,6 +239,10 @@ impl Metrics {
             saturated: 0,
             overruns: 0,
             faults: 0,
+            truth_sq: 0.0,
+            truth_n: 0,
+            period,
+            sums: Vec::new(),
         });
     }
 
@@ -204,7 +267,8 @@ impl Metrics {
                 ("hold (after the mode change)".to_string(), Reference::Hold)
             };
             self.close();
-            self.open(label, reference, None);
+            // A continuation's phase is not the reference's start: no period curve.
+            self.open(label, reference, None, None);
         }
         let settle_s = self.settle_s;
         let Some(o) = self.open.as_mut() else { return };
@@ -228,6 +292,26 @@ impl Metrics {
         };
         let e = s.reference as f64 - measured;
         let since = s.t - o.start_t;
+        let truth = s.position_true as f64;
+        let e_truth = (tracks == Tracked::Position && truth.is_finite())
+            .then(|| s.reference as f64 - truth);
+        if let (Some(p), Tracked::Position) = (o.period, tracks) {
+            // Half a sample of slack: t is seq/rate, the period rarely a whole number.
+            let k = ((since + 0.5 / self.rate_hz) / p).floor() as usize;
+            if o.sums.len() <= k {
+                o.sums.resize(k + 1, PeriodSums::default());
+            }
+            let ps = &mut o.sums[k];
+            ps.n += 1;
+            let ef = s.error as f64;
+            if ef.is_finite() {
+                ps.error_sq += ef * ef;
+            }
+            if let Some(et) = e_truth {
+                ps.truth_sq += et * et;
+                ps.truth_n += 1;
+            }
+        }
         if let Some((from, value)) = o.step {
             let band = (0.02 * (value - from).abs()).max(tracks.min_band());
             if (value - settling_signal).abs() > band {
@@ -247,6 +331,10 @@ impl Metrics {
         o.n += 1;
         o.sum_sq += e * e;
         o.max = o.max.max(e.abs());
+        if let Some(et) = e_truth {
+            o.truth_sq += et * et;
+            o.truth_n += 1;
+        }
     }
 
     fn close(&mut self) {
@@ -288,6 +376,10 @@ impl Metrics {
             saturated_s: o.saturated as f64 * ts,
             overruns: o.overruns,
             daq_faults: o.faults,
+            // Only where every sample after the settle window had the truth.
+            rms_truth: (o.truth_n > 0 && o.truth_n == o.n)
+                .then(|| (o.truth_sq / o.truth_n as f64).sqrt()),
+            periods: o.period.and_then(|p| period_curve(p, &o.sums, self.rate_hz)),
         });
     }
 
@@ -297,6 +389,84 @@ impl Metrics {
         self.done
     }
 }
+
+/// The whole periods of `sums` as RMS values: a period is whole when it has at least
+/// ⌊T·rate⌋ samples (the last, cut off by the next segment, is left out). Against the
+/// truth when every sample of those periods had it, else the filtered error.
+fn period_curve(period: f64, sums: &[PeriodSums], rate_hz: f64) -> Option<PeriodCurve> {
+    let whole = ((period * rate_hz).floor() as u64).max(1);
+    let done: Vec<&PeriodSums> = sums.iter().take_while(|p| p.n >= whole).collect();
+    if done.is_empty() {
+        return None;
+    }
+    let truth = done.iter().all(|p| p.truth_n == p.n);
+    let rms = done
+        .iter()
+        .map(|p| {
+            let sq = if truth { p.truth_sq } else { p.error_sq };
+            (sq / p.n as f64).sqrt()
+        })
+        .collect();
+    Some(PeriodCurve {
+        period_s: period,
+        basis: if truth {
+            CurveBasis::Truth
+        } else {
+            CurveBasis::FilteredError
+        },
+        rms,
+    })
+}
+
+/// Per segment, the tracking RMS against the true position next to the measured one
+/// (where the log has the truth), and the learning curve of each periodic segment: the
+/// lines `replay` prints under its table.
+pub fn truth_and_curves(segments: &[SegmentMetrics]) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let um = |v: Option<f64>| v.map_or(NO_DATA.to_string(), |x| format!("{:.2}", x * 1e6));
+    let truth: Vec<(usize, &SegmentMetrics)> = segments
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.rms_truth.is_some())
+        .collect();
+    if !truth.is_empty() {
+        out += "rms against the true position (position_true, the mock rig's truth; no sensor noise), after the settle window:\n";
+        for (i, s) in truth {
+            let _ = writeln!(
+                out,
+                "  {}: rms true {} um, measured {} um",
+                i + 1,
+                um(s.rms_truth),
+                um(s.rms)
+            );
+        }
+    }
+    for (i, s) in segments.iter().enumerate() {
+        let Some(c) = &s.periods else { continue };
+        let _ = writeln!(
+            out,
+            "learning curve of segment {} ({} periods of {} s): rms per period (um) of {}",
+            i + 1,
+            c.rms.len(),
+            c.period_s,
+            c.basis.describe()
+        );
+        for (row, chunk) in c.rms.chunks(CURVE_PER_LINE).enumerate() {
+            let first = row * CURVE_PER_LINE + 1;
+            let head: String = (first..first + chunk.len())
+                .map(|p| format!("{p:>6}"))
+                .collect();
+            let vals: String = chunk.iter().map(|r| format!("{:>6.2}", r * 1e6)).collect();
+            let _ = writeln!(out, "  period{head}");
+            let _ = writeln!(out, "  rms   {vals}");
+        }
+    }
+    out
+}
+
+/// Periods per line of a learning curve in [`truth_and_curves`].
+const CURVE_PER_LINE: usize = 20;
 
 /// A segment's statistics as table cells: position errors in µm (the tables' unit),
 /// current errors in A with the unit written out; `—` where there is no sample
@@ -429,6 +599,74 @@ mod tests {
             position_filtered: x,
             ..Default::default()
         }
+    }
+
+    /// A 2 Hz sine at 1 kHz (500 samples a period, 3.5 periods) whose true error halves
+    /// every period; the measured position carries ±1 µm of alternating "noise".
+    fn learning_run(truth: bool) -> SegmentMetrics {
+        let mut m = Metrics::new(1000.0, 0.0);
+        let r = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 2.0,
+            cycles: None,
+        };
+        m.segment(r);
+        for k in 0..1750u64 {
+            let t = k as f64 / 1000.0;
+            let x_ref = r.value_at(t, 0.0);
+            let amp = 8e-6 / 2f64.powi((k / 500) as i32);
+            let e_true = amp * (2.0 * std::f64::consts::PI * 2.0 * t).cos();
+            let noise = if k % 2 == 0 { 1e-6 } else { -1e-6 };
+            let mut s = sample(k, x_ref as f32, (x_ref - e_true + noise) as f32);
+            s.error = (e_true / 2.0) as f32;
+            s.position_true = if truth {
+                (x_ref - e_true) as f32
+            } else {
+                f32::NAN
+            };
+            m.push(&s);
+        }
+        m.finish().remove(0)
+    }
+
+    #[test]
+    fn the_learning_curve_is_per_whole_period_against_the_truth() {
+        let s = learning_run(true);
+        let c = s.periods.as_ref().unwrap();
+        assert_eq!(c.basis, CurveBasis::Truth);
+        assert_eq!(c.period_s, 0.5);
+        // Three whole periods; the half period at the end is left out.
+        assert_eq!(c.rms.len(), 3);
+        for (i, r) in c.rms.iter().enumerate() {
+            // RMS of a cosine of amplitude a over whole periods: a/√2.
+            let want = 8e-6 / 2f64.powi(i as i32) / 2f64.sqrt();
+            assert!((r - want).abs() < 0.02 * want, "period {}: {r} vs {want}", i + 1);
+        }
+        let truth = s.rms_truth.unwrap();
+        let measured = s.rms.unwrap();
+        assert!(measured > truth, "the noise is in the measured rms only");
+        let text = truth_and_curves(std::slice::from_ref(&s));
+        assert!(text.contains("1: rms true"), "{text}");
+        assert!(text.contains("of reference − true position"), "{text}");
+        assert!(text.contains(&format!("{:>6.2}", c.rms[1] * 1e6)), "{text}");
+    }
+
+    #[test]
+    fn without_the_truth_the_curve_is_of_the_filtered_error() {
+        let s = learning_run(false);
+        assert_eq!(s.rms_truth, None);
+        let c = s.periods.unwrap();
+        assert_eq!(c.basis, CurveBasis::FilteredError);
+        let want = 4e-6 / 2f64.sqrt();
+        assert!((c.rms[0] - want).abs() < 0.02 * want, "{}", c.rms[0]);
+        // A step has no curve.
+        let mut m = Metrics::new(1000.0, 0.0);
+        m.segment(Reference::Step { value: 1e-4 });
+        for k in 0..100 {
+            m.push(&sample(k, 1e-4, 1e-4));
+        }
+        assert_eq!(m.finish()[0].periods, None);
     }
 
     #[test]

@@ -288,6 +288,7 @@ pub fn text(r: &FileReport) -> String {
         r.file, r.replay.rate_hz, r.replay.settle_s
     );
     s += &metrics::table(&r.replay.segments);
+    s += &metrics::truth_and_curves(&r.replay.segments);
     s += &replay::totals_text(&r.replay.totals);
     if let Some(x) = &r.resim {
         s += &x.text();

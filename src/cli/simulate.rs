@@ -32,12 +32,18 @@ pub struct Args {
     /// Print the metrics as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Learn periodic references (docs/control.md §8): `learn.enabled = true`.
+    #[arg(long)]
+    pub learn: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (mut cfg, _) = Config::resolve(args.config.as_deref())?;
     if let Some(seed) = args.seed {
         cfg.daq.mock.seed = seed;
+    }
+    if args.learn {
+        cfg.learn.enabled = true;
     }
     let settle = crate::cli::units::parse(&args.settle, crate::cli::units::Quantity::Duration)
         .map_err(|e| anyhow::anyhow!("--settle: {e}"))?;
@@ -74,6 +80,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     } else {
         print!("{}", metrics::table(&outcome.metrics));
+        print!("{}", metrics::truth_and_curves(&outcome.metrics));
         println!(
             "{} samples, {:.1} s simulated in {:.3} s ({:.0}× real time), metrics after {:.2} s settle",
             outcome.samples,
