@@ -237,16 +237,41 @@ pub fn run(
     settle_s: f64,
     sink: &mut dyn Sink,
 ) -> Result<Outcome, SimError> {
+    run_with(cfg, plan, settle_s, &[], sink)
+}
+
+/// [`run`], with `commands` (cycle, command) sent during the run as an operator would,
+/// each taking effect at the start of its cycle (e.g. `learn on` part-way through, to
+/// show the learning curve against the periods before it; docs/control.md §8). Only
+/// commands that do not move the reference or the mode (`learn`, `gains`) belong here.
+pub fn run_with(
+    cfg: &Config,
+    plan: &Plan,
+    settle_s: f64,
+    commands: &[(u64, Command)],
+    sink: &mut dyn Sink,
+) -> Result<Outcome, SimError> {
     plan.validate(cfg)?;
     let rate = cfg.loop_.rate_hz;
     let started = Instant::now();
     let mut metrics = Metrics::new(rate, settle_s);
     let mut vl = VirtualLoop::new(cfg);
     vl.command(Command::Mode(plan.mode))?;
+    let mut cycle = 0u64;
+    let mut pending = commands.iter().peekable();
     for (segment, cycles) in plan.segments.iter().zip(plan.segment_cycles(rate)) {
         vl.command(Command::Reference(segment.reference))?;
         for _ in 0..cycles {
+            // Queued before the cycle `at`, applied at its start.
+            while let Some(&&(at, c)) = pending.peek() {
+                if at > cycle {
+                    break;
+                }
+                vl.command(c)?;
+                pending.next();
+            }
             vl.cycle(&mut metrics, sink)?;
+            cycle += 1;
         }
     }
     let samples = vl.finish(&mut metrics, sink)?;

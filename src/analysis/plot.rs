@@ -2308,3 +2308,246 @@ mod tests {
         }
     }
 }
+
+/// One curve of the learning figure ([`render_learning`]): a periodic segment's RMS
+/// per whole period (docs/control.md §8), and the learning events inside it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearningCurve {
+    /// The segment's number as `replay` prints it, from 1.
+    pub segment: usize,
+    /// The reference, in lab units.
+    pub label: String,
+    pub basis: crate::analysis::metrics::CurveBasis,
+    /// RMS of period 1, 2, …, m.
+    pub rms: Vec<f64>,
+    /// (position in periods since the segment's start, what happened): `learn on`,
+    /// `off`, `reset` commands and the divergence monitor's switch-off.
+    pub marks: Vec<(f64, String)>,
+}
+
+/// The learning curves of a log's periodic segments, with the learning events of
+/// `events` placed on them (controller time seq / `rate_hz`, as the segments').
+pub fn learning_curves(
+    segments: &[crate::analysis::metrics::SegmentMetrics],
+    events: &[LoopEvent],
+    rate_hz: f64,
+) -> Vec<LearningCurve> {
+    let mut out = Vec::new();
+    for (i, s) in segments.iter().enumerate() {
+        let Some(c) = &s.periods else { continue };
+        let end = s.start_s + s.duration_s;
+        let marks = events
+            .iter()
+            .filter_map(|e| {
+                let what = match *e {
+                    LoopEvent::Applied {
+                        command: Command::Learn(a),
+                        ..
+                    } => format!("learn {}", a.as_str()),
+                    LoopEvent::LearningOff { .. } => "monitor: learning off".to_string(),
+                    _ => return None,
+                };
+                let t = event_seq(e) as f64 / rate_hz;
+                (t >= s.start_s && t < end).then(|| ((t - s.start_s) / c.period_s, what))
+            })
+            .collect();
+        out.push(LearningCurve {
+            segment: i + 1,
+            label: crate::control::reference::lab_units(&s.label, false),
+            basis: c.basis,
+            rms: c.rms.clone(),
+            marks,
+        });
+    }
+    out
+}
+
+/// Where `replay --plot OUT` draws the learning curves: beside OUT, `.learning` before
+/// the extension (`run.png` → `run.learning.png`).
+pub fn learning_path(out: &Path) -> std::path::PathBuf {
+    let stem = out
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ext = out
+        .extension()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    out.with_file_name(format!("{stem}.learning.{ext}"))
+}
+
+/// The learning figure: the RMS of each whole period against the period, one line with
+/// markers per periodic segment, the learning events as vertical lines; drawn beside
+/// the file and renamed over it as [`render`] does.
+pub fn render_learning(curves: &[LearningCurve], out: &Path, opts: &PlotOptions) -> Result<()> {
+    let format = Format::of(out)?;
+    opts.check()?;
+    if curves.iter().all(|c| c.rms.is_empty()) {
+        return Err(PlotError::NoSamples);
+    }
+    let font = font()?;
+    let size = (opts.width, opts.height);
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ext = match format {
+        Format::Png => "png",
+        Format::Svg => "svg",
+    };
+    let partial = out.with_file_name(format!(".{name}.partial.{ext}"));
+    let drawn = match format {
+        Format::Png => {
+            let root = BitMapBackend::new(&partial, size).into_drawing_area();
+            draw_learning(&root, curves, opts, font.family, true)
+                .and_then(|()| root.present().map_err(Into::into))
+        }
+        Format::Svg => {
+            let root = SVGBackend::new(&partial, size).into_drawing_area();
+            draw_learning(&root, curves, opts, font.family, false)
+                .and_then(|()| root.present().map_err(Into::into))
+        }
+    };
+    drawn
+        .and_then(|()| {
+            std::fs::rename(&partial, out).map_err(|source| PlotError::Rename {
+                from: partial.display().to_string(),
+                to: out.display().to_string(),
+                source,
+            })
+        })
+        .inspect_err(|_| {
+            let _ = std::fs::remove_file(&partial);
+        })
+        .map_err(|e| PlotError::Drawing {
+            path: out.display().to_string(),
+            source: Box::new(e),
+        })
+}
+
+/// Colours of the learning curves, in segment order.
+const CURVE_COLORS: [RGBColor; 4] = [FILTERED_C, PI_ERROR_C, U_FF_C, U_PI_C];
+
+fn draw_learning<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    curves: &[LearningCurve],
+    opts: &PlotOptions,
+    family: &'static str,
+    raster: bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    use crate::analysis::metrics::CurveBasis;
+    let st = Style {
+        family,
+        k: (opts.width as f64 / 1600.0)
+            .min(opts.height as f64 / 1000.0)
+            .clamp(0.4, 4.0),
+        raster,
+    };
+    root.fill(&WHITE)?;
+    let title = if opts.title.is_empty() {
+        "learning curve: rms per period".to_string()
+    } else {
+        format!("{}: learning curve", opts.title)
+    };
+    let title_h = st.px(38.0);
+    let (head, rest) = root.split_vertically(title_h);
+    let (w, _) = head.dim_in_pixel();
+    head.draw_text(
+        &title,
+        &st.font(TITLE).pos(Pos::new(HPos::Center, VPos::Center)),
+        (w as i32 / 2, title_h / 2 + st.px(4.0)),
+    )?;
+    let body = rest.margin(0, st.px(6.0), st.px(16.0), st.px(6.0));
+    let caption_h = st.px(32.0);
+    let (caption, plot_area) = body.split_vertically(caption_h);
+    let periods = curves.iter().map(|c| c.rms.len()).max().unwrap_or(1) as f64;
+    let top = curves
+        .iter()
+        .flat_map(|c| c.rms.iter())
+        .fold(0.0f64, |m, r| m.max(r * 1e6));
+    let (y0, y1) = (0.0, if top > 0.0 { top * 1.08 } else { 1.0 });
+    let truth = curves.iter().all(|c| c.basis == CurveBasis::Truth);
+    let y_desc = if truth {
+        "rms per period of x* − x_true (µm)"
+    } else {
+        "rms per period of e (µm)"
+    };
+    let x_labels = ((plot_area.dim_in_pixel().0 as f64 / (80.0 * st.k)) as usize).clamp(3, 20);
+    let y_labels = ((plot_area.dim_in_pixel().1 as f64 / (60.0 * st.k)) as usize).clamp(3, 12);
+    let mut chart = ChartBuilder::on(&plot_area)
+        .margin_right(st.px(24.0))
+        .margin_top(st.px(4.0))
+        .x_label_area_size(st.px(54.0))
+        .y_label_area_size(st.px(80.0))
+        .build_cartesian_2d(0.0..periods, y0..y1)?;
+    let dy = tick_decimals((y0, y1), y_labels);
+    let fx = |v: &f64| format!("{v:.0}");
+    let fy = move |v: &f64| tick(*v, dy);
+    chart
+        .configure_mesh()
+        .x_labels(x_labels)
+        .y_labels(y_labels)
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fy)
+        .x_desc("periods since the segment's reference took effect")
+        .y_desc(y_desc)
+        .label_style(st.font(TICK))
+        .axis_desc_style(st.font(DESC))
+        .bold_line_style(GRID)
+        .light_line_style(TRANSPARENT)
+        .axis_style(INK)
+        .draw()?;
+    let mut keys = Vec::new();
+    for (i, c) in curves.iter().enumerate() {
+        let color = CURVE_COLORS[i % CURVE_COLORS.len()];
+        // Period k spans (k − 1, k]: its point sits in its middle.
+        let points: Vec<(f64, f64)> = c
+            .rms
+            .iter()
+            .enumerate()
+            .map(|(k, r)| (k as f64 + 0.5, r * 1e6))
+            .collect();
+        polyline(&chart, &points, color, st.px(2.0).max(1) as u32, &st)?;
+        chart.draw_series(
+            points
+                .iter()
+                .map(|&p| Circle::new(p, st.px(4.0), color.filled())),
+        )?;
+        for (at, what) in &c.marks {
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(*at, y0), (*at, y1)],
+                color.stroke_width(st.px(1.0).max(1) as u32),
+            )))?;
+            let (px, py) = chart.backend_coord(&(*at, y1));
+            root.draw_text(
+                what,
+                &st.font(NOTE).pos(Pos::new(HPos::Left, VPos::Top)),
+                (px + st.px(6.0), py + st.px(6.0) + i as i32 * st.px(22.0)),
+            )?;
+        }
+        keys.push((format!("{} {}", c.segment, c.label), Key::Line(color, 2)));
+    }
+    let (cw, _) = caption.dim_in_pixel();
+    caption.draw_text(
+        if truth {
+            "against the mock rig's true position (position_true)"
+        } else {
+            "against the filtered error e (the log has no true position)"
+        },
+        &st.bold(CAPTION).pos(Pos::new(HPos::Left, VPos::Center)),
+        (st.px(80.0), caption_h / 2),
+    )?;
+    if opts.legends {
+        legend_row(
+            &caption,
+            &st,
+            &keys,
+            (cw as i32 / 2, cw as i32 - st.px(24.0)),
+            caption_h / 2,
+        )?;
+    }
+    Ok(())
+}

@@ -148,6 +148,9 @@ pub struct FileReport {
     pub csv: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plot: Option<PathBuf>,
+    /// The learning-curve figure beside `plot`, when the log has a periodic segment.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub learning_plot: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub parquet: Option<PathBuf>,
 }
@@ -225,6 +228,7 @@ pub fn process(
         w.finish()?;
     }
     let report = summary.finish();
+    let mut learning_plot = None;
     if let (Some(p), Some(out)) = (figure, &opts.plot) {
         let t = &report.totals;
         let title = format!(
@@ -233,14 +237,20 @@ pub fn process(
             t.samples,
             report.segments.len()
         );
-        plot::render(
-            &p,
-            out,
-            &PlotOptions {
-                title,
-                ..opts.plot_options.clone()
-            },
-        )?;
+        let figure_opts = PlotOptions {
+            title,
+            ..opts.plot_options.clone()
+        };
+        plot::render(&p, out, &figure_opts)?;
+        let mut curves = plot::learning_curves(&report.segments, events, report.rate_hz);
+        if let Some(n) = opts.plot_options.segment {
+            curves.retain(|c| c.segment == n);
+        }
+        if !curves.is_empty() {
+            let path = plot::learning_path(out);
+            plot::render_learning(&curves, &path, &figure_opts)?;
+            learning_plot = Some(path);
+        }
     }
     let other = match &opts.other {
         Some((other_name, other_cfg)) => {
@@ -268,6 +278,7 @@ pub fn process(
         other,
         csv: opts.csv.as_ref().map(|(p, _)| p.clone()),
         plot: opts.plot.clone(),
+        learning_plot,
         parquet: opts.parquet.clone(),
     })
 }
@@ -307,6 +318,9 @@ pub fn text(r: &FileReport) -> String {
     }
     if let Some(p) = &r.plot {
         s += &format!("plot: {}\n", p.display());
+    }
+    if let Some(p) = &r.learning_plot {
+        s += &format!("learning curve plot: {}\n", p.display());
     }
     if let Some(p) = &r.parquet {
         s += &format!("parquet: {}\n", p.display());

@@ -4,7 +4,7 @@
 use crate::analysis::metrics;
 use crate::config::Config;
 use crate::control::reference_text::parse_reference;
-use crate::control::Mode;
+use crate::control::{Command, LearnCommand, Mode};
 use crate::sim::{self, NullSink, Plan};
 use std::path::PathBuf;
 
@@ -35,6 +35,10 @@ pub struct Args {
     /// Learn periodic references (docs/control.md §8): `learn.enabled = true`.
     #[arg(long)]
     pub learn: bool,
+    /// Send `learn on` this far into the run (e.g. 22s): the periods before it are the
+    /// no-learning baseline of the learning curve.
+    #[arg(long, value_name = "TIME", conflicts_with = "learn")]
+    pub learn_at: Option<String>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -57,14 +61,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         segments,
     };
     plan.validate(&cfg)?;
+    let rate = cfg.loop_.rate_hz;
+    let commands = match &args.learn_at {
+        Some(text) => {
+            let t = crate::cli::units::parse(text, crate::cli::units::Quantity::Duration)
+                .map_err(|e| anyhow::anyhow!("--learn-at: {e}"))?;
+            let total: u64 = plan.segment_cycles(rate).iter().sum();
+            let at = (t * rate).round();
+            if !(at >= 0.0 && (at as u64) < total) {
+                anyhow::bail!(
+                    "--learn-at {text}: the run lasts {:.3} s, so `learn on` at {t} s would never be sent",
+                    total as f64 / rate
+                );
+            }
+            vec![(at as u64, Command::Learn(LearnCommand::On))]
+        }
+        None => Vec::new(),
+    };
     let outcome = match &args.out {
         Some(path) => {
             let mut sink = sim::McapSink::create(path, &cfg)?;
-            let o = sim::run(&cfg, &plan, settle, &mut sink)?;
+            let o = sim::run_with(&cfg, &plan, settle, &commands, &mut sink)?;
             sink.finish()?;
             o
         }
-        None => sim::run(&cfg, &plan, settle, &mut NullSink)?,
+        None => sim::run_with(&cfg, &plan, settle, &commands, &mut NullSink)?,
     };
     if args.json {
         println!(
