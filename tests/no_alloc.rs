@@ -132,6 +132,49 @@ fn the_control_cycle_never_allocates() {
 }
 
 #[test]
+fn the_divergence_monitor_switching_off_and_its_event_never_allocate() {
+    // Half a period of wrong lead at 1 Hz (docs/control.md §8.5): the monitor
+    // switches learning off, the loop publishes the status and queues `learning_off`.
+    let mut cfg = Config::default();
+    cfg.learn.enabled = true;
+    cfg.learn.lead_s = Some(0.5);
+    let sizes = PortSizes {
+        commands: 8,
+        samples: 8,
+        events: 64,
+    };
+    let LoopHarness {
+        control: mut lp,
+        ports,
+    } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), sizes);
+    let (mut tx, mut events, shared) = (ports.commands, ports.events, ports.shared);
+    lp.begin();
+    let _ = tx.push(Command::Mode(Mode::TwoDof));
+    let _ = tx.push(Command::Reference(Reference::Sine {
+        offset: 2e-4,
+        amplitude: 1.5e-4,
+        frequency: 1.0,
+        cycles: None,
+    }));
+    let ((), allocations) = counted(|| {
+        for _ in 0..40 * 2000u64 {
+            lp.cycle(CycleTiming::default(), 0);
+            if shared.learn.load().state == msmd::control::LearnState::Off {
+                break;
+            }
+        }
+    });
+    assert_eq!(allocations, 0, "the monitor's path allocated");
+    let l = shared.learn.load();
+    assert_eq!(l.state, msmd::control::LearnState::Off, "{l:?}");
+    let mut off = 0;
+    while let Ok(e) = events.pop() {
+        off += usize::from(matches!(e, msmd::sample::LoopEvent::LearningOff { .. }));
+    }
+    assert_eq!(off, 1, "one learning_off event");
+}
+
+#[test]
 fn the_counter_sees_allocations() {
     let (v, n) = counted(|| vec![1u8; 10]);
     assert_eq!(v.len(), 10);
