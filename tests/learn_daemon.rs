@@ -150,11 +150,17 @@ fn learning_on_the_mock_falls_well_below_the_same_run_without_it() {
     ok(&d.req(SINE));
     let off = learn_status(&d);
     assert_eq!(off["state"], "off", "{off}");
-    assert_eq!(off["reason"], "learning off: learn.enabled is false", "{off}");
+    assert_eq!(
+        off["reason"], "learning off: learn.enabled is false",
+        "{off}"
+    );
     // 21 periods without learning, then 22 with it (counted below from the log).
     std::thread::sleep(Duration::from_secs(21));
     let said = msmctl_learn(&d, "on");
-    assert!(said.starts_with("ok: learning on the target, 0 periods"), "{said}");
+    assert!(
+        said.starts_with("ok: learning on the target, 0 periods"),
+        "{said}"
+    );
     let l = wait_learn(&d, Duration::from_secs(60), |l| {
         l["periods"].as_u64() >= Some(21)
     });
@@ -162,7 +168,10 @@ fn learning_on_the_mock_falls_well_below_the_same_run_without_it() {
     assert!(l["periods"].as_u64() >= Some(21), "{l}");
     assert!(l["last_rms_um"].as_f64().unwrap() > 0.0, "{l}");
     let text = String::from_utf8(msmctl(&["status", "--socket", &socket(&d)]).stdout).unwrap();
-    assert!(text.contains("learn       learning on the target, "), "{text}");
+    assert!(
+        text.contains("learn       learning on the target, "),
+        "{text}"
+    );
     let said = msmctl_learn(&d, "off");
     assert!(said.contains("off on the target"), "{said}");
     assert!(said.contains("switched off by command"), "{said}");
@@ -174,7 +183,10 @@ fn learning_on_the_mock_falls_well_below_the_same_run_without_it() {
         err.contains("learning on: starting afresh on the reference in force"),
         "the journal says why: {err}"
     );
-    assert!(err.contains("learning off: the correction fades out"), "{err}");
+    assert!(
+        err.contains("learning off: the correction fades out"),
+        "{err}"
+    );
 
     let log = &d.logs()[0];
     let s = samples(log);
@@ -200,7 +212,10 @@ fn learning_on_the_mock_falls_well_below_the_same_run_without_it() {
     let learned = mean(&curve[after_off - 5..after_off]);
     eprintln!(
         "truth rms per period (um): {:?}",
-        curve.iter().map(|r| (r * 1e7).round() / 10.0).collect::<Vec<_>>()
+        curve
+            .iter()
+            .map(|r| (r * 1e7).round() / 10.0)
+            .collect::<Vec<_>>()
     );
     eprintln!(
         "no learning {:.2} um, learning {:.2} um ({:.0} %)",
@@ -327,7 +342,11 @@ fn a_new_reference_and_reset_start_the_table_afresh_and_commands_switch_it() {
     // A new reference: 0.2 Hz, so no period can complete before the status below.
     ok(&d.req(r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":0.2}"#));
     let l = learn_status(&d);
-    assert_eq!((&l["state"], &l["periods"]), (&"learning".into(), &0.into()), "{l}");
+    assert_eq!(
+        (&l["state"], &l["periods"]),
+        (&"learning".into(), &0.into()),
+        "{l}"
+    );
     // Not periodic: waiting, and why.
     ok(&d.req(r#"{"cmd":"step","value":2e-4}"#));
     let l = learn_status(&d);
@@ -346,7 +365,10 @@ fn a_new_reference_and_reset_start_the_table_afresh_and_commands_switch_it() {
     assert_eq!(learn_status(&d)["state"], "waiting", "nothing half-applied");
     let (code, err) = d.terminate();
     assert_eq!(code, Some(0), "{err}");
-    assert!(err.contains("learning reset: the table is cleared"), "{err}");
+    assert!(
+        err.contains("learning reset: the table is cleared"),
+        "{err}"
+    );
     let log = &d.logs()[0];
     assert_eq!(samples(log).last().unwrap().current, 0.0);
 }
@@ -388,7 +410,10 @@ fn a_daq_fault_holds_the_table_and_learning_goes_on_between_faults() {
     let curve = truth_rms_per_period(&s, start, 2000);
     eprintln!(
         "truth rms per period (um): {:?}",
-        curve.iter().map(|r| (r * 1e7).round() / 10.0).collect::<Vec<_>>()
+        curve
+            .iter()
+            .map(|r| (r * 1e7).round() / 10.0)
+            .collect::<Vec<_>>()
     );
     let n = curve.len();
     assert!(n >= 10, "{n} periods");

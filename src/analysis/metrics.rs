@@ -294,7 +294,7 @@ impl Metrics {
         let since = s.t - o.start_t;
         let truth = s.position_true as f64;
         let e_truth = (tracks == Tracked::Position && truth.is_finite())
-            .then(|| s.reference as f64 - truth);
+            .then_some(s.reference as f64 - truth);
         if let (Some(p), Tracked::Position) = (o.period, tracks) {
             // Half a sample of slack: t is seq/rate, the period rarely a whole number.
             let k = ((since + 0.5 / self.rate_hz) / p).floor() as usize;
@@ -379,7 +379,9 @@ impl Metrics {
             // Only where every sample after the settle window had the truth.
             rms_truth: (o.truth_n > 0 && o.truth_n == o.n)
                 .then(|| (o.truth_sq / o.truth_n as f64).sqrt()),
-            periods: o.period.and_then(|p| period_curve(p, &o.sums, self.rate_hz)),
+            periods: o
+                .period
+                .and_then(|p| period_curve(p, &o.sums, self.rate_hz)),
         });
     }
 
@@ -641,7 +643,11 @@ mod tests {
         for (i, r) in c.rms.iter().enumerate() {
             // RMS of a cosine of amplitude a over whole periods: a/√2.
             let want = 8e-6 / 2f64.powi(i as i32) / 2f64.sqrt();
-            assert!((r - want).abs() < 0.02 * want, "period {}: {r} vs {want}", i + 1);
+            assert!(
+                (r - want).abs() < 0.02 * want,
+                "period {}: {r} vs {want}",
+                i + 1
+            );
         }
         let truth = s.rms_truth.unwrap();
         let measured = s.rms.unwrap();

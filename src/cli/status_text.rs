@@ -124,7 +124,9 @@ pub fn format_stats(s: &Status) -> String {
 
 /// The `learn` line (docs/control.md §8); `None` from a daemon without learning.
 pub fn learn_text(s: &Status) -> Option<String> {
-    s.learn.as_ref().map(|l| format!("learn       {}", l.line()))
+    s.learn
+        .as_ref()
+        .map(|l| format!("learn       {}", l.line()))
 }
 
 /// The DAQ counters other than `faults` that are not zero, as `, name n`, by their
@@ -220,7 +222,10 @@ mod tests {
         assert!(t.contains("timeouts 2"), "{t}");
         assert!(!t.contains("late"), "{t}");
         assert!(t.contains("cpu any"), "{t}");
-        assert!(!t.contains("learn"), "an older daemon has no learn line: {t}");
+        assert!(
+            !t.contains("learn"),
+            "an older daemon has no learn line: {t}"
+        );
         let mut v = v;
         v["learn"] = json!({"state": "off", "acts_on": "target", "periods": 7,
             "last_rms_um": 6.04, "lead_s": 0.5, "worst_phase_deg": 13.0,

@@ -117,17 +117,23 @@ impl LearnView {
     /// One line: `learning, 12 periods, last 1.52 µm, lead 23.9 ms (13.0°)`, and the
     /// reason when there is one.
     pub fn line(&self) -> String {
-        let rms = self
-            .last_rms_um
-            .map_or("no period yet".to_string(), |r| format!("last period {r:.2} µm"));
+        let rms = self.last_rms_um.map_or("no period yet".to_string(), |r| {
+            format!("last period {r:.2} µm")
+        });
         let mut s = format!(
-            "{} on the {}, {} periods, {rms}, lead {:.1} ms (worst phase {:.1}°)",
+            "{} on the {}, {} periods, {rms}",
             self.state.as_str(),
             self.acts_on.as_str(),
             self.periods,
-            self.lead_s * 1e3,
-            self.worst_phase_deg
         );
+        // No lead before the learner first started on a periodic reference.
+        if self.lead_s != 0.0 || self.worst_phase_deg != 0.0 {
+            s += &format!(
+                ", lead {:.1} ms (worst phase {:.1}°)",
+                self.lead_s * 1e3,
+                self.worst_phase_deg
+            );
+        }
         if let Some(r) = &self.reason {
             s += &format!(" — {r}");
         }

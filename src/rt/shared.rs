@@ -436,8 +436,21 @@ mod learn_cell_tests {
     fn the_learn_status_round_trips_through_the_cell() {
         let c = LearnCell::default();
         for (state, reason) in [
-            (LearnState::Off, Some(LearnReason::Diverged { from: 1.8e-6, to: 6.0e-6, periods: 5 })),
-            (LearnState::Waiting, Some(LearnReason::PeriodTooLong { period: 20.0, max: 10.0 })),
+            (
+                LearnState::Off,
+                Some(LearnReason::Diverged {
+                    from: 1.8e-6,
+                    to: 6.0e-6,
+                    periods: 5,
+                }),
+            ),
+            (
+                LearnState::Waiting,
+                Some(LearnReason::PeriodTooLong {
+                    period: 20.0,
+                    max: 10.0,
+                }),
+            ),
             (LearnState::Holding, Some(LearnReason::DaqFault)),
             (LearnState::Learning, None),
         ] {
