@@ -333,6 +333,12 @@ fn a_new_reference_and_reset_start_the_table_afresh_and_commands_switch_it() {
     assert_eq!(l["state"], "learning", "{l}");
     assert!(l["periods"].as_u64() >= Some(3), "{l}");
     assert!(l["lead_s"].as_f64().unwrap() > 0.0, "{l}");
+    let out = msmctl(&["watch", "--count", "1", "--socket", &socket(&d)]);
+    let watch = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        watch.contains("\nlearn       learning on the target, "),
+        "watch shows the learn line: {watch}"
+    );
     let said = msmctl_learn(&d, "reset");
     assert!(said.contains(", 0 periods, no period yet"), "{said}");
     let l = wait_learn(&d, Duration::from_secs(60), |l| {

@@ -2261,6 +2261,63 @@ mod tests {
     }
 
     #[test]
+    fn the_learning_figure_places_the_learning_events_and_is_drawn_whole() {
+        use crate::analysis::metrics::Metrics;
+        use crate::control::LearnCommand;
+        let r = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1e-4,
+            frequency: 2.0,
+            cycles: None,
+        };
+        let mut m = Metrics::new(2000.0, 0.0);
+        m.segment(r);
+        for k in 0..2000 * 5 {
+            let mut s = sample(k);
+            s.mode = Mode::TwoDof;
+            s.position_true = s.reference - 1e-6 / (1 + k / 1000) as f32;
+            m.push(&s);
+        }
+        let segments = m.finish();
+        let events = [
+            LoopEvent::Applied {
+                seq: 2500,
+                command: Command::Learn(LearnCommand::On),
+            },
+            LoopEvent::LearningOff {
+                seq: 9000,
+                from: 1e-6,
+                to: 2e-6,
+                periods: 3,
+            },
+        ];
+        let curves = learning_curves(&segments, &events, 2000.0);
+        assert_eq!(curves.len(), 1);
+        let c = &curves[0];
+        assert_eq!(c.rms.len(), 10, "ten whole periods of 0.5 s");
+        // Seq 2500 is 1.25 s into the segment: 2.5 periods of 0.5 s.
+        assert_eq!(
+            c.marks,
+            [
+                (2.5, "learn on".to_string()),
+                (9.0, "monitor: learning off".to_string())
+            ]
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run.png");
+        assert_eq!(learning_path(&out), dir.path().join("run.learning.png"));
+        let path = learning_path(&out);
+        render_learning(&curves, &path, &PlotOptions::default()).unwrap();
+        let png = std::fs::read(&path).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let svg = dir.path().join("run.learning.svg");
+        render_learning(&curves, &svg, &PlotOptions::default()).unwrap();
+        let text = std::fs::read_to_string(&svg).unwrap();
+        assert!(text.contains("learn on") && text.contains("monitor: learning off"));
+        assert!(render_learning(&[], &svg, &PlotOptions::default()).is_err());
+    }
+
+    #[test]
     fn a_figure_that_cannot_be_written_leaves_nothing_behind() {
         let cfg = Config::default();
         let mut p = PlotData::new(&cfg, 400).unwrap();
