@@ -385,7 +385,10 @@ fn a_daq_fault_holds_the_table_and_learning_goes_on_between_faults() {
     let mut d = Daemon::start("[daq.mock]\ndropout_rate = 0.3\n[learn]\nenabled = true\n");
     ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
     ok(&d.req(SINE));
-    let l = wait_learn(&d, Duration::from_secs(60), |l| l["state"] == "holding");
+    // (The start, from 0 m to the sine, also holds: the command saturates there.)
+    let l = wait_learn(&d, Duration::from_secs(60), |l| {
+        l["state"] == "holding" && l["reason"] == "holding: DAQ fault"
+    });
     assert_eq!(l["state"], "holding", "{l}");
     assert_eq!(l["reason"], "holding: DAQ fault", "{l}");
     let l = wait_learn(&d, Duration::from_secs(60), |l| {
