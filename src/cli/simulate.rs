@@ -4,7 +4,7 @@
 use crate::analysis::metrics;
 use crate::config::Config;
 use crate::control::reference_text::parse_reference;
-use crate::control::Mode;
+use crate::control::{Command, LearnCommand, Mode};
 use crate::sim::{self, NullSink, Plan};
 use std::path::PathBuf;
 
@@ -32,12 +32,22 @@ pub struct Args {
     /// Print the metrics as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Learn periodic references (docs/control.md §8): `learn.enabled = true`.
+    #[arg(long)]
+    pub learn: bool,
+    /// Send `learn on` this far into the run (e.g. 22s): the periods before it are the
+    /// no-learning baseline of the learning curve.
+    #[arg(long, value_name = "TIME", conflicts_with = "learn")]
+    pub learn_at: Option<String>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (mut cfg, _) = Config::resolve(args.config.as_deref())?;
     if let Some(seed) = args.seed {
         cfg.daq.mock.seed = seed;
+    }
+    if args.learn {
+        cfg.learn.enabled = true;
     }
     let settle = crate::cli::units::parse(&args.settle, crate::cli::units::Quantity::Duration)
         .map_err(|e| anyhow::anyhow!("--settle: {e}"))?;
@@ -51,14 +61,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         segments,
     };
     plan.validate(&cfg)?;
+    let rate = cfg.loop_.rate_hz;
+    let commands = match &args.learn_at {
+        Some(text) => {
+            let t = crate::cli::units::parse(text, crate::cli::units::Quantity::Duration)
+                .map_err(|e| anyhow::anyhow!("--learn-at: {e}"))?;
+            let total: u64 = plan.segment_cycles(rate).iter().sum();
+            let at = (t * rate).round();
+            if !(at >= 0.0 && (at as u64) < total) {
+                anyhow::bail!(
+                    "--learn-at {text}: the run lasts {:.3} s, so `learn on` at {t} s would never be sent",
+                    total as f64 / rate
+                );
+            }
+            vec![(at as u64, Command::Learn(LearnCommand::On))]
+        }
+        None => Vec::new(),
+    };
     let outcome = match &args.out {
         Some(path) => {
             let mut sink = sim::McapSink::create(path, &cfg)?;
-            let o = sim::run(&cfg, &plan, settle, &mut sink)?;
+            let o = sim::run_with(&cfg, &plan, settle, &commands, &mut sink)?;
             sink.finish()?;
             o
         }
-        None => sim::run(&cfg, &plan, settle, &mut NullSink)?,
+        None => sim::run_with(&cfg, &plan, settle, &commands, &mut NullSink)?,
     };
     if args.json {
         println!(
@@ -74,6 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     } else {
         print!("{}", metrics::table(&outcome.metrics));
+        print!("{}", metrics::truth_and_curves(&outcome.metrics));
         println!(
             "{} samples, {:.1} s simulated in {:.3} s ({:.0}× real time), metrics after {:.2} s settle",
             outcome.samples,
