@@ -334,13 +334,22 @@ fn child_fsize_limit() {
     limit(200_000);
     let mut rig = start(&config(&dir, true, 10, 0.0));
     let samples = realistic_samples(20_000, 13);
+    // 12 000 samples are about four times the 200 kB limit; a recorder starved by a
+    // loaded machine may take its time to reach the disk, so the bound is on time, with
+    // a margin that holds under load, and a full queue just waits.
     let mut pushed = 0;
+    let deadline = Instant::now() + Duration::from_secs(60);
     while rig.rec.status().error.is_none() {
-        assert!(pushed < 18_000, "the limit never hit");
-        for s in &samples[pushed..pushed + 200] {
-            rig.samples.push(*s).unwrap();
+        assert!(
+            Instant::now() < deadline,
+            "the limit never hit ({pushed} samples pushed)"
+        );
+        if pushed < 12_000 && rig.samples.slots() >= 200 {
+            for s in &samples[pushed..pushed + 200] {
+                rig.samples.push(*s).unwrap();
+            }
+            pushed += 200;
         }
-        pushed += 200;
         std::thread::sleep(Duration::from_millis(3));
     }
     let st = rig.rec.status();
