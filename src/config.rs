@@ -31,6 +31,12 @@ pub const KI_OVER_KP_MAX_DEFAULT: f64 = 100.0;
 /// Default `control.slew_a_per_s`, A/s: a full 0 → 5 A swing takes 5 ms (10 cycles
 /// at 2 kHz), 0.5 A per cycle, never the whole range in one cycle.
 pub const SLEW_A_PER_S_DEFAULT: f64 = 1000.0;
+
+/// Default `control.max_trajectory_points`: 100 000 points, 1.6 MB of upload.
+pub const MAX_TRAJECTORY_POINTS_DEFAULT: usize = 100_000;
+
+/// Highest `control.max_trajectory_points` accepted (16 MB of upload a connection).
+pub const MAX_TRAJECTORY_POINTS_LIMIT: usize = 1_000_000;
 /// Default `control.max_reference_hz`, Hz: a tenth of the Nyquist rate at 2 kHz,
 /// below the plant's resonance (117 Hz).
 pub const MAX_REFERENCE_HZ_DEFAULT: f64 = 100.0;
@@ -147,6 +153,9 @@ pub struct ControlConfig {
     pub position_min: f64,
     /// Highest position reference accepted, m.
     pub position_max: f64,
+    /// Most points a trajectory upload may hold (docs/protocol.md, `trajectory`): bounds
+    /// the memory a connection's upload takes, 16 bytes a point.
+    pub max_trajectory_points: usize,
     /// Reference in force at start, in the command-line form of docs/cli.md
     /// (`sine:offset=200um,amplitude=150um,frequency=1Hz`); absent = hold.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -170,6 +179,7 @@ impl Default for ControlConfig {
             max_reference_hz: MAX_REFERENCE_HZ_DEFAULT,
             position_min: 0.0,
             position_max: 450e-6,
+            max_trajectory_points: MAX_TRAJECTORY_POINTS_DEFAULT,
             reference: None,
         }
     }
@@ -632,6 +642,16 @@ impl Config {
             return Err(invalid(
                 "control.position_max",
                 "must be greater than control.position_min",
+            ));
+        }
+        if !(2..=MAX_TRAJECTORY_POINTS_LIMIT).contains(&c.max_trajectory_points) {
+            return Err(invalid(
+                "control.max_trajectory_points",
+                format!(
+                    "{} must be in [2, {MAX_TRAJECTORY_POINTS_LIMIT}] (a trajectory has at \
+                     least 2 points)",
+                    c.max_trajectory_points
+                ),
             ));
         }
         self.start_reference()?;

@@ -4,7 +4,10 @@
 //! feedforward (learning, holding on faults, the monitor, reset and off).
 
 use msmd::config::Config;
-use msmd::control::{Command, LearnCommand, Mode, Reference};
+use msmd::control::trajectory::{
+    PlayTable, Trajectory, TrajectoryBounds, TrajectoryPoints, TrajectoryUnit,
+};
+use msmd::control::{Command, LearnCommand, Limits, Mode, Reference};
 use msmd::daq::mock::MockDaq;
 use msmd::rt::{CycleTiming, LoopHarness, PortSizes};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -15,6 +18,7 @@ struct Counting;
 thread_local! {
     static ARMED: Cell<bool> = const { Cell::new(false) };
     static COUNT: Cell<u64> = const { Cell::new(0) };
+    static FREES: Cell<u64> = const { Cell::new(0) };
 }
 
 unsafe impl GlobalAlloc for Counting {
@@ -25,6 +29,9 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if ARMED.with(|a| a.get()) {
+            FREES.with(|c| c.set(c.get() + 1));
+        }
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new: usize) -> *mut u8 {
@@ -40,6 +47,7 @@ static ALLOC: Counting = Counting;
 
 fn counted<T>(f: impl FnOnce() -> T) -> (T, u64) {
     COUNT.with(|c| c.set(0));
+    FREES.with(|c| c.set(0));
     ARMED.with(|a| a.set(true));
     let r = f();
     ARMED.with(|a| a.set(false));
@@ -129,6 +137,99 @@ fn the_control_cycle_never_allocates() {
             "N = {model_ops}: the control path allocated"
         );
     }
+}
+
+/// A played trajectory (docs/control.md §7): its tables swapped in at the cycle its
+/// command takes effect, the replaced ones handed back, a command without its table
+/// dropped — and the loop neither allocates nor frees.
+#[test]
+fn playing_trajectories_never_allocates_or_frees() {
+    let mut cfg = Config::default();
+    cfg.learn.enabled = true;
+    let LoopHarness {
+        control: mut lp,
+        mut ports,
+    } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), PortSizes::OFFLINE);
+    let limits = Limits::from_config(&cfg);
+    let table = |id: u64, unit: TrajectoryUnit, pts: Vec<(f64, f64)>| {
+        let n = pts.len();
+        let p = TrajectoryPoints {
+            unit,
+            points: pts,
+            lines: (1..=n).collect(),
+        };
+        let b = TrajectoryBounds::for_rig(unit, &limits, cfg.control.slew_a_per_s, 10.0);
+        let trajectory = Trajectory::new(&p, &b, true).unwrap();
+        (PlayTable { id, trajectory }, p.points[n - 1].0)
+    };
+    let position = |id| {
+        table(
+            id,
+            TrajectoryUnit::Position,
+            vec![(0.0, 1e-4), (0.05, 1.5e-4), (0.1, 1e-4)],
+        )
+    };
+    let play = |id: u64, duration: f64| {
+        Command::Reference(Reference::Trajectory {
+            table: id as f64,
+            duration,
+            repeat: 3.0,
+        })
+    };
+    // Built and boxed outside the counted section, as the socket server does.
+    let (t1, d1) = position(1);
+    let (t2, d2) = position(2);
+    let (t3, d3) = table(
+        3,
+        TrajectoryUnit::Current,
+        vec![(0.0, 1.0), (0.05, 1.5), (0.1, 1.0)],
+    );
+    let mut steps: Vec<(Option<Box<Option<PlayTable>>>, Command)> = vec![
+        (None, Command::Mode(Mode::TwoDof)),
+        (Some(Box::new(Some(t1))), play(1, d1)),
+        (Some(Box::new(Some(t2))), play(2, d2)),
+        (None, play(9, d2)), // no such table: dropped, table 2 plays on
+        (Some(Box::new(Some(t3))), play(3, d3)), // a current table in 2dof: dropped
+        (None, Command::Mode(Mode::Current)),
+        (None, play(3, d3)),
+        (None, Command::Stop),
+    ];
+    lp.begin();
+    let mut tables = Vec::new();
+    for (t, _) in steps.iter_mut() {
+        tables.push(t.take());
+    }
+    let (mut played, mut allocations, mut frees) = (0u64, 0u64, 0u64);
+    for (k, t) in tables.iter_mut().enumerate() {
+        // The sender's side (it frees what the loop handed back), not counted.
+        if let Some(b) = t.take() {
+            assert!(ports.trajectories.send(b).is_ok(), "ring full");
+        }
+        let _ = ports.commands.push(steps[k].1);
+        let (is_playing, n) = counted(|| {
+            for j in 0..300u64 {
+                lp.cycle(CycleTiming::default(), j);
+                let _ = ports.samples.pop();
+                while ports.events.pop().is_ok() {}
+            }
+            matches!(lp.controller.reference(), Reference::Trajectory { .. })
+        });
+        allocations += n;
+        frees += FREES.with(|c| c.get());
+        played += is_playing as u64;
+    }
+    let ((), n) = counted(|| lp.shutdown());
+    allocations += n;
+    frees += FREES.with(|c| c.get());
+    // Tables 1 and 2, 2 on after the refused 9 and the misfit current table, then 3.
+    assert_eq!(played, 4, "the trajectories that ran");
+    assert_eq!(allocations, 0, "the control path allocated");
+    assert_eq!(frees, 0, "the control path freed");
+    // The replaced tables came back to the sender, to be freed there (the empty
+    // slot, tables 1 and 2; the sends above reclaimed some of them already).
+    ports.trajectories.reclaim();
+    assert_eq!(ports.trajectories.pending(), 0);
+    assert_eq!(lp.controller.trajectory().map(|t| t.id), Some(3));
 }
 
 #[test]

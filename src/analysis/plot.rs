@@ -319,6 +319,16 @@ fn reference_label(r: &Reference, mode: Mode) -> String {
             num(duration)
         ),
         Reference::Hold => "hold".into(),
+        Reference::Trajectory {
+            table,
+            duration,
+            repeat,
+        } => format!(
+            "trajectory {} ({} s, {} ×)",
+            num(table),
+            num(duration),
+            num(repeat)
+        ),
     }
 }
 

@@ -14,7 +14,11 @@
 
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
-use crate::control::{flags, Command};
+use crate::control::trajectory::{
+    PlayTable, Trajectory, TrajectoryBounds, TrajectoryError, TrajectoryPoints,
+};
+use crate::control::{flags, Command, Limits, Reference};
+use std::collections::HashMap;
 use crate::daq::replay::{FeedFull, Recorded, ReplayDaq, ReplayFeed};
 use crate::daq::{DaqError, DaqFault};
 use crate::log::schema::event_seq;
@@ -64,6 +68,17 @@ pub enum ResimError {
     Sim { seq: u64, error: SimError },
     #[error(transparent)]
     Run(#[from] SimError),
+    #[error(
+        "cycle {seq} plays trajectory table {table}, which is not in this log (a rotated \
+         file continues an earlier one)"
+    )]
+    MissingTrajectory { seq: u64, table: u64 },
+    #[error("cycle {seq}: the logged trajectory table {table}: {error}")]
+    BadTrajectory {
+        seq: u64,
+        table: u64,
+        error: TrajectoryError,
+    },
 }
 
 /// The first cycle whose current differs.
@@ -173,9 +188,43 @@ pub struct Resimulator<'a> {
     in_fault_run: bool,
     shutdown_at: Option<u64>,
     report: ResimReport,
+    /// The log's trajectory tables by number (docs/mcap.md, `trajectory`).
+    tables: HashMap<u64, TrajectoryPoints>,
+    cfg: Config,
 }
 
 impl<'a> Resimulator<'a> {
+    /// The log's trajectory tables ([`crate::log::schema::parse_trajectory`]): a
+    /// logged `trajectory` reference is played on its table, sent to the loop before
+    /// the command as the daemon sent it.
+    pub fn with_trajectories(mut self, tables: &[(u64, TrajectoryPoints)]) -> Self {
+        self.tables.extend(tables.iter().cloned());
+        self
+    }
+
+    /// Rebuild table `table` as the daemon did (the same points, the same
+    /// resampling) and send it to the loop.
+    fn send_table(&mut self, seq: u64, table: u64, repeat: f64) -> Result<(), ResimError> {
+        let points = self
+            .tables
+            .get(&table)
+            .ok_or(ResimError::MissingTrajectory { seq, table })?;
+        let bounds = TrajectoryBounds::for_rig(
+            points.unit,
+            &Limits::from_config(&self.cfg),
+            self.cfg.control.slew_a_per_s,
+            self.cfg.learn.max_period_s,
+        );
+        let trajectory = Trajectory::new(points, &bounds, repeat > 1.0)
+            .map_err(|error| ResimError::BadTrajectory { seq, table, error })?;
+        // The loop has taken the previous one by now: the ring has room.
+        let _ = self.ports.trajectories.send(Box::new(Some(PlayTable {
+            id: table,
+            trajectory,
+        })));
+        Ok(())
+    }
+
     /// `cfg`: the run's config (the log's metadata); `events` in log order.
     pub fn new(events: &'a [LoopEvent], cfg: &Config) -> Result<Self, ResimError> {
         check_order(events)?;
@@ -195,6 +244,8 @@ impl<'a> Resimulator<'a> {
             in_fault_run: false,
             shutdown_at: None,
             report: ResimReport::default(),
+            tables: HashMap::new(),
+            cfg: cfg.clone(),
         })
     }
 
@@ -222,6 +273,11 @@ impl<'a> Resimulator<'a> {
                             count,
                             max: COMMANDS_PER_CYCLE,
                         });
+                    }
+                    if let Command::Reference(Reference::Trajectory { table, repeat, .. }) =
+                        command
+                    {
+                        self.send_table(seq, table as u64, repeat)?;
                     }
                     // Room for a cycle's commands: the queue is empty between cycles.
                     let _ = self.ports.commands.push(command);

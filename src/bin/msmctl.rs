@@ -36,6 +36,8 @@ enum Verb {
     Log(cli::log::Args),
     /// Device emulators for tests and users without hardware.
     Emulate(cli::emulate::Args),
+    /// Play a trajectory from a CSV file on the daemon, --repeat N times.
+    Play(cli::play::Args),
     /// Live view in Foxglove or Lichtblick: a WebSocket bridge to the daemon's socket.
     Foxglove(cli::foxglove::Args),
 }
@@ -102,6 +104,7 @@ fn main() -> std::process::ExitCode {
         Verb::Log(a) => cli::log::run(a),
         Verb::Emulate(a) => cli::emulate::run(a),
         Verb::Foxglove(a) => cli::foxglove::run(a),
+        Verb::Play(a) => cli::play::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

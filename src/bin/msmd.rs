@@ -395,7 +395,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         ServerContext::new(
             cfg.clone(),
             shared.clone(),
-            CommandSender::new(ports.commands),
+            CommandSender::new(ports.commands).with_trajectories(ports.trajectories),
             recorder.clone(),
             live,
         )

@@ -10,6 +10,7 @@ use crate::analysis::replay::{self, CsvWriter, Field, ParquetWriter, ReplayRepor
 use crate::analysis::resim::{self, Rerun, ResimReport, Resimulator};
 use crate::cli::units::{parse, Quantity};
 use crate::config::Config;
+use crate::control::trajectory::TrajectoryPoints;
 use crate::log::open::OpenedLog;
 use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, Sample};
@@ -177,6 +178,7 @@ pub fn process(
     name: &str,
     cfg: &Config,
     events: &[LoopEvent],
+    trajectories: &[(u64, TrajectoryPoints)],
     samples: impl Iterator<Item = Result<Sample>>,
     opts: &Options,
     progress: &ProgressBar,
@@ -184,7 +186,7 @@ pub fn process(
 ) -> Result<FileReport> {
     let mut summary = Summarizer::new(events, cfg, opts.settle_s)?;
     let mut resim = if opts.resim {
-        Some(Resimulator::new(events, cfg)?)
+        Some(Resimulator::new(events, cfg)?.with_trajectories(trajectories))
     } else {
         None
     };
@@ -375,6 +377,7 @@ pub fn run(args: Args) -> Result<()> {
             let OpenedLog {
                 config: cfg,
                 events,
+                trajectories,
                 samples,
                 ..
             } = open_log(path)?;
@@ -389,6 +392,7 @@ pub fn run(args: Args) -> Result<()> {
                 &name,
                 &cfg,
                 &events,
+                &trajectories,
                 samples,
                 &opts,
                 &progress,
@@ -553,6 +557,7 @@ mod tests {
             "run.mcap",
             &cfg,
             &log.1,
+            &[],
             log.0.iter().copied().map(Ok),
             &opts,
             &ProgressBar::hidden(),
@@ -583,6 +588,7 @@ mod tests {
             "run.mcap",
             &cfg,
             &log.1,
+            &[],
             log.0.iter().copied().map(Ok),
             &opts,
             &ProgressBar::hidden(),

@@ -191,6 +191,11 @@ mod tests {
             f1: 300.0,
             duration: 10.0,
         }));
+        round_trip(Command::Reference(Reference::Trajectory {
+            table: 3.0,
+            duration: 2.5,
+            repeat: 4.0,
+        }));
     }
 
     #[test]

@@ -7,6 +7,7 @@ use super::learn::{
     ActsOn, LeadModel, LearnParams, LearnReason, LearnStatus, Learner, LoopContext,
 };
 use super::pi::Pi;
+use super::trajectory::{PlayTable, TrajectorySlot};
 use super::reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerator, Violation};
 use super::{Command, Mode};
 use crate::config::Config;
@@ -183,6 +184,10 @@ pub struct Controller {
     daq_fault: bool,
     /// κ, m/A (`model.dc_gain`): the PI's output in metres is the learning signal.
     dc_gain: f64,
+    /// The trajectory table a `Reference::Trajectory` plays (docs/control.md §7),
+    /// swapped in by the loop through its `trajectories` port; boxed so the swap
+    /// moves a pointer.
+    trajectory: Box<TrajectorySlot>,
 }
 
 /// Time constant of the command blend when a mode without PI is entered, s.
@@ -225,6 +230,7 @@ impl Controller {
             learner: Learner::new(LearnParams::from_config(cfg), LeadModel::from_config(cfg)),
             daq_fault: false,
             dc_gain: cfg.model.dc_gain,
+            trajectory: Box::new(None),
         };
         ctl.apply(Command::Mode(c.mode));
         if let Ok(Some(r)) = cfg.start_reference() {
@@ -263,6 +269,30 @@ impl Controller {
         &self.ff
     }
 
+    /// The trajectory table held (docs/control.md §7).
+    pub fn trajectory(&self) -> Option<&PlayTable> {
+        self.trajectory.as_ref().as_ref()
+    }
+
+    /// The slot the loop swaps a new table into ([`crate::rt::handoff`]).
+    pub fn trajectory_slot(&mut self) -> &mut Box<TrajectorySlot> {
+        &mut self.trajectory
+    }
+
+    /// Whether `cmd` would be applied now: [`check`], and a trajectory only with its
+    /// table held and of the unit the mode plays.
+    pub fn accepts(&self, cmd: &Command) -> bool {
+        if check(cmd, self.mode, &self.limits).is_err() {
+            return false;
+        }
+        match *cmd {
+            Command::Reference(Reference::Trajectory { table, .. }) => self
+                .trajectory()
+                .is_some_and(|t| t.id as f64 == table && t.trajectory.unit().fits(self.mode)),
+            _ => true,
+        }
+    }
+
     /// The learner's status after the last cycle (docs/control.md §8).
     pub fn learning(&self) -> LearnStatus {
         self.learner.status()
@@ -278,7 +308,7 @@ impl Controller {
     /// [`validate`]); one that no longer fits the mode (a reference queued before a
     /// fault switched the loop off) is dropped and `false` returned.
     pub fn apply(&mut self, cmd: Command) -> bool {
-        if check(&cmd, self.mode, &self.limits).is_err() {
+        if !self.accepts(&cmd) {
             return false;
         }
         match cmd {
@@ -365,7 +395,9 @@ impl Controller {
     /// limits ignore a NaN bound or input.
     #[inline]
     pub fn step(&mut self, x: f64) -> Output {
-        let r = self.reference.value(self.seq);
+        let r = self
+            .reference
+            .value_played(self.seq, self.trajectory.as_ref().as_ref());
         let measured = x.is_finite();
         let xf = if measured {
             self.filter.filter(x)
@@ -464,12 +496,68 @@ impl Controller {
 
 #[cfg(test)]
 mod tests {
+    use super::super::trajectory::{Trajectory, TrajectoryBounds, TrajectoryPoints, TrajectoryUnit};
     use super::*;
 
     fn controller(mode: Mode) -> Controller {
         let mut cfg = Config::default();
         cfg.control.mode = mode;
         Controller::new(&cfg)
+    }
+
+    fn table(c: &Controller, id: u64, unit: TrajectoryUnit, pts: &[(f64, f64)]) -> PlayTable {
+        let p = TrajectoryPoints {
+            unit,
+            points: pts.to_vec(),
+            lines: (1..=pts.len()).collect(),
+        };
+        let b = TrajectoryBounds::for_rig(unit, c.limits(), 1000.0, 10.0);
+        PlayTable {
+            id,
+            trajectory: Trajectory::new(&p, &b, true).unwrap(),
+        }
+    }
+
+    #[test]
+    fn a_played_trajectory_repeats_then_holds_its_last_value() {
+        let mut c = controller(Mode::Current);
+        // 0.10025 s: 200.5 loop periods, so the passes do not start on whole cycles.
+        let pts = [(0.0, 1.0), (0.05, 1.5), (0.10025, 1.0)];
+        **c.trajectory_slot() = Some(table(&c, 7, TrajectoryUnit::Current, &pts));
+        let play = |table: f64, repeat: f64| {
+            Command::Reference(Reference::Trajectory {
+                table,
+                duration: 0.10025,
+                repeat,
+            })
+        };
+        assert!(!c.apply(play(8.0, 3.0)), "not the table held");
+        assert!(c.apply(play(7.0, 3.0)));
+        assert_eq!(c.reference().period(), Some(0.10025));
+        let tr = c.trajectory().unwrap().trajectory.clone();
+        let refs: Vec<f64> = (0..800).map(|_| c.step(0.0).reference).collect();
+        for (k, &r) in refs.iter().enumerate() {
+            let t = k as f64 / 2000.0;
+            let want = if t >= 3.0 * 0.10025 {
+                tr.value_at(0.10025)
+            } else {
+                tr.value_at(t % 0.10025)
+            };
+            assert!((r - want).abs() < 1e-12, "cycle {k}: {r} vs {want}");
+        }
+        // The second pass starts half a period after a whole cycle.
+        assert!((refs[201] - tr.value_at(201.0 / 2000.0 - 0.10025)).abs() < 1e-15);
+        assert_eq!(refs[799], 1.0, "holds the end value");
+        // Once: no period, so nothing to learn.
+        assert!(c.apply(play(7.0, 1.0)));
+        assert_eq!(c.reference().period(), None);
+        // A position table does not play in mode current, nor in off.
+        **c.trajectory_slot() = Some(table(&c, 9, TrajectoryUnit::Position, &[(0.0, 1e-4), (0.1, 1e-4)]));
+        assert!(!c.apply(play(9.0, 2.0)));
+        c.apply(Command::Stop);
+        assert!(!c.apply(play(9.0, 2.0)));
+        // A reference with a fractional repeat is refused by the one check.
+        assert!(validate(&play(9.0, 1.5), Mode::TwoDof, c.limits()).is_err());
     }
 
     #[test]

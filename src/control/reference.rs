@@ -3,6 +3,7 @@
 //! references start at phase 0; a finite one holds its last value when it ends.
 
 use serde::{Deserialize, Serialize};
+use super::trajectory::PlayTable;
 use std::f64::consts::PI;
 
 /// A reference as commanded (docs/protocol.md), SI units: m in position modes, A in `current`.
@@ -41,6 +42,15 @@ pub enum Reference {
     },
     /// Keep the present reference.
     Hold,
+    /// A user's own trajectory (docs/control.md §7, "played trajectories"): its values
+    /// come from the table `table` the controller holds (uploaded and validated off
+    /// the control thread), played `repeat` times in a row (a whole number ≥ 1), each
+    /// pass `duration` s long; then it holds its last value.
+    Trajectory {
+        table: f64,
+        duration: f64,
+        repeat: f64,
+    },
 }
 
 /// What a reference parameter measures: it decides the units the command line accepts
@@ -148,6 +158,14 @@ pub const KINDS: &[KindSpec] = &[
     KindSpec {
         kind: "hold",
         params: &[],
+    },
+    KindSpec {
+        kind: "trajectory",
+        params: &[
+            req("table", Quantity::Count),
+            req("duration", Quantity::Duration),
+            req("repeat", Quantity::Count),
+        ],
     },
 ];
 
@@ -267,6 +285,8 @@ pub enum Violation {
         max: f64,
         unit: &'static str,
     },
+    /// A field that must be a whole number (a count, a table number).
+    NotWhole { field: &'static str, value: f64 },
     /// A reference while the mode is off.
     ModeOff,
 }
@@ -275,7 +295,7 @@ impl Violation {
     /// The socket's error class: `invalid_argument` for non-numbers, `not_allowed` in
     /// mode off, `out_of_range` for everything else.
     pub fn is_invalid(&self) -> bool {
-        matches!(self, Violation::NotFinite { .. })
+        matches!(self, Violation::NotFinite { .. } | Violation::NotWhole { .. })
     }
 }
 
@@ -336,6 +356,9 @@ impl std::fmt::Display for Violation {
                 "{kind} reference spans {lo:e} .. {hi:e} {unit}, outside the limits \
                  {min:e} .. {max:e} {unit}"
             ),
+            Violation::NotWhole { field, value } => {
+                write!(f, "{field} must be a whole number, got {value}")
+            }
             Violation::ModeOff => {
                 f.write_str("mode is off: choose a mode (current, pi, ff, 2dof) before a reference")
             }
@@ -417,6 +440,7 @@ impl Reference {
             Reference::Triangle { .. } => 3,
             Reference::Chirp { .. } => 4,
             Reference::Hold => 5,
+            Reference::Trajectory { .. } => 6,
         };
         &KINDS[i]
     }
@@ -453,6 +477,11 @@ impl Reference {
                 Some(duration),
             ],
             Reference::Hold => [None; MAX_PARAMS],
+            Reference::Trajectory {
+                table,
+                duration,
+                repeat,
+            } => [Some(table), Some(duration), Some(repeat), None, None],
         }
     }
 
@@ -493,6 +522,11 @@ impl Reference {
                 f1: need(3)?,
                 duration: need(4)?,
             },
+            "trajectory" => Reference::Trajectory {
+                table: need(0)?,
+                duration: need(1)?,
+                repeat: need(2)?,
+            },
             _ => Reference::Hold,
         })
     }
@@ -510,7 +544,8 @@ impl Reference {
             | Reference::Chirp {
                 offset, amplitude, ..
             } => Some((offset - amplitude.abs(), offset + amplitude.abs())),
-            Reference::Hold => None,
+            // The table's own range was checked when it was built (docs/control.md §7).
+            Reference::Hold | Reference::Trajectory { .. } => None,
         }
     }
 
@@ -607,6 +642,27 @@ impl Reference {
                 check_positive("duration", duration)?;
             }
             Reference::Hold => {}
+            Reference::Trajectory {
+                table,
+                duration,
+                repeat,
+            } => {
+                check_finite("table", table)?;
+                if table < 0.0 || table.fract() != 0.0 {
+                    return Err(Violation::NotWhole {
+                        field: "table",
+                        value: table,
+                    });
+                }
+                check_positive("duration", duration)?;
+                check_positive("repeat", repeat)?;
+                if repeat.fract() != 0.0 {
+                    return Err(Violation::NotWhole {
+                        field: "repeat",
+                        value: repeat,
+                    });
+                }
+            }
         }
         if let Some((lo, hi)) = self.span() {
             // A span of finite parts can still overflow (offset ± amplitude).
@@ -667,7 +723,9 @@ impl Reference {
                 let phase = 2.0 * PI * (f0 * t + (f1 - f0) * t * t / (2.0 * duration));
                 offset + amplitude * phase.sin()
             }
-            Reference::Hold => start,
+            // The controller reads the values from its table ([`ReferenceGenerator::value_played`]);
+            // without one the reference holds.
+            Reference::Hold | Reference::Trajectory { .. } => start,
         }
     }
 
@@ -678,6 +736,9 @@ impl Reference {
             Reference::Sine { frequency, .. } | Reference::Triangle { frequency, .. } => {
                 Some(1.0 / frequency)
             }
+            Reference::Trajectory {
+                duration, repeat, ..
+            } if repeat > 1.0 => Some(duration),
             _ => None,
         }
     }
@@ -694,6 +755,9 @@ impl Reference {
                 frequency, cycles, ..
             } => cycles.map(|c| c / frequency),
             Reference::Chirp { duration, .. } => Some(duration),
+            Reference::Trajectory {
+                duration, repeat, ..
+            } => Some(duration * repeat),
         }
     }
 
@@ -785,6 +849,34 @@ impl ReferenceGenerator {
     pub fn value(&mut self, seq: u64) -> f64 {
         let t = seq.saturating_sub(self.set_at) as f64 * self.ts;
         self.last = self.active.value_at(t, self.start);
+        self.last
+    }
+
+    /// Value at cycle `seq` of a played trajectory whose table is `table`
+    /// (docs/control.md §7): pass after pass with the fractional remainder of a
+    /// duration kept, the end value after the last pass. Any other reference is
+    /// [`Self::value`]'s; a trajectory without its table holds the last value. O(1),
+    /// no allocation.
+    #[inline]
+    pub fn value_played(&mut self, seq: u64, table: Option<&PlayTable>) -> f64 {
+        let Reference::Trajectory {
+            table: id,
+            duration,
+            repeat,
+        } = self.active
+        else {
+            return self.value(seq);
+        };
+        let Some(tr) = table.filter(|t| t.id as f64 == id) else {
+            // Not its table (the loop never applies one without it): hold.
+            return self.last;
+        };
+        let t = seq.saturating_sub(self.set_at) as f64 * self.ts;
+        self.last = if t >= duration * repeat {
+            tr.trajectory.value_at(duration)
+        } else {
+            tr.trajectory.value_at(t % duration)
+        };
         self.last
     }
 
@@ -982,6 +1074,11 @@ mod tests {
                 duration: 10.0,
             },
             Reference::Hold,
+            Reference::Trajectory {
+                table: 2.0,
+                duration: 1.5,
+                repeat: 3.0,
+            },
         ]
     }
 

@@ -46,6 +46,11 @@ pub enum ReferenceTextError {
     Value { key: String, error: UnitError },
     #[error("for={0} s must be positive")]
     NotPositiveFor(f64),
+    #[error(
+        "a trajectory is played from its file on a daemon (`msmctl play FILE.csv`), \
+         not written as a reference"
+    )]
+    TrajectoryText,
 }
 
 /// One segment of a reference chain.
@@ -147,6 +152,10 @@ pub fn parse_reference(text: &str) -> Result<Segment, ReferenceTextError> {
     let spec = kind_spec(kind).ok_or_else(|| ReferenceTextError::UnknownKind {
         kind: kind.to_string(),
     })?;
+    if spec.kind == "trajectory" {
+        // Its values live in a table only an upload provides (docs/control.md §7).
+        return Err(ReferenceTextError::TrajectoryText);
+    }
     let mut values = [None; MAX_PARAMS];
     let mut duration = None;
     let mut seen: Vec<&str> = Vec::new();
@@ -240,6 +249,10 @@ mod tests {
         let s = parse_reference("step:value=200um").unwrap();
         assert!(matches!(s.reference, Reference::Step { value } if (value - 2e-4).abs() < 1e-18));
         assert_eq!(parse_reference("hold").unwrap().reference, Reference::Hold);
+        assert_eq!(
+            parse_reference("trajectory:table=1,duration=1s,repeat=2"),
+            Err(ReferenceTextError::TrajectoryText)
+        );
         let err = |t: &str| parse_reference(t).unwrap_err();
         assert_eq!(
             err("step:value=200um,speed=3").to_string(),
@@ -247,7 +260,7 @@ mod tests {
         );
         assert_eq!(
             err("square:value=1").to_string(),
-            "unknown reference kind `square` (step, ramp, sine, triangle, chirp, hold)"
+            "unknown reference kind `square` (step, ramp, sine, triangle, chirp, hold, trajectory)"
         );
         assert_eq!(
             err("sine:offset=1").to_string(),

@@ -4,6 +4,7 @@
 //! interpolation. Repeated, it is periodic with the period of its duration, which
 //! need not be a whole number of loop periods.
 
+use super::{Limits, Mode};
 use std::fmt;
 
 /// What the values of a trajectory are.
@@ -91,6 +92,112 @@ pub struct TrajectoryBounds {
     pub slope_why: &'static str,
     pub rate_hz: f64,
     pub max_duration_s: f64,
+}
+
+impl TrajectoryUnit {
+    /// "m" or "A".
+    pub fn si(self) -> &'static str {
+        match self {
+            TrajectoryUnit::Position => "m",
+            TrajectoryUnit::Current => "A",
+        }
+    }
+
+    /// The unit named in an upload (`m` or `A`, SI only).
+    pub fn from_si(s: &str) -> Option<Self> {
+        match s {
+            "m" => Some(TrajectoryUnit::Position),
+            "A" => Some(TrajectoryUnit::Current),
+            _ => None,
+        }
+    }
+
+    /// Whether `mode` plays trajectories of this unit: positions in pi, ff and 2dof,
+    /// currents in `current`.
+    pub fn fits(self, mode: Mode) -> bool {
+        match self {
+            TrajectoryUnit::Position => mode.is_position(),
+            TrajectoryUnit::Current => mode == Mode::Current,
+        }
+    }
+}
+
+impl TrajectoryBounds {
+    /// What the rig of `limits` allows of a trajectory of `unit` (docs/control.md §7):
+    /// positions inside `[position_min, position_max]` and no steeper than the
+    /// steepest reference the frequency bound accepts, a full-range sine at
+    /// `control.max_reference_hz`: π·(position_max − position_min)·max_reference_hz
+    /// (the bound of a ramp); currents inside `[0, current_max]` and no steeper than
+    /// the slew limit `slew_a_per_s` (none when 0). At most `max_duration_s` long.
+    pub fn for_rig(
+        unit: TrajectoryUnit,
+        limits: &Limits,
+        slew_a_per_s: f64,
+        max_duration_s: f64,
+    ) -> Self {
+        match unit {
+            TrajectoryUnit::Position => {
+                let span = limits.position_max - limits.position_min;
+                TrajectoryBounds {
+                    min: limits.position_min,
+                    max: limits.position_max,
+                    unit: "m",
+                    max_slope: std::f64::consts::PI * span * limits.max_reference_hz,
+                    slope_why: "π × position span × control.max_reference_hz",
+                    rate_hz: limits.rate_hz,
+                    max_duration_s,
+                }
+            }
+            TrajectoryUnit::Current => TrajectoryBounds {
+                min: 0.0,
+                max: limits.current_max,
+                unit: "A",
+                max_slope: if slew_a_per_s > 0.0 {
+                    slew_a_per_s
+                } else {
+                    f64::INFINITY
+                },
+                slope_why: "control.slew_a_per_s",
+                rate_hz: limits.rate_hz,
+                max_duration_s,
+            },
+        }
+    }
+}
+
+/// A validated trajectory and the table number the reference that plays it names
+/// (`Reference::Trajectory { table, .. }`): what travels to the control thread through
+/// the loop's `trajectories` port (docs/control.md §7).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlayTable {
+    pub id: u64,
+    pub trajectory: Trajectory,
+}
+
+/// What the controller holds: the table last handed in, if any.
+pub type TrajectorySlot = Option<PlayTable>;
+
+/// Points per `data` chunk of an upload: at most 25 bytes a number as JSON, 1000
+/// points stay below the socket's 64 KiB line (docs/protocol-limits.md).
+pub const UPLOAD_CHUNK_POINTS: usize = 1000;
+
+/// The socket requests that upload `p` and play it `repeat` times (docs/protocol.md,
+/// `trajectory`): `begin`, `data` chunks of [`UPLOAD_CHUNK_POINTS`], `play`. Sent in
+/// order on one connection.
+pub fn upload_requests(p: &TrajectoryPoints, repeat: u64) -> Vec<serde_json::Value> {
+    use serde_json::json;
+    let mut out = vec![json!({
+        "cmd": "trajectory",
+        "action": "begin",
+        "unit": p.unit.si(),
+        "points": p.points.len(),
+    })];
+    for chunk in p.points.chunks(UPLOAD_CHUNK_POINTS) {
+        let (t, v): (Vec<f64>, Vec<f64>) = chunk.iter().copied().unzip();
+        out.push(json!({"cmd": "trajectory", "action": "data", "t": t, "v": v}));
+    }
+    out.push(json!({"cmd": "trajectory", "action": "play", "repeat": repeat}));
+    out
 }
 
 /// Parse a CSV trajectory: two columns, time in seconds and the value. Lines that are
@@ -465,6 +572,51 @@ mod tests {
             Trajectory::new(&p, &long, false),
             Err(TrajectoryError::TooLong { .. })
         ));
+    }
+
+    #[test]
+    fn upload_lines_fit_the_socket_line_limit() {
+        // The longest a number can print as JSON, in every field.
+        let n = 2 * UPLOAD_CHUNK_POINTS + 7;
+        let p = TrajectoryPoints {
+            unit: TrajectoryUnit::Position,
+            points: (0..n)
+                .map(|i| (-1.234_567_890_123_456_7e-300 - i as f64, -2.345_678_901_234_567e-300))
+                .collect(),
+            lines: (1..=n).collect(),
+        };
+        let reqs = upload_requests(&p, 3);
+        assert_eq!(reqs.len(), 2 + 3);
+        let mut sent = 0;
+        for r in &reqs {
+            let line = r.to_string();
+            assert!(line.len() < crate::ipc::protocol::MAX_LINE, "{} bytes", line.len());
+            if r["action"] == "data" {
+                sent += r["t"].as_array().unwrap().len();
+                assert_eq!(r["t"].as_array().unwrap().len(), r["v"].as_array().unwrap().len());
+            }
+        }
+        assert_eq!(sent, n);
+        assert_eq!(reqs[0]["points"], n);
+        assert_eq!(reqs[4]["repeat"], 3);
+    }
+
+    #[test]
+    fn bounds_for_the_rig_follow_the_limits() {
+        let cfg = crate::config::Config::default();
+        let l = Limits::from_config(&cfg);
+        let b = TrajectoryBounds::for_rig(TrajectoryUnit::Position, &l, 1000.0, 10.0);
+        let span = cfg.control.position_max - cfg.control.position_min;
+        assert_eq!(b.max_slope, std::f64::consts::PI * span * cfg.control.max_reference_hz);
+        assert_eq!((b.min, b.max, b.unit), (0.0, cfg.control.position_max, "m"));
+        let c = TrajectoryBounds::for_rig(TrajectoryUnit::Current, &l, 1000.0, 10.0);
+        assert_eq!((c.max, c.max_slope, c.unit), (cfg.control.current_max, 1000.0, "A"));
+        let free = TrajectoryBounds::for_rig(TrajectoryUnit::Current, &l, 0.0, 10.0);
+        assert_eq!(free.max_slope, f64::INFINITY);
+        assert!(TrajectoryUnit::Position.fits(Mode::TwoDof));
+        assert!(!TrajectoryUnit::Position.fits(Mode::Current));
+        assert!(TrajectoryUnit::Current.fits(Mode::Current));
+        assert!(!TrajectoryUnit::Current.fits(Mode::Off));
     }
 
     #[test]

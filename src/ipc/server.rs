@@ -9,17 +9,22 @@ use super::protocol::{
     error_response, ok_response, parse_request, read_line_bounded, sample_line, ErrorCode, Line,
     Refusal, MAX_LINE,
 };
-use super::status::{DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, Status};
+use super::status::{
+    DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, Status, TrajectoryLimits,
+};
 use crate::config::{Config, ConfigError, SocketConfig};
-use crate::control::{validate, Command, Limits, Mode};
+use crate::control::trajectory::{
+    PlayTable, Trajectory, TrajectoryBounds, TrajectoryPoints, TrajectoryUnit,
+};
+use crate::control::{validate, Command, Limits, Mode, Reference};
 use crate::log::{RecordAction, RecorderControl};
-use crate::rt::shared::{CommandSender, LoopClock, LoopShared};
+use crate::rt::shared::{CommandSender, LoopClock, LoopShared, PlayQueueError};
 use crate::sample::Sample;
 use serde_json::{json, Map, Value};
 use std::future::Future;
 use std::io;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering::*};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering::*};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
@@ -107,6 +112,8 @@ struct State {
     record_budget: Mutex<Budget>,
     /// Refusals being written right now (at most [`MAX_REFUSING`]).
     refusing: AtomicUsize,
+    /// The number of the next trajectory table (docs/protocol.md, `trajectory`).
+    next_table: AtomicU64,
 }
 
 impl ServerContext {
@@ -142,6 +149,7 @@ impl ServerContext {
                 clients: Mutex::new(Clients::default()),
                 record_budget: Mutex::new(Budget::default()),
                 refusing: AtomicUsize::new(0),
+                next_table: AtomicU64::new(1),
             },
         })
     }
@@ -778,6 +786,8 @@ async fn requests(
 ) -> End {
     let mut buf = Vec::new();
     let mut _subscription: Option<AbortOnDrop> = None;
+    // This connection's trajectory upload in progress: gone with the connection.
+    let mut upload: Option<Upload> = None;
     loop {
         // Idle between lines for as long as the client likes…
         match reader.fill_buf().await {
@@ -817,7 +827,8 @@ async fn requests(
                 let eof = line == Line::Eof;
                 slot.touch();
                 if !buf.iter().all(u8::is_ascii_whitespace) {
-                    let (response, sub) = handle(ctx, peer, access, slot, &buf).await;
+                    let (response, sub) =
+                        handle(ctx, peer, access, slot, &mut upload, &buf).await;
                     if tx.send(line_of(&response)).await.is_err() {
                         return End::Closed;
                     }
@@ -921,6 +932,7 @@ async fn handle(
     peer: &Peer,
     access: Access,
     slot: &ClientSlot,
+    upload: &mut Option<Upload>,
     line: &[u8],
 ) -> (Value, Option<f64>) {
     let obj = match parse_request(line) {
@@ -928,7 +940,7 @@ async fn handle(
         Err(r) => return (error_response(None, &r), None),
     };
     let id = obj.get("id").cloned();
-    match dispatch(ctx, peer, access, slot, &obj).await {
+    match dispatch(ctx, peer, access, slot, upload, &obj).await {
         Ok((fields, sub)) => (ok_response(id.as_ref(), fields), sub),
         Err(r) => (error_response(id.as_ref(), &r), None),
     }
@@ -941,6 +953,7 @@ async fn dispatch(
     peer: &Peer,
     access: Access,
     slot: &ClientSlot,
+    upload: &mut Option<Upload>,
     obj: &Map<String, Value>,
 ) -> Handled {
     let cmd = match obj.get("cmd") {
@@ -959,6 +972,12 @@ async fn dispatch(
         }
     };
     let read_only = matches!(cmd, "status" | "subscribe");
+    if cmd == "trajectory" {
+        refuse_read_only(access, cmd, peer)?;
+        return trajectory(ctx, peer, slot, upload, obj)
+            .await
+            .map(|m| (m, None));
+    }
     if let Some(parsed) = Command::from_request(obj, &["id"]) {
         let command = parsed?;
         refuse_read_only(access, cmd, peer)?;
@@ -987,7 +1006,7 @@ async fn dispatch(
             ErrorCode::UnknownCommand,
             format!(
                 "unknown command `{other}` (status, mode, step, ramp, sine, triangle, chirp, \
-                 hold, stop, gains, record, subscribe)"
+                 hold, trajectory, stop, gains, record, subscribe)"
             ),
         )),
     }
@@ -1099,6 +1118,17 @@ async fn motion(
     slot: &ClientSlot,
     cmd: Command,
 ) -> Result<Map<String, Value>, Refusal> {
+    motion_with(ctx, peer, slot, cmd, None).await
+}
+
+/// [`motion`], with the trajectory table `cmd` plays sent just before it.
+async fn motion_with(
+    ctx: &ServerContext,
+    peer: &Peer,
+    slot: &ClientSlot,
+    cmd: Command,
+    play: Option<(PlayTable, &TrajectoryPoints)>,
+) -> Result<Map<String, Value>, Refusal> {
     let _one_at_a_time = ctx.state.motion.lock().await;
     // From here to the answer this connection is not evicted (waiting for the
     // lock above it may be: nothing has happened yet).
@@ -1106,7 +1136,28 @@ async fn motion(
     let mode = ctx.shared.mode();
     validate(&cmd, mode, &ctx.limits)?;
     let queued_at = ctx.shared.cycles.load(Acquire);
-    if ctx.commands.send(cmd).is_err() {
+    if let Some((table, points)) = play {
+        let unit = table.trajectory.unit();
+        if !unit.fits(mode) {
+            return Err(Refusal::new(
+                ErrorCode::NotAllowed,
+                format!(
+                    "a trajectory in {} does not fit mode {mode}: positions play in pi, ff \
+                     and 2dof, currents in mode current",
+                    unit.si()
+                ),
+            ));
+        }
+        // In the log before the loop can apply it (docs/mcap.md, `trajectory`).
+        ctx.recorder.trajectory(table.id, points);
+        if let Err(e) = ctx.commands.send_trajectory(table, cmd) {
+            let code = match e {
+                PlayQueueError::Full => ErrorCode::Busy,
+                PlayQueueError::NoPort => ErrorCode::Internal,
+            };
+            return Err(Refusal::new(code, e.to_string()));
+        }
+    } else if ctx.commands.send(cmd).is_err() {
         return Err(Refusal::new(
             ErrorCode::Busy,
             "the control loop's command queue is full; try again",
@@ -1158,6 +1209,15 @@ async fn motion(
                 "the loop went to its safe state (mode off) before the reference took effect",
             ));
         }
+        Command::Reference(r @ Reference::Trajectory { .. })
+            if ctx.shared.reference.load() != r =>
+        {
+            return Err(Refusal::new(
+                ErrorCode::Internal,
+                "the control loop did not take the trajectory (its table did not arrive \
+                 with it); nothing is playing it",
+            ));
+        }
         Command::Gains { kp, ki } => {
             *ctx.state.gains.lock().unwrap_or_else(|e| e.into_inner()) = (kp, ki);
         }
@@ -1167,6 +1227,206 @@ async fn motion(
     m.insert("mode".into(), now.to_json());
     m.insert("reference".into(), json!(ctx.reference_description()));
     Ok(m)
+}
+
+/// A trajectory being uploaded on one connection (docs/protocol.md, `trajectory`):
+/// nothing of it reaches the loop before `play`, and it is gone with a bad chunk, a
+/// `cancel`, a new `begin` or the connection.
+struct Upload {
+    unit: TrajectoryUnit,
+    /// Points announced by `begin` (at most `control.max_trajectory_points`).
+    expected: usize,
+    t: Vec<f64>,
+    v: Vec<f64>,
+}
+
+/// `{"cmd":"trajectory","action":...}`: `begin`, `data`, `play`, `cancel`.
+async fn trajectory(
+    ctx: &ServerContext,
+    peer: &Peer,
+    slot: &ClientSlot,
+    upload: &mut Option<Upload>,
+    obj: &Map<String, Value>,
+) -> Result<Map<String, Value>, Refusal> {
+    let invalid = |m: String| Refusal::new(ErrorCode::InvalidArgument, m);
+    let action = match obj.get("action") {
+        Some(Value::String(s)) => s.as_str(),
+        _ => {
+            return Err(invalid(
+                "`trajectory` needs `action` (begin, data, play, cancel)".into(),
+            ))
+        }
+    };
+    let mut m = Map::new();
+    match action {
+        "begin" => {
+            // A new upload replaces the one in progress, also when refused.
+            *upload = None;
+            only_keys(obj, "trajectory begin", &["action", "unit", "points"])?;
+            let unit = match obj.get("unit") {
+                Some(Value::String(u)) => TrajectoryUnit::from_si(u).ok_or_else(|| {
+                    invalid(format!(
+                        "unit `{u}` is not m or A (uploads are in SI: m for positions, A \
+                         for currents)"
+                    ))
+                })?,
+                _ => return Err(invalid("`trajectory begin` needs `unit` (m or A)".into())),
+            };
+            let max = ctx.config.control.max_trajectory_points;
+            let expected = match obj.get("points").and_then(Value::as_u64) {
+                Some(n) => n as usize,
+                None => {
+                    return Err(invalid(
+                        "`trajectory begin` needs `points`, a whole number".into(),
+                    ))
+                }
+            };
+            if !(2..=max).contains(&expected) {
+                return Err(Refusal::new(
+                    ErrorCode::OutOfRange,
+                    format!(
+                        "points = {expected}: a trajectory has 2 to {max} points \
+                         (control.max_trajectory_points)"
+                    ),
+                ));
+            }
+            *upload = Some(Upload {
+                unit,
+                expected,
+                t: Vec::new(),
+                v: Vec::new(),
+            });
+            m.insert("points".into(), json!(expected));
+        }
+        "data" => {
+            let result = upload_chunk(upload.as_mut(), obj);
+            match result {
+                Ok(received) => {
+                    m.insert("received".into(), json!(received));
+                }
+                Err(r) => {
+                    *upload = None;
+                    return Err(r);
+                }
+            }
+        }
+        "cancel" => {
+            only_keys(obj, "trajectory cancel", &["action"])?;
+            m.insert("discarded".into(), json!(upload.take().is_some()));
+        }
+        "play" => {
+            let up = upload.take();
+            only_keys(obj, "trajectory play", &["action", "repeat"])?;
+            let up = up.ok_or_else(|| {
+                Refusal::new(
+                    ErrorCode::NotAllowed,
+                    "no trajectory uploaded on this connection: `begin` and `data` first",
+                )
+            })?;
+            let repeat = match obj.get("repeat") {
+                None => 1,
+                Some(v) => v.as_u64().filter(|&n| n >= 1).ok_or_else(|| {
+                    invalid(format!("`repeat` must be a whole number ≥ 1, got {v}"))
+                })?,
+            };
+            if up.t.len() != up.expected {
+                return Err(invalid(format!(
+                    "{} of the {} points announced arrived; the upload is discarded",
+                    up.t.len(),
+                    up.expected
+                )));
+            }
+            let t0 = up.t[0];
+            let points = TrajectoryPoints {
+                unit: up.unit,
+                points: up.t.iter().zip(&up.v).map(|(&t, &v)| (t - t0, v)).collect(),
+                // Numbered from 1 in the messages: the client maps them to its lines.
+                lines: (1..=up.t.len()).collect(),
+            };
+            let bounds = TrajectoryBounds::for_rig(
+                up.unit,
+                &ctx.limits,
+                ctx.config.control.slew_a_per_s,
+                ctx.config.learn.max_period_s,
+            );
+            let tr = Trajectory::new(&points, &bounds, repeat > 1).map_err(|e| {
+                Refusal::new(
+                    ErrorCode::OutOfRange,
+                    format!("trajectory refused (points numbered from 1): {e}"),
+                )
+            })?;
+            let id = ctx.state.next_table.fetch_add(1, Relaxed);
+            let duration = tr.duration();
+            let cmd = Command::Reference(Reference::Trajectory {
+                table: id as f64,
+                duration,
+                repeat: repeat as f64,
+            });
+            let table = PlayTable { id, trajectory: tr };
+            m = motion_with(ctx, peer, slot, cmd, Some((table, &points))).await?;
+            m.insert("table".into(), json!(id));
+            m.insert("duration".into(), json!(duration));
+            m.insert("points".into(), json!(points.points.len()));
+        }
+        other => {
+            *upload = None;
+            return Err(invalid(format!(
+                "unknown trajectory action `{other}` (begin, data, play, cancel)"
+            )));
+        }
+    }
+    Ok(m)
+}
+
+/// Append a `data` chunk to `upload`; the points received so far.
+fn upload_chunk(upload: Option<&mut Upload>, obj: &Map<String, Value>) -> Result<usize, Refusal> {
+    let invalid = |m: String| Refusal::new(ErrorCode::InvalidArgument, m);
+    let up = upload.ok_or_else(|| {
+        Refusal::new(
+            ErrorCode::NotAllowed,
+            "no trajectory upload in progress on this connection: `begin` first",
+        )
+    })?;
+    only_keys(obj, "trajectory data", &["action", "t", "v"])?;
+    let nums = |k: &str| -> Result<Vec<f64>, Refusal> {
+        let Some(Value::Array(a)) = obj.get(k) else {
+            return Err(invalid(format!(
+                "`trajectory data` needs `{k}`, an array of numbers; the upload is discarded"
+            )));
+        };
+        a.iter()
+            .enumerate()
+            .map(|(i, x)| {
+                x.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
+                    invalid(format!(
+                        "`{k}`[{i}] = {x} is not a finite number; the upload is discarded"
+                    ))
+                })
+            })
+            .collect()
+    };
+    let (t, v) = (nums("t")?, nums("v")?);
+    if t.len() != v.len() || t.is_empty() {
+        return Err(invalid(format!(
+            "`t` has {} numbers and `v` {}: a chunk holds at least one point, as many \
+             times as values; the upload is discarded",
+            t.len(),
+            v.len()
+        )));
+    }
+    if up.t.len() + t.len() > up.expected {
+        return Err(Refusal::new(
+            ErrorCode::OutOfRange,
+            format!(
+                "{} points sent, {} announced by `begin`; the upload is discarded",
+                up.t.len() + t.len(),
+                up.expected
+            ),
+        ));
+    }
+    up.t.extend(t);
+    up.v.extend(v);
+    Ok(up.t.len())
 }
 
 /// The `status` object (docs/protocol.md, `status`).
@@ -1225,6 +1485,10 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         },
         realtime: sh.realtime.get().copied().unwrap_or_default(),
         clients: ctx.clients(),
+        trajectory: Some(TrajectoryLimits {
+            max_points: ctx.config.control.max_trajectory_points,
+            max_duration_s: ctx.config.learn.max_period_s,
+        }),
     }
     .to_map()
 }

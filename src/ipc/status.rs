@@ -44,6 +44,19 @@ pub struct Status {
     pub realtime: RealtimeInfo,
     /// Connections open right now.
     pub clients: usize,
+    /// What a played trajectory may be (docs/protocol.md, `trajectory`); older
+    /// daemons do not send it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<TrajectoryLimits>,
+}
+
+/// `status.trajectory`: the bounds of an upload besides `limits` (docs/config.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryLimits {
+    /// `control.max_trajectory_points`.
+    pub max_points: usize,
+    /// Longest pass, s (`learn.max_period_s`).
+    pub max_duration_s: f64,
 }
 
 /// `status.gains`: the gains last applied, A/m and A/(m·s).
@@ -204,6 +217,10 @@ mod tests {
                 ..RealtimeInfo::default()
             },
             clients: 2,
+            trajectory: Some(TrajectoryLimits {
+                max_points: 100_000,
+                max_duration_s: 10.0,
+            }),
         }
     }
 

@@ -140,4 +140,7 @@ pub trait RecorderControl: Send + Sync {
     fn status(&self) -> RecorderStatus;
     /// A text event for the log's `/msm/event` (e.g. who sent which command).
     fn note(&self, _message: &str) {}
+    /// A trajectory table about to be played, for the log's `/msm/event`
+    /// (docs/mcap.md, `trajectory`).
+    fn trajectory(&self, _table: u64, _points: &crate::control::trajectory::TrajectoryPoints) {}
 }

@@ -5,6 +5,7 @@
 use super::reader::{LogReader, Samples};
 use super::LogError;
 use crate::config::{Config, ConfigError};
+use crate::control::trajectory::TrajectoryPoints;
 use crate::sample::LoopEvent;
 use std::path::{Path, PathBuf};
 
@@ -16,6 +17,8 @@ pub struct OpenedLog {
     /// events of one cycle (a mode and a reference applied together) share a log time, and
     /// applying them swapped changes the run.
     pub events: Vec<LoopEvent>,
+    /// The trajectory tables of `/msm/event` (docs/mcap.md, `trajectory`), by number.
+    pub trajectories: Vec<(u64, TrajectoryPoints)>,
     /// The `/msm/sample` samples, streaming (the iterator owns what it reads from).
     pub samples: Samples,
     /// What the reader noticed about the file (e.g. a crashed, unfinished log).
@@ -41,14 +44,19 @@ pub fn open_log(path: &Path) -> Result<OpenedLog, OpenLogError> {
             path: path.to_path_buf(),
             error,
         })?;
-    let events = log
-        .events()?
+    let raw = log.events()?;
+    let events = raw
         .iter()
         .filter_map(|(_, v)| super::schema::parse_event(v))
+        .collect();
+    let trajectories = raw
+        .iter()
+        .filter_map(|(_, v)| super::schema::parse_trajectory(v))
         .collect();
     Ok(OpenedLog {
         config,
         events,
+        trajectories,
         warning: log.warning(),
         samples: log.samples(),
     })

@@ -7,6 +7,7 @@
 //! what is lost until a `record start` opens a new file.
 
 use super::journal::Journal;
+use crate::control::trajectory::TrajectoryPoints;
 use super::schema::Level;
 use super::writer::McapLog;
 use super::{LogError, LogMeta, RecordAction, RecorderControl, RecorderStatus};
@@ -31,6 +32,7 @@ type Reply = std::result::Result<Option<PathBuf>, String>;
 enum Msg {
     Request(RecordAction, mpsc::SyncSender<Reply>),
     Note(Level, String, u64),
+    Trajectory(u64, Box<TrajectoryPoints>, u64),
     Shutdown,
 }
 
@@ -222,6 +224,11 @@ impl RecorderControl for Recorder {
         Recorder::note(self, Level::Info, message);
     }
 
+    fn trajectory(&self, table: u64, points: &TrajectoryPoints) {
+        let tx = self.ctl.tx.lock().unwrap_or_else(|e| e.into_inner());
+        let _ = tx.send(Msg::Trajectory(table, Box::new(points.clone()), now_ns()));
+    }
+
     fn status(&self) -> RecorderStatus {
         let mut s = self
             .ctl
@@ -288,6 +295,13 @@ impl Worker {
                     Msg::Note(level, text, t) => {
                         if let Some(log) = self.log.as_mut() {
                             let r = log.write_note(level, &text, t);
+                            self.dirty = true;
+                            self.check(r);
+                        }
+                    }
+                    Msg::Trajectory(table, points, t) => {
+                        if let Some(log) = self.log.as_mut() {
+                            let r = log.write_trajectory(table, &points, t);
                             self.dirty = true;
                             self.check(r);
                         }

@@ -1,6 +1,7 @@
 //! The message formats of the MCAP log (docs/mcap.md): the `msmd/Sample` ros1msg schema and
 //! its packed little-endian encoding, and the `foxglove.Log` JSON events on `/msm/event`.
 
+use crate::control::trajectory::{TrajectoryPoints, TrajectoryUnit};
 use crate::control::Command;
 use crate::sample::{self, InvalidValue, LoopEvent, SafeReason, Sample};
 use serde_json::{json, Map, Value};
@@ -494,6 +495,57 @@ pub fn note_fields(level: Level, message: &str, log_time_ns: u64) -> Fields {
     let mut f = base(level, message.to_string(), log_time_ns);
     f.push(("event", json!("note")));
     f
+}
+
+/// The fields of a trajectory table (docs/mcap.md, `trajectory`): `event` is
+/// `"trajectory"`, `table` the number the `trajectory` reference that plays it names,
+/// `unit` `m` or `A`, `t` and `v` its points in SI (t from 0). Written when the table
+/// is sent to the loop, so that a re-simulation plays the same table.
+pub fn trajectory_fields(
+    table: u64,
+    points: &TrajectoryPoints,
+    log_time_ns: u64,
+) -> Fields {
+    let n = points.points.len();
+    let message = format!(
+        "trajectory table {table}: {n} points in {}, {} s",
+        points.unit.si(),
+        points.points.last().map_or(0.0, |p| p.0)
+    );
+    let mut f = base(Level::Info, message, log_time_ns);
+    f.push(("event", json!("trajectory")));
+    f.push(("table", json!(table)));
+    f.push(("unit", json!(points.unit.si())));
+    let (t, v): (Vec<f64>, Vec<f64>) = points.points.iter().copied().unzip();
+    f.push(("t", json!(t)));
+    f.push(("v", json!(v)));
+    f
+}
+
+/// The table of a [`trajectory_fields`] record: its number and points (numbered from
+/// 1); `None` for any other event or a malformed one.
+pub fn parse_trajectory(v: &Value) -> Option<(u64, TrajectoryPoints)> {
+    let o = v.as_object()?;
+    if o.get("event")?.as_str()? != "trajectory" {
+        return None;
+    }
+    let table = o.get("table")?.as_u64()?;
+    let unit = TrajectoryUnit::from_si(o.get("unit")?.as_str()?)?;
+    let nums = |k: &str| -> Option<Vec<f64>> {
+        o.get(k)?.as_array()?.iter().map(Value::as_f64).collect()
+    };
+    let (t, v) = (nums("t")?, nums("v")?);
+    if t.len() != v.len() {
+        return None;
+    }
+    Some((
+        table,
+        TrajectoryPoints {
+            unit,
+            lines: (1..=t.len()).collect(),
+            points: t.into_iter().zip(v).collect(),
+        },
+    ))
 }
 
 /// Append `fields` to `out` as one JSON object, keys in their order.

@@ -273,6 +273,19 @@ impl McapLog {
         )
     }
 
+    /// Append a trajectory table (`event: "trajectory"`) to `/msm/event`.
+    pub fn write_trajectory(
+        &mut self,
+        table: u64,
+        points: &crate::control::trajectory::TrajectoryPoints,
+        log_time_ns: u64,
+    ) -> Result<()> {
+        self.write_json(
+            &schema::trajectory_fields(table, points, log_time_ns),
+            log_time_ns,
+        )
+    }
+
     fn count_message(&mut self) -> Result<()> {
         self.in_chunk += 1;
         if self.in_chunk >= CHUNK_MESSAGES {

@@ -8,7 +8,7 @@ use super::clock::{monotonic_ns, sleep_until, wall_ns};
 use super::harness::LoopEnds;
 use super::setup::{self, SetupError, SetupReport};
 use super::shared::LoopShared;
-use crate::control::{flags, Command, Controller, Mode};
+use crate::control::{flags, Command, Controller, Mode, Reference};
 use crate::daq::{Clocking, Daq, DaqError, DaqFault};
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use std::sync::atomic::{AtomicBool, Ordering::*};
@@ -115,6 +115,15 @@ impl ControlLoop {
                 break;
             };
             let seq = self.controller.seq();
+            if let Command::Reference(Reference::Trajectory { .. }) = cmd {
+                // Its table was sent just before it: swap it in now, at the cycle the
+                // command takes effect (docs/control.md §7); the one it replaces goes
+                // back to the sender. A trajectory still running on the old table
+                // (this command refused) holds: its table number no longer matches.
+                self.ends
+                    .trajectories
+                    .take(self.controller.trajectory_slot());
+            }
             if self.controller.apply(cmd) {
                 if let Command::Mode(m) = cmd {
                     if m != Mode::Off {

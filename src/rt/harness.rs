@@ -8,7 +8,9 @@
 //! it alone.
 
 use super::control_loop::ControlLoop;
+use super::handoff::{handoff, HandoffReceiver, HandoffSender};
 use super::shared::LoopShared;
+use crate::control::trajectory::TrajectorySlot;
 use crate::config::Config;
 use crate::control::{Command, Controller};
 use crate::daq::Daq;
@@ -52,6 +54,7 @@ pub(super) struct LoopEnds {
     pub(super) samples: rtrb::Producer<Sample>,
     pub(super) events: rtrb::Producer<LoopEvent>,
     pub(super) shared: Arc<LoopShared>,
+    pub(super) trajectories: HandoffReceiver<TrajectorySlot>,
 }
 
 /// The outside ends: what the socket server, the recorder, the simulator, the
@@ -66,24 +69,35 @@ pub struct LoopPorts {
     pub events: rtrb::Consumer<LoopEvent>,
     /// What the loop publishes for `status` and the watchdog.
     pub shared: Arc<LoopShared>,
+    /// Into the loop: trajectory tables, each sent just before the
+    /// `Reference::Trajectory` command that names it; the loop swaps it in when it
+    /// applies that command and hands the old one back (docs/control.md §7).
+    pub trajectories: HandoffSender<TrajectorySlot>,
 }
+
+/// Trajectory tables in flight each way (one is sent per play command, under the
+/// server's one-motion-command-at-a-time lock).
+const TRAJECTORIES_IN_FLIGHT: usize = 4;
 
 /// Both ends of every port, `shared` naming the loop's backend and start mode.
 fn ports(sizes: PortSizes, shared: Arc<LoopShared>) -> (LoopEnds, LoopPorts) {
     let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(sizes.commands);
     let (sample_tx, sample_rx) = rtrb::RingBuffer::new(sizes.samples);
     let (event_tx, event_rx) = rtrb::RingBuffer::new(sizes.events);
+    let (traj_tx, traj_rx) = handoff(TRAJECTORIES_IN_FLIGHT);
     let ends = LoopEnds {
         commands: cmd_rx,
         samples: sample_tx,
         events: event_tx,
         shared: shared.clone(),
+        trajectories: traj_rx,
     };
     let outside = LoopPorts {
         commands: cmd_tx,
         samples: sample_rx,
         events: event_rx,
         shared,
+        trajectories: traj_tx,
     };
     (ends, outside)
 }

@@ -2,6 +2,8 @@
 //! atomics: the control thread never locks. Plus the command path into the loop.
 
 use super::stats::Histogram;
+use super::handoff::HandoffSender;
+use crate::control::trajectory::{PlayTable, TrajectorySlot};
 use crate::control::{Command, Mode, Reference};
 use crate::daq::DaqCounters;
 use crate::sample::Sample;
@@ -163,6 +165,11 @@ impl ReferenceCell {
                 duration,
             } => (4, [offset, amplitude, f0, f1, duration]),
             Reference::Hold => (5, [0.0; 5]),
+            Reference::Trajectory {
+                table,
+                duration,
+                repeat,
+            } => (6, [table, duration, repeat, 0.0, 0.0]),
         };
         let mut w = [kind; 6];
         for (a, x) in w[1..].iter_mut().zip(v) {
@@ -199,6 +206,11 @@ impl ReferenceCell {
                 f0: f(3),
                 f1: f(4),
                 duration: f(5),
+            },
+            6 => Reference::Trajectory {
+                table: f(1),
+                duration: f(2),
+                repeat: f(3),
             },
             _ => Reference::Hold,
         }
@@ -315,13 +327,48 @@ impl LoopShared {
 /// threads lock it; the control thread owns the consumer.
 pub struct CommandSender {
     producer: Mutex<rtrb::Producer<Command>>,
+    /// The loop's `trajectories` port (docs/control.md §7); `None`: trajectories
+    /// cannot be played.
+    trajectories: Option<Mutex<HandoffSender<TrajectorySlot>>>,
+}
+
+/// Why a trajectory and its command were not queued.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PlayQueueError {
+    #[error("this loop takes no trajectories")]
+    NoPort,
+    #[error("the control loop's queue is full; try again")]
+    Full,
 }
 
 impl CommandSender {
     pub fn new(producer: rtrb::Producer<Command>) -> Self {
         Self {
             producer: Mutex::new(producer),
+            trajectories: None,
         }
+    }
+
+    /// With the loop's trajectory port ([`super::LoopPorts::trajectories`]).
+    pub fn with_trajectories(mut self, tx: HandoffSender<TrajectorySlot>) -> Self {
+        self.trajectories = Some(Mutex::new(tx));
+        self
+    }
+
+    /// Send `table`, then queue `cmd` (the `Reference::Trajectory` that names it), under
+    /// both locks, so that the loop finds the table when it applies the command.
+    /// Nothing is queued when either does not fit.
+    pub fn send_trajectory(&self, table: PlayTable, cmd: Command) -> Result<(), PlayQueueError> {
+        let port = self.trajectories.as_ref().ok_or(PlayQueueError::NoPort)?;
+        let mut tx = port.lock().unwrap_or_else(|e| e.into_inner());
+        let mut p = self.producer.lock().unwrap_or_else(|e| e.into_inner());
+        tx.reclaim();
+        if p.slots() == 0 {
+            return Err(PlayQueueError::Full);
+        }
+        tx.send(Box::new(Some(table)))
+            .map_err(|_| PlayQueueError::Full)?;
+        p.push(cmd).map_err(|_| PlayQueueError::Full)
     }
 
     /// Queue a validated command; `Err` when the queue is full (answer `busy`).
