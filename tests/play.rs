@@ -50,6 +50,20 @@ fn smooth_csv(dir: &Path, name: &str, period: f64, base_um: f64, amp_um: f64) ->
     p
 }
 
+/// 200 − 150·cos(2πt) µm over 1 s, sampled every 10 ms: the shape of the 1 Hz sine the
+/// learning tests use (tests/learn.rs), from and back to its lowest point.
+fn cosine_csv(dir: &Path) -> PathBuf {
+    let mut s = String::from("time_s,position_um\n");
+    for k in 0..=100 {
+        let t = k as f64 / 100.0;
+        let x = 200.0 - 150.0 * (2.0 * std::f64::consts::PI * t).cos();
+        s.push_str(&format!("{t:.2},{x:.6}\n"));
+    }
+    let p = dir.join("cosine.csv");
+    std::fs::write(&p, s).unwrap();
+    p
+}
+
 fn samples(file: &Path) -> Vec<Sample> {
     LogReader::open(file)
         .unwrap()
@@ -369,4 +383,121 @@ fn an_abandoned_upload_changes_nothing() {
     assert_eq!(r["error"]["code"], "not_allowed", "{r}");
     let s = status(&d);
     assert!(s["reference"].as_str().unwrap().starts_with("trajectory table=1"), "{s}");
+}
+
+#[test]
+fn the_learning_feedforward_learns_a_played_trajectory() {
+    let mut d = Daemon::start("[learn]\nenabled = true\n");
+    let dir = d.dir.path().to_path_buf();
+    let csv = cosine_csv(&dir);
+    let passes = 12;
+    ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
+    ok(&d.req(r#"{"cmd":"step","value":5e-5}"#));
+    // The same trajectory twice: without learning, then with it.
+    ok(&d.req(r#"{"cmd":"learn","action":"off"}"#));
+    std::thread::sleep(Duration::from_secs(2));
+    let repeat = passes.to_string();
+    let out = play(&d, &[csv.to_str().unwrap(), "--repeat", &repeat]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    std::thread::sleep(Duration::from_secs(passes as u64 + 2));
+    ok(&d.req(r#"{"cmd":"learn","action":"on"}"#));
+    let out = play(&d, &[csv.to_str().unwrap(), "--repeat", &repeat]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    std::thread::sleep(Duration::from_secs(passes as u64 + 2));
+    let (code, err) = d.terminate();
+    assert_eq!(code, Some(0), "{err}");
+    let logs = d.logs();
+    let s = samples(&logs[0]);
+    let played = played_at(&events(&logs[0]));
+    assert_eq!(played.len(), 2);
+    let rate = Config::default().loop_.rate_hz;
+    let plain = pass_rms(&s, played[0].0, 1.0, passes, rate);
+    let learned = pass_rms(&s, played[1].0, 1.0, passes, rate);
+    let um = |v: &[f64]| v.iter().map(|r| format!("{:.2}", r * 1e6)).collect::<Vec<_>>();
+    println!("per-pass RMS without learning: {:?} um", um(&plain));
+    println!("per-pass RMS with learning:    {:?} um", um(&learned));
+    // The last four passes: learning removes the repeatable part of the error (the
+    // 8 µm sensor noise leaves the rest), and the error falls from the first passes.
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (p, l) = (mean(&plain[passes - 4..]), mean(&learned[passes - 4..]));
+    assert!(l < 0.8 * p, "learned {l} m against {p} m without learning");
+    assert!(l < learned[0] && l < learned[1], "decreasing: {:?}", um(&learned));
+}
+
+/// Whether this process is root, as running a peer as another user needs.
+fn root_for(what: &str) -> bool {
+    if nix::unistd::geteuid().is_root() {
+        return true;
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI: this test needs root {what}"
+    );
+    eprintln!("skipped: needs root {what}");
+    false
+}
+
+/// A read-only peer (user `nobody`, group `daemon`, named `socket.readonly_group`)
+/// running the real `msmctl play` is refused, and nothing moves.
+#[test]
+fn read_only_peers_cannot_play() {
+    if !root_for("to run msmctl as another user") {
+        return;
+    }
+    use std::os::unix::fs::PermissionsExt;
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let d = Daemon::start_in(
+        dir,
+        "[socket]\ngroup = \"daemon\"\nreadonly_group = \"daemon\"\n",
+    );
+    ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
+    ok(&d.req(r#"{"cmd":"step","value":5e-5}"#));
+    let before = reference_of(&d);
+    let csv = cosine_csv(d.dir.path());
+    std::fs::set_permissions(&csv, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let daemon_gid = nix::unistd::Group::from_name("daemon")
+        .unwrap()
+        .expect("group daemon")
+        .gid
+        .as_raw();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_msmctl"))
+        .args(["play", csv.to_str().unwrap(), "--socket", d.socket.to_str().unwrap()])
+        .uid(65534)
+        .gid(daemon_gid)
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert!(!out.status.success(), "a read-only peer played: {}", text(&out.stdout));
+    assert!(err.contains("read-only access") && err.contains("not_allowed"), "{err}");
+    assert_eq!(reference_of(&d), before, "nothing moved");
+    // Each step of an upload is refused to it, also on a raw connection.
+    let me = std::env::current_exe().unwrap();
+    let out = std::process::Command::new(me)
+        .args(["--exact", "child_readonly_upload", "--nocapture", "--ignored"])
+        .env("PLAY_SOCKET", &d.socket)
+        .uid(65534)
+        .gid(daemon_gid)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    assert!(text(&out.stdout).contains("1 passed"), "{}", text(&out.stdout));
+    assert_eq!(reference_of(&d), before, "nothing moved");
+}
+
+/// Run by [`read_only_peers_cannot_play`] as the read-only peer.
+#[test]
+#[ignore = "run as a read-only peer by read_only_peers_cannot_play"]
+fn child_readonly_upload() {
+    let socket = PathBuf::from(std::env::var_os("PLAY_SOCKET").expect("PLAY_SOCKET"));
+    let mut c = common::daemon::Client::connect(&socket);
+    for req in [
+        r#"{"cmd":"trajectory","action":"begin","unit":"m","points":2}"#,
+        r#"{"cmd":"trajectory","action":"data","t":[0,1],"v":[1e-4,1e-4]}"#,
+        r#"{"cmd":"trajectory","action":"play","repeat":1}"#,
+    ] {
+        let r = c.req(req);
+        assert_eq!(r["error"]["code"], "not_allowed", "{req}: {r}");
+    }
 }
