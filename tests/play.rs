@@ -8,14 +8,14 @@
 mod common;
 
 use common::daemon::{msmctl, python_check, Daemon};
+use msmd::config::Config;
 use msmd::control::trajectory::{parse_csv, Trajectory, TrajectoryBounds};
 use msmd::control::Limits;
-use msmd::config::Config;
+use msmd::control::Mode;
 use msmd::log::reader::LogReader;
 use msmd::log::schema::parse_event;
 use msmd::sample::{LoopEvent, Sample};
 use serde_json::Value;
-use msmd::control::Mode;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -135,11 +135,20 @@ fn a_played_trajectory_is_tracked_repeated_held_and_resimulated_bit_identically(
     let out = play(&d, &[csv.to_str().unwrap(), "--repeat", "3"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let said = text(&out.stdout);
-    assert!(said.contains("201 points") && said.contains("3 time(s)"), "{said}");
-    assert!(said.contains("ok: mode 2dof, reference trajectory"), "{said}");
+    assert!(
+        said.contains("201 points") && said.contains("3 time(s)"),
+        "{said}"
+    );
+    assert!(
+        said.contains("ok: mode 2dof, reference trajectory"),
+        "{said}"
+    );
     let s = status(&d);
     assert!(
-        s["reference"].as_str().unwrap().starts_with("trajectory table=1 duration=2 repeat=3"),
+        s["reference"]
+            .as_str()
+            .unwrap()
+            .starts_with("trajectory table=1 duration=2 repeat=3"),
         "{s}"
     );
     // Three passes and a second of holding, with margin for a loaded VM.
@@ -178,13 +187,22 @@ fn a_played_trajectory_is_tracked_repeated_held_and_resimulated_bit_identically(
         assert_eq!(x.reference, want as f32, "seq {}: t = {t}", x.seq);
         checked += 1;
     }
-    assert!(checked as u64 > end - at + 1000, "the passes and the hold are in the log");
+    assert!(
+        checked as u64 > end - at + 1000,
+        "the passes and the hold are in the log"
+    );
     // Tracked: the error against the true position is small against the amplitude.
     let amplitude = 120e-6;
     let rms = pass_rms(&s, at, duration, 3, rate);
-    println!("per-pass RMS x* - x_true: {:?} um", rms.iter().map(|r| r * 1e6).collect::<Vec<_>>());
+    println!(
+        "per-pass RMS x* - x_true: {:?} um",
+        rms.iter().map(|r| r * 1e6).collect::<Vec<_>>()
+    );
     for r in &rms {
-        assert!(*r < 0.1 * amplitude, "RMS {r} m against an amplitude of {amplitude} m");
+        assert!(
+            *r < 0.1 * amplitude,
+            "RMS {r} m against an amplitude of {amplitude} m"
+        );
     }
     // Held at the last value after the third pass.
     let held: Vec<&Sample> = s
@@ -192,7 +210,10 @@ fn a_played_trajectory_is_tracked_repeated_held_and_resimulated_bit_identically(
         .filter(|x| x.seq > end + 1000 && x.mode != Mode::Off)
         .collect();
     assert!(!held.is_empty());
-    assert!(held.iter().all(|x| x.reference == 150e-6_f32), "holds the end value");
+    assert!(
+        held.iter().all(|x| x.reference == 150e-6_f32),
+        "holds the end value"
+    );
     // The table is in the log, for the independent reader too.
     let tables: Vec<&Value> = evs
         .iter()
@@ -229,7 +250,9 @@ fn malformed_files_are_refused_naming_the_line_and_nothing_moves() {
     ok(&d.req(r#"{"cmd":"mode","mode":"2dof"}"#));
     ok(&d.req(r#"{"cmd":"step","value":1e-4}"#));
     let before = reference_of(&d);
-    let many: String = (0..60).map(|k| format!("{},100\n", k as f64 * 0.01)).collect();
+    let many: String = (0..60)
+        .map(|k| format!("{},100\n", k as f64 * 0.01))
+        .collect();
     let cases: Vec<(&str, String, Vec<&str>, &str)> = vec![
         (
             "not increasing",
@@ -296,7 +319,10 @@ fn malformed_files_are_refused_naming_the_line_and_nothing_moves() {
         let err = text(&out.stderr);
         assert!(!out.status.success(), "{what}: accepted");
         assert!(err.contains(expect), "{what}: {err}");
-        assert!(err.contains(f.to_str().unwrap()), "{what}: names the file: {err}");
+        assert!(
+            err.contains(f.to_str().unwrap()),
+            "{what}: names the file: {err}"
+        );
         assert_eq!(reference_of(&d), before, "{what}: nothing changed");
     }
     // The daemon checks the whole upload itself too: a client that skips the
@@ -306,7 +332,10 @@ fn malformed_files_are_refused_naming_the_line_and_nothing_moves() {
     ok(&c.req(r#"{"cmd":"trajectory","action":"data","t":[0,0.5,0.4],"v":[1e-4,1e-4,1e-4]}"#));
     let r = c.req(r#"{"cmd":"trajectory","action":"play","repeat":1}"#);
     assert_eq!(r["error"]["code"], "out_of_range", "{r}");
-    assert!(r["error"]["message"].as_str().unwrap().contains("line 3"), "{r}");
+    assert!(
+        r["error"]["message"].as_str().unwrap().contains("line 3"),
+        "{r}"
+    );
     let r = c.req(r#"{"cmd":"trajectory","action":"begin","unit":"m","points":51}"#);
     assert_eq!(r["error"]["code"], "out_of_range", "{r}");
     let r = c.req(r#"{"cmd":"trajectory","action":"begin","unit":"um","points":3}"#);
@@ -342,7 +371,13 @@ fn an_abandoned_upload_changes_nothing() {
     ok(&c.req(half));
     let r = c.req(play1);
     assert_eq!(r["error"]["code"], "invalid_argument", "{r}");
-    assert!(r["error"]["message"].as_str().unwrap().contains("2 of the 4"), "{r}");
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("2 of the 4"),
+        "{r}"
+    );
     assert_eq!(c.req(play1)["error"]["code"], "not_allowed");
     // A bad chunk discards what came before it.
     for bad in [
@@ -356,8 +391,14 @@ fn an_abandoned_upload_changes_nothing() {
         let r = c.req(bad);
         assert_eq!(r["ok"], false, "{bad}: {r}");
         assert!(
-            r["error"]["message"].as_str().unwrap().contains("discarded")
-                || r["error"]["message"].as_str().unwrap().contains("takes no argument"),
+            r["error"]["message"]
+                .as_str()
+                .unwrap()
+                .contains("discarded")
+                || r["error"]["message"]
+                    .as_str()
+                    .unwrap()
+                    .contains("takes no argument"),
             "{r}"
         );
         let r = c.req(rest);
@@ -367,7 +408,10 @@ fn an_abandoned_upload_changes_nothing() {
     // Cancelled: gone too.
     ok(&c.req(begin));
     ok(&c.req(half));
-    assert_eq!(ok(&c.req(r#"{"cmd":"trajectory","action":"cancel"}"#))["discarded"], true);
+    assert_eq!(
+        ok(&c.req(r#"{"cmd":"trajectory","action":"cancel"}"#))["discarded"],
+        true
+    );
     assert_eq!(c.req(play1)["error"]["code"], "not_allowed");
     assert_eq!(reference_of(&d), before, "nothing moved");
     // Whole, it plays; a current table does not fit mode pi.
@@ -382,7 +426,13 @@ fn an_abandoned_upload_changes_nothing() {
     let r = c.req(play1);
     assert_eq!(r["error"]["code"], "not_allowed", "{r}");
     let s = status(&d);
-    assert!(s["reference"].as_str().unwrap().starts_with("trajectory table=1"), "{s}");
+    assert!(
+        s["reference"]
+            .as_str()
+            .unwrap()
+            .starts_with("trajectory table=1"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -413,7 +463,11 @@ fn the_learning_feedforward_learns_a_played_trajectory() {
     let rate = Config::default().loop_.rate_hz;
     let plain = pass_rms(&s, played[0].0, 1.0, passes, rate);
     let learned = pass_rms(&s, played[1].0, 1.0, passes, rate);
-    let um = |v: &[f64]| v.iter().map(|r| format!("{:.2}", r * 1e6)).collect::<Vec<_>>();
+    let um = |v: &[f64]| {
+        v.iter()
+            .map(|r| format!("{:.2}", r * 1e6))
+            .collect::<Vec<_>>()
+    };
     println!("per-pass RMS without learning: {:?} um", um(&plain));
     println!("per-pass RMS with learning:    {:?} um", um(&learned));
     // The last four passes: learning removes the repeatable part of the error (the
@@ -421,7 +475,11 @@ fn the_learning_feedforward_learns_a_played_trajectory() {
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (p, l) = (mean(&plain[passes - 4..]), mean(&learned[passes - 4..]));
     assert!(l < 0.8 * p, "learned {l} m against {p} m without learning");
-    assert!(l < learned[0] && l < learned[1], "decreasing: {:?}", um(&learned));
+    assert!(
+        l < learned[0] && l < learned[1],
+        "decreasing: {:?}",
+        um(&learned)
+    );
 }
 
 /// Whether this process is root, as running a peer as another user needs.
@@ -463,26 +521,52 @@ fn read_only_peers_cannot_play() {
         .gid
         .as_raw();
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_msmctl"))
-        .args(["play", csv.to_str().unwrap(), "--socket", d.socket.to_str().unwrap()])
+        .args([
+            "play",
+            csv.to_str().unwrap(),
+            "--socket",
+            d.socket.to_str().unwrap(),
+        ])
         .uid(65534)
         .gid(daemon_gid)
         .output()
         .unwrap();
     let err = text(&out.stderr);
-    assert!(!out.status.success(), "a read-only peer played: {}", text(&out.stdout));
-    assert!(err.contains("read-only access") && err.contains("not_allowed"), "{err}");
+    assert!(
+        !out.status.success(),
+        "a read-only peer played: {}",
+        text(&out.stdout)
+    );
+    assert!(
+        err.contains("read-only access") && err.contains("not_allowed"),
+        "{err}"
+    );
     assert_eq!(reference_of(&d), before, "nothing moved");
     // Each step of an upload is refused to it, also on a raw connection.
     let me = std::env::current_exe().unwrap();
     let out = std::process::Command::new(me)
-        .args(["--exact", "child_readonly_upload", "--nocapture", "--ignored"])
+        .args([
+            "--exact",
+            "child_readonly_upload",
+            "--nocapture",
+            "--ignored",
+        ])
         .env("PLAY_SOCKET", &d.socket)
         .uid(65534)
         .gid(daemon_gid)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
-    assert!(text(&out.stdout).contains("1 passed"), "{}", text(&out.stdout));
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
+    assert!(
+        text(&out.stdout).contains("1 passed"),
+        "{}",
+        text(&out.stdout)
+    );
     assert_eq!(reference_of(&d), before, "nothing moved");
 }
 

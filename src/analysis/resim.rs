@@ -18,7 +18,6 @@ use crate::control::trajectory::{
     PlayTable, Trajectory, TrajectoryBounds, TrajectoryError, TrajectoryPoints,
 };
 use crate::control::{flags, Command, Limits, Reference};
-use std::collections::HashMap;
 use crate::daq::replay::{FeedFull, Recorded, ReplayDaq, ReplayFeed};
 use crate::daq::{DaqError, DaqFault};
 use crate::log::schema::event_seq;
@@ -27,6 +26,7 @@ use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use crate::sim::{SimError, Sink, VirtualLoop};
 use serde::Serialize;
+use std::collections::HashMap;
 
 /// What reading a log's next sample may fail with (the reader's own error).
 pub type ReadError = Box<dyn std::error::Error + Send + Sync + 'static>;
@@ -274,8 +274,7 @@ impl<'a> Resimulator<'a> {
                             max: COMMANDS_PER_CYCLE,
                         });
                     }
-                    if let Command::Reference(Reference::Trajectory { table, repeat, .. }) =
-                        command
+                    if let Command::Reference(Reference::Trajectory { table, repeat, .. }) = command
                     {
                         self.send_table(seq, table as u64, repeat)?;
                     }

@@ -174,6 +174,9 @@ pub fn open_log(path: &Path) -> Result<OpenedLog> {
 const PROGRESS_EVERY: u64 = 1 << 14;
 
 /// One pass over a log's samples feeding the summary and every requested output.
+// The log's parts (config, events, trajectory tables, samples) and the outputs; a
+// struct for them would only be unpacked again here.
+#[allow(clippy::too_many_arguments)]
 pub fn process(
     name: &str,
     cfg: &Config,

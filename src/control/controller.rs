@@ -7,8 +7,8 @@ use super::learn::{
     ActsOn, LeadModel, LearnParams, LearnReason, LearnStatus, Learner, LoopContext,
 };
 use super::pi::Pi;
-use super::trajectory::{PlayTable, TrajectorySlot};
 use super::reference::{Reference, ReferenceBounds, ReferenceError, ReferenceGenerator, Violation};
+use super::trajectory::{PlayTable, TrajectorySlot};
 use super::{Command, Mode};
 use crate::config::Config;
 use crate::model::KpHysteresis;
@@ -496,7 +496,9 @@ impl Controller {
 
 #[cfg(test)]
 mod tests {
-    use super::super::trajectory::{Trajectory, TrajectoryBounds, TrajectoryPoints, TrajectoryUnit};
+    use super::super::trajectory::{
+        Trajectory, TrajectoryBounds, TrajectoryPoints, TrajectoryUnit,
+    };
     use super::*;
 
     fn controller(mode: Mode) -> Controller {
@@ -552,7 +554,12 @@ mod tests {
         assert!(c.apply(play(7.0, 1.0)));
         assert_eq!(c.reference().period(), None);
         // A position table does not play in mode current, nor in off.
-        **c.trajectory_slot() = Some(table(&c, 9, TrajectoryUnit::Position, &[(0.0, 1e-4), (0.1, 1e-4)]));
+        **c.trajectory_slot() = Some(table(
+            &c,
+            9,
+            TrajectoryUnit::Position,
+            &[(0.0, 1e-4), (0.1, 1e-4)],
+        ));
         assert!(!c.apply(play(9.0, 2.0)));
         c.apply(Command::Stop);
         assert!(!c.apply(play(9.0, 2.0)));

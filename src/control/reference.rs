@@ -2,8 +2,8 @@
 //! Time is `(seq − seq_set)·Ts` from the cycle the reference was set; periodic
 //! references start at phase 0; a finite one holds its last value when it ends.
 
-use serde::{Deserialize, Serialize};
 use super::trajectory::PlayTable;
+use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
 /// A reference as commanded (docs/protocol.md), SI units: m in position modes, A in `current`.
@@ -295,7 +295,10 @@ impl Violation {
     /// The socket's error class: `invalid_argument` for non-numbers, `not_allowed` in
     /// mode off, `out_of_range` for everything else.
     pub fn is_invalid(&self) -> bool {
-        matches!(self, Violation::NotFinite { .. } | Violation::NotWhole { .. })
+        matches!(
+            self,
+            Violation::NotFinite { .. } | Violation::NotWhole { .. }
+        )
     }
 }
 

@@ -581,7 +581,12 @@ mod tests {
         let p = TrajectoryPoints {
             unit: TrajectoryUnit::Position,
             points: (0..n)
-                .map(|i| (-1.234_567_890_123_456_7e-300 - i as f64, -2.345_678_901_234_567e-300))
+                .map(|i| {
+                    (
+                        -1.234_567_890_123_456_7e-300 - i as f64,
+                        -2.345_678_901_234_567e-300,
+                    )
+                })
                 .collect(),
             lines: (1..=n).collect(),
         };
@@ -590,10 +595,17 @@ mod tests {
         let mut sent = 0;
         for r in &reqs {
             let line = r.to_string();
-            assert!(line.len() < crate::ipc::protocol::MAX_LINE, "{} bytes", line.len());
+            assert!(
+                line.len() < crate::ipc::protocol::MAX_LINE,
+                "{} bytes",
+                line.len()
+            );
             if r["action"] == "data" {
                 sent += r["t"].as_array().unwrap().len();
-                assert_eq!(r["t"].as_array().unwrap().len(), r["v"].as_array().unwrap().len());
+                assert_eq!(
+                    r["t"].as_array().unwrap().len(),
+                    r["v"].as_array().unwrap().len()
+                );
             }
         }
         assert_eq!(sent, n);
@@ -607,10 +619,16 @@ mod tests {
         let l = Limits::from_config(&cfg);
         let b = TrajectoryBounds::for_rig(TrajectoryUnit::Position, &l, 1000.0, 10.0);
         let span = cfg.control.position_max - cfg.control.position_min;
-        assert_eq!(b.max_slope, std::f64::consts::PI * span * cfg.control.max_reference_hz);
+        assert_eq!(
+            b.max_slope,
+            std::f64::consts::PI * span * cfg.control.max_reference_hz
+        );
         assert_eq!((b.min, b.max, b.unit), (0.0, cfg.control.position_max, "m"));
         let c = TrajectoryBounds::for_rig(TrajectoryUnit::Current, &l, 1000.0, 10.0);
-        assert_eq!((c.max, c.max_slope, c.unit), (cfg.control.current_max, 1000.0, "A"));
+        assert_eq!(
+            (c.max, c.max_slope, c.unit),
+            (cfg.control.current_max, 1000.0, "A")
+        );
         let free = TrajectoryBounds::for_rig(TrajectoryUnit::Current, &l, 0.0, 10.0);
         assert_eq!(free.max_slope, f64::INFINITY);
         assert!(TrajectoryUnit::Position.fits(Mode::TwoDof));

@@ -827,8 +827,7 @@ async fn requests(
                 let eof = line == Line::Eof;
                 slot.touch();
                 if !buf.iter().all(u8::is_ascii_whitespace) {
-                    let (response, sub) =
-                        handle(ctx, peer, access, slot, &mut upload, &buf).await;
+                    let (response, sub) = handle(ctx, peer, access, slot, &mut upload, &buf).await;
                     if tx.send(line_of(&response)).await.is_err() {
                         return End::Closed;
                     }

@@ -46,7 +46,7 @@ pub struct Status {
     pub clients: usize,
     /// What a played trajectory may be (docs/protocol.md, `trajectory`); older
     /// daemons do not send it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub trajectory: Option<TrajectoryLimits>,
 }
 
@@ -255,10 +255,17 @@ mod tests {
             "daq",
             "realtime",
             "clients",
+            "trajectory",
         ] {
             assert!(keys.contains(&k), "no `{k}` in {keys:?}");
         }
-        assert_eq!(keys.len(), 16, "{keys:?}");
+        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(m["trajectory"]["max_points"], 100_000);
+        // A daemon older than `trajectory` does not send it.
+        let mut old = m.clone();
+        old.remove("trajectory");
+        let back = Status::from_reply(&Value::Object(old)).unwrap();
+        assert_eq!(back.trajectory, None);
         assert_eq!(m["mode"], "2dof");
         assert_eq!(m["loop"]["clock"], "timer");
         assert_eq!(m["loop"]["measured_rate_hz"], Value::Null);

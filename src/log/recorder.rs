@@ -7,11 +7,11 @@
 //! what is lost until a `record start` opens a new file.
 
 use super::journal::Journal;
-use crate::control::trajectory::TrajectoryPoints;
 use super::schema::Level;
 use super::writer::McapLog;
 use super::{LogError, LogMeta, RecordAction, RecorderControl, RecorderStatus};
 use crate::config::Config;
+use crate::control::trajectory::TrajectoryPoints;
 use crate::rt::shared::LoopShared;
 use crate::sample::{LoopEvent, Sample};
 use std::path::{Path, PathBuf};

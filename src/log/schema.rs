@@ -501,11 +501,7 @@ pub fn note_fields(level: Level, message: &str, log_time_ns: u64) -> Fields {
 /// `"trajectory"`, `table` the number the `trajectory` reference that plays it names,
 /// `unit` `m` or `A`, `t` and `v` its points in SI (t from 0). Written when the table
 /// is sent to the loop, so that a re-simulation plays the same table.
-pub fn trajectory_fields(
-    table: u64,
-    points: &TrajectoryPoints,
-    log_time_ns: u64,
-) -> Fields {
+pub fn trajectory_fields(table: u64, points: &TrajectoryPoints, log_time_ns: u64) -> Fields {
     let n = points.points.len();
     let message = format!(
         "trajectory table {table}: {n} points in {}, {} s",
@@ -531,9 +527,8 @@ pub fn parse_trajectory(v: &Value) -> Option<(u64, TrajectoryPoints)> {
     }
     let table = o.get("table")?.as_u64()?;
     let unit = TrajectoryUnit::from_si(o.get("unit")?.as_str()?)?;
-    let nums = |k: &str| -> Option<Vec<f64>> {
-        o.get(k)?.as_array()?.iter().map(Value::as_f64).collect()
-    };
+    let nums =
+        |k: &str| -> Option<Vec<f64>> { o.get(k)?.as_array()?.iter().map(Value::as_f64).collect() };
     let (t, v) = (nums("t")?, nums("v")?);
     if t.len() != v.len() {
         return None;

@@ -10,8 +10,8 @@
 use super::control_loop::ControlLoop;
 use super::handoff::{handoff, HandoffReceiver, HandoffSender};
 use super::shared::LoopShared;
-use crate::control::trajectory::TrajectorySlot;
 use crate::config::Config;
+use crate::control::trajectory::TrajectorySlot;
 use crate::control::{Command, Controller};
 use crate::daq::Daq;
 use crate::sample::{LoopEvent, Sample};

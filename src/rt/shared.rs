@@ -1,8 +1,8 @@
 //! State the control thread publishes for the tokio side (status, watchdog), all
 //! atomics: the control thread never locks. Plus the command path into the loop.
 
-use super::stats::Histogram;
 use super::handoff::HandoffSender;
+use super::stats::Histogram;
 use crate::control::trajectory::{PlayTable, TrajectorySlot};
 use crate::control::{Command, Mode, Reference};
 use crate::daq::DaqCounters;
