@@ -681,4 +681,90 @@ mod tests {
             r.text()
         );
     }
+
+    /// A played trajectory (docs/control.md §7) re-simulates bit for bit on the table
+    /// the log holds; without it, the resimulation says which table is missing.
+    #[test]
+    fn a_played_trajectory_is_bit_identical_on_its_logged_table() {
+        use crate::control::trajectory::TrajectoryUnit;
+        use crate::daq::mock::MockDaq;
+        let cfg = Config::default();
+        let LoopHarness {
+            control: lp,
+            mut ports,
+        } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), PortSizes::OFFLINE);
+        let mut lp = lp.with_virtual_time(0);
+        lp.begin();
+        // 0.25025 s: not a whole number of cycles.
+        let points = TrajectoryPoints {
+            unit: TrajectoryUnit::Position,
+            points: vec![(0.0, 1e-4), (0.1, 2.5e-4), (0.2, 1.5e-4), (0.25025, 1e-4)],
+            lines: vec![1, 2, 3, 4],
+        };
+        let bounds = TrajectoryBounds::for_rig(
+            points.unit,
+            &Limits::from_config(&cfg),
+            cfg.control.slew_a_per_s,
+            cfg.learn.max_period_s,
+        );
+        let table = PlayTable {
+            id: 4,
+            trajectory: Trajectory::new(&points, &bounds, true).unwrap(),
+        };
+        let play = Command::Reference(Reference::Trajectory {
+            table: 4.0,
+            duration: 0.25025,
+            repeat: 3.0,
+        });
+        let (mut samples, mut events) = (Vec::new(), Vec::new());
+        let mut table = Some(table);
+        for seq in 0..2500u64 {
+            if seq == 100 {
+                ports.commands.push(Command::Mode(Mode::TwoDof)).unwrap();
+            }
+            if seq == 500 {
+                ports
+                    .trajectories
+                    .send(Box::new(Some(table.take().unwrap())))
+                    .unwrap();
+                ports.commands.push(play).unwrap();
+            }
+            lp.cycle(CycleTiming::default(), 0);
+            events.extend(std::iter::from_fn(|| ports.events.pop().ok()));
+            samples.extend(std::iter::from_fn(|| ports.samples.pop().ok()));
+        }
+        lp.shutdown();
+        events.extend(std::iter::from_fn(|| ports.events.pop().ok()));
+        samples.extend(std::iter::from_fn(|| ports.samples.pop().ok()));
+        assert!(events
+            .iter()
+            .any(|e| matches!(e, LoopEvent::Applied { command, .. } if *command == play)));
+        // The trajectory ran: three passes of its values, then its end.
+        let r = |seq: usize| samples[seq].reference as f64;
+        assert!((r(500 + 200) - 2.5e-4).abs() < 1e-9, "{}", r(700));
+        assert!((r(500 + 200 + 501) - 2.5e-4).abs() < 1e-6, "{}", r(1201));
+        assert!(samples[2400].reference == 1e-4_f32);
+        let logged = [(4u64, points.clone())];
+        let run = |tables: &[(u64, TrajectoryPoints)]| {
+            let mut rs = Resimulator::new(&events, &cfg)
+                .unwrap()
+                .with_trajectories(tables);
+            for s in &samples {
+                rs.push(s)?;
+            }
+            Ok::<_, ResimError>(rs.finish())
+        };
+        let report = run(&logged).unwrap();
+        assert!(report.is_exact(), "{}", report.text());
+        assert_eq!(report.refused_commands, 0);
+        match run(&[]) {
+            Err(ResimError::MissingTrajectory { seq: 500, table: 4 }) => {}
+            other => panic!("{other:?}"),
+        }
+        // Another table under that number is found out.
+        let mut other = points.clone();
+        other.points[1].1 = 2.4e-4;
+        let report = run(&[(4, other)]).unwrap();
+        assert!(!report.is_exact());
+    }
 }

@@ -201,7 +201,7 @@ impl Harness {
         let mut ctx = ServerContext::new(
             config.clone(),
             shared.clone(),
-            CommandSender::new(ports.commands),
+            CommandSender::new(ports.commands).with_trajectories(ports.trajectories),
             recorder.clone(),
             live.clone(),
         )
