@@ -15,7 +15,7 @@ use msmd::control::Mode;
 use msmd::log::reader::LogReader;
 use msmd::log::schema::parse_event;
 use msmd::sample::{LoopEvent, Sample};
-use serde_json::Value;
+use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -214,6 +214,8 @@ fn a_played_trajectory_is_tracked_repeated_held_and_resimulated_bit_identically(
         held.iter().all(|x| x.reference == 150e-6_f32),
         "holds the end value"
     );
+    // Ending the daemon leaves 0 A.
+    assert_eq!(s.last().unwrap().current, 0.0);
     // The table is in the log, for the independent reader too.
     let tables: Vec<&Value> = evs
         .iter()
@@ -433,6 +435,15 @@ fn an_abandoned_upload_changes_nothing() {
             .starts_with("trajectory table=1"),
         "{s}"
     );
+    // `stop` ends a trajectory like any reference: mode off, 0 A.
+    ok(&c.req(r#"{"cmd":"stop"}"#));
+    let s = status(&d);
+    assert_eq!(
+        (&s["mode"], &s["reference"]),
+        (&json!("off"), &json!("off")),
+        "{s}"
+    );
+    assert_eq!(s["current"], 0.0, "{s}");
 }
 
 #[test]
