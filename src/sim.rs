@@ -126,6 +126,20 @@ impl VirtualLoop {
             })
     }
 
+    /// Hand the loop a trajectory table; the `Reference::Trajectory` command naming it
+    /// follows with [`Self::command`] (docs/control.md §7).
+    pub fn trajectory(
+        &mut self,
+        table: crate::control::trajectory::PlayTable,
+    ) -> Result<(), SimError> {
+        self.ports
+            .trajectories
+            .send(Box::new(Some(table)))
+            .map_err(|_| SimError::CommandQueueFull {
+                capacity: PortSizes::OFFLINE.commands,
+            })
+    }
+
     /// One cycle, its events and sample streamed to `metrics` and `sink`.
     pub fn cycle(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<(), SimError> {
         self.lp.cycle(CycleTiming::default(), 0);

@@ -335,7 +335,10 @@ fn malformed_files_are_refused_naming_the_line_and_nothing_moves() {
     let r = c.req(r#"{"cmd":"trajectory","action":"play","repeat":1}"#);
     assert_eq!(r["error"]["code"], "out_of_range", "{r}");
     assert!(
-        r["error"]["message"].as_str().unwrap().contains("line 3"),
+        r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("trajectory refused: point 3: time 0.4 s"),
         "{r}"
     );
     let r = c.req(r#"{"cmd":"trajectory","action":"begin","unit":"m","points":51}"#);

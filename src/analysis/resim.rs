@@ -430,6 +430,20 @@ pub fn rerun(
     settle_s: f64,
     sink: &mut dyn Sink,
 ) -> Result<Rerun, ResimError> {
+    rerun_played(events, &[], logged_rate_hz, cycles, cfg, settle_s, sink)
+}
+
+/// [`rerun`] with the log's trajectory tables: a played trajectory is played again,
+/// its table rebuilt under `cfg`'s limits (one they refuse is a dropped command).
+pub fn rerun_played(
+    events: &[LoopEvent],
+    trajectories: &[(u64, TrajectoryPoints)],
+    logged_rate_hz: f64,
+    cycles: u64,
+    cfg: &Config,
+    settle_s: f64,
+    sink: &mut dyn Sink,
+) -> Result<Rerun, ResimError> {
     check_order(events)?;
     if !(logged_rate_hz.is_finite() && logged_rate_hz > 0.0) {
         return Err(ResimError::BadRate(logged_rate_hz));
@@ -468,18 +482,47 @@ pub fn rerun(
     let mut metrics = Metrics::new(rate, settle_s);
     let mut vl = VirtualLoop::new(cfg);
     let mut next = 0;
+    let mut refused = 0;
     for seq in 0..n - 1 {
         while let Some(&(at, cmd)) = commands.get(next) {
             if at > seq {
                 break;
             }
+            next += 1;
+            if let Command::Reference(Reference::Trajectory { table, repeat, .. }) = cmd {
+                let Some((_, points)) = trajectories.iter().find(|(id, _)| *id as f64 == table)
+                else {
+                    return Err(ResimError::MissingTrajectory {
+                        seq,
+                        table: table as u64,
+                    });
+                };
+                let bounds = TrajectoryBounds::for_rig(
+                    points.unit,
+                    &Limits::from_config(cfg),
+                    cfg.control.slew_a_per_s,
+                    cfg.learn.max_period_s,
+                );
+                match Trajectory::new(points, &bounds, repeat > 1.0) {
+                    Ok(trajectory) => vl
+                        .trajectory(PlayTable {
+                            id: table as u64,
+                            trajectory,
+                        })
+                        .map_err(|error| ResimError::Sim { seq, error })?,
+                    // Outside the other settings' limits: refused, as the daemon would.
+                    Err(_) => {
+                        refused += 1;
+                        continue;
+                    }
+                }
+            }
             vl.command(cmd)
                 .map_err(|error| ResimError::Sim { seq, error })?;
-            next += 1;
         }
         vl.cycle(&mut metrics, sink)?;
     }
-    let dropped = vl.dropped;
+    let dropped = vl.dropped + refused;
     let samples = vl.finish(&mut metrics, sink)?;
     Ok(Rerun {
         metrics: metrics.finish(),
@@ -688,6 +731,7 @@ mod tests {
     fn a_played_trajectory_is_bit_identical_on_its_logged_table() {
         use crate::control::trajectory::TrajectoryUnit;
         use crate::daq::mock::MockDaq;
+        use crate::sim::NullSink;
         let cfg = Config::default();
         let LoopHarness {
             control: lp,
@@ -766,5 +810,19 @@ mod tests {
         other.points[1].1 = 2.4e-4;
         let report = run(&[(4, other)]).unwrap();
         assert!(!report.is_exact());
+        // `replay --config OTHER` plays it again; settings whose limits the table
+        // breaks refuse it.
+        let n = samples.len() as u64;
+        let rate = cfg.loop_.rate_hz;
+        let again = rerun_played(&events, &logged, rate, n, &cfg, 0.5, &mut NullSink).unwrap();
+        assert_eq!((again.samples, again.dropped_commands), (n, 0));
+        let mut tight = cfg.clone();
+        tight.control.position_max = 2e-4;
+        let r = rerun_played(&events, &logged, rate, n, &tight, 0.5, &mut NullSink).unwrap();
+        assert_eq!(r.dropped_commands, 1);
+        assert!(matches!(
+            rerun(&events, rate, n, &cfg, 0.5, &mut NullSink),
+            Err(ResimError::MissingTrajectory { table: 4, .. })
+        ));
     }
 }

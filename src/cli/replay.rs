@@ -250,8 +250,9 @@ pub fn process(
     let other = match &opts.other {
         Some((other_name, other_cfg)) => {
             let cycles = report.totals.last_seq.map_or(0, |l| l + 1);
-            let r = resim::rerun(
+            let r = resim::rerun_played(
                 events,
+                trajectories,
                 cfg.loop_.rate_hz,
                 cycles,
                 other_cfg,

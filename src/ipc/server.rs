@@ -1349,10 +1349,12 @@ async fn trajectory(
                 ctx.config.learn.max_period_s,
             );
             let tr = Trajectory::new(&points, &bounds, repeat > 1).map_err(|e| {
-                Refusal::new(
-                    ErrorCode::OutOfRange,
-                    format!("trajectory refused (points numbered from 1): {e}"),
-                )
+                // The errors name lines of a file; here they are the points as sent.
+                let e = e.to_string();
+                let e = e
+                    .strip_prefix("line ")
+                    .map_or(e.clone(), |r| format!("point {r}"));
+                Refusal::new(ErrorCode::OutOfRange, format!("trajectory refused: {e}"))
             })?;
             let id = ctx.state.next_table.fetch_add(1, Relaxed);
             let duration = tr.duration();
