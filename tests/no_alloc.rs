@@ -199,7 +199,7 @@ fn playing_trajectories_never_allocates_or_frees() {
     for (t, _) in steps.iter_mut() {
         tables.push(t.take());
     }
-    let (mut played, mut allocations, mut frees) = (0u64, 0u64, 0u64);
+    let (mut played, mut allocations, mut frees) = (Vec::new(), 0u64, 0u64);
     for (k, t) in tables.iter_mut().enumerate() {
         // The sender's side (it frees what the loop handed back), not counted.
         if let Some(b) = t.take() {
@@ -216,13 +216,18 @@ fn playing_trajectories_never_allocates_or_frees() {
         });
         allocations += n;
         frees += FREES.with(|c| c.get());
-        played += is_playing as u64;
+        played.push(is_playing);
     }
     let ((), n) = counted(|| lp.shutdown());
     allocations += n;
     frees += FREES.with(|c| c.get());
-    // Tables 1 and 2, 2 on after the refused 9 and the misfit current table, then 3.
-    assert_eq!(played, 4, "the trajectories that ran");
+    // Tables 1 and 2; 2 still in force after the refused 9 and the misfit current
+    // table; the mode change ends it; then 3; stop.
+    assert_eq!(
+        played,
+        [false, true, true, true, true, false, true, false],
+        "whether a trajectory was in force after each step"
+    );
     assert_eq!(allocations, 0, "the control path allocated");
     assert_eq!(frees, 0, "the control path freed");
     // The replaced tables came back to the sender, to be freed there (the empty
