@@ -14,7 +14,10 @@
 
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
-use crate::control::{flags, Command};
+use crate::control::trajectory::{
+    PlayTable, Trajectory, TrajectoryBounds, TrajectoryError, TrajectoryPoints,
+};
+use crate::control::{flags, Command, Limits, Reference};
 use crate::daq::replay::{FeedFull, Recorded, ReplayDaq, ReplayFeed};
 use crate::daq::{DaqError, DaqFault};
 use crate::log::schema::event_seq;
@@ -23,6 +26,7 @@ use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use crate::sample::{LoopEvent, SafeReason, Sample};
 use crate::sim::{SimError, Sink, VirtualLoop};
 use serde::Serialize;
+use std::collections::HashMap;
 
 /// What reading a log's next sample may fail with (the reader's own error).
 pub type ReadError = Box<dyn std::error::Error + Send + Sync + 'static>;
@@ -64,6 +68,17 @@ pub enum ResimError {
     Sim { seq: u64, error: SimError },
     #[error(transparent)]
     Run(#[from] SimError),
+    #[error(
+        "cycle {seq} plays trajectory table {table}, which is not in this log (a rotated \
+         file continues an earlier one)"
+    )]
+    MissingTrajectory { seq: u64, table: u64 },
+    #[error("cycle {seq}: the logged trajectory table {table}: {error}")]
+    BadTrajectory {
+        seq: u64,
+        table: u64,
+        error: TrajectoryError,
+    },
 }
 
 /// The first cycle whose current differs.
@@ -173,9 +188,43 @@ pub struct Resimulator<'a> {
     in_fault_run: bool,
     shutdown_at: Option<u64>,
     report: ResimReport,
+    /// The log's trajectory tables by number (docs/mcap.md, `trajectory`).
+    tables: HashMap<u64, TrajectoryPoints>,
+    cfg: Config,
 }
 
 impl<'a> Resimulator<'a> {
+    /// The log's trajectory tables ([`crate::log::schema::parse_trajectory`]): a
+    /// logged `trajectory` reference is played on its table, sent to the loop before
+    /// the command as the daemon sent it.
+    pub fn with_trajectories(mut self, tables: &[(u64, TrajectoryPoints)]) -> Self {
+        self.tables.extend(tables.iter().cloned());
+        self
+    }
+
+    /// Rebuild table `table` as the daemon did (the same points, the same
+    /// resampling) and send it to the loop.
+    fn send_table(&mut self, seq: u64, table: u64, repeat: f64) -> Result<(), ResimError> {
+        let points = self
+            .tables
+            .get(&table)
+            .ok_or(ResimError::MissingTrajectory { seq, table })?;
+        let bounds = TrajectoryBounds::for_rig(
+            points.unit,
+            &Limits::from_config(&self.cfg),
+            self.cfg.control.slew_a_per_s,
+            self.cfg.learn.max_period_s,
+        );
+        let trajectory = Trajectory::new(points, &bounds, repeat > 1.0)
+            .map_err(|error| ResimError::BadTrajectory { seq, table, error })?;
+        // The loop has taken the previous one by now: the ring has room.
+        let _ = self.ports.trajectories.send(Box::new(Some(PlayTable {
+            id: table,
+            trajectory,
+        })));
+        Ok(())
+    }
+
     /// `cfg`: the run's config (the log's metadata); `events` in log order.
     pub fn new(events: &'a [LoopEvent], cfg: &Config) -> Result<Self, ResimError> {
         check_order(events)?;
@@ -195,6 +244,8 @@ impl<'a> Resimulator<'a> {
             in_fault_run: false,
             shutdown_at: None,
             report: ResimReport::default(),
+            tables: HashMap::new(),
+            cfg: cfg.clone(),
         })
     }
 
@@ -222,6 +273,10 @@ impl<'a> Resimulator<'a> {
                             count,
                             max: COMMANDS_PER_CYCLE,
                         });
+                    }
+                    if let Command::Reference(Reference::Trajectory { table, repeat, .. }) = command
+                    {
+                        self.send_table(seq, table as u64, repeat)?;
                     }
                     // Room for a cycle's commands: the queue is empty between cycles.
                     let _ = self.ports.commands.push(command);
@@ -375,6 +430,20 @@ pub fn rerun(
     settle_s: f64,
     sink: &mut dyn Sink,
 ) -> Result<Rerun, ResimError> {
+    rerun_played(events, &[], logged_rate_hz, cycles, cfg, settle_s, sink)
+}
+
+/// [`rerun`] with the log's trajectory tables: a played trajectory is played again,
+/// its table rebuilt under `cfg`'s limits (one they refuse is a dropped command).
+pub fn rerun_played(
+    events: &[LoopEvent],
+    trajectories: &[(u64, TrajectoryPoints)],
+    logged_rate_hz: f64,
+    cycles: u64,
+    cfg: &Config,
+    settle_s: f64,
+    sink: &mut dyn Sink,
+) -> Result<Rerun, ResimError> {
     check_order(events)?;
     if !(logged_rate_hz.is_finite() && logged_rate_hz > 0.0) {
         return Err(ResimError::BadRate(logged_rate_hz));
@@ -413,18 +482,47 @@ pub fn rerun(
     let mut metrics = Metrics::new(rate, settle_s);
     let mut vl = VirtualLoop::new(cfg);
     let mut next = 0;
+    let mut refused = 0;
     for seq in 0..n - 1 {
         while let Some(&(at, cmd)) = commands.get(next) {
             if at > seq {
                 break;
             }
+            next += 1;
+            if let Command::Reference(Reference::Trajectory { table, repeat, .. }) = cmd {
+                let Some((_, points)) = trajectories.iter().find(|(id, _)| *id as f64 == table)
+                else {
+                    return Err(ResimError::MissingTrajectory {
+                        seq,
+                        table: table as u64,
+                    });
+                };
+                let bounds = TrajectoryBounds::for_rig(
+                    points.unit,
+                    &Limits::from_config(cfg),
+                    cfg.control.slew_a_per_s,
+                    cfg.learn.max_period_s,
+                );
+                match Trajectory::new(points, &bounds, repeat > 1.0) {
+                    Ok(trajectory) => vl
+                        .trajectory(PlayTable {
+                            id: table as u64,
+                            trajectory,
+                        })
+                        .map_err(|error| ResimError::Sim { seq, error })?,
+                    // Outside the other settings' limits: refused, as the daemon would.
+                    Err(_) => {
+                        refused += 1;
+                        continue;
+                    }
+                }
+            }
             vl.command(cmd)
                 .map_err(|error| ResimError::Sim { seq, error })?;
-            next += 1;
         }
         vl.cycle(&mut metrics, sink)?;
     }
-    let dropped = vl.dropped;
+    let dropped = vl.dropped + refused;
     let samples = vl.finish(&mut metrics, sink)?;
     Ok(Rerun {
         metrics: metrics.finish(),
@@ -625,5 +723,106 @@ mod tests {
             "{}",
             r.text()
         );
+    }
+
+    /// A played trajectory (docs/control.md §7) re-simulates bit for bit on the table
+    /// the log holds; without it, the resimulation says which table is missing.
+    #[test]
+    fn a_played_trajectory_is_bit_identical_on_its_logged_table() {
+        use crate::control::trajectory::TrajectoryUnit;
+        use crate::daq::mock::MockDaq;
+        use crate::sim::NullSink;
+        let cfg = Config::default();
+        let LoopHarness {
+            control: lp,
+            mut ports,
+        } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), PortSizes::OFFLINE);
+        let mut lp = lp.with_virtual_time(0);
+        lp.begin();
+        // 0.25025 s: not a whole number of cycles.
+        let points = TrajectoryPoints {
+            unit: TrajectoryUnit::Position,
+            points: vec![(0.0, 1e-4), (0.1, 2.5e-4), (0.2, 1.5e-4), (0.25025, 1e-4)],
+            lines: vec![1, 2, 3, 4],
+        };
+        let bounds = TrajectoryBounds::for_rig(
+            points.unit,
+            &Limits::from_config(&cfg),
+            cfg.control.slew_a_per_s,
+            cfg.learn.max_period_s,
+        );
+        let table = PlayTable {
+            id: 4,
+            trajectory: Trajectory::new(&points, &bounds, true).unwrap(),
+        };
+        let play = Command::Reference(Reference::Trajectory {
+            table: 4.0,
+            duration: 0.25025,
+            repeat: 3.0,
+        });
+        let (mut samples, mut events) = (Vec::new(), Vec::new());
+        let mut table = Some(table);
+        for seq in 0..2500u64 {
+            if seq == 100 {
+                ports.commands.push(Command::Mode(Mode::TwoDof)).unwrap();
+            }
+            if seq == 500 {
+                ports
+                    .trajectories
+                    .send(Box::new(Some(table.take().unwrap())))
+                    .unwrap();
+                ports.commands.push(play).unwrap();
+            }
+            lp.cycle(CycleTiming::default(), 0);
+            events.extend(std::iter::from_fn(|| ports.events.pop().ok()));
+            samples.extend(std::iter::from_fn(|| ports.samples.pop().ok()));
+        }
+        lp.shutdown();
+        events.extend(std::iter::from_fn(|| ports.events.pop().ok()));
+        samples.extend(std::iter::from_fn(|| ports.samples.pop().ok()));
+        assert!(events
+            .iter()
+            .any(|e| matches!(e, LoopEvent::Applied { command, .. } if *command == play)));
+        // The trajectory ran: three passes of its values, then its end.
+        let r = |seq: usize| samples[seq].reference as f64;
+        assert!((r(500 + 200) - 2.5e-4).abs() < 1e-9, "{}", r(700));
+        assert!((r(500 + 200 + 501) - 2.5e-4).abs() < 1e-6, "{}", r(1201));
+        assert!(samples[2400].reference == 1e-4_f32);
+        let logged = [(4u64, points.clone())];
+        let run = |tables: &[(u64, TrajectoryPoints)]| {
+            let mut rs = Resimulator::new(&events, &cfg)
+                .unwrap()
+                .with_trajectories(tables);
+            for s in &samples {
+                rs.push(s)?;
+            }
+            Ok::<_, ResimError>(rs.finish())
+        };
+        let report = run(&logged).unwrap();
+        assert!(report.is_exact(), "{}", report.text());
+        assert_eq!(report.refused_commands, 0);
+        match run(&[]) {
+            Err(ResimError::MissingTrajectory { seq: 500, table: 4 }) => {}
+            other => panic!("{other:?}"),
+        }
+        // Another table under that number is found out.
+        let mut other = points.clone();
+        other.points[1].1 = 2.4e-4;
+        let report = run(&[(4, other)]).unwrap();
+        assert!(!report.is_exact());
+        // `replay --config OTHER` plays it again; settings whose limits the table
+        // breaks refuse it.
+        let n = samples.len() as u64;
+        let rate = cfg.loop_.rate_hz;
+        let again = rerun_played(&events, &logged, rate, n, &cfg, 0.5, &mut NullSink).unwrap();
+        assert_eq!((again.samples, again.dropped_commands), (n, 0));
+        let mut tight = cfg.clone();
+        tight.control.position_max = 2e-4;
+        let r = rerun_played(&events, &logged, rate, n, &tight, 0.5, &mut NullSink).unwrap();
+        assert_eq!(r.dropped_commands, 1);
+        assert!(matches!(
+            rerun(&events, rate, n, &cfg, 0.5, &mut NullSink),
+            Err(ResimError::MissingTrajectory { table: 4, .. })
+        ));
     }
 }

@@ -9,6 +9,7 @@ pub mod identify;
 pub mod learn;
 pub mod log;
 pub mod margins;
+pub mod play;
 pub mod replay;
 pub mod simulate;
 pub mod status_text;

@@ -10,6 +10,7 @@ use crate::analysis::replay::{self, CsvWriter, Field, ParquetWriter, ReplayRepor
 use crate::analysis::resim::{self, Rerun, ResimReport, Resimulator};
 use crate::cli::units::{parse, Quantity};
 use crate::config::Config;
+use crate::control::trajectory::TrajectoryPoints;
 use crate::log::open::OpenedLog;
 use crate::log::schema::event_seq;
 use crate::sample::{LoopEvent, Sample};
@@ -176,10 +177,14 @@ pub fn open_log(path: &Path) -> Result<OpenedLog> {
 const PROGRESS_EVERY: u64 = 1 << 14;
 
 /// One pass over a log's samples feeding the summary and every requested output.
+// The log's parts (config, events, trajectory tables, samples) and the outputs; a
+// struct for them would only be unpacked again here.
+#[allow(clippy::too_many_arguments)]
 pub fn process(
     name: &str,
     cfg: &Config,
     events: &[LoopEvent],
+    trajectories: &[(u64, TrajectoryPoints)],
     samples: impl Iterator<Item = Result<Sample>>,
     opts: &Options,
     progress: &ProgressBar,
@@ -187,7 +192,7 @@ pub fn process(
 ) -> Result<FileReport> {
     let mut summary = Summarizer::new(events, cfg, opts.settle_s)?;
     let mut resim = if opts.resim {
-        Some(Resimulator::new(events, cfg)?)
+        Some(Resimulator::new(events, cfg)?.with_trajectories(trajectories))
     } else {
         None
     };
@@ -255,8 +260,9 @@ pub fn process(
     let other = match &opts.other {
         Some((other_name, other_cfg)) => {
             let cycles = report.totals.last_seq.map_or(0, |l| l + 1);
-            let r = resim::rerun(
+            let r = resim::rerun_played(
                 events,
+                trajectories,
                 cfg.loop_.rate_hz,
                 cycles,
                 other_cfg,
@@ -390,6 +396,7 @@ pub fn run(args: Args) -> Result<()> {
             let OpenedLog {
                 config: cfg,
                 events,
+                trajectories,
                 samples,
                 ..
             } = open_log(path)?;
@@ -404,6 +411,7 @@ pub fn run(args: Args) -> Result<()> {
                 &name,
                 &cfg,
                 &events,
+                &trajectories,
                 samples,
                 &opts,
                 &progress,
@@ -568,6 +576,7 @@ mod tests {
             "run.mcap",
             &cfg,
             &log.1,
+            &[],
             log.0.iter().copied().map(Ok),
             &opts,
             &ProgressBar::hidden(),
@@ -598,6 +607,7 @@ mod tests {
             "run.mcap",
             &cfg,
             &log.1,
+            &[],
             log.0.iter().copied().map(Ok),
             &opts,
             &ProgressBar::hidden(),

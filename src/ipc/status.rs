@@ -48,6 +48,10 @@ pub struct Status {
     /// The learning feedforward (docs/control.md §8); absent from daemons before it.
     #[serde(default)]
     pub learn: Option<LearnView>,
+    /// What a played trajectory may be (docs/protocol.md, `trajectory`); older
+    /// daemons do not send it.
+    #[serde(default)]
+    pub trajectory: Option<TrajectoryLimits>,
 }
 
 /// What the learner does (`status.learn.state`).
@@ -139,6 +143,15 @@ impl LearnView {
         }
         s
     }
+}
+
+/// `status.trajectory`: the bounds of an upload besides `limits` (docs/config.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryLimits {
+    /// `control.max_trajectory_points`.
+    pub max_points: usize,
+    /// Longest pass, s (`learn.max_period_s`).
+    pub max_duration_s: f64,
 }
 
 /// `status.gains`: the gains last applied, A/m and A/(m·s).
@@ -308,6 +321,10 @@ mod tests {
                 worst_phase_deg: 13.0,
                 reason: Some("learning off: error grew from 1.8 to 6.0 µm over 5 periods".into()),
             }),
+            trajectory: Some(TrajectoryLimits {
+                max_points: 100_000,
+                max_duration_s: 10.0,
+            }),
         }
     }
 
@@ -325,7 +342,7 @@ mod tests {
     fn the_wire_form_has_the_documented_keys() {
         let m = example().to_map();
         let keys: Vec<&str> = m.keys().map(String::as_str).collect();
-        for k in [
+        let documented = [
             "mode",
             "reference",
             "seq",
@@ -343,13 +360,21 @@ mod tests {
             "realtime",
             "clients",
             "learn",
-        ] {
+            "trajectory",
+        ];
+        for k in documented {
             assert!(keys.contains(&k), "no `{k}` in {keys:?}");
         }
-        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(keys.len(), documented.len(), "{keys:?}");
         assert_eq!(m["learn"]["state"], "off");
         assert_eq!(m["learn"]["acts_on"], "target");
         assert_eq!(m["learn"]["last_rms_um"], 6.0);
+        assert_eq!(m["trajectory"]["max_points"], 100_000);
+        // A daemon older than `trajectory` does not send it.
+        let mut old = m.clone();
+        old.remove("trajectory");
+        let back = Status::from_reply(&Value::Object(old)).unwrap();
+        assert_eq!(back.trajectory, None);
         assert_eq!(m["mode"], "2dof");
         assert_eq!(m["loop"]["clock"], "timer");
         assert_eq!(m["loop"]["measured_rate_hz"], Value::Null);
