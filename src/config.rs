@@ -195,6 +195,15 @@ pub struct ModelConfig {
     pub gamma: Vec<f64>,
     /// Saturations m_n.
     pub m: Vec<f64>,
+    /// `[model] file`: a TOML file whose `[model]` table holds the hysteresis keys
+    /// (`dc_gain`, `alpha`, `beta`, `gamma`, `m`) instead of this table. Resolved when
+    /// the config is read: the keys are filled in from the file, this is cleared and
+    /// [`Self::loaded_from`] names the file.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub file: Option<PathBuf>,
+    /// The file the hysteresis keys came from, if `file` was given (not a key).
+    #[serde(skip)]
+    pub loaded_from: Option<PathBuf>,
 }
 
 impl Default for ModelConfig {
@@ -209,6 +218,8 @@ impl Default for ModelConfig {
             beta: vec![0.8, 1.4, 2.0],
             gamma: vec![1.0, 1.4, 1.07],
             m: vec![0.72, 0.72, 0.72],
+            file: None,
+            loaded_from: None,
         }
     }
 }
@@ -483,8 +494,15 @@ impl Default for LearnConfig {
 }
 
 impl Config {
-    /// Parse and validate TOML text.
+    /// Parse and validate TOML text; a relative `[model] file` is found from the
+    /// working directory.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        Self::from_toml_in(text, None)
+    }
+
+    /// [`Self::from_toml`], a relative `[model] file` found in `base` (the config
+    /// file's directory) when given.
+    pub fn from_toml_in(text: &str, base: Option<&Path>) -> Result<Self, ConfigError> {
         let de = toml::Deserializer::new(text);
         let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| {
             let key = e.path().to_string();
@@ -496,8 +514,44 @@ impl Config {
                 ConfigError::Invalid { key, reason: msg }
             }
         })?;
+        let mut cfg = cfg;
+        if let Some(file) = cfg.model.file.take() {
+            cfg.model_from_file(text, &file, base)?;
+        }
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// `[model] file`: refused with inline hysteresis keys (naming both), else the
+    /// keys read from the file (errors name the file and the key).
+    fn model_from_file(
+        &mut self,
+        text: &str,
+        file: &Path,
+        base: Option<&Path>,
+    ) -> Result<(), ConfigError> {
+        use crate::model::hysteresis::{HysteresisModel, HYSTERESIS_KEYS};
+        let raw: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError::Syntax(e.to_string()))?;
+        if let Some(toml::Value::Table(model)) = raw.get("model") {
+            if let Some(k) = HYSTERESIS_KEYS.iter().find(|k| model.contains_key(**k)) {
+                return Err(invalid(
+                    "model.file",
+                    format!(
+                        "model.file and model.{k} are both given: the model comes from \
+                         the file or from the inline keys, not both"
+                    ),
+                ));
+            }
+        }
+        let path = match base {
+            Some(dir) if file.is_relative() => dir.join(file),
+            _ => file.to_path_buf(),
+        };
+        let m = HysteresisModel::load(&path).map_err(|e| invalid("model.file", e.to_string()))?;
+        m.apply_to(&mut self.model);
+        self.model.loaded_from = Some(path);
+        Ok(())
     }
 
     /// Load from a file.
@@ -506,7 +560,7 @@ impl Config {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_toml(&text).map_err(|e| match e {
+        Self::from_toml_in(&text, path.parent()).map_err(|e| match e {
             ConfigError::Syntax(m) => ConfigError::Syntax(format!("{}: {m}", path.display())),
             other => other,
         })
@@ -636,7 +690,6 @@ impl Config {
         }
         self.start_reference()?;
         let m = &self.model;
-        positive("model.dc_gain", m.dc_gain)?;
         positive("model.plant_b0", m.plant_b0)?;
         positive("model.plant_a1", m.plant_a1)?;
         positive("model.plant_a0", m.plant_a0)?;
@@ -651,34 +704,9 @@ impl Config {
                 ),
             ));
         }
-        let n = m.alpha.len();
-        if n == 0 {
-            return Err(invalid("model.alpha", "needs at least one operator"));
-        }
-        for (key, v) in [
-            ("model.beta", &m.beta),
-            ("model.gamma", &m.gamma),
-            ("model.m", &m.m),
-        ] {
-            if v.len() != n {
-                return Err(invalid(
-                    key,
-                    format!("has {} entries but model.alpha has {n}", v.len()),
-                ));
-            }
-        }
-        for i in 0..n {
-            finite(&format!("model.alpha[{i}]"), m.alpha[i])?;
-            finite(&format!("model.beta[{i}]"), m.beta[i])?;
-            finite_nonneg(&format!("model.gamma[{i}]"), m.gamma[i])?;
-            positive(&format!("model.m[{i}]"), m.m[i])?;
-            if m.alpha[i] < m.beta[i] {
-                return Err(invalid(
-                    &format!("model.alpha[{i}]"),
-                    format!("α = {} must be ≥ β = {}", m.alpha[i], m.beta[i]),
-                ));
-            }
-        }
+        crate::model::HysteresisModel::from_config(m)
+            .validate()
+            .map_err(|e| invalid(&e.key, e.reason))?;
         let k = &self.daq.mock;
         finite_nonneg("daq.mock.noise_m", k.noise_m)?;
         finite("daq.mock.gain_error", k.gain_error)?;

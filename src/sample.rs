@@ -563,6 +563,14 @@ pub enum LoopEvent {
     Stopped {
         seq: u64,
     },
+    /// A new hysteresis model runs from cycle `seq` on: swap number `change`, from
+    /// `source`, of `operators` KP operators (docs/mcap.md `/msm/model` has the model).
+    Model {
+        seq: u64,
+        change: u64,
+        source: crate::model::ModelSource,
+        operators: u32,
+    },
 }
 
 #[cfg(test)]

@@ -859,14 +859,15 @@ fn request_latency() {
 fn an_unknown_readonly_group_is_named() {
     let mut cfg = msmd::config::Config::default();
     cfg.socket.readonly_group = "no-such-group-msmd".into();
-    let shared = std::sync::Arc::new(msmd::rt::shared::LoopShared::new(2000.0, "mock", Mode::Off));
-    let (producer, _consumer) = rtrb::RingBuffer::new(4);
+    let daq = Box::new(msmd::daq::mock::MockDaq::new(&cfg));
+    let ports = msmd::rt::LoopHarness::new(&cfg, daq, msmd::rt::PortSizes::OFFLINE).ports;
     let (live, _) = tokio::sync::broadcast::channel(4);
     let recorder = std::sync::Arc::new(common::ipc::TestRecorder::default());
     let e = msmd::ipc::ServerContext::new(
         cfg,
-        shared,
-        msmd::rt::shared::CommandSender::new(producer),
+        ports.shared,
+        msmd::rt::shared::CommandSender::new(ports.commands),
+        ports.model,
         recorder,
         live,
     )

@@ -185,6 +185,7 @@ impl<'a> Summarizer<'a> {
                 }
                 LoopEvent::Started { .. }
                 | LoopEvent::DaqRecovered { .. }
+                | LoopEvent::Model { .. }
                 | LoopEvent::Stopped { .. } => {}
             }
         }

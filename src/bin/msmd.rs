@@ -396,6 +396,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
             cfg.clone(),
             shared.clone(),
             CommandSender::new(ports.commands),
+            ports.model,
             recorder.clone(),
             live,
         )

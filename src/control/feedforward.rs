@@ -58,6 +58,11 @@ impl Feedforward {
         &self.model
     }
 
+    /// κ, m/A-eq.
+    pub fn dc_gain(&self) -> f64 {
+        self.dc_gain
+    }
+
     /// Back to rest: u = 0, every model operator retracted.
     pub fn reset(&mut self) {
         self.model.reset();

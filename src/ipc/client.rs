@@ -2,8 +2,9 @@
 //! and the experiment verbs.
 
 use super::protocol::{parse_sample, ErrorCode};
-use super::status::Status;
+use super::status::{ModelReply, ModelStatus, Status};
 use crate::config::{Config, SocketConfig, SYSTEM_CONFIG};
+use crate::model::{HysteresisModel, ModelSource};
 use crate::sample::Sample;
 use serde_json::{Map, Value};
 use std::io::{BufRead, BufReader, Write};
@@ -192,6 +193,45 @@ impl Client {
     pub fn status(&mut self) -> Result<Status, ClientError> {
         let v = self.request(&serde_json::json!({"cmd": "status"}))?;
         Status::from_reply(&v).map_err(|e| ClientError::Protocol(e.to_string()))
+    }
+
+    /// `model load`: swap the daemon's hysteresis model and κ for `model`, bumplessly at a
+    /// cycle boundary (docs/protocol.md, `model`); answered once the loop runs it.
+    pub fn load_model(&mut self, model: &HysteresisModel) -> Result<ModelStatus, ClientError> {
+        self.load_model_from(model, ModelSource::Socket)
+    }
+
+    /// [`Self::load_model`] with the source the log and the status name: `socket` or
+    /// `adapt` (an adaptation's weight set); the daemon sets the others itself.
+    pub fn load_model_from(
+        &mut self,
+        model: &HysteresisModel,
+        source: ModelSource,
+    ) -> Result<ModelStatus, ClientError> {
+        let req = serde_json::json!({
+            "cmd": "model",
+            "action": "load",
+            "source": source.as_str(),
+            "model": model,
+        });
+        Ok(self.model_request(&req)?.model_status)
+    }
+
+    /// `model show`: the model in force and its status.
+    pub fn show_model(&mut self) -> Result<ModelReply, ClientError> {
+        self.model_request(&serde_json::json!({"cmd": "model", "action": "show"}))
+    }
+
+    /// `model revert`: back to the model the daemon started with.
+    pub fn revert_model(&mut self) -> Result<ModelStatus, ClientError> {
+        Ok(self
+            .model_request(&serde_json::json!({"cmd": "model", "action": "revert"}))?
+            .model_status)
+    }
+
+    fn model_request(&mut self, req: &Value) -> Result<ModelReply, ClientError> {
+        let v = self.request(req)?;
+        ModelReply::from_reply(&v).map_err(|e| ClientError::Protocol(e.to_string()))
     }
 
     /// Start streaming samples at `rate_hz`; the connection is then the stream's.

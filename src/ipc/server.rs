@@ -9,11 +9,15 @@ use super::protocol::{
     error_response, ok_response, parse_request, read_line_bounded, sample_line, ErrorCode, Line,
     Refusal, MAX_LINE,
 };
-use super::status::{DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, Status};
+use super::status::{
+    DaqStatus, GainsStatus, LimitsStatus, LogStatus, LoopStatus, ModelReply, ModelStatus, Status,
+};
 use crate::config::{Config, ConfigError, SocketConfig};
 use crate::control::{validate, Command, Limits, Mode};
 use crate::log::{RecordAction, RecorderControl};
+use crate::model::hysteresis::{HysteresisModel, ModelErrorKind, ModelSource};
 use crate::rt::shared::{CommandSender, LoopClock, LoopShared};
+use crate::rt::ModelPort;
 use crate::sample::Sample;
 use serde_json::{json, Map, Value};
 use std::future::Future;
@@ -77,6 +81,8 @@ pub struct ServerContext {
     pub limits: Limits,
     pub shared: Arc<LoopShared>,
     pub commands: CommandSender,
+    /// New hysteresis models into the loop, and which one runs (docs/protocol.md, `model`).
+    pub model: ModelPort,
     pub recorder: Arc<dyn RecorderControl>,
     /// Every sample the loop produced (the daemon forwards them; lagging is fine).
     pub live: broadcast::Sender<Sample>,
@@ -116,6 +122,7 @@ impl ServerContext {
         config: Config,
         shared: Arc<LoopShared>,
         commands: CommandSender,
+        model: ModelPort,
         recorder: Arc<dyn RecorderControl>,
         live: broadcast::Sender<Sample>,
     ) -> Result<Self, GroupError> {
@@ -127,6 +134,7 @@ impl ServerContext {
             config,
             shared,
             commands,
+            model,
             recorder,
             live,
             access,
@@ -967,6 +975,14 @@ async fn dispatch(
     if !read_only && matches!(cmd, "record") {
         refuse_read_only(access, cmd, peer)?;
     }
+    if cmd == "model" {
+        if obj.get("action").and_then(Value::as_str) != Some("show") {
+            refuse_read_only(access, "model load/revert", peer)?;
+        }
+        only_keys(obj, cmd, &["action", "model", "source"])?;
+        let action = model_action(obj)?;
+        return model(ctx, peer, slot, action).await.map(|m| (m, None));
+    }
     match cmd {
         "status" => {
             only_keys(obj, cmd, &[])?;
@@ -987,7 +1003,7 @@ async fn dispatch(
             ErrorCode::UnknownCommand,
             format!(
                 "unknown command `{other}` (status, mode, step, ramp, sine, triangle, chirp, \
-                 hold, stop, gains, record, subscribe)"
+                 hold, stop, gains, learn, model, record, subscribe)"
             ),
         )),
     }
@@ -998,7 +1014,10 @@ fn refuse_read_only(access: Access, cmd: &str, peer: &Peer) -> Result<(), Refusa
         tracing::info!(uid = peer.uid, pid = ?peer.pid, cmd, "refused: read-only peer");
         return Err(Refusal::new(
             ErrorCode::NotAllowed,
-            format!("`{cmd}` refused: your group has read-only access (status, subscribe)"),
+            format!(
+                "`{cmd}` refused: your group has read-only access (status, subscribe, \
+                 model show)"
+            ),
         ));
     }
     Ok(())
@@ -1169,6 +1188,143 @@ async fn motion(
     Ok(m)
 }
 
+/// A parsed `model` request (docs/protocol.md, `model`).
+enum ModelAction {
+    Load(Box<HysteresisModel>, ModelSource),
+    Show,
+    Revert,
+}
+
+/// The `model` request's action and arguments, validated whole (a bad model names its key).
+fn model_action(obj: &Map<String, Value>) -> Result<ModelAction, Refusal> {
+    const ACTIONS: &str = "load, show, revert";
+    let invalid = |m: String| Refusal::new(ErrorCode::InvalidArgument, m);
+    let action = match obj.get("action") {
+        Some(Value::String(a)) => a.as_str(),
+        Some(_) => return Err(invalid(format!("`action` must be a string ({ACTIONS})"))),
+        None => return Err(invalid(format!("`model` needs `action` ({ACTIONS})"))),
+    };
+    match action {
+        "load" => {
+            let source = match obj.get("source") {
+                None => ModelSource::Socket,
+                Some(Value::String(s)) => match ModelSource::parse(s) {
+                    Some(src @ (ModelSource::Socket | ModelSource::Adapt)) => src,
+                    _ => {
+                        return Err(invalid(format!(
+                            "`source` {s:?} is not one a client sets (socket, adapt)"
+                        )))
+                    }
+                },
+                Some(_) => return Err(invalid("`source` must be a string (socket, adapt)".into())),
+            };
+            let Some(v) = obj.get("model") else {
+                return Err(invalid(
+                    "`model load` needs `model` {dc_gain, alpha, beta, gamma, m}".into(),
+                ));
+            };
+            let m = HysteresisModel::from_json(v).map_err(|e| {
+                let code = match e.kind {
+                    ModelErrorKind::Invalid => ErrorCode::InvalidArgument,
+                    ModelErrorKind::OutOfRange => ErrorCode::OutOfRange,
+                };
+                Refusal::new(code, format!("model refused, nothing changed: {e}"))
+            })?;
+            Ok(ModelAction::Load(Box::new(m), source))
+        }
+        "show" | "revert" => {
+            for k in ["model", "source"] {
+                if obj.contains_key(k) {
+                    return Err(invalid(format!("`model {action}` takes no argument `{k}`")));
+                }
+            }
+            Ok(if action == "show" {
+                ModelAction::Show
+            } else {
+                ModelAction::Revert
+            })
+        }
+        other => Err(invalid(format!(
+            "unknown model action `{other}` ({ACTIONS})"
+        ))),
+    }
+}
+
+/// `model`: show the model in force, or swap one in and answer once the loop runs it.
+async fn model(
+    ctx: &ServerContext,
+    peer: &Peer,
+    slot: &ClientSlot,
+    action: ModelAction,
+) -> Result<Map<String, Value>, Refusal> {
+    let (m, source) = match action {
+        ModelAction::Show => return Ok(model_reply(ctx)?.to_map()),
+        ModelAction::Load(m, source) => (*m, source),
+        ModelAction::Revert => (ctx.model.book.start().model, ModelSource::Revert),
+    };
+    // One swap or motion command at a time, and not evicted while it is applied.
+    let _one_at_a_time = ctx.state.motion.lock().await;
+    let _applying = slot.applying();
+    let change = ctx
+        .model
+        .send(&ctx.config, &m, source)
+        .map_err(|e| Refusal::new(ErrorCode::Busy, e.to_string()))?;
+    let what = format!(
+        "model {} ({} operators, dc_gain {:e}, source {source}) as swap {change}",
+        if source == ModelSource::Revert {
+            "revert"
+        } else {
+            "load"
+        },
+        m.operators(),
+        m.dc_gain
+    );
+    tracing::info!(uid = peer.uid, pid = ?peer.pid, "{what} queued");
+    ctx.recorder.note(&format!(
+        "uid {} pid {} sent {what}",
+        peer.uid,
+        peer.pid.map_or("?".to_string(), |p| p.to_string()),
+    ));
+    let deadline = Instant::now() + ctx.apply_timeout;
+    while ctx.model.in_force.get().0 < change {
+        if Instant::now() >= deadline {
+            return Err(Refusal::new(
+                ErrorCode::Internal,
+                format!(
+                    "the control loop did not take the model within {} ms \
+                     (it is queued and may still take effect)",
+                    ctx.apply_timeout.as_millis()
+                ),
+            ));
+        }
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    // The replaced feedforward is freed here, never on the control thread.
+    ctx.model.reclaim();
+    Ok(model_reply(ctx)?.to_map())
+}
+
+/// The model in force and its status.
+fn model_reply(ctx: &ServerContext) -> Result<ModelReply, Refusal> {
+    let (change, since_seq) = ctx.model.in_force.get();
+    let r = ctx.model.book.get(change).ok_or_else(|| {
+        Refusal::new(
+            ErrorCode::Internal,
+            format!("the loop runs model swap {change}, which the server has no record of"),
+        )
+    })?;
+    Ok(ModelReply {
+        model_status: ModelStatus {
+            source: r.source,
+            operators: r.model.operators(),
+            since_seq,
+            changes: change,
+            dc_gain: r.model.dc_gain,
+        },
+        model: r.model,
+    })
+}
+
 /// The `status` object (docs/protocol.md, `status`).
 fn status(ctx: &ServerContext) -> Map<String, Value> {
     let sh = &ctx.shared;
@@ -1225,6 +1381,7 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         },
         realtime: sh.realtime.get().copied().unwrap_or_default(),
         clients: ctx.clients(),
+        model: model_reply(ctx).ok().map(|r| r.model_status),
     }
     .to_map()
 }

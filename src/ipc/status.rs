@@ -8,6 +8,7 @@
 
 use crate::control::Mode;
 use crate::daq::DaqCounters;
+use crate::model::{HysteresisModel, ModelSource};
 use crate::rt::shared::{LoopClock, RealtimeInfo};
 use crate::rt::stats::Percentiles;
 use serde::{Deserialize, Serialize};
@@ -44,6 +45,48 @@ pub struct Status {
     pub realtime: RealtimeInfo,
     /// Connections open right now.
     pub clients: usize,
+    /// The hysteresis model in force (`None` from a daemon older than the `model`
+    /// command).
+    #[serde(default)]
+    pub model: Option<ModelStatus>,
+}
+
+/// `status.model`, and the `model_status` of every `model` reply: the hysteresis model in
+/// force (docs/protocol.md, `model`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModelStatus {
+    /// Where it came from.
+    pub source: ModelSource,
+    /// KP operators in it.
+    pub operators: usize,
+    /// The first cycle it ran.
+    pub since_seq: u64,
+    /// Swaps since the daemon started (0: still the model it started with).
+    pub changes: u64,
+    /// Its κ, m/A.
+    pub dc_gain: f64,
+}
+
+/// A `model` reply: the model in force after the request, and its status.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelReply {
+    pub model_status: ModelStatus,
+    pub model: HysteresisModel,
+}
+
+impl ModelReply {
+    /// A `model` reply (with or without `ok` and `id`).
+    pub fn from_reply(v: &Value) -> Result<ModelReply, StatusError> {
+        Ok(ModelReply::deserialize(v)?)
+    }
+
+    /// The reply's fields (the server adds `ok` and `id`).
+    pub fn to_map(&self) -> Map<String, Value> {
+        match serde_json::to_value(self) {
+            Ok(Value::Object(m)) => m,
+            other => unreachable!("a model reply serializes to an object, got {other:?}"),
+        }
+    }
 }
 
 /// `status.gains`: the gains last applied, A/m and A/(m·s).
@@ -204,6 +247,13 @@ mod tests {
                 ..RealtimeInfo::default()
             },
             clients: 2,
+            model: Some(ModelStatus {
+                source: ModelSource::Socket,
+                operators: 3,
+                since_seq: 4000,
+                changes: 1,
+                dc_gain: 8.378e-5,
+            }),
         }
     }
 
@@ -238,10 +288,13 @@ mod tests {
             "daq",
             "realtime",
             "clients",
+            "model",
         ] {
             assert!(keys.contains(&k), "no `{k}` in {keys:?}");
         }
-        assert_eq!(keys.len(), 16, "{keys:?}");
+        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(m["model"]["source"], "socket");
+        assert_eq!(m["model"]["since_seq"], 4000);
         assert_eq!(m["mode"], "2dof");
         assert_eq!(m["loop"]["clock"], "timer");
         assert_eq!(m["loop"]["measured_rate_hz"], Value::Null);
@@ -250,6 +303,25 @@ mod tests {
         assert_eq!(m["daq"]["faults"]["timeouts"], 3);
         assert_eq!(m["realtime"]["cpu"], 1);
         assert_eq!(m["realtime"]["dma_latency_held"], false);
+    }
+
+    #[test]
+    fn a_status_of_a_daemon_without_the_model_command_still_reads() {
+        let mut m = example().to_map();
+        m.remove("model");
+        let back = Status::from_reply(&Value::Object(m)).unwrap();
+        assert_eq!(back.model, None);
+    }
+
+    #[test]
+    fn a_model_reply_round_trips() {
+        let r = ModelReply {
+            model_status: example().model.unwrap(),
+            model: HysteresisModel::from_config(&crate::config::ModelConfig::default()),
+        };
+        let mut m = r.to_map();
+        m.insert("ok".into(), Value::Bool(true));
+        assert_eq!(ModelReply::from_reply(&Value::Object(m)).unwrap(), r);
     }
 
     #[test]

@@ -121,6 +121,19 @@ impl Journal {
                 "{samples} samples lost up to cycle {seq}: the recorder queue was full \
                  (loop.queue_samples)"
             ),
+            LoopEvent::Model {
+                seq,
+                change,
+                source,
+                operators,
+            } => tracing::info!(
+                event = "model",
+                seq,
+                change,
+                source = source.as_str(),
+                operators,
+                "hysteresis model {change} ({source}, {operators} operators) runs from cycle {seq}"
+            ),
         }
     }
 

@@ -350,6 +350,7 @@ pub fn event_kind(ev: &LoopEvent) -> &'static str {
         LoopEvent::Overruns { .. } => "overruns",
         LoopEvent::SamplesLost { .. } => "samples_lost",
         LoopEvent::Stopped { .. } => "stopped",
+        LoopEvent::Model { .. } => "model",
     }
 }
 
@@ -364,6 +365,7 @@ pub fn event_seq(ev: &LoopEvent) -> u64 {
         | LoopEvent::SafeState { seq, .. }
         | LoopEvent::Overruns { seq, .. }
         | LoopEvent::SamplesLost { seq, .. }
+        | LoopEvent::Model { seq, .. }
         | LoopEvent::Stopped { seq } => seq,
     }
 }
@@ -481,6 +483,22 @@ pub fn event_fields(ev: &LoopEvent, log_time_ns: u64) -> Fields {
             format!("{samples} samples lost up to cycle {seq}: the recorder queue was full"),
             vec![("samples", json!(samples))],
         ),
+        LoopEvent::Model {
+            change,
+            source,
+            operators,
+            ..
+        } => (
+            Level::Info,
+            format!(
+                "hysteresis model {change} ({source}, {operators} operators) runs from cycle {seq}"
+            ),
+            vec![
+                ("change", json!(change)),
+                ("source", json!(source.as_str())),
+                ("operators", json!(operators)),
+            ],
+        ),
     };
     let mut f = base(level, message, log_time_ns);
     f.push(("seq", json!(seq)));
@@ -576,6 +594,12 @@ pub fn parse_event(v: &Value) -> Option<LoopEvent> {
         "samples_lost" => LoopEvent::SamplesLost {
             seq,
             samples: u64_of("samples")?,
+        },
+        "model" => LoopEvent::Model {
+            seq,
+            change: u64_of("change")?,
+            source: crate::model::ModelSource::parse(o.get("source")?.as_str()?)?,
+            operators: u32_of("operators")?,
         },
         _ => return None,
     })

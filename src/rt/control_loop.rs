@@ -134,10 +134,32 @@ impl ControlLoop {
         }
     }
 
-    /// One cycle after the wake-up: commands, read, step, write, publish.
+    /// A new hysteresis model, if one was sent: swapped in at this cycle boundary
+    /// (after the commands), the replaced feedforward handed back in the spare box.
+    fn swap_model(&mut self) {
+        let ends = &mut self.ends;
+        if !ends.model.take(&mut ends.model_slot) {
+            return;
+        }
+        let seq = self.controller.seq();
+        let slot = &mut *ends.model_slot;
+        self.controller.swap_feedforward(&mut slot.ff);
+        ends.model_in_force.publish(slot.change, seq);
+        let (change, source) = (slot.change, slot.source);
+        let operators = self.controller.feedforward().model().len() as u32;
+        self.event(LoopEvent::Model {
+            seq,
+            change,
+            source,
+            operators,
+        });
+    }
+
+    /// One cycle after the wake-up: commands, a model swap, read, step, write, publish.
     #[inline]
     pub fn cycle(&mut self, timing: CycleTiming, wake_ns: u64) -> Sample {
         self.apply_commands();
+        self.swap_model();
         let seq = self.controller.seq();
         let mut f = 0u8;
         // A reading that is not a finite number never reaches the filter and the PI:

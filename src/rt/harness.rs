@@ -8,12 +8,15 @@
 //! it alone.
 
 use super::control_loop::ControlLoop;
+use super::handoff::{handoff, HandoffReceiver, HandoffSender};
 use super::shared::LoopShared;
 use crate::config::Config;
-use crate::control::{Command, Controller};
+use crate::control::{Command, Controller, Feedforward};
 use crate::daq::Daq;
+use crate::model::hysteresis::{HysteresisModel, ModelBook, ModelSource};
 use crate::sample::{LoopEvent, Sample};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering::*};
+use std::sync::{Arc, Mutex};
 
 /// Capacities of the loop's queues.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,7 +55,119 @@ pub(super) struct LoopEnds {
     pub(super) samples: rtrb::Producer<Sample>,
     pub(super) events: rtrb::Producer<LoopEvent>,
     pub(super) shared: Arc<LoopShared>,
+    /// New feedforwards (hysteresis model and κ), swapped in at a cycle boundary.
+    pub(super) model: HandoffReceiver<ModelSwap>,
+    /// The loop's spare box: it receives the next model, and after the swap holds the
+    /// replaced feedforward until the next swap hands it back.
+    pub(super) model_slot: Box<ModelSwap>,
+    pub(super) model_in_force: Arc<ModelInForce>,
 }
+
+/// A hysteresis model on its way to the control thread (docs/control.md §3): the
+/// feedforward built from it off the control thread, which swap it is and where it
+/// came from (for `/msm/event` and `/msm/model`, docs/mcap.md).
+#[derive(Debug, Clone)]
+pub struct ModelSwap {
+    pub ff: Feedforward,
+    /// Swaps since the start, this one included ([`ModelBook::register`]).
+    pub change: u64,
+    pub source: ModelSource,
+}
+
+impl ModelSwap {
+    /// The feedforward of `model` with the rest of `cfg` (`control.ff_gain`, the period,
+    /// `control.current_max`), exactly as [`Controller::new`] builds it. `model` must
+    /// be validated.
+    pub fn build(cfg: &Config, model: &HysteresisModel, change: u64, source: ModelSource) -> Self {
+        Self {
+            ff: Feedforward::new(
+                model.kp(),
+                cfg.control.ff_gain,
+                cfg.period_s(),
+                model.dc_gain,
+                cfg.control.current_max,
+            ),
+            change,
+            source,
+        }
+    }
+}
+
+/// Which model the loop runs: the swap number and the first cycle it ran, published by
+/// the control thread (two wait-free stores) and read consistently by anyone.
+#[derive(Debug, Default)]
+pub struct ModelInForce {
+    change: AtomicU64,
+    since_seq: AtomicU64,
+}
+
+impl ModelInForce {
+    /// The control thread: swap `change` runs from cycle `seq` on.
+    pub(super) fn publish(&self, change: u64, seq: u64) {
+        // `since_seq` first: a reader that sees the new `change` twice around its read of
+        // `since_seq` has the matching pair.
+        self.since_seq.store(seq, Release);
+        self.change.store(change, Release);
+    }
+
+    /// (change, since_seq) of the model in force.
+    pub fn get(&self) -> (u64, u64) {
+        loop {
+            let c = self.change.load(Acquire);
+            let s = self.since_seq.load(Acquire);
+            if self.change.load(Acquire) == c {
+                return (c, s);
+            }
+        }
+    }
+}
+
+/// The outside end of the model port: send a new model, see which one runs, and the
+/// book of models sent (what the recorder writes to `/msm/model`).
+pub struct ModelPort {
+    pub sender: Mutex<HandoffSender<ModelSwap>>,
+    pub in_force: Arc<ModelInForce>,
+    pub book: Arc<ModelBook>,
+}
+
+impl ModelPort {
+    /// Register `model` in the book and queue it for the loop; `Err` (nothing sent,
+    /// nothing registered) when the port is full. Returns the swap's number: the loop
+    /// runs it once [`ModelInForce::get`] reports it.
+    pub fn send(
+        &self,
+        cfg: &Config,
+        model: &HysteresisModel,
+        source: ModelSource,
+    ) -> Result<u64, ModelPortFull> {
+        let mut tx = self.sender.lock().unwrap_or_else(|e| e.into_inner());
+        let change = self.book.register(model.clone(), source);
+        let swap = Box::new(ModelSwap::build(cfg, model, change, source));
+        match tx.send(swap) {
+            Ok(()) => Ok(change),
+            Err(_) => {
+                self.book.forget(change);
+                Err(ModelPortFull)
+            }
+        }
+    }
+
+    /// Drop the feedforwards the loop has replaced.
+    pub fn reclaim(&self) {
+        self.sender
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .reclaim();
+    }
+}
+
+/// A model was sent while earlier ones are still waiting for the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the control loop has not yet taken the models sent before; try again")]
+pub struct ModelPortFull;
+
+/// Models in flight to the loop at once.
+const MODEL_PORT_CAPACITY: usize = 2;
 
 /// The outside ends: what the socket server, the recorder, the simulator, the
 /// re-simulation or a test holds.
@@ -66,24 +181,54 @@ pub struct LoopPorts {
     pub events: rtrb::Consumer<LoopEvent>,
     /// What the loop publishes for `status` and the watchdog.
     pub shared: Arc<LoopShared>,
+    /// Into the loop: a new hysteresis model (docs/protocol.md, `model`).
+    pub model: ModelPort,
 }
 
-/// Both ends of every port, `shared` naming the loop's backend and start mode.
-fn ports(sizes: PortSizes, shared: Arc<LoopShared>) -> (LoopEnds, LoopPorts) {
+/// Both ends of every port, `shared` naming the loop's backend and start mode, `cfg`
+/// the model the loop starts with and `ff` its feedforward.
+fn ports(
+    sizes: PortSizes,
+    shared: Arc<LoopShared>,
+    cfg: &Config,
+    ff: &Feedforward,
+) -> (LoopEnds, LoopPorts) {
     let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(sizes.commands);
     let (sample_tx, sample_rx) = rtrb::RingBuffer::new(sizes.samples);
     let (event_tx, event_rx) = rtrb::RingBuffer::new(sizes.events);
+    let (model_tx, model_rx) = handoff(MODEL_PORT_CAPACITY);
+    let source = if cfg.model.loaded_from.is_some() {
+        ModelSource::File
+    } else {
+        ModelSource::Config
+    };
+    let in_force = Arc::new(ModelInForce::default());
     let ends = LoopEnds {
         commands: cmd_rx,
         samples: sample_tx,
         events: event_tx,
         shared: shared.clone(),
+        model: model_rx,
+        model_slot: Box::new(ModelSwap {
+            ff: ff.clone(),
+            change: 0,
+            source,
+        }),
+        model_in_force: in_force.clone(),
     };
     let outside = LoopPorts {
         commands: cmd_tx,
         samples: sample_rx,
         events: event_rx,
         shared,
+        model: ModelPort {
+            sender: Mutex::new(model_tx),
+            in_force,
+            book: Arc::new(ModelBook::new(
+                HysteresisModel::from_config(&cfg.model),
+                source,
+            )),
+        },
     };
     (ends, outside)
 }
@@ -101,8 +246,9 @@ impl LoopHarness {
     pub fn new(cfg: &Config, daq: Box<dyn Daq>, sizes: PortSizes) -> Self {
         let rate = cfg.loop_.rate_hz;
         let shared = Arc::new(LoopShared::new(rate, daq.name(), cfg.control.mode));
-        let (ends, ports) = ports(sizes, shared);
-        let control = ControlLoop::new(Controller::new(cfg), daq, ends, rate);
+        let controller = Controller::new(cfg);
+        let (ends, ports) = ports(sizes, shared, cfg, controller.feedforward());
+        let control = ControlLoop::new(controller, daq, ends, rate);
         Self { control, ports }
     }
 }

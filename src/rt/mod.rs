@@ -11,4 +11,4 @@ pub mod shared;
 pub mod stats;
 
 pub use control_loop::{ControlLoop, CycleTiming, RtSettings, SpawnError};
-pub use harness::{LoopHarness, LoopPorts, PortSizes};
+pub use harness::{LoopHarness, LoopPorts, ModelInForce, ModelPort, ModelSwap, PortSizes};

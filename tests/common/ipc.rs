@@ -202,6 +202,7 @@ impl Harness {
             config.clone(),
             shared.clone(),
             CommandSender::new(ports.commands),
+            ports.model,
             recorder.clone(),
             live.clone(),
         )
