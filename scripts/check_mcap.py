@@ -4,7 +4,9 @@
 Uses the Python `mcap` package with `mcap-ros1-support`
 (pip install mcap mcap-ros1-support), not msmd's own code, and prints one JSON object:
 sample count, seq gaps, the first and last samples' fields, the metadata keys, the
-event count and whether the file has its summary.
+event count, the `/msm/model` messages (the hysteresis model in force from a cycle on,
+decoded and checked against the topic's JSON schema's required keys) and whether the file
+has its summary.
 
 Usage: python3 scripts/check_mcap.py FILE.mcap
 Exit status 2 on a file that cannot be read.
@@ -38,6 +40,7 @@ def main(argv):
         "metadata": {},
         "events": 0,
         "event_kinds": {},
+        "models": [],
         "has_summary": False,
     }
     try:
@@ -77,6 +80,30 @@ def main(argv):
                 out["events"] += 1
                 kind = ev.get("event", "?")
                 out["event_kinds"][kind] = out["event_kinds"].get(kind, 0) + 1
+            for schema, channel, message in reader.iter_messages(
+                topics=["/msm/model"], log_time_order=False
+            ):
+                if schema.name != "msmd.Model" or schema.encoding != "jsonschema":
+                    raise ValueError("unexpected schema %r/%r" % (schema.name, schema.encoding))
+                if channel.message_encoding != "json":
+                    raise ValueError("/msm/model is not JSON: %r" % channel.message_encoding)
+                spec = json.loads(schema.data)
+                m = json.loads(message.data)
+                for key in spec["required"]:
+                    if key not in m:
+                        raise ValueError("/msm/model message without %r" % key)
+                model = m["model"]
+                for key in spec["properties"]["model"]["required"]:
+                    if key not in model:
+                        raise ValueError("/msm/model model without %r" % key)
+                n = len(model["alpha"])
+                if any(len(model[k]) != n for k in ("beta", "gamma", "m")):
+                    raise ValueError("/msm/model: operator lists of unequal length")
+                if m["source"] not in spec["properties"]["source"]["enum"]:
+                    raise ValueError("/msm/model: unknown source %r" % m["source"])
+                m["operators"] = n
+                m["log_time"] = message.log_time
+                out["models"].append(m)
     except Exception as e:  # noqa: BLE001 - report any failure as a clear message
         print("check_mcap.py: %s: %s: %s" % (path, type(e).__name__, e), file=sys.stderr)
         return 2

@@ -36,7 +36,11 @@ fn start(cfg: &Config) -> Rig {
     let (ep, ec) = rtrb::RingBuffer::new(1024);
     let (tx, rx) = tokio::sync::broadcast::channel(1 << 16);
     let shared = Arc::new(LoopShared::new(cfg.loop_.rate_hz, "mock", Mode::Off));
-    let rec = recorder::spawn(cfg, meta(), sc, ec, tx, shared.clone()).unwrap();
+    let book = Arc::new(msmd::model::hysteresis::ModelBook::new(
+        msmd::model::HysteresisModel::from_config(&cfg.model),
+        msmd::model::ModelSource::Config,
+    ));
+    let rec = recorder::spawn(cfg, meta(), sc, ec, tx, shared.clone(), book).unwrap();
     Rig {
         rec,
         samples: sp,

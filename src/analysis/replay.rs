@@ -273,6 +273,48 @@ pub fn summarize<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
 }
 
 /// The totals as text, lab units.
+/// One hysteresis model of a run (docs/mcap.md `/msm/model`): from which cycle it ran,
+/// where it came from and its size.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelLine {
+    pub seq: u64,
+    /// Its first cycle's time since the start, s.
+    pub t_s: f64,
+    pub change: u64,
+    pub source: crate::model::ModelSource,
+    pub operators: usize,
+    pub dc_gain: f64,
+}
+
+/// The models of a log in the order they ran, at `rate_hz`.
+pub fn model_lines(models: &[crate::model::ModelRecord], rate_hz: f64) -> Vec<ModelLine> {
+    models
+        .iter()
+        .map(|r| ModelLine {
+            seq: r.seq,
+            t_s: r.seq as f64 / rate_hz,
+            change: r.change,
+            source: r.source,
+            operators: r.model.operators(),
+            dc_gain: r.model.dc_gain,
+        })
+        .collect()
+}
+
+/// A line per model: which model ran when.
+pub fn models_text(lines: &[ModelLine]) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    for l in lines {
+        let _ = writeln!(
+            s,
+            "model {} from seq {} (t = {:.3} s): {}, {} operators, dc_gain {:.6e} m/A",
+            l.change, l.seq, l.t_s, l.source, l.operators, l.dc_gain
+        );
+    }
+    s
+}
+
 pub fn totals_text(t: &Totals) -> String {
     use std::fmt::Write;
     let mut s = String::new();

@@ -9,6 +9,11 @@
 //! daemon hands the controller exactly the f32 it logs as `position`, so on an
 //! intact log the result is bit-identical.
 //!
+//! A log with hysteresis model swaps (docs/mcap.md `/msm/model`) is re-simulated with
+//! each swap handed to the loop's model port before the cycle it ran from
+//! ([`Resimulator::with_models`]), built as the daemon built it, so the loop swaps at
+//! the same cycle boundary, after that cycle's commands.
+//!
 //! [`rerun`] runs the logged command timeline on the mock rig (docs/control.md §5) with other
 //! settings, on the daemon's own control loop like [`crate::sim::run`].
 
@@ -18,6 +23,7 @@ use crate::control::{flags, Command};
 use crate::daq::replay::{FeedFull, Recorded, ReplayDaq, ReplayFeed};
 use crate::daq::{DaqError, DaqFault};
 use crate::log::schema::event_seq;
+use crate::model::ModelRecord;
 use crate::rt::control_loop::COMMANDS_PER_CYCLE;
 use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use crate::sample::{LoopEvent, SafeReason, Sample};
@@ -64,6 +70,18 @@ pub enum ResimError {
     Sim { seq: u64, error: SimError },
     #[error(transparent)]
     Run(#[from] SimError),
+    #[error("the logged model of swap {change}: {error}")]
+    Model {
+        change: u64,
+        error: crate::model::ModelError,
+    },
+    #[error(
+        "model swap {change} ran from cycle {seq}, before this log's samples: resim needs \
+         the run from its first cycle"
+    )]
+    ModelBefore { seq: u64, change: u64 },
+    #[error("cycle {0}: two logged model swaps in one cycle overfill the loop's model port")]
+    ModelPortFull(u64),
 }
 
 /// The first cycle whose current differs.
@@ -173,9 +191,52 @@ pub struct Resimulator<'a> {
     in_fault_run: bool,
     shutdown_at: Option<u64>,
     report: ResimReport,
+    /// The logged model swaps (change > 0) by the cycle they ran from, and the next one.
+    models: Vec<ModelRecord>,
+    next_model: usize,
+    config: Config,
 }
 
 impl<'a> Resimulator<'a> {
+    /// The logged `/msm/model` messages: each swap (the start's model, change 0, is the
+    /// config's) is handed to the loop before the cycle it ran from.
+    pub fn with_models(mut self, models: &[ModelRecord]) -> Result<Self, ResimError> {
+        let mut swaps: Vec<ModelRecord> = models.iter().filter(|r| r.change > 0).cloned().collect();
+        swaps.sort_by_key(|r| (r.seq, r.change));
+        swaps.dedup_by_key(|r| r.change);
+        for r in &swaps {
+            r.model.validate().map_err(|error| ResimError::Model {
+                change: r.change,
+                error,
+            })?;
+        }
+        self.models = swaps;
+        self.next_model = 0;
+        Ok(self)
+    }
+
+    /// The logged swaps that ran from cycle `seq` on, queued for the loop.
+    fn send_models(&mut self, seq: u64) -> Result<(), ResimError> {
+        while let Some(r) = self.models.get(self.next_model) {
+            if r.seq > seq {
+                break;
+            }
+            self.next_model += 1;
+            if r.seq < seq {
+                // Before the samples of this file: not a run from its first cycle.
+                return Err(ResimError::ModelBefore {
+                    seq: r.seq,
+                    change: r.change,
+                });
+            }
+            self.ports
+                .model
+                .send(&self.config, &r.model, r.source)
+                .map_err(|_| ResimError::ModelPortFull(seq))?;
+        }
+        Ok(())
+    }
+
     /// `cfg`: the run's config (the log's metadata); `events` in log order.
     pub fn new(events: &'a [LoopEvent], cfg: &Config) -> Result<Self, ResimError> {
         check_order(events)?;
@@ -195,6 +256,9 @@ impl<'a> Resimulator<'a> {
             in_fault_run: false,
             shutdown_at: None,
             report: ResimReport::default(),
+            models: Vec::new(),
+            next_model: 0,
+            config: cfg.clone(),
         })
     }
 
@@ -273,6 +337,7 @@ impl<'a> Resimulator<'a> {
             self.last_position = s.position as f64;
         }
         self.feed.push(recorded)?;
+        self.send_models(seq)?;
         if ev.shutdown {
             self.control.shutdown();
             self.shutdown_at = Some(seq);
@@ -339,7 +404,17 @@ pub fn resimulate(
     events: &[LoopEvent],
     cfg: &Config,
 ) -> Result<ResimReport, ResimError> {
-    let mut r = Resimulator::new(events, cfg)?;
+    resimulate_with_models(samples, events, &[], cfg)
+}
+
+/// [`resimulate`] of a log with hysteresis model swaps (its `/msm/model` messages).
+pub fn resimulate_with_models(
+    samples: impl Iterator<Item = Result<Sample, ReadError>>,
+    events: &[LoopEvent],
+    models: &[ModelRecord],
+    cfg: &Config,
+) -> Result<ResimReport, ResimError> {
+    let mut r = Resimulator::new(events, cfg)?.with_models(models)?;
     for (i, sample) in samples.enumerate() {
         let sample = sample.map_err(|error| ResimError::Read {
             index: i + 1,

@@ -38,6 +38,8 @@ enum Verb {
     Emulate(cli::emulate::Args),
     /// Live view in Foxglove or Lichtblick: a WebSocket bridge to the daemon's socket.
     Foxglove(cli::foxglove::Args),
+    /// The running daemon's hysteresis model: load FILE.toml, show, revert.
+    Model(cli::model::Args),
 }
 
 /// `msmctl --socket P VERB ...` is accepted as well as `msmctl VERB --socket P ...`
@@ -102,6 +104,7 @@ fn main() -> std::process::ExitCode {
         Verb::Log(a) => cli::log::run(a),
         Verb::Emulate(a) => cli::emulate::run(a),
         Verb::Foxglove(a) => cli::foxglove::run(a),
+        Verb::Model(a) => cli::model::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

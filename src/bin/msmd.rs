@@ -355,6 +355,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
             ports.events,
             live.clone(),
             shared.clone(),
+            ports.model.book.clone(),
         )
         .context("recorder")
         .map_err(|e| refuse(&cfg, e))?,

@@ -8,6 +8,7 @@ pub mod foxglove;
 pub mod identify;
 pub mod log;
 pub mod margins;
+pub mod model;
 pub mod replay;
 pub mod simulate;
 pub mod status_text;

@@ -140,6 +140,9 @@ impl Options {
 pub struct FileReport {
     pub file: String,
     pub replay: ReplayReport,
+    /// Which hysteresis model ran when (docs/mcap.md `/msm/model`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub models: Vec<replay::ModelLine>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub resim: Option<ResimReport>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -180,11 +183,31 @@ pub fn process(
     samples: impl Iterator<Item = Result<Sample>>,
     opts: &Options,
     progress: &ProgressBar,
+    parquet: Option<&mut ParquetWriter>,
+) -> Result<FileReport> {
+    process_with_models(name, cfg, events, &[], samples, opts, progress, parquet)
+}
+
+/// [`process`] of a log with its `/msm/model` messages: a line per model, and the
+/// re-simulation swaps them where they ran.
+#[allow(clippy::too_many_arguments)]
+pub fn process_with_models(
+    name: &str,
+    cfg: &Config,
+    events: &[LoopEvent],
+    models: &[crate::model::ModelRecord],
+    samples: impl Iterator<Item = Result<Sample>>,
+    opts: &Options,
+    progress: &ProgressBar,
     mut parquet: Option<&mut ParquetWriter>,
 ) -> Result<FileReport> {
     let mut summary = Summarizer::new(events, cfg, opts.settle_s)?;
     let mut resim = if opts.resim {
-        Some(Resimulator::new(events, cfg)?)
+        Some(
+            Resimulator::new(events, cfg)?
+                .with_models(models)
+                .with_context(|| name.to_string())?,
+        )
     } else {
         None
     };
@@ -263,6 +286,7 @@ pub fn process(
     };
     Ok(FileReport {
         file: name.to_string(),
+        models: replay::model_lines(models, cfg.loop_.rate_hz),
         replay: report,
         resim: resim.map(Resimulator::finish),
         other,
@@ -289,6 +313,7 @@ pub fn text(r: &FileReport) -> String {
     );
     s += &metrics::table(&r.replay.segments);
     s += &replay::totals_text(&r.replay.totals);
+    s += &replay::models_text(&r.models);
     if let Some(x) = &r.resim {
         s += &x.text();
         s.push('\n');
@@ -375,6 +400,7 @@ pub fn run(args: Args) -> Result<()> {
             let OpenedLog {
                 config: cfg,
                 events,
+                models,
                 samples,
                 ..
             } = open_log(path)?;
@@ -385,10 +411,11 @@ pub fn run(args: Args) -> Result<()> {
             }
             let progress = progress_for(&events);
             progress.set_message(name.clone());
-            reports.push(process(
+            reports.push(process_with_models(
                 &name,
                 &cfg,
                 &events,
+                &models,
                 samples,
                 &opts,
                 &progress,

@@ -71,6 +71,9 @@ pub fn format_stats(s: &Status) -> String {
         "gains       kp {:e} A/m  ki {:e} A/(m s)",
         s.gains.kp, s.gains.ki
     ));
+    if let Some(m) = &s.model {
+        line(format!("model       {}", super::model::status_line(m)));
+    }
     line(format!(
         "loop        {}, {} cycles, {} overruns, {} missed periods",
         clock_text(lp),

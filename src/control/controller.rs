@@ -265,23 +265,21 @@ impl Controller {
 
     /// Swap in the feedforward `ff` (a new hysteresis model and κ, built off the control
     /// thread) at this cycle boundary; `ff` gets the replaced one back. Never allocates or
-    /// frees. Bumpless (docs/control.md §3): in a mode that uses the feedforward, the new
-    /// one enters as a mode change enters it — its memory moved to the current applied,
-    /// settled at the reference in force — and the PI's integral (in `2dof`) or the
-    /// command blend (in `ff`) takes up the difference, so the command does not step.
+    /// frees. Bumpless (docs/control.md §3): the new model's memory is brought to where
+    /// the old one's input history left it, its integrator starts at the old command and
+    /// its target is offset so that it rests there, the offset fading over
+    /// [`super::feedforward::MODEL_TRANSFER_TIME_CONSTANT_S`]
+    /// ([`Feedforward::take_over`]): the feedforward, and so the command, is continuous;
+    /// the PI and the learner go on as they were.
     pub fn swap_feedforward(&mut self, ff: &mut Feedforward) {
         std::mem::swap(&mut self.ff, ff);
+        // The target the feedforward had last cycle, the learned correction included.
+        let learned = match self.learner.acts_on() {
+            ActsOn::Target if self.mode.is_position() => self.last.u_learn,
+            _ => 0.0,
+        };
+        self.ff.take_over(ff, self.last.reference + learned);
         self.dc_gain = self.ff.dc_gain();
-        if self.mode.uses_ff() {
-            self.ff.reseed(self.last.current);
-            self.ff.settle(self.reference.last(), FF_SETTLE_STEPS);
-            self.track_pending = self.mode.uses_pi();
-            self.blend_pending = !self.mode.uses_pi();
-        }
-        if self.mode != Mode::Off {
-            // The learned correction was learnt against the old model.
-            self.restart_learning();
-        }
     }
 
     /// The learner's status after the last cycle (docs/control.md §8).

@@ -19,7 +19,15 @@ const MAX_ITERATIONS: usize = 64;
 /// The solve stops when the residual is below this, A.
 const RESIDUAL_TOLERANCE: f64 = 1e-13;
 
-#[derive(Debug, Clone, PartialEq)]
+/// Time constant with which a swapped-in model takes over the feedforward's target,
+/// s (docs/control.md §3, "A model swap").
+pub const MODEL_TRANSFER_TIME_CONSTANT_S: f64 = 1.0;
+
+/// Turning points of the input history kept for a model swap ([`Feedforward::follow`]);
+/// beyond this the oldest pair is forgotten.
+pub const TURNING_POINTS_MAX: usize = 64;
+
+#[derive(Debug, PartialEq)]
 pub struct Feedforward {
     model: KpHysteresis,
     /// K·Ts, the integrator gain per sample.
@@ -29,6 +37,38 @@ pub struct Feedforward {
     u_max: f64,
     u: f64,
     h: f64,
+    /// The alternating extrema of the committed input since rest that are not wiped
+    /// out (docs/control.md §3, "A model swap"): with the present input they determine
+    /// the memory of any KP model driven by it. Capacity [`TURNING_POINTS_MAX`],
+    /// allocated in `new`.
+    turns: Vec<f64>,
+    /// Whether the input last moved up (at rest: it came up from below).
+    rising: bool,
+    /// Offset on the target y*_H after a model swap, A-eq: it makes the swapped-in
+    /// model start at rest on the command in force, and fades with
+    /// [`MODEL_TRANSFER_TIME_CONSTANT_S`] (factor `transfer_decay` per step).
+    transfer: f64,
+    transfer_decay: f64,
+}
+
+impl Clone for Feedforward {
+    /// A clone keeps the turning-point capacity, so it never allocates per cycle either.
+    fn clone(&self) -> Self {
+        let mut turns = Vec::with_capacity(TURNING_POINTS_MAX);
+        turns.extend_from_slice(&self.turns);
+        Self {
+            model: self.model.clone(),
+            k_ts: self.k_ts,
+            dc_gain: self.dc_gain,
+            u_max: self.u_max,
+            u: self.u,
+            h: self.h,
+            turns,
+            rising: self.rising,
+            transfer: self.transfer,
+            transfer_decay: self.transfer_decay,
+        }
+    }
 }
 
 impl Feedforward {
@@ -41,7 +81,63 @@ impl Feedforward {
             u_max,
             u: 0.0,
             h,
+            turns: Vec::with_capacity(TURNING_POINTS_MAX),
+            rising: true,
+            transfer: 0.0,
+            transfer_decay: (-ts / MODEL_TRANSFER_TIME_CONSTANT_S).exp(),
         }
+    }
+
+    /// Commit the input `u`: the model's memory moves there, the turning points follow
+    /// (a new extremum pushed, the pairs it dominates wiped out). Never allocates.
+    fn commit(&mut self, u: f64) {
+        let prev = self.u;
+        if u != prev {
+            let up = u > prev;
+            if up != self.rising {
+                if self.turns.len() == TURNING_POINTS_MAX {
+                    self.turns.drain(..2);
+                }
+                self.turns.push(prev);
+                self.rising = up;
+            }
+            while let [.., outer, _] = self.turns[..] {
+                if (up && u >= outer) || (!up && u <= outer) {
+                    self.turns.truncate(self.turns.len() - 2);
+                } else {
+                    break;
+                }
+            }
+        }
+        self.u = u;
+        self.h = self.model.update(u);
+    }
+
+    /// Take over from `old` (the feedforward this one replaces, docs/control.md §3) for
+    /// the position target `x_ref` (m) in force: this model's memory is brought to where
+    /// `old`'s input history leaves it — replaying the history's turning points from
+    /// rest, then the present input — the integrator starts at `old`'s command, and the
+    /// target is offset so that this is at rest there; the offset then fades. The command
+    /// is continuous. Never allocates.
+    pub fn take_over(&mut self, old: &Feedforward, x_ref: f64) {
+        self.follow(old);
+        let t = x_ref / self.dc_gain;
+        self.transfer = if t.is_finite() { self.h - t } else { 0.0 };
+    }
+
+    /// The memory part of [`Self::take_over`], without the target offset.
+    pub fn follow(&mut self, old: &Feedforward) {
+        self.model.reset();
+        for &t in &old.turns {
+            self.model.update(t);
+        }
+        self.u = old.u.clamp(0.0, self.u_max);
+        self.h = self.model.update(self.u);
+        self.turns.clear();
+        let keep = old.turns.len().min(TURNING_POINTS_MAX);
+        self.turns
+            .extend_from_slice(&old.turns[old.turns.len() - keep..]);
+        self.rising = old.rising;
     }
 
     /// The feedforward command u, A.
@@ -68,13 +164,16 @@ impl Feedforward {
         self.model.reset();
         self.u = 0.0;
         self.h = self.model.output();
+        self.turns.clear();
+        self.rising = true;
+        self.transfer = 0.0;
     }
 
     /// Bumpless entry: start the integrator at `u` (the command being applied), moving
     /// the model's memory there as the actuator's was.
     pub fn reseed(&mut self, u: f64) {
-        self.u = u.clamp(0.0, self.u_max);
-        self.h = self.model.update(self.u);
+        self.transfer = 0.0;
+        self.commit(u.clamp(0.0, self.u_max));
     }
 
     /// Run the integrator on a constant reference until it rests (at most
@@ -99,10 +198,10 @@ impl Feedforward {
     /// [`Self::step`], and the Newton iterations its solve took.
     #[inline]
     fn advance(&mut self, x_ref: f64) -> (f64, usize) {
-        let target = x_ref / self.dc_gain;
+        let target = x_ref / self.dc_gain + self.transfer;
+        self.transfer *= self.transfer_decay;
         let (u, iterations) = self.solve(target);
-        self.u = u;
-        self.h = self.model.update(u);
+        self.commit(u);
         (u, iterations)
     }
 
@@ -263,6 +362,41 @@ mod tests {
         assert!(at_bound <= 10, "{at_bound}");
         let far_beyond = worst_iterations(1e4);
         assert!(far_beyond > 3 * at_bound, "{far_beyond} vs {at_bound}");
+    }
+
+    #[test]
+    fn a_follower_has_the_memory_the_history_gave_the_old_model() {
+        // Drive a feedforward through nested minor loops; a second one of the same
+        // model that follows it from rest ends with the same operator states, and so
+        // does one of another model compared with that model driven along the input.
+        let mut old = seed_ff();
+        let mut other = crate::config::ModelConfig::default();
+        other.alpha = vec![1.5, 2.9, 3.6];
+        other.beta = vec![0.5, 1.6, 2.2];
+        let mut driven = Feedforward::new(KpHysteresis::from_config(&other), 2000.0, TS, 9e-5, 5.0);
+        for k in 0..6000 {
+            let t = k as f64 * TS;
+            let x = 2e-4
+                + 1.2e-4 * (2.0 * std::f64::consts::PI * 1.0 * t).sin() * (1.0 - t / 4.0).max(0.2)
+                + 2e-5 * (2.0 * std::f64::consts::PI * 7.0 * t).sin();
+            let u = old.step(x);
+            driven.reseed(u);
+        }
+        assert!(old.turns.len() >= 2, "{:?}", old.turns);
+        let mut same = seed_ff();
+        same.follow(&old);
+        assert_eq!(same.model().states(), old.model().states());
+        assert_eq!(same.output(), old.output());
+        let mut new = Feedforward::new(KpHysteresis::from_config(&other), 2000.0, TS, 9e-5, 5.0);
+        new.follow(&old);
+        for (a, b) in new.model().states().iter().zip(driven.model().states()) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        // A plain reseed at the same current does not get there: the history matters.
+        let mut reseeded =
+            Feedforward::new(KpHysteresis::from_config(&other), 2000.0, TS, 9e-5, 5.0);
+        reseeded.reseed(old.output());
+        assert_ne!(reseeded.model().states(), driven.model().states());
     }
 
     #[test]

@@ -16,6 +16,9 @@ pub struct OpenedLog {
     /// events of one cycle (a mode and a reference applied together) share a log time, and
     /// applying them swapped changes the run.
     pub events: Vec<LoopEvent>,
+    /// The `/msm/model` messages: which hysteresis model ran from which cycle on
+    /// (empty for a log older than the topic).
+    pub models: Vec<crate::model::ModelRecord>,
     /// The `/msm/sample` samples, streaming (the iterator owns what it reads from).
     pub samples: Samples,
     /// What the reader noticed about the file (e.g. a crashed, unfinished log).
@@ -46,9 +49,11 @@ pub fn open_log(path: &Path) -> Result<OpenedLog, OpenLogError> {
         .iter()
         .filter_map(|(_, v)| super::schema::parse_event(v))
         .collect();
+    let models = log.models()?;
     Ok(OpenedLog {
         config,
         events,
+        models,
         warning: log.warning(),
         samples: log.samples(),
     })

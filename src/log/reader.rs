@@ -33,6 +33,8 @@ pub(crate) struct Channels {
     channels: Vec<Kind>,
     /// The sample layout of each sample channel, indexed by channel id.
     layouts: Vec<Option<Arc<SampleLayout>>>,
+    /// The channels of `/msm/model` (JSON).
+    models: Vec<u16>,
 }
 
 impl Channels {
@@ -57,6 +59,12 @@ impl Channels {
                 self.schemas.insert(header.id, entry);
             }
             Record::Channel(c) => {
+                if c.topic == schema::MODEL_TOPIC
+                    && c.message_encoding == schema::MODEL_MESSAGE_ENCODING
+                    && !self.models.contains(&c.id)
+                {
+                    self.models.push(c.id);
+                }
                 let schema = self.schemas.get(&c.schema_id);
                 let layout = schema.and_then(|(_, l)| l.as_ref().map(|(_, l)| l.clone()));
                 let kind = match schema.map(|(k, _)| *k) {
@@ -84,6 +92,11 @@ impl Channels {
             }
             _ => {}
         }
+    }
+
+    /// Whether `channel` carries `/msm/model`.
+    pub fn is_model(&self, channel: u16) -> bool {
+        self.models.contains(&channel)
     }
 
     #[inline]
@@ -353,6 +366,32 @@ impl LogReader {
             }
         }
         self.events_walked()
+    }
+
+    /// Every `/msm/model` message (docs/mcap.md), in file order: which hysteresis model
+    /// ran from which cycle on. Empty for a log of a daemon without the topic. Reads every
+    /// chunk.
+    pub fn models(&self) -> Result<Vec<crate::model::ModelRecord>> {
+        let mut walk = self.walk();
+        let mut out = Vec::new();
+        while let Some(()) = walk.advance()? {
+            for (opcode, body) in walk.raw_records() {
+                if opcode != op::MESSAGE {
+                    continue;
+                }
+                let (channel, _, data) = message(body);
+                if !walk.channels.is_model(channel) {
+                    continue;
+                }
+                let r = serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
+                    path: self.path.clone(),
+                    offset: walk.unit_offset,
+                    reason: format!("an /msm/model message does not read: {e}"),
+                })?;
+                out.push(r);
+            }
+        }
+        Ok(out)
     }
 
     /// [`LogReader::events`] by reading every chunk.

@@ -11,6 +11,7 @@ use super::schema::Level;
 use super::writer::McapLog;
 use super::{LogError, LogMeta, RecordAction, RecorderControl, RecorderStatus};
 use crate::config::Config;
+use crate::model::hysteresis::{ModelBook, ModelRecord};
 use crate::rt::shared::LoopShared;
 use crate::sample::{LoopEvent, Sample};
 use std::path::{Path, PathBuf};
@@ -102,7 +103,9 @@ fn now_ns() -> u64 {
 
 /// Start the recorder thread. Creates `log.dir` if needed and, with
 /// `log.record_at_start`, the first file (an error here refuses the start with the
-/// file's name and the reason).
+/// file's name and the reason). `models` is the book of the loop's model port: every
+/// file starts with the model in force on `/msm/model`, and each swap the loop reports
+/// is written there too (docs/mcap.md).
 pub fn spawn(
     cfg: &Config,
     meta: LogMeta,
@@ -110,6 +113,7 @@ pub fn spawn(
     events: rtrb::Consumer<LoopEvent>,
     live: tokio::sync::broadcast::Sender<Sample>,
     shared: Arc<LoopShared>,
+    models: Arc<ModelBook>,
 ) -> std::io::Result<Recorder> {
     let dir = cfg.log.dir.clone();
     std::fs::create_dir_all(&dir).map_err(|e| {
@@ -145,6 +149,8 @@ pub fn spawn(
         last_sample: None,
         ctl: ctl.clone(),
         journal: Journal::default(),
+        model: models.start(),
+        models,
     };
     if let Some(log) = w.log.as_mut() {
         let msg = format!(
@@ -152,7 +158,10 @@ pub fn spawn(
             log.path().display(),
             w.meta.version
         );
-        if let Err(e) = log.write_note(Level::Info, &msg, now_ns()) {
+        if let Err(e) = log
+            .write_note(Level::Info, &msg, now_ns())
+            .and_then(|()| log.write_model(&w.model, now_ns()))
+        {
             return Err(std::io::Error::other(e.to_string()));
         }
         w.journal.file_opened(log.path(), None);
@@ -257,6 +266,10 @@ struct Worker {
     ctl: Arc<Ctl>,
     /// What reaches the operator's journal.
     journal: Journal,
+    /// The models sent to the loop, and the one in force (as far as the events drained
+    /// so far tell): the first message on `/msm/model` of every file.
+    models: Arc<ModelBook>,
+    model: ModelRecord,
 }
 
 impl Worker {
@@ -344,6 +357,19 @@ impl Worker {
 
     fn event(&mut self, ev: &LoopEvent) {
         self.journal.event(ev);
+        let swapped = match *ev {
+            LoopEvent::Model { seq, change, .. } => match self.models.ran(change, seq) {
+                Some(r) => {
+                    self.model = r;
+                    true
+                }
+                None => {
+                    tracing::error!(change, seq, "the loop runs a model swap the book lacks");
+                    false
+                }
+            },
+            _ => false,
+        };
         let Some(log) = self.log.as_mut() else { return };
         let seq = crate::log::schema::event_seq(ev);
         let t = match self.last_sample {
@@ -353,7 +379,10 @@ impl Worker {
             }
             None => now_ns(),
         };
-        let r = log.write_event(ev, t);
+        let mut r = log.write_event(ev, t);
+        if swapped && r.is_ok() {
+            r = log.write_model(&self.model, t);
+        }
         self.dirty = true;
         self.check(r);
     }
@@ -391,7 +420,10 @@ impl Worker {
         match create_in(&self.dir, &self.meta) {
             Ok(mut log) => {
                 let path = log.path().to_path_buf();
-                if let Err(e) = log.write_note(Level::Info, &note, now_ns()) {
+                if let Err(e) = log
+                    .write_note(Level::Info, &note, now_ns())
+                    .and_then(|()| log.write_model(&self.model, now_ns()))
+                {
                     let msg = e.to_string();
                     self.error = Some(format!("recording stopped: {msg}"));
                     self.journal

@@ -15,6 +15,47 @@ pub const SAMPLE_SCHEMA_NAME: &str = "msmd/Sample";
 pub const SAMPLE_SCHEMA_ENCODING: &str = "ros1msg";
 /// Message encoding of [`SAMPLE_TOPIC`].
 pub const SAMPLE_MESSAGE_ENCODING: &str = "ros1";
+/// The hysteresis model in force from a cycle on (docs/mcap.md).
+pub const MODEL_TOPIC: &str = "/msm/model";
+/// Schema name of [`MODEL_TOPIC`].
+pub const MODEL_SCHEMA_NAME: &str = "msmd.Model";
+/// Schema encoding of [`MODEL_TOPIC`].
+pub const MODEL_SCHEMA_ENCODING: &str = "jsonschema";
+/// Message encoding of [`MODEL_TOPIC`].
+pub const MODEL_MESSAGE_ENCODING: &str = "json";
+
+/// The JSON schema of a [`MODEL_TOPIC`] message: a [`crate::model::ModelRecord`].
+pub fn model_schema() -> String {
+    let sources: Vec<Value> = crate::model::ModelSource::ALL
+        .iter()
+        .map(|s| json!(s.as_str()))
+        .collect();
+    let numbers = json!({"type": "array", "items": {"type": "number"}});
+    json!({
+        "title": MODEL_SCHEMA_NAME,
+        "description": "msmd: the hysteresis model (KP operators and dc_gain) in force from cycle seq on",
+        "type": "object",
+        "properties": {
+            "seq": {"type": "integer", "minimum": 0, "description": "the first control cycle it ran"},
+            "change": {"type": "integer", "minimum": 0, "description": "swaps since the daemon started (0: the start's model)"},
+            "source": {"type": "string", "enum": sources, "description": "where it came from"},
+            "model": {
+                "type": "object",
+                "properties": {
+                    "dc_gain": {"type": "number", "description": "kappa, m/A"},
+                    "alpha": numbers.clone(),
+                    "beta": numbers.clone(),
+                    "gamma": numbers.clone(),
+                    "m": numbers,
+                },
+                "required": ["dc_gain", "alpha", "beta", "gamma", "m"]
+            }
+        },
+        "required": ["seq", "change", "source", "model"]
+    })
+    .to_string()
+}
+
 /// Schema name of [`EVENT_TOPIC`].
 pub const EVENT_SCHEMA_NAME: &str = "foxglove.Log";
 /// Schema encoding of [`EVENT_TOPIC`].

@@ -117,6 +117,9 @@ pub struct McapLog {
     size: Arc<AtomicU64>,
     sample_channel: u16,
     event_channel: u16,
+    model_channel: u16,
+    /// `/msm/model` messages written.
+    models: u64,
     buf: Vec<u8>,
     samples: u64,
     events: u64,
@@ -174,6 +177,13 @@ impl McapLog {
                 schema::EVENT_SCHEMA.as_bytes(),
             )
             .map_err(werr)?;
+        let model_schema = writer
+            .add_schema(
+                schema::MODEL_SCHEMA_NAME,
+                schema::MODEL_SCHEMA_ENCODING,
+                schema::model_schema().as_bytes(),
+            )
+            .map_err(werr)?;
         let none = BTreeMap::new();
         let sample_channel = writer
             .add_channel(
@@ -191,12 +201,22 @@ impl McapLog {
                 &none,
             )
             .map_err(werr)?;
+        let model_channel = writer
+            .add_channel(
+                model_schema,
+                schema::MODEL_TOPIC,
+                schema::MODEL_MESSAGE_ENCODING,
+                &none,
+            )
+            .map_err(werr)?;
         let mut log = McapLog {
             writer,
             path: path.to_path_buf(),
             size,
             sample_channel,
             event_channel,
+            model_channel,
+            models: 0,
             buf: Vec::with_capacity(4096),
             samples: 0,
             events: 0,
@@ -263,6 +283,27 @@ impl McapLog {
     /// Append a loop event to `/msm/event` as foxglove.Log JSON ([`schema::event_fields`]).
     pub fn write_event(&mut self, ev: &LoopEvent, log_time_ns: u64) -> Result<()> {
         self.write_json(&schema::event_fields(ev, log_time_ns), log_time_ns)
+    }
+
+    /// Append the model in force from `record.seq` on to `/msm/model` (docs/mcap.md).
+    pub fn write_model(
+        &mut self,
+        record: &crate::model::ModelRecord,
+        log_time_ns: u64,
+    ) -> Result<()> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, record).expect("JSON to memory");
+        let header = MessageHeader {
+            channel_id: self.model_channel,
+            sequence: self.models as u32,
+            log_time: log_time_ns,
+            publish_time: log_time_ns,
+        };
+        if let Err(e) = self.writer.write_to_known_channel(&header, &self.buf) {
+            return Err(self.werr(e));
+        }
+        self.models += 1;
+        self.count_message()
     }
 
     /// Append a daemon text event (`event: "note"`) to `/msm/event`.
