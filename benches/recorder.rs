@@ -92,7 +92,12 @@ fn recorder_thread(c: &mut Criterion) {
                 let (tx, _rx) = tokio::sync::broadcast::channel(1024);
                 let shared = Arc::new(LoopShared::new(2000.0, "mock", Mode::Off));
                 let t = Instant::now();
-                let rec = recorder::spawn(&cfg, log_common::meta(), sc, ec, tx, shared).unwrap();
+                let book = std::sync::Arc::new(msmd::model::hysteresis::ModelBook::new(
+                    msmd::model::HysteresisModel::from_config(&cfg.model),
+                    msmd::model::ModelSource::Config,
+                ));
+                let rec =
+                    recorder::spawn(&cfg, log_common::meta(), sc, ec, tx, shared, book).unwrap();
                 while rec.status().total_samples < N as u64 {
                     std::thread::sleep(Duration::from_micros(200));
                 }

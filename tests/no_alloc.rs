@@ -71,7 +71,17 @@ fn the_control_cycle_never_allocates() {
             control: mut lp,
             ports,
         } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), sizes);
-        let (mut tx, shared) = (ports.commands, ports.shared);
+        let (mut tx, shared, models) = (ports.commands, ports.shared, ports.model);
+        // Hysteresis models swapped in between cycles (docs/protocol.md `model`): built
+        // and sent off the counted path, taken by the loop on it; one of another size.
+        let start = msmd::model::HysteresisModel::from_config(&cfg.model);
+        let mut other = start.clone();
+        other.dc_gain *= 0.9;
+        for g in &mut other.gamma {
+            *g *= 1.1;
+        }
+        let small = msmd::model::HysteresisModel::from_config(&Default::default());
+        let swaps = [(1, &other), (5, &small), (8, &start), (12, &other)];
         lp.begin();
         let commands = [
             Command::Mode(Mode::TwoDof),
@@ -104,8 +114,14 @@ fn the_control_cycle_never_allocates() {
             Command::Reference(Reference::Hold), // dropped: mode off
             Command::Mode(Mode::Pi),
         ];
-        let ((), allocations) = counted(|| {
-            for (k, c) in commands.iter().enumerate() {
+        let mut allocations = 0;
+        for (k, c) in commands.iter().enumerate() {
+            if let Some((_, m)) = swaps.iter().find(|(at, _)| *at == k) {
+                models
+                    .send(&cfg, m, msmd::model::ModelSource::Socket)
+                    .unwrap();
+            }
+            let ((), n) = counted(|| {
                 let _ = tx.push(*c);
                 for j in 0..300u64 {
                     let timing = CycleTiming {
@@ -115,9 +131,16 @@ fn the_control_cycle_never_allocates() {
                     };
                     lp.cycle(timing, k as u64);
                 }
-            }
-            lp.shutdown();
-        });
+            });
+            allocations += n;
+        }
+        let ((), n) = counted(|| lp.shutdown());
+        allocations += n;
+        assert_eq!(
+            models.in_force.get().0,
+            swaps.len() as u64,
+            "every model was swapped in"
+        );
         assert!(
             shared
                 .samples_lost

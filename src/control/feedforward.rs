@@ -370,9 +370,11 @@ mod tests {
         // model that follows it from rest ends with the same operator states, and so
         // does one of another model compared with that model driven along the input.
         let mut old = seed_ff();
-        let mut other = crate::config::ModelConfig::default();
-        other.alpha = vec![1.5, 2.9, 3.6];
-        other.beta = vec![0.5, 1.6, 2.2];
+        let other = crate::config::ModelConfig {
+            alpha: vec![1.5, 2.9, 3.6],
+            beta: vec![0.5, 1.6, 2.2],
+            ..Default::default()
+        };
         let mut driven = Feedforward::new(KpHysteresis::from_config(&other), 2000.0, TS, 9e-5, 5.0);
         for k in 0..6000 {
             let t = k as f64 * TS;

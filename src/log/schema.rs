@@ -1025,6 +1025,14 @@ mod tests {
                 samples: 1 << 40,
             },
         ];
+        for (i, source) in crate::model::ModelSource::ALL.into_iter().enumerate() {
+            evs.push(LoopEvent::Model {
+                seq: 12 + i as u64,
+                change: u64::MAX - i as u64,
+                source,
+                operators: u32::MAX - i as u32,
+            });
+        }
         for (i, c) in cmds.into_iter().enumerate() {
             evs.push(LoopEvent::Applied {
                 seq: 100 + i as u64,
