@@ -42,6 +42,8 @@ enum Verb {
     Play(cli::play::Args),
     /// Live view in Foxglove or Lichtblick: a WebSocket bridge to the daemon's socket.
     Foxglove(cli::foxglove::Args),
+    /// The running daemon's hysteresis model: load FILE.toml, show, revert.
+    Model(cli::model::Args),
 }
 
 /// `msmctl --socket P VERB ...` is accepted as well as `msmctl VERB --socket P ...`
@@ -108,6 +110,7 @@ fn main() -> std::process::ExitCode {
         Verb::Emulate(a) => cli::emulate::run(a),
         Verb::Foxglove(a) => cli::foxglove::run(a),
         Verb::Play(a) => cli::play::run(a),
+        Verb::Model(a) => cli::model::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

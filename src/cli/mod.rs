@@ -10,6 +10,7 @@ pub mod learn;
 pub mod log;
 pub mod margins;
 pub mod play;
+pub mod model;
 pub mod replay;
 pub mod simulate;
 pub mod status_text;

@@ -293,6 +293,25 @@ impl Controller {
         }
     }
 
+    /// Swap in the feedforward `ff` (a new hysteresis model and κ, built off the control
+    /// thread) at this cycle boundary; `ff` gets the replaced one back. Never allocates or
+    /// frees. Bumpless (docs/control.md §3): the new model's memory is brought to where
+    /// the old one's input history left it, its integrator starts at the old command and
+    /// its target is offset so that it rests there, the offset fading over
+    /// [`super::feedforward::MODEL_TRANSFER_TIME_CONSTANT_S`]
+    /// ([`Feedforward::take_over`]): the feedforward, and so the command, is continuous;
+    /// the PI and the learner go on as they were.
+    pub fn swap_feedforward(&mut self, ff: &mut Feedforward) {
+        std::mem::swap(&mut self.ff, ff);
+        // The target the feedforward had last cycle, the learned correction included.
+        let learned = match self.learner.acts_on() {
+            ActsOn::Target if self.mode.is_position() => self.last.u_learn,
+            _ => 0.0,
+        };
+        self.ff.take_over(ff, self.last.reference + learned);
+        self.dc_gain = self.ff.dc_gain();
+    }
+
     /// The learner's status after the last cycle (docs/control.md §8).
     pub fn learning(&self) -> LearnStatus {
         self.learner.status()

@@ -19,6 +19,9 @@ pub struct OpenedLog {
     pub events: Vec<LoopEvent>,
     /// The trajectory tables of `/msm/event` (docs/mcap.md, `trajectory`), by number.
     pub trajectories: Vec<(u64, TrajectoryPoints)>,
+    /// The `/msm/model` messages: which hysteresis model ran from which cycle on
+    /// (empty for a log older than the topic).
+    pub models: Vec<crate::model::ModelRecord>,
     /// The `/msm/sample` samples, streaming (the iterator owns what it reads from).
     pub samples: Samples,
     /// What the reader noticed about the file (e.g. a crashed, unfinished log).
@@ -53,10 +56,12 @@ pub fn open_log(path: &Path) -> Result<OpenedLog, OpenLogError> {
         .iter()
         .filter_map(|(_, v)| super::schema::parse_trajectory(v))
         .collect();
+    let models = log.models()?;
     Ok(OpenedLog {
         config,
         events,
         trajectories,
+        models,
         warning: log.warning(),
         samples: log.samples(),
     })

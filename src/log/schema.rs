@@ -16,6 +16,47 @@ pub const SAMPLE_SCHEMA_NAME: &str = "msmd/Sample";
 pub const SAMPLE_SCHEMA_ENCODING: &str = "ros1msg";
 /// Message encoding of [`SAMPLE_TOPIC`].
 pub const SAMPLE_MESSAGE_ENCODING: &str = "ros1";
+/// The hysteresis model in force from a cycle on (docs/mcap.md).
+pub const MODEL_TOPIC: &str = "/msm/model";
+/// Schema name of [`MODEL_TOPIC`].
+pub const MODEL_SCHEMA_NAME: &str = "msmd.Model";
+/// Schema encoding of [`MODEL_TOPIC`].
+pub const MODEL_SCHEMA_ENCODING: &str = "jsonschema";
+/// Message encoding of [`MODEL_TOPIC`].
+pub const MODEL_MESSAGE_ENCODING: &str = "json";
+
+/// The JSON schema of a [`MODEL_TOPIC`] message: a [`crate::model::ModelRecord`].
+pub fn model_schema() -> String {
+    let sources: Vec<Value> = crate::model::ModelSource::ALL
+        .iter()
+        .map(|s| json!(s.as_str()))
+        .collect();
+    let numbers = json!({"type": "array", "items": {"type": "number"}});
+    json!({
+        "title": MODEL_SCHEMA_NAME,
+        "description": "msmd: the hysteresis model (KP operators and dc_gain) in force from cycle seq on",
+        "type": "object",
+        "properties": {
+            "seq": {"type": "integer", "minimum": 0, "description": "the first control cycle it ran"},
+            "change": {"type": "integer", "minimum": 0, "description": "swaps since the daemon started (0: the start's model)"},
+            "source": {"type": "string", "enum": sources, "description": "where it came from"},
+            "model": {
+                "type": "object",
+                "properties": {
+                    "dc_gain": {"type": "number", "description": "kappa, m/A"},
+                    "alpha": numbers.clone(),
+                    "beta": numbers.clone(),
+                    "gamma": numbers.clone(),
+                    "m": numbers,
+                },
+                "required": ["dc_gain", "alpha", "beta", "gamma", "m"]
+            }
+        },
+        "required": ["seq", "change", "source", "model"]
+    })
+    .to_string()
+}
+
 /// Schema name of [`EVENT_TOPIC`].
 pub const EVENT_SCHEMA_NAME: &str = "foxglove.Log";
 /// Schema encoding of [`EVENT_TOPIC`].
@@ -352,6 +393,7 @@ pub fn event_kind(ev: &LoopEvent) -> &'static str {
         LoopEvent::SamplesLost { .. } => "samples_lost",
         LoopEvent::Stopped { .. } => "stopped",
         LoopEvent::LearningOff { .. } => "learning_off",
+        LoopEvent::Model { .. } => "model",
     }
 }
 
@@ -367,6 +409,7 @@ pub fn event_seq(ev: &LoopEvent) -> u64 {
         | LoopEvent::Overruns { seq, .. }
         | LoopEvent::SamplesLost { seq, .. }
         | LoopEvent::LearningOff { seq, .. }
+        | LoopEvent::Model { seq, .. }
         | LoopEvent::Stopped { seq } => seq,
     }
 }
@@ -496,6 +539,22 @@ pub fn event_fields(ev: &LoopEvent, log_time_ns: u64) -> Fields {
                 ("from_m", json!(from)),
                 ("to_m", json!(to)),
                 ("periods", json!(periods)),
+            ],
+        ),
+        LoopEvent::Model {
+            change,
+            source,
+            operators,
+            ..
+        } => (
+            Level::Info,
+            format!(
+                "hysteresis model {change} ({source}, {operators} operators) runs from cycle {seq}"
+            ),
+            vec![
+                ("change", json!(change)),
+                ("source", json!(source.as_str())),
+                ("operators", json!(operators)),
             ],
         ),
     };
@@ -645,6 +704,12 @@ pub fn parse_event(v: &Value) -> Option<LoopEvent> {
             from: o.get("from_m")?.as_f64()?,
             to: o.get("to_m")?.as_f64()?,
             periods: u32_of("periods")?,
+        },
+        "model" => LoopEvent::Model {
+            seq,
+            change: u64_of("change")?,
+            source: crate::model::ModelSource::parse(o.get("source")?.as_str()?)?,
+            operators: u32_of("operators")?,
         },
         _ => return None,
     })
@@ -1035,6 +1100,14 @@ mod tests {
                 periods: 5,
             },
         ];
+        for (i, source) in crate::model::ModelSource::ALL.into_iter().enumerate() {
+            evs.push(LoopEvent::Model {
+                seq: 12 + i as u64,
+                change: u64::MAX - i as u64,
+                source,
+                operators: u32::MAX - i as u32,
+            });
+        }
         for (i, c) in cmds.into_iter().enumerate() {
             evs.push(LoopEvent::Applied {
                 seq: 100 + i as u64,
