@@ -122,14 +122,42 @@ pub fn run_plan(
     status: &Status,
     observer: &mut dyn RunObserver,
 ) -> Result<ExperimentOutcome, Box<ExperimentFailed>> {
-    let start = f64::from(if status.current_mode() {
-        status.reference_value
+    run_plan_in(Mode::Current, socket, client, plan, status, observer)
+}
+
+/// Where a plan run in `mode` starts from: in `current` the present current (or the
+/// current reference), in a position mode the filtered position the mode switch holds
+/// (docs/protocol.md, `mode`).
+pub fn plan_start(mode: Mode, status: &Status) -> f64 {
+    if mode == Mode::Current {
+        f64::from(if status.current_mode() {
+            status.reference_value
+        } else {
+            status.current
+        })
+    } else if status.mode == mode {
+        f64::from(status.reference_value)
     } else {
-        status.current
-    });
+        f64::from(status.position_filtered)
+    }
+}
+
+/// [`run_plan`] in any mode: the plan's references are in the mode's unit (A in
+/// `current`, m in the position modes) and its return ramp goes to 0 of that unit
+/// before mode `off`. A closed-loop trial (docs/control.md §9) runs in `2dof`.
+pub fn run_plan_in(
+    mode: Mode,
+    socket: &Path,
+    client: Client,
+    plan: &ExcitationPlan,
+    status: &Status,
+    observer: &mut dyn RunObserver,
+) -> Result<ExperimentOutcome, Box<ExperimentFailed>> {
+    let start = plan_start(mode, status);
     let rate_hz = status.loop_.rate_hz;
     let cycles = plan.cycles(start, rate_hz);
     let mut run = Driver {
+        mode,
         client,
         rate_hz,
         observer,
@@ -166,6 +194,8 @@ pub fn run_plan(
 
 /// The daemon as a run drives it, and what must be undone if it fails.
 struct Driver<'a> {
+    /// The mode the plan runs in.
+    mode: Mode,
     client: Client,
     rate_hz: f64,
     observer: &'a mut dyn RunObserver,
@@ -191,7 +221,7 @@ impl Driver<'_> {
     ) -> Result<u64, ExperimentError> {
         self.interrupted()?;
         self.moved = true;
-        self.command(Command::Mode(Mode::Current))?;
+        self.command(Command::Mode(self.mode))?;
         let action = if was_recording { "rotate" } else { "start" };
         let file = self
             .record(action)?
@@ -203,7 +233,7 @@ impl Driver<'_> {
         let n = plan.steps.len();
         for (i, (r, &c)) in plan.steps.iter().zip(cycles).enumerate() {
             self.observer
-                .note(&format!("{}/{n} {}", i + 1, describe(r)));
+                .note(&format!("{}/{n} {}", i + 1, self.describe(r)));
             self.reference(*r, c)?;
         }
         self.track_files = false;
@@ -216,10 +246,20 @@ impl Driver<'_> {
             .max(after.samples_lost.saturating_sub(before.samples_lost));
         self.record(if was_recording { "rotate" } else { "stop" })?;
         let back = plan.return_ramp();
-        self.observer.note(&format!("back: {}", describe(&back)));
+        self.observer
+            .note(&format!("back: {}", self.describe(&back)));
         self.reference(back, cycles[n])?;
         self.command(Command::Mode(Mode::Off))?;
         Ok(dropped)
+    }
+
+    /// A step in lab units: amperes in `current`, SI text in a position mode.
+    fn describe(&self, r: &Reference) -> String {
+        if self.mode == Mode::Current {
+            describe(r)
+        } else {
+            crate::control::reference::lab_units(&r.describe(), false)
+        }
     }
 
     fn interrupted(&self) -> Result<(), ExperimentError> {
@@ -260,7 +300,7 @@ impl Driver<'_> {
         let start = f64::from(self.client.status()?.reference_value);
         let duration = r
             .duration(start)
-            .ok_or_else(|| ExperimentError::Endless(describe(&r)))?;
+            .ok_or_else(|| ExperimentError::Endless(self.describe(&r)))?;
         let cycles = cycles_of(duration, self.rate_hz);
         self.command(Command::Reference(r))?;
         let expected = r.describe();
@@ -269,20 +309,20 @@ impl Driver<'_> {
         loop {
             let s = self.client.status()?;
             if s.safe_state {
-                return Err(ExperimentError::SafeState(describe(&r)));
+                return Err(ExperimentError::SafeState(self.describe(&r)));
             }
-            if s.mode != Mode::Current {
+            if s.mode != self.mode {
                 self.taken_over = true;
                 return Err(ExperimentError::ModeChanged {
                     mode: s.mode,
-                    step: describe(&r),
+                    step: self.describe(&r),
                 });
             }
             if s.reference != expected {
                 self.taken_over = true;
                 return Err(ExperimentError::ReferenceChanged {
                     now: s.reference,
-                    step: describe(&r),
+                    step: self.describe(&r),
                 });
             }
             if self.track_files {

@@ -8,6 +8,7 @@
 //! - [`current_run`]: the current-mode stretch of a log, the input of the identification,
 //! - [`identify`]: KP hysteresis from a current-mode run,
 //! - [`commission`]: the commissioning excitation and the choice among candidate models,
+//!   and [`commission_run`]: commissioning on a running daemon with a closed-loop trial,
 //! - [`adapt`]: the online estimator of the KP weights that runs beside the loop,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
 //! - [`nnls`]: non-negative least squares used by the fits,
@@ -15,6 +16,7 @@
 
 pub mod adapt;
 pub mod commission;
+pub mod commission_run;
 pub mod current_run;
 pub mod excitation;
 pub mod experiment;

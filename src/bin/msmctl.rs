@@ -32,6 +32,8 @@ enum Verb {
     Tune(cli::tune::Args),
     /// Drive a running daemon through an identification excitation.
     Experiment(cli::experiment::Args),
+    /// Commission a KP model on a running daemon: excite, fit, validate, trial, write.
+    Commission(cli::commission::Args),
     /// MCAP log maintenance: recover, info.
     Log(cli::log::Args),
     /// Device emulators for tests and users without hardware.
@@ -99,6 +101,7 @@ fn main() -> std::process::ExitCode {
         Verb::Identify(a) => cli::identify::run(a),
         Verb::Tune(a) => cli::tune::run(a),
         Verb::Experiment(a) => cli::experiment::run(a),
+        Verb::Commission(a) => cli::commission::run(a),
         Verb::Log(a) => cli::log::run(a),
         Verb::Emulate(a) => cli::emulate::run(a),
         Verb::Foxglove(a) => cli::foxglove::run(a),

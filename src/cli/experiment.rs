@@ -223,7 +223,7 @@ extern "C" fn on_signal(sig: libc::c_int) {
 
 /// SIGINT, SIGTERM and SIGHUP set a flag the run checks between polls. The
 /// handlers reset themselves (SA_RESETHAND), so a second Ctrl-C kills at once.
-fn catch_interrupts() -> anyhow::Result<()> {
+pub(crate) fn catch_interrupts() -> anyhow::Result<()> {
     use nix::sys::signal::{sigaction, SaFlags, SigAction, SigHandler, SigSet, Signal};
     let act = SigAction::new(
         SigHandler::Handler(on_signal),
@@ -265,9 +265,45 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// The progress bar on a terminal, `experiment: ...` lines otherwise; interrupts from
 /// the signal handlers.
-struct Progress {
-    bar: ProgressBar,
+pub(crate) struct Progress {
+    pub(crate) bar: ProgressBar,
     visible: bool,
+    /// What the lines printed off a terminal start with (`experiment`).
+    prefix: &'static str,
+}
+
+impl Progress {
+    /// A bar of `total` planned cycles on stderr if it is a terminal.
+    pub(crate) fn new(total: u64, prefix: &'static str) -> Progress {
+        let visible = std::io::stderr().is_terminal();
+        let target = if visible {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        };
+        let bar = ProgressBar::with_draw_target(Some(total), target);
+        bar.set_style(
+            ProgressStyle::with_template("{msg:60!} [{wide_bar}] {percent:>3}% eta {eta}")
+                .expect("a valid template")
+                .progress_chars("=> "),
+        );
+        Progress {
+            bar,
+            visible,
+            prefix,
+        }
+    }
+}
+
+/// The signal that interrupted the run, if one has: its name.
+pub(crate) fn interrupted() -> Option<String> {
+    let sig = INTERRUPTED.load(SeqCst);
+    (sig != 0).then(|| {
+        nix::sys::signal::Signal::try_from(sig)
+            .map(|s| s.as_str())
+            .unwrap_or("a signal")
+            .to_string()
+    })
 }
 
 impl RunObserver for Progress {
@@ -275,7 +311,7 @@ impl RunObserver for Progress {
         if self.visible {
             self.bar.set_message(text.to_string());
         } else {
-            eprintln!("experiment: {text}");
+            eprintln!("{}: {text}", self.prefix);
         }
     }
 
@@ -284,13 +320,7 @@ impl RunObserver for Progress {
     }
 
     fn interrupted(&self) -> Option<String> {
-        let sig = INTERRUPTED.load(SeqCst);
-        (sig != 0).then(|| {
-            nix::sys::signal::Signal::try_from(sig)
-                .map(|s| s.as_str())
-                .unwrap_or("a signal")
-                .to_string()
-        })
+        interrupted()
     }
 }
 
@@ -307,19 +337,7 @@ fn execute(
         status.current
     });
     let total: u64 = plan.cycles(start, status.loop_.rate_hz).iter().sum();
-    let visible = std::io::stderr().is_terminal();
-    let target = if visible {
-        ProgressDrawTarget::stderr()
-    } else {
-        ProgressDrawTarget::hidden()
-    };
-    let bar = ProgressBar::with_draw_target(Some(total), target);
-    bar.set_style(
-        ProgressStyle::with_template("{msg:60!} [{wide_bar}] {percent:>3}% eta {eta}")
-            .expect("a valid template")
-            .progress_chars("=> "),
-    );
-    let mut progress = Progress { bar, visible };
+    let mut progress = Progress::new(total, "experiment");
     let result = run_plan(&conn.path(), client, plan, status, &mut progress);
     progress.bar.finish_and_clear();
     let outcome = result?;

@@ -1,5 +1,6 @@
 //! `msmctl`'s verbs, one module each; `bin/msmctl.rs` only dispatches.
 
+pub mod commission;
 pub mod daemon;
 pub mod demo;
 pub mod emulate;

@@ -1,0 +1,763 @@
+//! Commissioning on a running daemon (docs/control.md §9, docs/cli.md `commission`): what
+//! `msmctl commission` needs besides the socket — the daemon checked before anything
+//! moves, the excitations as [`ExcitationPlan`]s, the recorded runs read back into
+//! quasi-static rows, the closed-loop trial of the shortlisted candidates and its score,
+//! the report as data (printed as a table or JSON) and the `[model]` TOML it writes.
+//!
+//! The trial scores a candidate on the *filtered* tracking error: the reference passed
+//! through the loop's own measurement filter F (docs/control.md §4) against the filtered
+//! position F·x, so that the sensor noise, which F removes, does not decide and the
+//! filter's lag, common to both, cancels. Where the backend knows the true position (the
+//! mock rig's `position_true`), the raw reference against it is reported too.
+
+use std::path::Path;
+
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use super::commission::{CandidateScore, CommissionReport, Excitation};
+use super::current_run::{read_current_run, CurrentRunError};
+use super::excitation::{DaemonLimits, ExcitationError, ExcitationPlan};
+use super::identify::{
+    quasi_static, quasi_static_delay, FitError, HysteresisFit, IdentifyError, QuasiStatic,
+    QuasiStaticOptions,
+};
+use super::margins::MarginsReport;
+use super::tune::Tuning;
+use crate::config::{ModelConfig, CURRENT_LIMIT_A};
+use crate::control::{LowPass, Mode, Reference, ReferenceBounds};
+use crate::ipc::client::{Client, ClientError};
+use crate::ipc::protocol::ErrorCode;
+use crate::ipc::Status;
+use crate::log::reader::LogReader;
+use crate::log::LogError;
+use crate::model::PlantModel;
+
+/// Periods at the start of a trial that are not scored: the loop settles from the
+/// approach ramp onto the periodic reference.
+pub const TRIAL_SKIP_PERIODS: f64 = 1.0;
+
+/// Rate of the approach ramp to the trial reference's start and of the ramp back, m/s
+/// (200 µm in 0.4 s).
+pub const TRIAL_APPROACH_M_PER_S: f64 = 5e-4;
+
+/// Why commissioning on a daemon cannot go on.
+#[derive(Debug, thiserror::Error)]
+pub enum CommissionRunError {
+    #[error(
+        "the daemon is in mode `{0}`: commissioning drives it in `current` and `2dof` from mode \
+         `off` or `current` (msmctl stop first, if nothing else is using it)"
+    )]
+    WrongMode(Mode),
+    #[error("the daemon is in its safe state (a DAQ fault): clear it first (msmctl stop, then check the DAQ)")]
+    SafeState,
+    #[error("the daemon's control loop is not running")]
+    NotRunning,
+    #[error(
+        "this connection has read-only access to the daemon ({0}); commissioning needs full access"
+    )]
+    ReadOnly(String),
+    #[error(
+        "this daemon cannot load a model over its socket ({0}); run without the trial \
+         (--no-trial), or upgrade msmd"
+    )]
+    NoModelCommand(String),
+    #[error("the {what} excitation: {error}")]
+    Excitation {
+        what: &'static str,
+        error: super::commission::CommissionError,
+    },
+    #[error(transparent)]
+    Limits(#[from] ExcitationError),
+    #[error("the trial reference {reference}: {why}")]
+    BadTrial { reference: String, why: String },
+    #[error("the {what} run spans {files} log files (the log rotated by size); raise log.max_file_mb on the daemon")]
+    Rotated { what: &'static str, files: usize },
+    #[error("the {what} run: {error}")]
+    Run {
+        what: &'static str,
+        error: CurrentRunError,
+    },
+    #[error("the {what} run: {error}")]
+    Rows {
+        what: &'static str,
+        error: IdentifyError,
+    },
+    #[error("the trial log {path}: {why}")]
+    TrialLog { path: String, why: String },
+    #[error(transparent)]
+    Log(#[from] LogError),
+    #[error(transparent)]
+    Client(#[from] ClientError),
+}
+
+/// The daemon's state, checked before anything moves: mode `off` or `current`, not in
+/// its safe state, its loop running; returns its limits.
+pub fn check_daemon(status: &Status) -> Result<DaemonLimits, CommissionRunError> {
+    if status.safe_state {
+        return Err(CommissionRunError::SafeState);
+    }
+    if !matches!(status.mode, Mode::Off | Mode::Current) {
+        return Err(CommissionRunError::WrongMode(status.mode));
+    }
+    if !status.loop_.running {
+        return Err(CommissionRunError::NotRunning);
+    }
+    Ok(DaemonLimits::from_status(status)?)
+}
+
+/// Whether this connection may command the daemon: the gains it runs, sent back
+/// unchanged (a member of the read-only group is refused with `not_allowed`).
+pub fn check_access(client: &mut Client, status: &Status) -> Result<(), CommissionRunError> {
+    let req = json!({"cmd": "gains", "kp": status.gains.kp, "ki": status.gains.ki});
+    match client.request(&req) {
+        Ok(_) => Ok(()),
+        Err(e) if e.code() == Some(ErrorCode::NotAllowed) => {
+            Err(CommissionRunError::ReadOnly(e.to_string()))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Whether the daemon has the `model` command (docs/protocol.md): a `load` of an empty
+/// model, which a daemon that has it refuses as an invalid argument and changes nothing.
+pub fn check_model_command(client: &mut Client) -> Result<(), CommissionRunError> {
+    match client.request(&json!({"cmd": "model", "action": "load", "model": {}})) {
+        Ok(_) => Err(CommissionRunError::NoModelCommand(
+            "it accepted an empty model".into(),
+        )),
+        Err(e) if e.code() == Some(ErrorCode::InvalidArgument) => Ok(()),
+        Err(e) if e.code() == Some(ErrorCode::NotAllowed) => {
+            Err(CommissionRunError::ReadOnly(e.to_string()))
+        }
+        Err(e) if e.code().is_some() => Err(CommissionRunError::NoModelCommand(e.to_string())),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// The bounds a current-mode excitation is checked against: 0 .. current_max, the
+/// loop rate and the daemon's `max_reference_hz`.
+pub fn current_bounds(lim: &DaemonLimits) -> ReferenceBounds {
+    ReferenceBounds::new(
+        0.0,
+        excitation_top(lim),
+        "A",
+        lim.rate_hz,
+        lim.max_reference_hz.unwrap_or(f64::INFINITY),
+    )
+}
+
+/// The bounds a position reference is checked against: the daemon's position limits,
+/// its loop rate and `max_reference_hz`.
+pub fn position_bounds(status: &Status) -> ReferenceBounds {
+    let l = &status.limits;
+    ReferenceBounds::new(
+        l.position_min,
+        l.position_max,
+        "m",
+        status.loop_.rate_hz,
+        l.max_reference_hz,
+    )
+}
+
+/// A commissioning excitation as a plan `run_plan` runs in mode `current`: its ramps,
+/// then back to 0 A at the same rate.
+pub fn excitation_plan(e: &Excitation) -> ExcitationPlan {
+    ExcitationPlan {
+        kind: "hysteresis",
+        steps: e.references(),
+        return_rate: e.rate_a_per_s,
+    }
+}
+
+/// The current-mode run recorded in `files` (one file) reduced to quasi-static rows
+/// with the plant of `model` (κ and the lag, docs/control.md §9).
+pub fn rows_from_log(
+    what: &'static str,
+    files: &[String],
+    model: &ModelConfig,
+    rows: usize,
+) -> Result<(QuasiStatic, Option<String>), CommissionRunError> {
+    let [file] = files else {
+        return Err(CommissionRunError::Rotated {
+            what,
+            files: files.len(),
+        });
+    };
+    let run = read_current_run(Path::new(file))
+        .map_err(|error| CommissionRunError::Run { what, error })?;
+    let plant = PlantModel::from_config(model);
+    let qs = quasi_static(
+        &run.current,
+        &run.position,
+        run.rate_hz,
+        &QuasiStaticOptions {
+            dc_gain: model.dc_gain,
+            delay_samples: quasi_static_delay(&plant, run.rate_hz),
+            rows,
+        },
+    )
+    .map_err(|error| CommissionRunError::Rows { what, error })?;
+    Ok((qs, run.warning))
+}
+
+/// The closed-loop trial: a periodic position reference of whole periods, run in
+/// `2dof` after a ramp to its start, scored after [`TRIAL_SKIP_PERIODS`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Trial {
+    /// The periodic reference with its `cycles` set.
+    pub reference: Reference,
+    pub period_s: f64,
+    pub periods: f64,
+}
+
+impl Trial {
+    /// `reference` (a `sine` or `triangle` in metres) for `periods` periods, checked
+    /// against the daemon's position bounds ([`position_bounds`]).
+    pub fn new(
+        reference: Reference,
+        periods: u32,
+        bounds: &ReferenceBounds,
+    ) -> Result<Trial, CommissionRunError> {
+        let bad = |why: String| CommissionRunError::BadTrial {
+            reference: reference.describe(),
+            why,
+        };
+        let periods = f64::from(periods);
+        if periods < TRIAL_SKIP_PERIODS + 1.0 {
+            return Err(bad(format!(
+                "{periods} periods: at least {} are needed (the first is not scored)",
+                TRIAL_SKIP_PERIODS + 1.0
+            )));
+        }
+        let reference = match reference {
+            Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                ..
+            } => Reference::Sine {
+                offset,
+                amplitude,
+                frequency,
+                cycles: Some(periods),
+            },
+            Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                ..
+            } => Reference::Triangle {
+                offset,
+                amplitude,
+                frequency,
+                cycles: Some(periods),
+            },
+            _ => return Err(bad("must be a sine or a triangle".into())),
+        };
+        let period_s = reference
+            .period()
+            .ok_or_else(|| bad("has no period".into()))?;
+        let trial = Trial {
+            reference,
+            period_s,
+            periods,
+        };
+        for r in trial
+            .plan()
+            .steps
+            .iter()
+            .chain([&trial.plan().return_ramp()])
+        {
+            r.check(bounds).map_err(|v| bad(v.to_string()))?;
+        }
+        Ok(trial)
+    }
+
+    /// A ramp to the reference's start, the reference; the plan's return ramp goes to
+    /// 0 m before mode `off`.
+    pub fn plan(&self) -> ExcitationPlan {
+        let start = self.reference.value_at(0.0, 0.0);
+        ExcitationPlan {
+            kind: "trial",
+            steps: vec![
+                Reference::Ramp {
+                    value: start,
+                    rate: TRIAL_APPROACH_M_PER_S,
+                },
+                self.reference,
+            ],
+            return_rate: TRIAL_APPROACH_M_PER_S,
+        }
+    }
+}
+
+/// RMS and largest absolute error, m.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TrackingError {
+    pub rms_m: f64,
+    pub max_m: f64,
+}
+
+impl TrackingError {
+    fn of(errors: impl Iterator<Item = f64>) -> Option<TrackingError> {
+        let (mut n, mut sq, mut max) = (0usize, 0.0, 0.0_f64);
+        for e in errors {
+            if !e.is_finite() {
+                return None;
+            }
+            n += 1;
+            sq += e * e;
+            max = max.max(e.abs());
+        }
+        (n > 0).then(|| TrackingError {
+            rms_m: (sq / n as f64).sqrt(),
+            max_m: max,
+        })
+    }
+}
+
+/// How one candidate tracked the trial reference.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrialScore {
+    /// Index into the report's candidates.
+    pub candidate: usize,
+    pub label: String,
+    /// F·x* − F·x over the scored periods.
+    pub filtered: TrackingError,
+    /// x* − x_true, where the backend knows the true position (the mock rig).
+    pub truth: Option<TrackingError>,
+    /// Samples scored.
+    pub samples: usize,
+    /// The trial's log file.
+    pub file: String,
+}
+
+/// Score the trial recorded in `file`: the samples from the cycle the trial reference
+/// took effect (its `applied` event) for its duration, the first
+/// [`TRIAL_SKIP_PERIODS`] skipped; the reference filtered by F at `filter_hz` from the
+/// first recorded sample on, as the loop filters the position.
+pub fn score_trial(
+    file: &str,
+    trial: &Trial,
+    filter_hz: f64,
+    candidate: usize,
+    label: String,
+) -> Result<TrialScore, CommissionRunError> {
+    let bad = |why: String| CommissionRunError::TrialLog {
+        path: file.to_string(),
+        why,
+    };
+    let log = LogReader::open(Path::new(file))?;
+    let rate = log.meta().rate_hz;
+    if !(rate.is_finite() && rate > 0.0) {
+        return Err(bad("the metadata holds no rate".into()));
+    }
+    let kind = trial.reference.kind();
+    let start = log
+        .events()?
+        .into_iter()
+        .filter(|(_, e)| e["event"] == "applied" && e["command"]["cmd"] == kind)
+        .filter_map(|(_, e)| e["seq"].as_u64())
+        .next_back()
+        .ok_or_else(|| bad(format!("no `applied` event of the `{kind}` reference")))?;
+    let from = start + (TRIAL_SKIP_PERIODS * trial.period_s * rate).round() as u64;
+    let to = start + (trial.periods * trial.period_s * rate).floor() as u64;
+    let mut f = LowPass::new(filter_hz, 1.0 / rate);
+    let mut first = true;
+    let (mut filtered, mut truth) = (Vec::new(), Vec::new());
+    let mut last_seq = None;
+    for s in log.samples() {
+        let s = s?;
+        if s.mode != Mode::TwoDof {
+            continue;
+        }
+        if let Some(l) = last_seq {
+            if s.seq != l + 1 && s.seq > from && s.seq <= to {
+                return Err(bad(format!(
+                    "samples {} .. {} are missing (the log has a gap)",
+                    l + 1,
+                    s.seq - 1
+                )));
+            }
+        }
+        last_seq = Some(s.seq);
+        let r = f64::from(s.reference);
+        if first {
+            f.settle_at(r);
+            first = false;
+        }
+        let fr = f.filter(r);
+        if s.seq >= from && s.seq < to {
+            filtered.push(fr - f64::from(s.position_filtered));
+            truth.push(r - f64::from(s.position_true));
+        }
+    }
+    let expected = (to - from) as usize;
+    if filtered.len() < expected {
+        return Err(bad(format!(
+            "{} of the trial's {expected} scored samples are in the log",
+            filtered.len()
+        )));
+    }
+    let filtered_err =
+        TrackingError::of(filtered.iter().copied()).ok_or_else(|| bad("a NaN position".into()))?;
+    Ok(TrialScore {
+        candidate,
+        label,
+        filtered: filtered_err,
+        truth: TrackingError::of(truth.iter().copied()),
+        samples: filtered.len(),
+        file: file.to_string(),
+    })
+}
+
+/// The trial's winner: the lowest filtered RMS (index into `trials`) and why.
+pub fn trial_winner(trials: &[TrialScore]) -> Option<(usize, String)> {
+    let mut order: Vec<usize> = (0..trials.len()).collect();
+    order.sort_by(|&a, &b| {
+        trials[a]
+            .filtered
+            .rms_m
+            .total_cmp(&trials[b].filtered.rms_m)
+    });
+    let &best = order.first()?;
+    let w = &trials[best];
+    let next = order
+        .get(1)
+        .map(|&i| {
+            format!(
+                "; next {} at {:.2} um",
+                trials[i].label,
+                trials[i].filtered.rms_m * 1e6
+            )
+        })
+        .unwrap_or_default();
+    Some((
+        best,
+        format!(
+            "{} tracks the trial reference best: filtered RMS {:.2} um{next}",
+            w.label,
+            w.filtered.rms_m * 1e6
+        ),
+    ))
+}
+
+/// The `model` command's model object (docs/protocol.md): the KP operators of a fit.
+pub fn model_object(fit: &HysteresisFit) -> Value {
+    json!({
+        "alpha": fit.alpha,
+        "beta": fit.beta,
+        "gamma": fit.gamma,
+        "m": fit.m,
+    })
+}
+
+/// `{"cmd":"model","action":"load","model":{…}}`.
+pub fn load_request(fit: &HysteresisFit) -> Value {
+    json!({"cmd": "model", "action": "load", "model": model_object(fit)})
+}
+
+/// `{"cmd":"model","action":"revert"}`: back to the model the daemon was started with.
+pub fn revert_request() -> Value {
+    json!({"cmd": "model", "action": "revert"})
+}
+
+/// One candidate row of the report, errors in metres.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CandidateRow {
+    pub label: String,
+    pub points: usize,
+    pub smoothness: f64,
+    pub operators: usize,
+    pub training: FitError,
+    pub validation: FitError,
+}
+
+impl CandidateRow {
+    fn of(c: &CandidateScore) -> Self {
+        CandidateRow {
+            label: c.candidate.label(),
+            points: c.candidate.points,
+            smoothness: c.candidate.smoothness,
+            operators: c.operators,
+            training: c.training,
+            validation: c.validation,
+        }
+    }
+}
+
+/// Everything `msmctl commission` found, as printed and as `--json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CommissionSummary {
+    /// UTC, RFC 3339.
+    pub date: String,
+    pub socket: String,
+    pub backend: String,
+    pub training_s: f64,
+    pub validation_s: f64,
+    pub training_log: String,
+    pub validation_log: String,
+    pub candidates: Vec<CandidateRow>,
+    pub seed_training: FitError,
+    pub seed_validation: FitError,
+    /// Index into `candidates`: the validation winner.
+    pub validation_winner: usize,
+    pub validation_reason: String,
+    /// The closed-loop trials, in the shortlist's order (empty without the trial).
+    pub trials: Vec<TrialScore>,
+    /// Index into `candidates`: the model chosen (the trial's winner, else the
+    /// validation winner).
+    pub winner: usize,
+    pub reason: String,
+    pub model: HysteresisFit,
+    /// The loop's margins with the daemon's gains and the chosen model.
+    pub margins: MarginsReport,
+    /// Gains proposed for the chosen model (`--tune`).
+    pub tuning: Option<Tuning>,
+    /// Whether the chosen model was left loaded in the daemon.
+    pub applied: bool,
+    /// Wall time of the whole run, s.
+    pub wall_s: f64,
+}
+
+impl CommissionSummary {
+    /// The candidate columns and the trials from a report.
+    pub fn rows(report: &CommissionReport) -> Vec<CandidateRow> {
+        report.candidates.iter().map(CandidateRow::of).collect()
+    }
+
+    /// The `[model]` table with a comment block saying where it came from (docs/config.md):
+    /// the plant of `model` (the config msmctl read), the operators of the winner.
+    pub fn toml(&self, model: &ModelConfig) -> String {
+        let mut s = String::new();
+        s.push_str(&format!(
+            "# msmctl commission, {} — daemon at {} ({} backend)\n",
+            self.date, self.socket, self.backend
+        ));
+        s.push_str(&format!(
+            "# training {:.1} s ({}), validation {:.1} s ({})\n",
+            self.training_s, self.training_log, self.validation_s, self.validation_log
+        ));
+        s.push_str("# errors in um: training rms, validation rms; trial filtered rms, truth rms\n");
+        for (i, c) in self.candidates.iter().enumerate() {
+            let trial = self
+                .trials
+                .iter()
+                .find(|t| t.candidate == i)
+                .map(|t| {
+                    format!(
+                        "; trial {:.2}, {}",
+                        t.filtered.rms_m * 1e6,
+                        t.truth
+                            .map(|e| format!("{:.2}", e.rms_m * 1e6))
+                            .unwrap_or_else(|| "-".into())
+                    )
+                })
+                .unwrap_or_default();
+            let mark = if i == self.winner { "  <- winner" } else { "" };
+            s.push_str(&format!(
+                "#   {:<16} {:>4} ops  {:>8.2} {:>8.2}{trial}{mark}\n",
+                c.label,
+                c.operators,
+                c.training.rms_m * 1e6,
+                c.validation.rms_m * 1e6
+            ));
+        }
+        s.push_str(&format!(
+            "#   {:<16}          {:>8.2} {:>8.2}\n",
+            "seed [model]",
+            self.seed_training.rms_m * 1e6,
+            self.seed_validation.rms_m * 1e6
+        ));
+        s.push_str(&format!("# validation: {}\n", self.validation_reason));
+        s.push_str(&format!("# winner: {}\n", self.reason));
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:e}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        s.push_str(&format!(
+            "[model]\ndc_gain = {:e}\nplant_b0 = {:e}\nplant_a1 = {:e}\nplant_a0 = {:e}\ndelay_s = {:e}\n\
+             alpha = [{}]\nbeta = [{}]\ngamma = [{}]\nm = [{}]\n",
+            model.dc_gain,
+            model.plant_b0,
+            model.plant_a1,
+            model.plant_a0,
+            model.delay_s,
+            list(&self.model.alpha),
+            list(&self.model.beta),
+            list(&self.model.gamma),
+            list(&self.model.m)
+        ));
+        s
+    }
+}
+
+/// The chosen fit as the config's `[model]` (the plant of `base`).
+pub fn model_config(base: &ModelConfig, fit: &HysteresisFit) -> ModelConfig {
+    ModelConfig {
+        alpha: fit.alpha.clone(),
+        beta: fit.beta.clone(),
+        gamma: fit.gamma.clone(),
+        m: fit.m.clone(),
+        ..base.clone()
+    }
+}
+
+/// The highest current a commissioning excitation may reach: the daemon's limit, never
+/// above the amplifier's.
+pub fn excitation_top(lim: &DaemonLimits) -> f64 {
+    lim.current_max.min(CURRENT_LIMIT_A)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::analysis::commission::{commission, Candidate, ExcitationSpec, SelectOptions};
+    use crate::config::Config;
+
+    #[test]
+    fn trial_errors_are_rms_and_max_and_a_nan_is_refused() {
+        let e = TrackingError::of([3.0, -4.0].into_iter()).unwrap();
+        assert!((e.rms_m - (12.5f64).sqrt()).abs() < 1e-12);
+        assert_eq!(e.max_m, 4.0);
+        assert!(TrackingError::of([1.0, f64::NAN].into_iter()).is_none());
+        assert!(TrackingError::of(std::iter::empty()).is_none());
+    }
+
+    fn score(candidate: usize, rms: f64) -> TrialScore {
+        TrialScore {
+            candidate,
+            label: format!("c{candidate}"),
+            filtered: TrackingError {
+                rms_m: rms,
+                max_m: 2.0 * rms,
+            },
+            truth: None,
+            samples: 10,
+            file: String::new(),
+        }
+    }
+
+    #[test]
+    fn the_trial_winner_is_the_lowest_filtered_rms() {
+        let t = [score(4, 3e-6), score(1, 2e-6), score(7, 5e-6)];
+        let (w, why) = trial_winner(&t).unwrap();
+        assert_eq!(w, 1);
+        assert!(why.starts_with("c1 tracks"), "{why}");
+        assert!(why.contains("next c4 at 3.00 um"), "{why}");
+        assert!(trial_winner(&[]).is_none());
+    }
+
+    #[test]
+    fn the_written_model_parses_as_config_and_carries_the_fit() {
+        use crate::analysis::identify::{synthetic_run, QuasiStaticOptions};
+        use crate::model::KpHysteresis;
+        let cfg = Config::default();
+        let plant = PlantModel::from_config(&cfg.model);
+        let rows = |spec: ExcitationSpec| {
+            let u = spec.design().unwrap().samples(2000.0);
+            let x = synthetic_run(
+                &mut KpHysteresis::from_config(&cfg.model),
+                &plant,
+                &u,
+                2000.0,
+                1e-6,
+                3,
+            );
+            quasi_static(
+                &u,
+                &x,
+                2000.0,
+                &QuasiStaticOptions {
+                    dc_gain: cfg.model.dc_gain,
+                    delay_samples: quasi_static_delay(&plant, 2000.0),
+                    rows: 300,
+                },
+            )
+            .unwrap()
+        };
+        let t = rows(ExcitationSpec::training(5.0, 5.0));
+        let v = rows(ExcitationSpec::validation(5.0, 5.0));
+        let seed = KpHysteresis::from_config(&cfg.model);
+        let cands = [
+            Candidate {
+                points: 6,
+                smoothness: 0.0,
+            },
+            Candidate {
+                points: 8,
+                smoothness: 1e-4,
+            },
+        ];
+        let r = commission(&t, &v, &cands, &seed, &SelectOptions::over(0.0, 5.0)).unwrap();
+        let w = r.winner();
+        let summary = CommissionSummary {
+            date: "2026-12-15T09:00:00Z".into(),
+            socket: "/tmp/x.sock".into(),
+            backend: "mock".into(),
+            training_s: 1.0,
+            validation_s: 1.0,
+            training_log: "a.mcap".into(),
+            validation_log: "b.mcap".into(),
+            candidates: CommissionSummary::rows(&r),
+            seed_training: r.seed_training,
+            seed_validation: r.seed_validation,
+            validation_winner: r.winner,
+            validation_reason: r.reason(),
+            trials: vec![score(r.winner, 2e-6)],
+            winner: r.winner,
+            reason: "it won".into(),
+            model: w.fit.clone(),
+            margins: crate::analysis::margins::report(&cfg),
+            tuning: None,
+            applied: false,
+            wall_s: 1.0,
+        };
+        let text = summary.toml(&cfg.model);
+        let parsed = Config::from_toml(&text).unwrap();
+        assert_eq!(parsed.model, model_config(&cfg.model, &w.fit));
+        assert!(text.contains("<- winner"), "{text}");
+        assert!(text.contains(&w.candidate.label()), "{text}");
+        // The comment block is comments only: [model] is the one table.
+        assert!(text
+            .lines()
+            .take_while(|l| !l.starts_with("[model]"))
+            .all(|l| l.starts_with('#')));
+        let j = serde_json::to_value(&summary).unwrap();
+        assert_eq!(j["trials"][0]["filtered"]["rms_m"], 2e-6);
+    }
+
+    #[test]
+    fn a_trial_must_be_periodic_whole_and_inside_the_position_limits() {
+        let c = Config::default().control;
+        let bounds = ReferenceBounds::new(
+            c.position_min,
+            c.position_max,
+            "m",
+            2000.0,
+            c.max_reference_hz,
+        );
+        let sine = Reference::Sine {
+            offset: 200e-6,
+            amplitude: 150e-6,
+            frequency: 1.0,
+            cycles: None,
+        };
+        let t = Trial::new(sine, 3, &bounds).unwrap();
+        assert_eq!(t.periods, 3.0);
+        assert_eq!(t.plan().steps.len(), 2);
+        let err = |r, n| Trial::new(r, n, &bounds).unwrap_err().to_string();
+        assert!(err(sine, 1).contains("at least 2"));
+        assert!(err(Reference::Step { value: 1e-4 }, 3).contains("sine or a triangle"));
+        let high = Reference::Sine {
+            offset: 400e-6,
+            amplitude: 150e-6,
+            frequency: 1.0,
+            cycles: None,
+        };
+        assert!(err(high, 3).contains("outside"), "{}", err(high, 3));
+    }
+}

@@ -1,0 +1,495 @@
+//! `msmctl commission` (docs/cli.md): from nothing to a validated KP model on a running
+//! daemon — the training and validation excitations in mode `current`, the candidate
+//! fits, a closed-loop trial of the best few in `2dof`, the winner written as `[model]`
+//! and, with `--apply`, left loaded. This module parses the arguments, shows progress
+//! and prints; the daemon checks, the trial, its score and the TOML are
+//! [`crate::analysis::commission_run`], the fits [`crate::analysis::commission`], the
+//! runs [`crate::analysis::experiment`]. Ctrl-C (SIGINT), SIGTERM and SIGHUP end the
+//! run with the daemon in mode off at 0 A and its model reverted.
+
+use std::path::PathBuf;
+use std::time::{Instant, SystemTime};
+
+use anyhow::{anyhow, bail, Context as _};
+
+use crate::analysis::commission::{
+    commission, default_candidates, Candidate, CommissionReport, ExcitationSpec, SelectOptions,
+};
+use crate::analysis::commission_run::{
+    check_access, check_daemon, check_model_command, current_bounds, excitation_plan,
+    excitation_top, load_request, model_config, position_bounds, revert_request, rows_from_log,
+    score_trial, trial_winner, CommissionSummary, Trial, TrialScore,
+};
+use crate::analysis::excitation::ExcitationPlan;
+use crate::analysis::experiment::{plan_start, run_plan_in};
+use crate::analysis::margins;
+use crate::analysis::tune::{tune, TuneTarget};
+use crate::cli::daemon::Connection;
+use crate::cli::experiment::{catch_interrupts, interrupted, Progress};
+use crate::cli::units::{self, Quantity};
+use crate::config::Config;
+use crate::control::reference_text::parse_reference;
+use crate::control::Mode;
+use crate::ipc::client::Client;
+use crate::model::KpHysteresis;
+
+/// The trial reference of the demo: a 1 Hz sine 200 ± 150 µm.
+const DEMO_TRIAL: &str = "sine:offset=200um,amplitude=150um,frequency=1Hz";
+
+/// Arguments of `msmctl commission`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub conn: Connection,
+    /// The daemon's config: the plant (κ, lag) the runs are reduced with and the seed
+    /// `[model]` the candidates are compared with (default: /etc/msmd/msmd.toml if it
+    /// exists, else the built-in defaults).
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// Write the chosen model as a `[model]` table with a comment block.
+    #[arg(long, value_name = "FILE.toml")]
+    pub out: Option<PathBuf>,
+    /// Leave the chosen model loaded in the daemon (otherwise its own is reverted).
+    #[arg(long)]
+    pub apply: bool,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Propose PI gains for the chosen model (`msmctl tune` with its defaults).
+    #[arg(long)]
+    pub tune: bool,
+    /// The closed-loop trial's reference, a sine or triangle in positions.
+    #[arg(long, value_name = "REF", default_value = DEMO_TRIAL)]
+    pub trial: String,
+    /// Periods of the trial reference (the first is not scored).
+    #[arg(long, value_name = "N", default_value_t = 4)]
+    pub trial_periods: u32,
+    /// Candidates tried in the closed-loop trial: the best N of the validation.
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    pub trial_candidates: usize,
+    /// Choose on the validation run alone: no closed-loop trial, no model command.
+    #[arg(long, conflicts_with = "apply")]
+    pub no_trial: bool,
+    /// Candidate grids, `POINTS[:SMOOTHNESS]` comma-separated, e.g. `8,12:1e-4`
+    /// (default: 4 .. 30 points, each with smoothness 0, 1e-5, 1e-4 and 1e-3).
+    #[arg(long, value_name = "LIST")]
+    pub candidates: Option<String>,
+    /// Slope of every excitation ramp.
+    #[arg(long, value_name = "RATE", default_value = "1A/s")]
+    pub rate: String,
+    /// Nested triangles of the training excitation (the validation has half).
+    #[arg(long, value_name = "N", default_value_t = 6)]
+    pub nested: usize,
+    /// First-order reversal curves of the training excitation (the validation has 3/8).
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    pub curves: usize,
+    /// Random reversals of the training excitation (the validation has 4/3).
+    #[arg(long, value_name = "N", default_value_t = 24)]
+    pub random: usize,
+    /// About this many quasi-static rows per run.
+    #[arg(long, value_name = "N", default_value_t = 3000)]
+    pub rows: usize,
+}
+
+/// `POINTS[:SMOOTHNESS]`, comma-separated.
+fn parse_candidates(text: &str) -> anyhow::Result<Vec<Candidate>> {
+    let mut out = Vec::new();
+    for part in text.split(',') {
+        let part = part.trim();
+        let (p, s) = part.split_once(':').unwrap_or((part, "0"));
+        let points: usize = p
+            .trim()
+            .parse()
+            .map_err(|_| anyhow!("--candidates: `{part}`: `{p}` is not a number of points"))?;
+        let smoothness: f64 = s
+            .trim()
+            .parse()
+            .map_err(|_| anyhow!("--candidates: `{part}`: `{s}` is not a smoothness"))?;
+        out.push(Candidate { points, smoothness });
+    }
+    Ok(out)
+}
+
+impl Args {
+    /// The training and validation specs at the daemon's `top` current.
+    fn specs(&self, top: f64) -> anyhow::Result<(ExcitationSpec, ExcitationSpec)> {
+        if self.rate.trim_end().ends_with("m/s") {
+            bail!(
+                "--rate {} is a position rate; the excitation is a current (A/s)",
+                self.rate
+            );
+        }
+        let rate = units::parse(&self.rate, Quantity::Rate).map_err(|e| anyhow!("--rate: {e}"))?;
+        if rate <= 0.0 {
+            bail!("--rate {} must be positive", self.rate);
+        }
+        let training = ExcitationSpec {
+            nested_peaks: self.nested,
+            reversal_curves: self.curves,
+            random_reversals: self.random,
+            ..ExcitationSpec::training(top, rate)
+        };
+        let validation = ExcitationSpec {
+            nested_peaks: self.nested.div_ceil(2),
+            reversal_curves: (self.curves * 3).div_ceil(8),
+            random_reversals: (self.random * 4).div_ceil(3),
+            ..ExcitationSpec::validation(top, rate)
+        };
+        Ok((training, validation))
+    }
+}
+
+/// "2026-12-15 09:35:00 UTC".
+fn now_utc() -> String {
+    let s = crate::log::recorder::file_stem(SystemTime::now());
+    let d = &s["msmd-".len()..];
+    format!(
+        "{}-{}-{} {}:{}:{} UTC",
+        &d[0..4],
+        &d[4..6],
+        &d[6..8],
+        &d[9..11],
+        &d[11..13],
+        &d[13..15]
+    )
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let (cfg, _) = Config::resolve(args.config.as_deref())?;
+    let candidates = match &args.candidates {
+        Some(t) => parse_candidates(t)?,
+        None => default_candidates(),
+    };
+    let trial_ref = parse_reference(&args.trial)
+        .map_err(|e| anyhow!("--trial: {e}"))?
+        .reference;
+    let mut client = args.conn.connect()?;
+    let status = client.status()?;
+    let lim = check_daemon(&status)?;
+    let top = excitation_top(&lim);
+    let (train_spec, valid_spec) = args.specs(top)?;
+    let bounds = current_bounds(&lim);
+    let mut designs = Vec::new();
+    for (what, spec) in [("training", &train_spec), ("validation", &valid_spec)] {
+        let e =
+            spec.design()
+                .and_then(|e| e.check(&bounds).map(|()| e))
+                .map_err(|error| {
+                    crate::analysis::commission_run::CommissionRunError::Excitation { what, error }
+                })?;
+        designs.push(e);
+    }
+    let trial = if args.no_trial {
+        None
+    } else {
+        Some(Trial::new(
+            trial_ref,
+            args.trial_periods,
+            &position_bounds(&status),
+        )?)
+    };
+    check_access(&mut client, &status)?;
+    if !args.no_trial {
+        check_model_command(&mut client)?;
+    }
+    drop(client);
+    catch_interrupts()?;
+    eprintln!(
+        "commission: training {:.0} s, validation {:.0} s{}, on {} up to {top:.3} A",
+        designs[0].duration_s(),
+        designs[1].duration_s(),
+        trial
+            .map(|t| format!(
+                ", then {} trials of {:.0} s",
+                args.trial_candidates,
+                t.periods * t.period_s
+            ))
+            .unwrap_or_default(),
+        args.conn.path().display()
+    );
+    let mut logs = Vec::new();
+    let mut rows = Vec::new();
+    for (what, e) in [("training", &designs[0]), ("validation", &designs[1])] {
+        let files = run_on_daemon(&args.conn, Mode::Current, &excitation_plan(e), what)?;
+        let (qs, warning) = rows_from_log(what, &files, &cfg.model, args.rows)?;
+        if let Some(w) = warning {
+            eprintln!("msmctl: {w}");
+        }
+        logs.push(files[0].clone());
+        rows.push(qs);
+    }
+    if let Some(sig) = interrupted() {
+        bail!("interrupted by {sig}; msmd was left in mode off at 0 A");
+    }
+    let seed = KpHysteresis::from_config(&cfg.model);
+    let report = commission(
+        &rows[0],
+        &rows[1],
+        &candidates,
+        &seed,
+        &SelectOptions::over(0.0, top),
+    )?;
+    if !args.json {
+        print!("{report}");
+    }
+    let trials = match &trial {
+        Some(t) => run_trials(&args, &report, t, cfg.control.filter_hz)?,
+        None => Vec::new(),
+    };
+    let (winner, reason) = match trial_winner(&trials) {
+        Some((i, why)) => (trials[i].candidate, why),
+        None => (report.winner, report.reason()),
+    };
+    if let Some(sig) = interrupted() {
+        bail!("interrupted by {sig}; msmd was left in mode off at 0 A with its own model");
+    }
+    let fit = report.candidates[winner].fit.clone();
+    if !args.json && !trials.is_empty() {
+        print_trials(&trials, winner);
+    }
+    // The margins of the daemon's loop (its gains) with the chosen model.
+    let mut chosen = cfg.clone();
+    chosen.model = model_config(&cfg.model, &fit);
+    chosen.control.kp = status.gains.kp;
+    chosen.control.ki = status.gains.ki;
+    let margins = margins::report(&chosen);
+    let tuning = if args.tune {
+        Some(tune(
+            &chosen,
+            &TuneTarget {
+                phase_margin_deg: 60.0,
+                gain_margin_db: 6.0,
+                integral_ratio: None,
+                robust: true,
+            },
+        )?)
+    } else {
+        None
+    };
+    let mut summary = CommissionSummary {
+        date: now_utc(),
+        socket: args.conn.path().display().to_string(),
+        backend: status.daq.backend.clone(),
+        training_s: designs[0].duration_s(),
+        validation_s: designs[1].duration_s(),
+        training_log: logs[0].clone(),
+        validation_log: logs[1].clone(),
+        candidates: CommissionSummary::rows(&report),
+        seed_training: report.seed_training,
+        seed_validation: report.seed_validation,
+        validation_winner: report.winner,
+        validation_reason: report.reason(),
+        trials,
+        winner,
+        reason,
+        model: fit,
+        margins,
+        tuning,
+        applied: false,
+        wall_s: 0.0,
+    };
+    if let Some(out) = &args.out {
+        std::fs::write(out, summary.toml(&cfg.model))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    if args.apply {
+        let mut c = args.conn.connect()?;
+        c.request(&load_request(&summary.model))
+            .context("loading the chosen model into the daemon")?;
+        summary.applied = true;
+    }
+    summary.wall_s = t0.elapsed().as_secs_f64();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print_end(&summary, &args);
+    }
+    for w in &summary.margins.warnings {
+        eprintln!("warning: {w}");
+    }
+    if !summary.margins.warnings.is_empty() && !args.tune {
+        eprintln!("(msmctl commission --tune proposes gains for the chosen model)");
+    }
+    Ok(())
+}
+
+/// Run `plan` in `mode` on a connection of its own with a progress bar; the log files.
+fn run_on_daemon(
+    conn: &Connection,
+    mode: Mode,
+    plan: &ExcitationPlan,
+    what: &str,
+) -> anyhow::Result<Vec<String>> {
+    let mut client = conn.connect()?;
+    let status = client.status()?;
+    let total: u64 = plan
+        .cycles(plan_start(mode, &status), status.loop_.rate_hz)
+        .iter()
+        .sum();
+    let mut progress = Progress::new(total, "commission");
+    progress.bar.set_message(what.to_string());
+    let result = run_plan_in(mode, &conn.path(), client, plan, &status, &mut progress);
+    progress.bar.finish_and_clear();
+    let outcome = result.with_context(|| format!("the {what} run"))?;
+    if outcome.dropped > 0 {
+        bail!(
+            "{} samples were dropped from the log during the {what} run; its file has gaps",
+            outcome.dropped
+        );
+    }
+    Ok(outcome.files)
+}
+
+/// The closed-loop trial of the shortlist: each candidate loaded and run on the trial
+/// reference in `2dof`. On any failure, and at the end, the daemon's model is reverted
+/// (the run itself leaves it in mode off at 0 A).
+fn run_trials(
+    args: &Args,
+    report: &CommissionReport,
+    trial: &Trial,
+    filter_hz: f64,
+) -> anyhow::Result<Vec<TrialScore>> {
+    let shortlist: Vec<usize> = report
+        .ranking
+        .iter()
+        .copied()
+        .take(args.trial_candidates.max(1))
+        .collect();
+    let mut scores = Vec::new();
+    let result = (|| -> anyhow::Result<()> {
+        for (k, &i) in shortlist.iter().enumerate() {
+            if let Some(sig) = interrupted() {
+                bail!("interrupted by {sig}; msmd is in mode off at 0 A");
+            }
+            let c = &report.candidates[i];
+            let label = c.candidate.label();
+            let mut client: Client = args.conn.connect()?;
+            client
+                .request(&load_request(&c.fit))
+                .with_context(|| format!("loading {label} into the daemon"))?;
+            drop(client);
+            let what = format!("trial {}/{} {label}", k + 1, shortlist.len());
+            let files = run_on_daemon(&args.conn, Mode::TwoDof, &trial.plan(), &what)?;
+            let [file] = files.as_slice() else {
+                bail!("the {what} run spans {} log files", files.len());
+            };
+            scores.push(score_trial(file, trial, filter_hz, i, label)?);
+        }
+        Ok(())
+    })();
+    let revert = Client::connect(args.conn.path())
+        .map_err(anyhow::Error::from)
+        .and_then(|mut c| Ok(c.request(&revert_request())?));
+    match (result, revert) {
+        (Ok(()), Ok(_)) => Ok(scores),
+        (Ok(()), Err(e)) => Err(e.context("reverting the daemon's model after the trial")),
+        (Err(e), Ok(_)) => Err(e.context("the trial failed; the daemon's own model is back")),
+        (Err(e), Err(r)) => Err(e.context(format!(
+            "the trial failed, and reverting the daemon's model failed too ({r:#}): \
+             restart msmd to get its configured model back"
+        ))),
+    }
+}
+
+fn print_trials(trials: &[TrialScore], winner: usize) {
+    println!();
+    println!(
+        "{:<16} {:>13} {:>13} {:>11} {:>11}",
+        "trial", "filtered rms", "filtered max", "truth rms", "truth max"
+    );
+    for t in trials {
+        let (tr, tm) = t
+            .truth
+            .map(|e| {
+                (
+                    format!("{:.2}", e.rms_m * 1e6),
+                    format!("{:.2}", e.max_m * 1e6),
+                )
+            })
+            .unwrap_or(("-".into(), "-".into()));
+        let mark = if t.candidate == winner {
+            "  <- winner"
+        } else {
+            ""
+        };
+        println!(
+            "{:<16} {:>13.2} {:>13.2} {tr:>11} {tm:>11}{mark}",
+            t.label,
+            t.filtered.rms_m * 1e6,
+            t.filtered.max_m * 1e6
+        );
+    }
+}
+
+fn print_end(s: &CommissionSummary, args: &Args) {
+    if !s.trials.is_empty() {
+        println!("{}", s.reason);
+    }
+    let m = &s.margins.steepest;
+    println!(
+        "margins with kp = {:.4e}, ki = {:.4e} at the chosen model's steepest slope {:.3}: \
+         phase {}, gain {}",
+        s.margins.kp,
+        s.margins.ki,
+        m.slope,
+        m.phase_margin_deg
+            .map(|p| format!("{p:.1} deg"))
+            .unwrap_or_else(|| "inf".into()),
+        m.gain_margin_db
+            .map(|g| format!("{g:.1} dB"))
+            .unwrap_or_else(|| "inf".into()),
+    );
+    if let Some(t) = &s.tuning {
+        println!(
+            "proposed gains for the chosen model:\n{}",
+            t.toml().trim_end()
+        );
+    }
+    if let Some(out) = &args.out {
+        println!("wrote {}", out.display());
+    }
+    println!(
+        "{} ({:.0} s)",
+        if s.applied {
+            "the chosen model is loaded in the daemon (mode off, 0 A)"
+        } else {
+            "the daemon keeps its own model (mode off, 0 A)"
+        },
+        s.wall_s
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn candidates_read_as_points_and_smoothness() {
+        let c = parse_candidates("8, 12:1e-4").unwrap();
+        assert_eq!(
+            c,
+            vec![
+                Candidate {
+                    points: 8,
+                    smoothness: 0.0
+                },
+                Candidate {
+                    points: 12,
+                    smoothness: 1e-4
+                }
+            ]
+        );
+        let e = parse_candidates("8,x").unwrap_err().to_string();
+        assert!(e.contains("`x` is not a number of points"), "{e}");
+        let e = parse_candidates("8:y").unwrap_err().to_string();
+        assert!(e.contains("`y` is not a smoothness"), "{e}");
+    }
+
+    #[test]
+    fn the_date_is_utc_civil_time() {
+        let d = now_utc();
+        assert_eq!(d.len(), "2026-12-15 09:35:00 UTC".len(), "{d}");
+        assert!(d.ends_with(" UTC") && d.as_bytes()[4] == b'-', "{d}");
+    }
+}

@@ -1,0 +1,200 @@
+//! `msmctl commission` (docs/cli.md, docs/control.md §9) against a real `msmd` on the
+//! default mock rig: the real binaries, the socket spoken to as a client, the runs read
+//! back from the daemon's MCAP log. Short excitations (flags) keep each test well under
+//! a minute in a debug build; the defaults are for users.
+
+mod common;
+
+use common::daemon::Daemon;
+use msmd::config::Config;
+use serde_json::Value;
+use std::os::unix::fs::PermissionsExt;
+use std::os::unix::process::CommandExt;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// Short training and validation runs and a small candidate set.
+const SHORT: &[&str] = &[
+    "--rate",
+    "5A/s",
+    "--nested",
+    "2",
+    "--curves",
+    "2",
+    "--random",
+    "6",
+    "--candidates",
+    "6,8:1e-4,12:1e-4",
+];
+
+fn commission(d: &Daemon, extra: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_msmctl"));
+    c.arg("commission")
+        .arg("--socket")
+        .arg(&d.socket)
+        .arg("--config")
+        .arg(&d.config)
+        .args(extra)
+        .stdin(Stdio::null());
+    c
+}
+
+fn run(mut c: Command) -> (Output, String) {
+    let out = c.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    (out, err)
+}
+
+fn status(d: &Daemon) -> Value {
+    let s = d.req(r#"{"cmd":"status"}"#);
+    assert_eq!(s["ok"], true, "{s}");
+    s
+}
+
+/// Mode off and 0 A, as every end of a commissioning run must leave the daemon.
+fn assert_off_at_zero(d: &Daemon, what: &str) {
+    let s = status(d);
+    assert_eq!(s["mode"], "off", "{what}: {s}");
+    assert_eq!(s["current"], 0.0, "{what}: {s}");
+    assert_eq!(s["reference"], "off", "{what}: {s}");
+}
+
+#[test]
+fn commissioning_writes_a_model_the_daemon_accepts_and_that_beats_the_seed_table() {
+    let d = Daemon::start("");
+    let out_file = d.dir.path().join("model.toml");
+    let mut args = SHORT.to_vec();
+    args.extend(["--no-trial", "--json", "--out", out_file.to_str().unwrap()]);
+    let t = Instant::now();
+    let (out, err) = run(commission(&d, &args));
+    assert!(out.status.success(), "{err}");
+    println!(
+        "commission (no trial) took {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let j: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let cands = j["candidates"].as_array().unwrap();
+    assert_eq!(cands.len(), 3, "{j}");
+    let w = j["winner"].as_u64().unwrap() as usize;
+    assert_eq!(w, j["validation_winner"].as_u64().unwrap() as usize);
+    let win_valid = cands[w]["validation"]["rms_m"].as_f64().unwrap();
+    let seed_valid = j["seed_validation"]["rms_m"].as_f64().unwrap();
+    println!(
+        "winner {} validation {:.2} um, seed table {:.2} um",
+        cands[w]["label"],
+        win_valid * 1e6,
+        seed_valid * 1e6
+    );
+    assert!(win_valid < seed_valid, "{j}");
+    assert_eq!(j["trials"].as_array().unwrap().len(), 0);
+    assert_eq!(j["applied"], false);
+    // Both runs were recorded and read back: two logs in the daemon's directory.
+    for k in ["training_log", "validation_log"] {
+        let f = j[k].as_str().unwrap();
+        assert!(std::path::Path::new(f).starts_with(&d.log_dir), "{f}");
+    }
+    assert_off_at_zero(&d, "after commissioning");
+
+    // The written file parses with the config loader and holds the winner's operators.
+    let text = std::fs::read_to_string(&out_file).unwrap();
+    let cfg = Config::from_toml(&text).unwrap();
+    let alpha: Vec<f64> = j["model"]["alpha"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(cfg.model.alpha, alpha);
+    assert_eq!(
+        cfg.model.gamma.len(),
+        cands[w]["operators"].as_u64().unwrap() as usize
+    );
+    assert!(text.contains("<- winner"), "{text}");
+    // And a daemon starts with it as its [model].
+    let d2 = Daemon::start(&text);
+    assert_off_at_zero(&d2, "a daemon on the written model");
+}
+
+#[test]
+fn a_daemon_in_a_position_mode_is_refused_and_left_as_it_is() {
+    let d = Daemon::start("");
+    assert_eq!(d.req(r#"{"cmd":"mode","mode":"2dof"}"#)["ok"], true);
+    let logs = d.logs();
+    let (out, err) = run(commission(&d, SHORT));
+    assert!(!out.status.success());
+    assert!(err.contains("mode `2dof`"), "{err}");
+    let s = status(&d);
+    assert_eq!(s["mode"], "2dof", "{s}");
+    assert_eq!(d.logs(), logs, "no log was started or rotated");
+}
+
+#[test]
+fn a_read_only_peer_is_refused_before_anything_moves() {
+    if !nix::unistd::geteuid().is_root() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI: this test needs root (to run msmctl as another user)"
+        );
+        eprintln!("skipped: needs root to run msmctl as a read-only peer");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let d = Daemon::start_in(
+        dir,
+        "[socket]\ngroup = \"daemon\"\nreadonly_group = \"daemon\"\n",
+    );
+    let daemon_gid = nix::unistd::Group::from_name("daemon")
+        .unwrap()
+        .expect("group daemon")
+        .gid
+        .as_raw();
+    // The config msmctl reads must be readable by nobody.
+    std::fs::set_permissions(&d.config, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let logs = d.logs();
+    let mut c = commission(&d, SHORT);
+    c.uid(65534).gid(daemon_gid);
+    let (out, err) = run(c);
+    assert!(!out.status.success());
+    assert!(err.contains("read-only access"), "{err}");
+    assert_off_at_zero(&d, "after the refusal");
+    assert_eq!(d.logs(), logs, "no log was started or rotated");
+}
+
+#[test]
+fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
+    let d = Daemon::start("");
+    // The default excitation: minutes long, so SIGINT surely lands mid-run.
+    let mut child = commission(&d, &["--no-trial"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    loop {
+        let s = status(&d);
+        if s["mode"] == "current" && s["current"].as_f64().unwrap() > 0.2 {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the excitation never started: {s}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let t = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "msmctl did not end after SIGINT"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("interrupted by SIGINT"), "{err}");
+    assert!(err.contains("mode off, 0 A"), "{err}");
+    assert_off_at_zero(&d, "after Ctrl-C");
+}
