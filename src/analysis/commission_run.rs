@@ -443,9 +443,11 @@ pub fn trial_winner(trials: &[TrialScore]) -> Option<(usize, String)> {
     ))
 }
 
-/// The `model` command's model object (docs/protocol.md): the KP operators of a fit.
+/// The `model` command's model object (docs/protocol.md): κ and the KP operators of a
+/// fit.
 pub fn model_object(fit: &HysteresisFit) -> Value {
     json!({
+        "dc_gain": fit.dc_gain,
         "alpha": fit.alpha,
         "beta": fit.beta,
         "gamma": fit.gamma,
