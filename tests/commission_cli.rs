@@ -110,9 +110,14 @@ fn commissioning_writes_a_model_the_daemon_accepts_and_that_beats_the_seed_table
         cands[w]["operators"].as_u64().unwrap() as usize
     );
     assert!(text.contains("<- winner"), "{text}");
-    // And a daemon starts with it as its [model].
+    // A daemon starts with it as its inline [model], and as its `[model] file`.
     let d2 = Daemon::start(&text);
     assert_off_at_zero(&d2, "a daemon on the written model");
+    assert_eq!(model_show(&d2)["model"]["alpha"], j["model"]["alpha"]);
+    let d3 = Daemon::start(&format!("[model]\nfile = \"{}\"\n", out_file.display()));
+    let m = model_show(&d3);
+    assert_eq!(m["model_status"]["source"], "file", "{m}");
+    assert_eq!(m["model"]["gamma"], j["model"]["gamma"], "{m}");
 }
 
 #[test]
@@ -197,4 +202,110 @@ fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
     assert!(err.contains("interrupted by SIGINT"), "{err}");
     assert!(err.contains("mode off, 0 A"), "{err}");
     assert_off_at_zero(&d, "after Ctrl-C");
+}
+
+fn model_show(d: &Daemon) -> Value {
+    let r = d.req(r#"{"cmd":"model","action":"show"}"#);
+    assert_eq!(r["ok"], true, "{r}");
+    r
+}
+
+#[test]
+fn the_trial_loads_each_shortlisted_model_and_apply_leaves_the_best_tracker() {
+    let d = Daemon::start("");
+    let mut args = SHORT.to_vec();
+    args.extend(["--trial-periods", "3", "--apply", "--json"]);
+    let t = Instant::now();
+    let (out, err) = run(commission(&d, &args));
+    assert!(out.status.success(), "{err}");
+    println!(
+        "commission with the trial took {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let j: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let trials = j["trials"].as_array().unwrap();
+    // The daemon's own model as the baseline, then the shortlist of three.
+    assert_eq!(trials.len(), 4, "{j}");
+    assert!(trials[0]["candidate"].is_null(), "{j}");
+    let mut best = (f64::INFINITY, usize::MAX);
+    for tr in trials {
+        let f = tr["filtered"]["rms_m"].as_f64().unwrap();
+        // The mock rig knows its true position: the score against it is there too.
+        let truth = tr["truth"]["rms_m"].as_f64().unwrap();
+        println!(
+            "{:<16} filtered {:.2} um, truth {:.2} um",
+            tr["label"].as_str().unwrap(),
+            f * 1e6,
+            truth * 1e6
+        );
+        assert!(f > 0.0 && f < 50e-6 && truth > 0.0 && truth < 50e-6, "{tr}");
+        assert!(tr["samples"].as_u64().unwrap() >= 3900, "{tr}");
+        if let Some(c) = tr["candidate"].as_u64() {
+            if f < best.0 {
+                best = (f, c as usize);
+            }
+        }
+    }
+    // The one that tracks best wins, whatever the validation said.
+    assert_eq!(j["winner"].as_u64().unwrap() as usize, best.1, "{j}");
+    let shortlisted: Vec<u64> = trials[1..]
+        .iter()
+        .map(|t| t["candidate"].as_u64().unwrap())
+        .collect();
+    assert_eq!(shortlisted[0], j["validation_winner"].as_u64().unwrap());
+    assert_eq!(j["applied"], true);
+    // The winner is in force, the daemon off at 0 A.
+    assert_off_at_zero(&d, "after the trial");
+    let m = model_show(&d);
+    assert_eq!(m["model_status"]["source"], "socket", "{m}");
+    assert_eq!(m["model"]["alpha"], j["model"]["alpha"], "{m}");
+    assert_eq!(m["model"]["gamma"], j["model"]["gamma"], "{m}");
+}
+
+#[test]
+fn ctrl_c_during_the_trial_stops_the_daemon_and_reverts_its_model() {
+    let d = Daemon::start("");
+    let own = model_show(&d)["model"].clone();
+    let mut args = SHORT.to_vec();
+    args.extend(["--trial-periods", "20"]);
+    let mut child = commission(&d, &args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for a candidate's trial: 2dof with a model loaded over the socket.
+    let t = Instant::now();
+    loop {
+        let s = status(&d);
+        if s["mode"] == "2dof" && model_show(&d)["model_status"]["source"] == "socket" {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "msmctl ended before the trial"
+        );
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "the trial never started: {s}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let t = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "msmctl did not end after SIGINT"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("interrupted by SIGINT"), "{err}");
+    assert!(err.contains("own model is back"), "{err}");
+    assert_off_at_zero(&d, "after Ctrl-C in the trial");
+    let m = model_show(&d);
+    assert_eq!(m["model_status"]["source"], "revert", "{m}");
+    assert_eq!(m["model"], own, "{m}");
 }

@@ -13,7 +13,7 @@
 use std::path::Path;
 
 use serde::Serialize;
-use serde_json::{json, Value};
+use serde_json::json;
 
 use super::commission::{CandidateScore, CommissionReport, Excitation};
 use super::current_run::{read_current_run, CurrentRunError};
@@ -31,7 +31,7 @@ use crate::ipc::protocol::ErrorCode;
 use crate::ipc::Status;
 use crate::log::reader::LogReader;
 use crate::log::LogError;
-use crate::model::PlantModel;
+use crate::model::{HysteresisModel, PlantModel};
 
 /// Periods at the start of a trial that are not scored: the loop settles from the
 /// approach ramp onto the periodic reference.
@@ -119,18 +119,14 @@ pub fn check_access(client: &mut Client, status: &Status) -> Result<(), Commissi
     }
 }
 
-/// Whether the daemon has the `model` command (docs/protocol.md): a `load` of an empty
-/// model, which a daemon that has it refuses as an invalid argument and changes nothing.
-pub fn check_model_command(client: &mut Client) -> Result<(), CommissionRunError> {
-    match client.request(&json!({"cmd": "model", "action": "load", "model": {}})) {
-        Ok(_) => Err(CommissionRunError::NoModelCommand(
-            "it accepted an empty model".into(),
-        )),
-        Err(e) if e.code() == Some(ErrorCode::InvalidArgument) => Ok(()),
-        Err(e) if e.code() == Some(ErrorCode::NotAllowed) => {
-            Err(CommissionRunError::ReadOnly(e.to_string()))
+/// The model the daemon runs (`model show`, docs/protocol.md), which also tells that it
+/// has the `model` command the trial needs.
+pub fn daemon_model(client: &mut Client) -> Result<HysteresisModel, CommissionRunError> {
+    match client.show_model() {
+        Ok(r) => Ok(r.model),
+        Err(e) if e.code() == Some(ErrorCode::UnknownCommand) => {
+            Err(CommissionRunError::NoModelCommand(e.to_string()))
         }
-        Err(e) if e.code().is_some() => Err(CommissionRunError::NoModelCommand(e.to_string())),
         Err(e) => Err(e.into()),
     }
 }
@@ -320,8 +316,8 @@ impl TrackingError {
 /// How one candidate tracked the trial reference.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrialScore {
-    /// Index into the report's candidates.
-    pub candidate: usize,
+    /// Index into the report's candidates; `None`: the daemon's own model, the baseline.
+    pub candidate: Option<usize>,
     pub label: String,
     /// F·x* − F·x over the scored periods.
     pub filtered: TrackingError,
@@ -341,7 +337,7 @@ pub fn score_trial(
     file: &str,
     trial: &Trial,
     filter_hz: f64,
-    candidate: usize,
+    candidate: Option<usize>,
     label: String,
 ) -> Result<TrialScore, CommissionRunError> {
     let bad = |why: String| CommissionRunError::TrialLog {
@@ -412,9 +408,12 @@ pub fn score_trial(
     })
 }
 
-/// The trial's winner: the lowest filtered RMS (index into `trials`) and why.
+/// The trial's winner among the candidates (the baseline does not compete): the lowest
+/// filtered RMS (index into `trials`) and why.
 pub fn trial_winner(trials: &[TrialScore]) -> Option<(usize, String)> {
-    let mut order: Vec<usize> = (0..trials.len()).collect();
+    let mut order: Vec<usize> = (0..trials.len())
+        .filter(|&i| trials[i].candidate.is_some())
+        .collect();
     order.sort_by(|&a, &b| {
         trials[a]
             .filtered
@@ -443,26 +442,15 @@ pub fn trial_winner(trials: &[TrialScore]) -> Option<(usize, String)> {
     ))
 }
 
-/// The `model` command's model object (docs/protocol.md): κ and the KP operators of a
-/// fit.
-pub fn model_object(fit: &HysteresisFit) -> Value {
-    json!({
-        "dc_gain": fit.dc_gain,
-        "alpha": fit.alpha,
-        "beta": fit.beta,
-        "gamma": fit.gamma,
-        "m": fit.m,
-    })
-}
-
-/// `{"cmd":"model","action":"load","model":{…}}`.
-pub fn load_request(fit: &HysteresisFit) -> Value {
-    json!({"cmd": "model", "action": "load", "model": model_object(fit)})
-}
-
-/// `{"cmd":"model","action":"revert"}`: back to the model the daemon was started with.
-pub fn revert_request() -> Value {
-    json!({"cmd": "model", "action": "revert"})
+/// A fit as the model the daemon loads and a `[model]` table holds.
+pub fn hysteresis_model(fit: &HysteresisFit) -> HysteresisModel {
+    HysteresisModel {
+        dc_gain: fit.dc_gain,
+        alpha: fit.alpha.clone(),
+        beta: fit.beta.clone(),
+        gamma: fit.gamma.clone(),
+        m: fit.m.clone(),
+    }
 }
 
 /// One candidate row of the report, errors in metres.
@@ -529,9 +517,10 @@ impl CommissionSummary {
         report.candidates.iter().map(CandidateRow::of).collect()
     }
 
-    /// The `[model]` table with a comment block saying where it came from (docs/config.md):
-    /// the plant of `model` (the config msmctl read), the operators of the winner.
-    pub fn toml(&self, model: &ModelConfig) -> String {
+    /// The chosen model as a `[model]` table of the hysteresis keys under a comment block
+    /// saying where it came from: a `[model] file`, or the hysteresis part of an inline
+    /// `[model]` (docs/config.md).
+    pub fn toml(&self) -> String {
         let mut s = String::new();
         s.push_str(&format!(
             "# msmctl commission, {} — daemon at {} ({} backend)\n",
@@ -546,7 +535,7 @@ impl CommissionSummary {
             let trial = self
                 .trials
                 .iter()
-                .find(|t| t.candidate == i)
+                .find(|t| t.candidate == Some(i))
                 .map(|t| {
                     format!(
                         "; trial {:.2}, {}",
@@ -566,46 +555,38 @@ impl CommissionSummary {
                 c.validation.rms_m * 1e6
             ));
         }
+        let seed_trial = self
+            .trials
+            .iter()
+            .find(|t| t.candidate.is_none())
+            .map(|t| {
+                format!(
+                    "; trial {:.2}, {}",
+                    t.filtered.rms_m * 1e6,
+                    t.truth
+                        .map(|e| format!("{:.2}", e.rms_m * 1e6))
+                        .unwrap_or_else(|| "-".into())
+                )
+            })
+            .unwrap_or_default();
         s.push_str(&format!(
-            "#   {:<16}          {:>8.2} {:>8.2}\n",
+            "#   {:<16}          {:>8.2} {:>8.2}{seed_trial}\n",
             "seed [model]",
             self.seed_training.rms_m * 1e6,
             self.seed_validation.rms_m * 1e6
         ));
         s.push_str(&format!("# validation: {}\n", self.validation_reason));
         s.push_str(&format!("# winner: {}\n", self.reason));
-        let list = |v: &[f64]| {
-            v.iter()
-                .map(|x| format!("{x:e}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
-        s.push_str(&format!(
-            "[model]\ndc_gain = {:e}\nplant_b0 = {:e}\nplant_a1 = {:e}\nplant_a0 = {:e}\ndelay_s = {:e}\n\
-             alpha = [{}]\nbeta = [{}]\ngamma = [{}]\nm = [{}]\n",
-            model.dc_gain,
-            model.plant_b0,
-            model.plant_a1,
-            model.plant_a0,
-            model.delay_s,
-            list(&self.model.alpha),
-            list(&self.model.beta),
-            list(&self.model.gamma),
-            list(&self.model.m)
-        ));
+        s.push_str(&hysteresis_model(&self.model).to_toml_table());
         s
     }
 }
 
 /// The chosen fit as the config's `[model]` (the plant of `base`).
 pub fn model_config(base: &ModelConfig, fit: &HysteresisFit) -> ModelConfig {
-    ModelConfig {
-        alpha: fit.alpha.clone(),
-        beta: fit.beta.clone(),
-        gamma: fit.gamma.clone(),
-        m: fit.m.clone(),
-        ..base.clone()
-    }
+    let mut m = base.clone();
+    hysteresis_model(fit).apply_to(&mut m);
+    m
 }
 
 /// The highest current a commissioning excitation may reach: the daemon's limit, never
@@ -631,7 +612,7 @@ mod tests {
 
     fn score(candidate: usize, rms: f64) -> TrialScore {
         TrialScore {
-            candidate,
+            candidate: Some(candidate),
             label: format!("c{candidate}"),
             filtered: TrackingError {
                 rms_m: rms,
@@ -645,7 +626,12 @@ mod tests {
 
     #[test]
     fn the_trial_winner_is_the_lowest_filtered_rms() {
-        let t = [score(4, 3e-6), score(1, 2e-6), score(7, 5e-6)];
+        let baseline = TrialScore {
+            candidate: None,
+            ..score(0, 1e-6)
+        };
+        let t = [score(4, 3e-6), score(1, 2e-6), baseline, score(7, 5e-6)];
+        // The baseline tracks best here, but only candidates win.
         let (w, why) = trial_winner(&t).unwrap();
         assert_eq!(w, 1);
         assert!(why.starts_with("c1 tracks"), "{why}");
@@ -718,9 +704,14 @@ mod tests {
             applied: false,
             wall_s: 1.0,
         };
-        let text = summary.toml(&cfg.model);
+        let text = summary.toml();
         let parsed = Config::from_toml(&text).unwrap();
         assert_eq!(parsed.model, model_config(&cfg.model, &w.fit));
+        // The same text is a `[model] file`.
+        assert_eq!(
+            HysteresisModel::from_toml(&text).unwrap(),
+            hysteresis_model(&w.fit)
+        );
         assert!(text.contains("<- winner"), "{text}");
         assert!(text.contains(&w.candidate.label()), "{text}");
         // The comment block is comments only: [model] is the one table.

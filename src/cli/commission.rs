@@ -16,9 +16,9 @@ use crate::analysis::commission::{
     commission, default_candidates, Candidate, CommissionReport, ExcitationSpec, SelectOptions,
 };
 use crate::analysis::commission_run::{
-    check_access, check_daemon, check_model_command, current_bounds, excitation_plan,
-    excitation_top, load_request, model_config, position_bounds, revert_request, rows_from_log,
-    score_trial, trial_winner, CommissionSummary, Trial, TrialScore,
+    check_access, check_daemon, current_bounds, daemon_model, excitation_plan, excitation_top,
+    hysteresis_model, model_config, position_bounds, rows_from_log, score_trial, trial_winner,
+    CommissionSummary, Trial, TrialScore,
 };
 use crate::analysis::excitation::ExcitationPlan;
 use crate::analysis::experiment::{plan_start, run_plan_in};
@@ -190,10 +190,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )?)
     };
     check_access(&mut client, &status)?;
-    if !args.no_trial {
-        check_model_command(&mut client)?;
-    }
+    // The seed: the model the daemon runs, or without the trial (an older daemon may
+    // lack the `model` command) the config's.
+    let seed_model = if args.no_trial {
+        crate::model::HysteresisModel::from_config(&cfg.model)
+    } else {
+        daemon_model(&mut client)?
+    };
     drop(client);
+    // κ of the model in force reduces the runs' rows and goes with the chosen model.
+    let mut cfg = cfg;
+    seed_model.apply_to(&mut cfg.model);
     catch_interrupts()?;
     eprintln!(
         "commission: training {:.0} s, validation {:.0} s{}, on {} up to {top:.3} A",
@@ -202,7 +209,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         trial
             .map(|t| format!(
                 ", then {} trials of {:.0} s",
-                args.trial_candidates,
+                args.trial_candidates + 1,
                 t.periods * t.period_s
             ))
             .unwrap_or_default(),
@@ -222,7 +229,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(sig) = interrupted() {
         bail!("interrupted by {sig}; msmd was left in mode off at 0 A");
     }
-    let seed = KpHysteresis::from_config(&cfg.model);
+    let seed: KpHysteresis = seed_model.kp();
     let report = commission(
         &rows[0],
         &rows[1],
@@ -238,7 +245,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => Vec::new(),
     };
     let (winner, reason) = match trial_winner(&trials) {
-        Some((i, why)) => (trials[i].candidate, why),
+        Some((i, why)) => (trials[i].candidate.unwrap_or(report.winner), why),
         None => (report.winner, report.reason()),
     };
     if let Some(sig) = interrupted() {
@@ -290,12 +297,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         wall_s: 0.0,
     };
     if let Some(out) = &args.out {
-        std::fs::write(out, summary.toml(&cfg.model))
+        std::fs::write(out, summary.toml())
             .with_context(|| format!("cannot write {}", out.display()))?;
     }
     if args.apply {
         let mut c = args.conn.connect()?;
-        c.request(&load_request(&summary.model))
+        c.load_model(&hysteresis_model(&summary.model))
             .context("loading the chosen model into the daemon")?;
         summary.applied = true;
     }
@@ -357,19 +364,29 @@ fn run_trials(
         .take(args.trial_candidates.max(1))
         .collect();
     let mut scores = Vec::new();
+    let n = shortlist.len() + 1;
     let result = (|| -> anyhow::Result<()> {
-        for (k, &i) in shortlist.iter().enumerate() {
+        // The daemon's own model first, as the baseline; then each candidate.
+        for (k, i) in std::iter::once(None)
+            .chain(shortlist.iter().copied().map(Some))
+            .enumerate()
+        {
             if let Some(sig) = interrupted() {
                 bail!("interrupted by {sig}; msmd is in mode off at 0 A");
             }
-            let c = &report.candidates[i];
-            let label = c.candidate.label();
-            let mut client: Client = args.conn.connect()?;
-            client
-                .request(&load_request(&c.fit))
-                .with_context(|| format!("loading {label} into the daemon"))?;
-            drop(client);
-            let what = format!("trial {}/{} {label}", k + 1, shortlist.len());
+            let label = match i {
+                None => "seed [model]".to_string(),
+                Some(i) => {
+                    let c = &report.candidates[i];
+                    let label = c.candidate.label();
+                    let mut client: Client = args.conn.connect()?;
+                    client
+                        .load_model(&hysteresis_model(&c.fit))
+                        .with_context(|| format!("loading {label} into the daemon"))?;
+                    label
+                }
+            };
+            let what = format!("trial {}/{n} {label}", k + 1);
             let files = run_on_daemon(&args.conn, Mode::TwoDof, &trial.plan(), &what)?;
             let [file] = files.as_slice() else {
                 bail!("the {what} run spans {} log files", files.len());
@@ -380,7 +397,7 @@ fn run_trials(
     })();
     let revert = Client::connect(args.conn.path())
         .map_err(anyhow::Error::from)
-        .and_then(|mut c| Ok(c.request(&revert_request())?));
+        .and_then(|mut c| Ok(c.revert_model()?));
     match (result, revert) {
         (Ok(()), Ok(_)) => Ok(scores),
         (Ok(()), Err(e)) => Err(e.context("reverting the daemon's model after the trial")),
@@ -408,7 +425,7 @@ fn print_trials(trials: &[TrialScore], winner: usize) {
                 )
             })
             .unwrap_or(("-".into(), "-".into()));
-        let mark = if t.candidate == winner {
+        let mark = if t.candidate == Some(winner) {
             "  <- winner"
         } else {
             ""
