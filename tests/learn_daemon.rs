@@ -347,12 +347,11 @@ fn a_new_reference_and_reset_start_the_table_afresh_and_commands_switch_it() {
     assert!(l["periods"].as_u64() >= Some(2), "{l}");
     // A new reference: 0.2 Hz, so no period can complete before the status below.
     ok(&d.req(r#"{"cmd":"sine","offset":2e-4,"amplitude":1e-4,"frequency":0.2}"#));
+    // The table starts afresh; the move to the new sine may saturate the command for a
+    // few cycles (the slew limit), which holds the learner without learning.
     let l = learn_status(&d);
-    assert_eq!(
-        (&l["state"], &l["periods"]),
-        (&"learning".into(), &0.into()),
-        "{l}"
-    );
+    assert_eq!(l["periods"], 0, "{l}");
+    assert!(l["state"] == "learning" || l["state"] == "holding", "{l}");
     // Not periodic: waiting, and why.
     ok(&d.req(r#"{"cmd":"step","value":2e-4}"#));
     let l = learn_status(&d);

@@ -10,8 +10,8 @@ use super::protocol::{
     Refusal, MAX_LINE,
 };
 use super::status::{
-    DaqStatus, GainsStatus, LearnView, LimitsStatus, LogStatus, LoopStatus, ModelReply, ModelStatus,
-    Status, TrajectoryLimits,
+    DaqStatus, GainsStatus, LearnView, LimitsStatus, LogStatus, LoopStatus, ModelReply,
+    ModelStatus, Status, TrajectoryLimits,
 };
 use crate::config::{Config, ConfigError, SocketConfig};
 use crate::control::trajectory::{

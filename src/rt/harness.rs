@@ -195,7 +195,6 @@ pub struct LoopPorts {
 /// server's one-motion-command-at-a-time lock).
 const TRAJECTORIES_IN_FLIGHT: usize = 4;
 
-
 /// Both ends of every port, `shared` naming the loop's backend and start mode, `cfg`
 /// the model the loop starts with and `ff` its feedforward.
 fn ports(
