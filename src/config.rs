@@ -465,6 +465,11 @@ pub struct LearnConfig {
     pub monitor_periods: u32,
     /// Relative growth over those periods, beyond the noise allowance, that switches it off.
     pub monitor_margin: f64,
+    /// Scale of the PI gains once learning has settled (docs/control.md §8.6), in (0, 1];
+    /// 1 keeps the configured gains throughout.
+    pub quiet_gain: f64,
+    /// Periods of learning without a hold before the quiet gains engage.
+    pub quiet_after_periods: u32,
 }
 
 impl Default for LearnConfig {
@@ -478,6 +483,8 @@ impl Default for LearnConfig {
             q_window_s: 0.02,
             monitor_periods: 3,
             monitor_margin: 0.2,
+            quiet_gain: 0.1,
+            quiet_after_periods: 8,
         }
     }
 }
@@ -891,6 +898,23 @@ impl Config {
             ));
         }
         finite_nonneg("learn.monitor_margin", l.monitor_margin)?;
+        positive("learn.quiet_gain", l.quiet_gain)?;
+        if l.quiet_gain > 1.0 {
+            return Err(invalid(
+                "learn.quiet_gain",
+                format!(
+                    "{} is above 1 (the quiet gains only ever lower the configured ones)",
+                    l.quiet_gain
+                ),
+            ));
+        }
+        let max = crate::control::learn::QUIET_AFTER_PERIODS_MAX;
+        if !(1..=max).contains(&l.quiet_after_periods) {
+            return Err(invalid(
+                "learn.quiet_after_periods",
+                format!("{} is outside 1..={max}", l.quiet_after_periods),
+            ));
+        }
         Ok(())
     }
 
@@ -1133,6 +1157,18 @@ mod tests {
                 &["learn.monitor_margin", "finite"],
             ),
             ("[learn]\nacts_on = \"pi\"\n", &["learn.acts_on"]),
+            (
+                "[learn]\nquiet_gain = 0\n",
+                &["learn.quiet_gain", "positive"],
+            ),
+            (
+                "[learn]\nquiet_gain = 1.5\n",
+                &["learn.quiet_gain", "above 1"],
+            ),
+            (
+                "[learn]\nquiet_after_periods = 0\n",
+                &["learn.quiet_after_periods", "1..="],
+            ),
         ] {
             let e = err(text);
             for n in needles {

@@ -25,7 +25,23 @@ fn run(
     noise_m: f64,
     lead_s: Option<f64>,
 ) -> Run {
+    run_with(learn, reference, periods, seed, noise_m, lead_s, None)
+}
+
+/// [`run`] with `learn.quiet_gain` set (None: the default).
+fn run_with(
+    learn: Option<ActsOn>,
+    reference: Reference,
+    periods: usize,
+    seed: u64,
+    noise_m: f64,
+    lead_s: Option<f64>,
+    quiet_gain: Option<f64>,
+) -> Run {
     let mut cfg = Config::default();
+    if let Some(q) = quiet_gain {
+        cfg.learn.quiet_gain = q;
+    }
     cfg.control.mode = Mode::TwoDof;
     cfg.daq.mock.seed = seed;
     cfg.daq.mock.noise_m = noise_m;
@@ -85,12 +101,22 @@ fn mean(v: &[f64]) -> f64 {
 
 /// The rig's noise-free error is all repeatable: learning on the target meets the
 /// project's figure, a third of the run without learning after 20 periods, and from
-/// the third period on no period is worse than the one before.
+/// the third period on no period is worse than the one before — with the configured
+/// gains throughout (`quiet_gain = 1`). With the default quiet gains
+/// (docs/control.md §8.6) it ends lower still; after the handover it settles to the
+/// quiet loop's fixed point within a few per cent.
 #[test]
 fn learning_on_the_target_cuts_the_repeatable_error_to_a_third() {
     let none = run(None, sine(), 20, 1, 0.0, None).rms;
-    let target = run(Some(ActsOn::Target), sine(), 20, 1, 0.0, None);
-    let current = run(Some(ActsOn::Current), sine(), 20, 1, 0.0, None).rms;
+    let target = run_with(Some(ActsOn::Target), sine(), 20, 1, 0.0, None, Some(1.0));
+    let current = run_with(Some(ActsOn::Current), sine(), 20, 1, 0.0, None, Some(1.0)).rms;
+    let quiet = run(Some(ActsOn::Target), sine(), 20, 1, 0.0, None);
+    println!("quiet   {}", um(&quiet.rms));
+    assert!(quiet.controller.learning().feedback_scale < 1.0);
+    assert!(quiet.rms[19] < 0.85 * target.rms[19], "{}", um(&quiet.rms));
+    for w in quiet.rms[2..].windows(2) {
+        assert!(w[1] <= w[0] * 1.05, "grew: {}", um(&quiet.rms));
+    }
     println!("noise-free, truth RMS per period (um)");
     println!("none    {}", um(&none));
     println!("target  {}", um(&target.rms));
@@ -113,30 +139,101 @@ fn learning_on_the_target_cuts_the_repeatable_error_to_a_third() {
     assert!(target.rms[19] < current[19]);
 }
 
-/// With the default rig's 8 µm sensor noise part of the error is not repeatable (the
-/// PI feeds the filtered noise back); learning removes the repeatable part, for
-/// every seed, and never makes a period much worse than the one before.
+fn std_dev(v: &[f64]) -> f64 {
+    let m = mean(v);
+    (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+/// The project's figure with the default rig's 8 µm sensor noise: after 20 periods at
+/// most a third of the same run without learning (the mean of periods 16–20, so that
+/// one noisy period does not decide), with a tenth in hand, for seeds 1–5; from the
+/// third period no period is worse than the one before by more than the noise — three
+/// standard deviations of the period RMS without learning, measured on the same seed.
+/// Once learning has settled the PI runs at `learn.quiet_gain` (docs/control.md §8.6):
+/// with the configured gains throughout (`quiet_gain = 1`) the noise the PI feeds back
+/// keeps the error at 58–61 % and the figure is not met.
 #[test]
-fn with_sensor_noise_learning_removes_the_repeatable_part_for_every_seed() {
-    for seed in [1, 2, 3] {
+fn with_sensor_noise_learning_reaches_a_third_for_every_seed() {
+    let mut ratios = Vec::new();
+    for seed in 1..=5 {
         let none = run(None, sine(), 20, seed, 8e-6, None).rms;
         let learned = run(Some(ActsOn::Target), sine(), 20, seed, 8e-6, None);
-        // The noise alone never trips the divergence monitor.
-        assert_eq!(
-            learned.controller.learning().state,
-            LearnState::Learning,
-            "seed {seed}: {:?}",
-            learned.controller.learning()
+        let stiff = run_with(
+            Some(ActsOn::Target),
+            sine(),
+            20,
+            seed,
+            8e-6,
+            None,
+            Some(1.0),
         );
+        // The noise alone never trips the divergence monitor.
+        let s = learned.controller.learning();
+        assert_eq!(s.state, LearnState::Learning, "seed {seed}: {s:?}");
+        assert!(s.feedback_scale < 1.0, "seed {seed}: {s:?}");
         let target = learned.rms;
         println!("seed {seed}, 8 um noise, truth RMS per period (um)");
         println!("none    {}", um(&none));
-        println!("target  {}", um(&target));
+        println!("stiff   {}", um(&stiff.rms));
+        println!("quiet   {}", um(&target));
         let (l, n) = (mean(&target[15..]), mean(&none[15..]));
-        assert!(l < 0.75 * n, "seed {seed}: last five {l} vs {n}");
+        let k = mean(&stiff.rms[15..]);
+        println!(
+            "seed {seed}: periods 16-20 {:.2} / {:.2} um = {:.3} (stiff {:.3})",
+            l * 1e6,
+            n * 1e6,
+            l / n,
+            k / n
+        );
+        ratios.push(l / n);
+        assert!(l <= n / 3.0, "seed {seed}: last five {l} vs {n}");
+        let noise = 3.0 * std_dev(&none[2..]);
         for w in target[2..].windows(2) {
-            assert!(w[1] < 1.5 * w[0] + 1e-6, "seed {seed}: {}", um(&target));
+            assert!(w[1] <= w[0] + noise, "seed {seed}: {}", um(&target));
         }
+        // The quiet gains are what reaches the figure.
+        assert!(l < 0.75 * k, "seed {seed}: {l} vs stiff {k}");
+    }
+    println!("ratios {ratios:?}");
+    // Over the seeds, a tenth in hand.
+    assert!(mean(&ratios) <= 0.9 / 3.0, "{ratios:?}");
+}
+
+/// No harm from the quiet gains: an 8 Hz sine (40 periods) and the 0.1 Hz triangle (6
+/// periods, 60 s) with the default noise end no worse than without learning, by more
+/// than the noise of the period RMS. (On the triangle the noise makes the learner
+/// diverge in its second period with the configured gains already, before any quiet
+/// gains: the monitor switches it off and the last period is back at the level without
+/// learning — docs/control.md §8.6.)
+#[test]
+fn a_fast_sine_and_a_slow_triangle_come_to_no_harm_with_noise() {
+    let fast = Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 8.0,
+        cycles: None,
+    };
+    let slow = Reference::Triangle {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 0.1,
+        cycles: None,
+    };
+    for (name, r, periods) in [("sine 8 Hz", fast, 40), ("triangle 0.1 Hz", slow, 6)] {
+        let none = run(None, r, periods, 1, 8e-6, None).rms;
+        let learned = run(Some(ActsOn::Target), r, periods, 1, 8e-6, None);
+        let stiff = run_with(Some(ActsOn::Target), r, periods, 1, 8e-6, None, Some(1.0));
+        let s = learned.controller.learning();
+        println!("{name}, 8 um noise (um)");
+        println!("none    {}", um(&none));
+        println!("stiff   {}", um(&stiff.rms));
+        println!("quiet   {}", um(&learned.rms));
+        println!("{s:?}");
+        let noise = 3.0 * std_dev(&none[2..]);
+        let (l, n) = (learned.rms[periods - 1], none[periods - 1]);
+        assert!(l <= n + noise, "{name}: {l} vs {n} (noise {noise})");
+        let k = stiff.rms[periods - 1];
+        assert!(l <= k + noise, "{name}: {l} vs stiff {k} (noise {noise})");
     }
 }
 

@@ -183,6 +183,9 @@ pub struct Controller {
     daq_fault: bool,
     /// κ, m/A (`model.dc_gain`): the PI's output in metres is the learning signal.
     dc_gain: f64,
+    /// The operator's PI gains (config or `gains`); the PI runs them times the
+    /// learner's feedback scale (docs/control.md §8.6).
+    nominal_gains: (f64, f64),
 }
 
 /// Time constant of the command blend when a mode without PI is entered, s.
@@ -225,6 +228,7 @@ impl Controller {
             learner: Learner::new(LearnParams::from_config(cfg), LeadModel::from_config(cfg)),
             daq_fault: false,
             dc_gain: cfg.model.dc_gain,
+            nominal_gains: (c.kp, c.ki),
         };
         ctl.apply(Command::Mode(c.mode));
         if let Ok(Some(r)) = cfg.start_reference() {
@@ -255,7 +259,14 @@ impl Controller {
         self.reference.active()
     }
 
+    /// The operator's gains (config or the last `gains` command).
     pub fn gains(&self) -> (f64, f64) {
+        self.nominal_gains
+    }
+
+    /// The gains the PI runs this cycle: the operator's, scaled down by the learner
+    /// once learning has settled (docs/control.md §8.6).
+    pub fn gains_in_force(&self) -> (f64, f64) {
         (self.pi.kp, self.pi.ki)
     }
 
@@ -289,6 +300,7 @@ impl Controller {
                 self.restart_learning();
             }
             Command::Gains { kp, ki } => {
+                self.nominal_gains = (kp, ki);
                 self.pi.set_gains(kp, ki, self.last.error);
                 self.restart_learning();
             }
@@ -306,8 +318,9 @@ impl Controller {
         let ctx = LoopContext {
             uses_pi: self.mode.uses_pi(),
             uses_ff: self.mode.uses_ff(),
-            kp: self.pi.kp,
-            ki: self.pi.ki,
+            kp: self.nominal_gains.0,
+            ki: self.nominal_gains.1,
+            adds_error: false,
         };
         let fits = if !self.mode.is_position() {
             Err(LearnReason::NotPositionMode)
@@ -318,6 +331,19 @@ impl Controller {
         };
         self.learner
             .restart(self.reference.active().period(), ctx, fits);
+        self.sync_feedback_gains();
+    }
+
+    /// The PI takes the gains the learner asks for (docs/control.md §8.6), bumplessly
+    /// (`Pi::set_gains`), from the cycle after the learner's state changed: the full
+    /// gains at once whenever learning is reset, off, holding or tripped.
+    #[inline]
+    fn sync_feedback_gains(&mut self) {
+        let scale = self.learner.feedback_scale();
+        let (kp, ki) = (self.nominal_gains.0 * scale, self.nominal_gains.1 * scale);
+        if kp != self.pi.kp || ki != self.pi.ki {
+            self.pi.set_gains(kp, ki, self.last.error);
+        }
     }
 
     fn switch_mode(&mut self, to: Mode) {
@@ -352,6 +378,9 @@ impl Controller {
         self.mode = to;
         if to == Mode::Off {
             self.learner.enter_safe_state();
+            self.sync_feedback_gains();
+            // The full gains, on an integral that stays at rest in the safe state.
+            self.pi.reset();
         } else {
             self.restart_learning();
         }
@@ -439,7 +468,13 @@ impl Controller {
             // Learn from the tracking error itself, x* − x (docs/control.md §8.1);
             // the monitor watches the filtered error the PI acts on.
             let signal = if self.mode.uses_pi() {
-                self.dc_gain * u_pi
+                // With the quiet gains the error the weaker PI leaves is learned too
+                // (docs/control.md §8.6).
+                if self.learner.signal_adds_error() {
+                    self.dc_gain * u_pi + e
+                } else {
+                    self.dc_gain * u_pi
+                }
             } else {
                 e
             };
@@ -457,6 +492,9 @@ impl Controller {
             current,
             saturated,
         };
+        if learning {
+            self.sync_feedback_gains();
+        }
         self.seq += 1;
         self.last
     }

@@ -28,6 +28,9 @@ pub const FADE_TIME_CONSTANT_S: f64 = 0.02;
 /// Most consecutive periods the divergence monitor may be asked to watch.
 pub const MONITOR_PERIODS_MAX: u32 = 16;
 
+/// Most periods `learn.quiet_after_periods` may ask for.
+pub const QUIET_AFTER_PERIODS_MAX: u32 = 1000;
+
 /// Period RMS values the monitor keeps: the growth and the baseline before it.
 const HISTORY: usize = 2 * MONITOR_PERIODS_MAX as usize;
 
@@ -189,6 +192,9 @@ pub struct LearnStatus {
     pub worst_phase_deg: f64,
     /// Why the state is not `Learning`; for `Off` after divergence, the monitor's finding.
     pub reason: Option<LearnReason>,
+    /// The scale on the PI gains in force: `learn.quiet_gain` once learning has settled
+    /// (docs/control.md §8.6), else 1.
+    pub feedback_scale: f64,
 }
 
 /// The loop the correction enters, for the lead (docs/control.md §8.3): which parts
@@ -199,6 +205,9 @@ pub struct LoopContext {
     pub uses_ff: bool,
     pub kp: f64,
     pub ki: f64,
+    /// The learning signal is κ·u_pi + e (the quiet gains, docs/control.md §8.6), not
+    /// κ·u_pi alone.
+    pub adds_error: bool,
 }
 
 /// The model the lead is derived from: plant, measurement filter, feedforward gain.
@@ -239,7 +248,12 @@ impl LeadModel {
             // C(jω)·κ = (kp + ki/(jω))·κ; T = C·G·F / (1 + C·G·F).
             let c = (ctx.kp * dc, -ctx.ki * dc / omega);
             let l = cmul(c, p);
-            p = cdiv(l, (1.0 + l.0, l.1));
+            p = if ctx.adds_error {
+                // ψ = κ·u_pi + e: (1 + κ·C)·(G/κ)·F / (1 + C·G·F).
+                cdiv(cmul((1.0 + c.0, c.1), p), (1.0 + l.0, l.1))
+            } else {
+                cdiv(l, (1.0 + l.0, l.1))
+            };
         }
         if acts_on == ActsOn::Target && ctx.uses_ff {
             // The feedforward's integrator on a unit-slope flank: 1 / (1 + jω/K).
@@ -334,6 +348,10 @@ pub struct LearnParams {
     pub q_window_s: f64,
     pub monitor_periods: u32,
     pub monitor_margin: f64,
+    /// α: the PI gains are scaled by it once learning has settled (docs/control.md §8.6).
+    pub quiet_gain: f64,
+    /// Consecutive periods learned without a hold before they are.
+    pub quiet_after_periods: u32,
     /// Equivalent noise bandwidth of the measurement filter, Hz (the monitor's noise
     /// allowance, docs/control.md §8.4).
     pub noise_bandwidth_hz: f64,
@@ -361,6 +379,8 @@ impl LearnParams {
             q_window_s: l.q_window_s,
             monitor_periods: l.monitor_periods,
             monitor_margin: l.monitor_margin,
+            quiet_gain: l.quiet_gain,
+            quiet_after_periods: l.quiet_after_periods,
             noise_bandwidth_hz,
             dc_gain: cfg.model.dc_gain,
             bound,
@@ -395,6 +415,22 @@ pub struct Learner {
     lead_s: f64,
     /// The worst phase the derived lead leaves in the Q band, rad.
     worst_phase: f64,
+    /// The lead (whole samples and s) and its worst phase for the loop with the nominal
+    /// gains and with the quiet ones (docs/control.md §8.6); `lead` is one of them.
+    leads: [(i64, f64, f64); 2],
+    /// The mode runs a PI, whose gains the quiet state lowers.
+    feedback: bool,
+    /// The quiet gains are in force.
+    quiet: bool,
+    /// The period before they are: the table also takes over the share of the PI's
+    /// work that the quiet gains give up (docs/control.md §8.6).
+    handover: bool,
+    /// The monitor's last period belongs to another loop: no growth is counted from it.
+    fresh_baseline: bool,
+    /// Periods completed in a row, since the reset, without a held cycle.
+    clean_periods: u32,
+    /// A cycle of the present period was held.
+    held_in_period: bool,
     /// Half the Q window, samples.
     half: i64,
     /// Scaled gain: γ (target) or γ/κ (current).
@@ -447,6 +483,13 @@ impl Learner {
             lead: 0,
             lead_s: 0.0,
             worst_phase: 0.0,
+            leads: [(0, 0.0, 0.0); 2],
+            feedback: false,
+            quiet: false,
+            handover: false,
+            fresh_baseline: false,
+            clean_periods: 0,
+            held_in_period: false,
             half: 0,
             gain: 0.0,
             next_center: 0,
@@ -503,6 +546,36 @@ impl Learner {
             lead_s: self.lead_s,
             worst_phase_deg: self.worst_phase.to_degrees(),
             reason,
+            feedback_scale: self.feedback_scale(),
+        }
+    }
+
+    /// The factor on the PI's gains this cycle (docs/control.md §8.6): `quiet_gain`
+    /// while the table is learned and applied and has settled, 1 otherwise — the
+    /// moment learning stops, is reset, holds or trips, the full gains are back.
+    #[inline]
+    pub fn feedback_scale(&self) -> f64 {
+        if self.quiet && self.active && !self.safe {
+            self.p.quiet_gain
+        } else {
+            1.0
+        }
+    }
+
+    /// With the quiet gains the learning signal is κ·u_pi + e (docs/control.md §8.6):
+    /// the PI's output alone no longer says all the feedforward lacked.
+    #[inline]
+    pub fn signal_adds_error(&self) -> bool {
+        self.feedback_scale() < 1.0
+    }
+
+    /// The loop the lead is derived for when the quiet gains are in force.
+    fn quiet_context(&self, ctx: LoopContext) -> LoopContext {
+        LoopContext {
+            kp: ctx.kp * self.p.quiet_gain,
+            ki: ctx.ki * self.p.quiet_gain,
+            adds_error: ctx.uses_pi,
+            ..ctx
         }
     }
 
@@ -529,6 +602,7 @@ impl Learner {
         }
         self.fade = 0.0;
         self.learned = 0.0;
+        self.leave_quiet();
     }
 
     /// Clear the table (the old correction fades out) and, when on and the reference
@@ -559,6 +633,11 @@ impl Learner {
         self.period_n = 0;
         self.next_boundary = f64::INFINITY;
         self.held = None;
+        self.quiet = false;
+        self.handover = false;
+        self.fresh_baseline = false;
+        self.clean_periods = 0;
+        self.held_in_period = false;
         if !self.on {
             return;
         }
@@ -586,18 +665,21 @@ impl Learner {
         let m = period / self.ts;
         let half = ((self.p.q_window_s / self.ts / 2.0).round() as i64).min((m / 4.0) as i64);
         let band = q_band_hz((2 * half + 1) as f64 * self.ts, self.ts);
-        let (derived, worst) = self.model.lead_s(period, band, ctx, self.p.acts_on);
-        self.worst_phase = worst;
-        let lead_s = self.p.lead_s.unwrap_or(derived);
-        // A lead is only defined modulo the period: take it in (−T/2, T/2].
-        let lead_s = lead_s - period * (lead_s / period).round();
-        let lead = (lead_s / self.ts).round() as i64;
-        if (half + lead.max(0) + 2) as f64 >= m {
-            return Err(LearnReason::PeriodTooShort { period });
+        let quiet = self.quiet_context(ctx);
+        for (i, ctx) in [ctx, quiet].into_iter().enumerate() {
+            let (derived, worst) = self.model.lead_s(period, band, ctx, self.p.acts_on);
+            let lead_s = self.p.lead_s.unwrap_or(derived);
+            // A lead is only defined modulo the period: take it in (−T/2, T/2].
+            let lead_s = lead_s - period * (lead_s / period).round();
+            let lead = (lead_s / self.ts).round() as i64;
+            if (half + lead.max(0) + 2) as f64 >= m {
+                return Err(LearnReason::PeriodTooShort { period });
+            }
+            self.leads[i] = (lead, lead_s, worst);
         }
+        (self.lead, self.lead_s, self.worst_phase) = self.leads[0];
+        self.feedback = ctx.uses_pi;
         self.m = m;
-        self.lead = lead;
-        self.lead_s = lead_s;
         self.half = half;
         self.gain = match self.p.acts_on {
             ActsOn::Target => self.p.gain,
@@ -688,6 +770,10 @@ impl Learner {
         if !self.active || self.safe {
             return;
         }
+        if hold.is_some() {
+            self.held_in_period = true;
+            self.leave_quiet();
+        }
         let k = self.k;
         let s = self.slot(k);
         self.c[s] = self.learned;
@@ -695,7 +781,13 @@ impl Learner {
         // Bounded like the correction, so the window sums stay finite whatever comes.
         let bound = self.p.bound;
         self.e[s] = if teach {
-            (self.gain * e).max(-bound).min(bound)
+            let gain = if self.handover {
+                // γ plus the (1 − α) of the PI's work the quiet gains will not do.
+                self.gain * (1.0 + (1.0 - self.p.quiet_gain) / self.p.gain)
+            } else {
+                self.gain
+            };
+            (gain * e).max(-bound).min(bound)
         } else {
             0.0
         };
@@ -722,6 +814,44 @@ impl Learner {
         }
     }
 
+    /// The lead for the loop now in force (docs/control.md §8.6), taken over at the
+    /// end of a cycle (`k` cycles observed): the window sums not yet formed use it; the
+    /// running sum is formed afresh with it, after stepping back the next centre where
+    /// a longer lead needs ψ not yet seen. Those centres lie a lead and half a window
+    /// behind the present, far ahead of the period-old sums the correction reads.
+    fn use_lead(&mut self, i: usize) {
+        let (lead, lead_s, worst) = self.leads[i];
+        (self.lead_s, self.worst_phase) = (lead_s, worst);
+        if lead == self.lead {
+            return;
+        }
+        self.lead = lead;
+        self.next_center = self.next_center.min(self.k - self.half - lead.max(0));
+        self.resum();
+    }
+
+    /// The full gains again, at once, with their lead; learning goes on and the quiet
+    /// gains come back only after `quiet_after_periods` clean periods.
+    fn leave_quiet(&mut self) {
+        self.clean_periods = 0;
+        self.handover = false;
+        if self.quiet {
+            self.quiet = false;
+            if self.active {
+                self.use_lead(0);
+            }
+            self.clear_monitor();
+        }
+    }
+
+    /// The monitor starts a new baseline: the loop it watched has changed, and the
+    /// filtered error's noise with it.
+    fn clear_monitor(&mut self) {
+        self.rising = 0;
+        self.history_n = 0;
+        self.fresh_baseline = true;
+    }
+
     /// The running window sum formed afresh, once a period, so its rounding cannot
     /// accumulate over a long run (2·H + 1 additions, 41 at the default).
     fn resum(&mut self) {
@@ -733,6 +863,25 @@ impl Learner {
         let n = std::mem::take(&mut self.period_n);
         let sq = std::mem::take(&mut self.period_sq);
         self.periods = self.periods.saturating_add(1);
+        if std::mem::take(&mut self.held_in_period) {
+            self.clean_periods = 0;
+        } else {
+            self.clean_periods = self.clean_periods.saturating_add(1);
+        }
+        if std::mem::take(&mut self.handover) {
+            // Settled, and the table has taken over the PI's periodic work: the PI
+            // only needs to reject what does not repeat (docs/control.md §8.6).
+            self.quiet = true;
+            self.use_lead(1);
+            self.clear_monitor();
+        } else if !self.quiet
+            && self.feedback
+            && self.p.quiet_gain < 1.0
+            && self.clean_periods + 1 >= self.p.quiet_after_periods
+            && self.rising == 0
+        {
+            self.handover = true;
+        }
         if n == 0 {
             return;
         }
@@ -740,6 +889,10 @@ impl Learner {
         self.history[self.history_n % HISTORY] = rms;
         self.history_n += 1;
         let previous = self.last_rms.replace(rms);
+        if std::mem::take(&mut self.fresh_baseline) {
+            // The first period of a new baseline is not compared with the old loop's.
+            return;
+        }
         let Some(previous) = previous else { return };
         if rms > previous {
             self.rising += 1;
@@ -764,6 +917,8 @@ impl Learner {
     fn trip(&mut self, from: f64, to: f64) {
         self.on = false;
         self.active = false;
+        self.quiet = false;
+        self.handover = false;
         self.reason = Some(LearnReason::Diverged {
             from,
             to,
@@ -809,6 +964,7 @@ mod tests {
         uses_ff: true,
         kp: 0.0,
         ki: 0.0,
+        adds_error: false,
     };
 
     /// A periodic disturbance d(t) with harmonics, seen through a pure delay of
@@ -822,6 +978,22 @@ mod tests {
         told: f64,
     ) -> Vec<f64> {
         l.restart(Some(period * told), CTX, Ok(()));
+        delay_plant_run(l, period, delay, periods)
+    }
+
+    /// [`delay_plant`] restarted for the loop `ctx`, at the true period.
+    fn delay_plant_in(
+        l: &mut Learner,
+        period: f64,
+        delay: usize,
+        periods: usize,
+        ctx: LoopContext,
+    ) -> Vec<f64> {
+        l.restart(Some(period), ctx, Ok(()));
+        delay_plant_run(l, period, delay, periods)
+    }
+
+    fn delay_plant_run(l: &mut Learner, period: f64, delay: usize, periods: usize) -> Vec<f64> {
         let mut past = vec![0.0; delay + 1];
         let n = (period * RATE * periods as f64) as usize;
         let per = period * RATE;
@@ -1002,6 +1174,7 @@ mod tests {
             uses_ff: true,
             kp: cfg.control.kp,
             ki: cfg.control.ki,
+            adds_error: false,
         };
         let band = q_band_hz(cfg.learn.q_window_s, cfg.period_s());
         for period in [1.0, 10.0, 0.2] {
@@ -1011,6 +1184,113 @@ mod tests {
                 worst.to_degrees() < 45.0,
                 "{period}: {}",
                 worst.to_degrees()
+            );
+        }
+    }
+
+    /// The default loop with its PI (the quiet gains only act where there is one).
+    const CTX_PI: LoopContext = LoopContext {
+        uses_pi: true,
+        uses_ff: true,
+        kp: 1.13e4,
+        ki: 3.06e5,
+        adds_error: false,
+    };
+
+    #[test]
+    fn the_quiet_gains_engage_when_settled_and_leave_at_once() {
+        let mut p = params(Some(0.004));
+        p.quiet_after_periods = 3;
+        // Without a PI there is nothing to quieten.
+        let mut l = learner(p);
+        delay_plant(&mut l, 0.5, 8, 6, 1.0);
+        assert_eq!(l.feedback_scale(), 1.0);
+        let mut l = learner(p);
+        // Two clean periods: still the full gains; the third is the handover.
+        delay_plant_in(&mut l, 0.5, 8, 2, CTX_PI);
+        assert_eq!(l.feedback_scale(), 1.0);
+        assert!(!l.signal_adds_error());
+        delay_plant_in(&mut l, 0.5, 8, 4, CTX_PI);
+        assert_eq!(l.feedback_scale(), p.quiet_gain);
+        assert_eq!(l.status().feedback_scale, p.quiet_gain);
+        // One held cycle: the full gains at once, and learning goes on.
+        l.correction();
+        l.observe(0.0, 0.0, Some(LearnReason::Saturated));
+        assert_eq!(l.feedback_scale(), 1.0);
+        l.correction();
+        l.observe(0.0, 0.0, None);
+        assert_eq!(l.status().state, LearnState::Learning);
+        assert_eq!(l.feedback_scale(), 1.0);
+        // A reset, the safe state and `learn off` each restore them too.
+        for leave in 0..3 {
+            delay_plant_in(&mut l, 0.5, 8, 4, CTX_PI);
+            assert_eq!(l.feedback_scale(), p.quiet_gain, "{leave}");
+            match leave {
+                0 => l.restart(Some(0.5), CTX_PI, Ok(())),
+                1 => l.enter_safe_state(),
+                _ => {
+                    l.command(LearnCommand::Off);
+                    l.restart(Some(0.5), CTX_PI, Ok(()));
+                    l.command(LearnCommand::On);
+                }
+            }
+            assert_eq!(l.feedback_scale(), 1.0, "{leave}");
+        }
+    }
+
+    #[test]
+    fn a_diverging_learner_trips_with_the_quiet_gains_and_restores_the_full_ones() {
+        // Settled first, then the plant's delay changes by half a period: every
+        // harmonic is learned with the wrong sign until the monitor trips.
+        let mut p = params(Some(0.004));
+        p.quiet_after_periods = 3;
+        let mut l = learner(p);
+        delay_plant_in(&mut l, 0.5, 8, 5, CTX_PI);
+        assert_eq!(l.feedback_scale(), p.quiet_gain);
+        let mut past = vec![0.0; 509];
+        let mut k = 0usize;
+        while l.status().state == LearnState::Learning && k < 60_000 {
+            let t = k as f64 / RATE;
+            let d = 1e-5 * (2.0 * PI * 2.0 * t).sin();
+            let c = l.correction();
+            past.rotate_right(1);
+            past[0] = c;
+            let e = -(past[508] + d);
+            l.observe(e, e, None);
+            k += 1;
+        }
+        assert!(
+            matches!(l.status().reason, Some(LearnReason::Diverged { .. })),
+            "{:?}",
+            l.status()
+        );
+        assert_eq!(l.feedback_scale(), 1.0);
+    }
+
+    #[test]
+    fn the_quiet_loop_keeps_its_margins_at_every_slope_of_the_model() {
+        // The PI scaled by α: for the default loop the worst phase and gain margins
+        // over the model's slope range are no worse than with the configured gains,
+        // and above the warning levels (docs/control.md §6, §8.6).
+        use crate::analysis::margins::{slope_range, slope_sweep, LoopModel, WorstCase};
+        use crate::model::KpHysteresis;
+        let cfg = Config::default();
+        let (flat, steep) = slope_range(&KpHysteresis::from_config(&cfg.model));
+        let slopes = slope_sweep(flat, steep, 24);
+        let nominal = LoopModel::from_config(&cfg);
+        let full = WorstCase::over(&nominal.sample(), &slopes);
+        for alpha in [cfg.learn.quiet_gain, 0.5, 0.25, 0.05] {
+            let quiet = nominal.with_gains(cfg.control.kp * alpha, cfg.control.ki * alpha);
+            let w = WorstCase::over(&quiet.sample(), &slopes);
+            assert!(w.stable(), "{alpha}: {w:?}");
+            assert!(w.meets(45.0, 6.0), "{alpha}: {w:?}");
+            assert!(
+                w.phase_margin_deg.unwrap() >= full.phase_margin_deg.unwrap(),
+                "{alpha}: {w:?} vs {full:?}"
+            );
+            assert!(
+                w.gain_margin_db.unwrap() >= full.gain_margin_db.unwrap(),
+                "{alpha}: {w:?} vs {full:?}"
             );
         }
     }
