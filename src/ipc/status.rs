@@ -108,6 +108,14 @@ pub struct LearnView {
     /// Why the state is not `learning` (off, waiting, holding), as text; after the
     /// divergence monitor, its finding ("learning off: error grew from …").
     pub reason: Option<String>,
+    /// The scale on the PI gains in force: `learn.quiet_gain` once learning has settled,
+    /// else 1 (docs/control.md §8.6); 1 from daemons that predate it.
+    #[serde(default = "unit_scale")]
+    pub feedback_scale: f64,
+}
+
+fn unit_scale() -> f64 {
+    1.0
 }
 
 impl LearnView {
@@ -120,6 +128,7 @@ impl LearnView {
             lead_s: l.lead_s,
             worst_phase_deg: l.worst_phase_deg,
             reason: l.reason.map(|r| r.to_string()),
+            feedback_scale: l.feedback_scale,
         }
     }
 
@@ -142,6 +151,9 @@ impl LearnView {
                 self.lead_s * 1e3,
                 self.worst_phase_deg
             );
+        }
+        if self.feedback_scale > 0.0 && self.feedback_scale < 1.0 {
+            s += &format!(", quiet feedback ×{:.2}", self.feedback_scale);
         }
         if let Some(r) = &self.reason {
             s += &format!(" — {r}");
@@ -363,6 +375,7 @@ mod tests {
                 lead_s: 0.5,
                 worst_phase_deg: 13.0,
                 reason: Some("learning off: error grew from 1.8 to 6.0 µm over 5 periods".into()),
+                feedback_scale: 1.0,
             }),
             trajectory: Some(TrajectoryLimits {
                 max_points: 100_000,

@@ -221,7 +221,7 @@ impl ReferenceCell {
 /// The learner's status (docs/control.md §8), behind a seqlock (single writer: the
 /// control thread, which stores it only when it changed).
 #[derive(Default)]
-pub struct LearnCell(Seqlock<9>);
+pub struct LearnCell(Seqlock<10>);
 
 /// A reason as words: its kind (0 none), then up to three numbers.
 fn reason_words(r: Option<LearnReason>) -> (u64, [f64; 3]) {
@@ -289,6 +289,7 @@ impl LearnCell {
             v[0].to_bits(),
             v[1].to_bits(),
             v[2].to_bits(),
+            l.feedback_scale.to_bits(),
         ]);
     }
 
@@ -307,6 +308,7 @@ impl LearnCell {
             lead_s: f(3),
             worst_phase_deg: f(4),
             reason: reason_of(w[5], [f(6), f(7), f(8)]),
+            feedback_scale: f(9),
         }
     }
 }
@@ -508,6 +510,7 @@ mod learn_cell_tests {
                 lead_s: 0.0239,
                 worst_phase_deg: 13.0,
                 reason,
+                feedback_scale: 0.1,
             };
             c.store(&l);
             assert_eq!(c.load(), l);
