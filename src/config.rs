@@ -84,6 +84,7 @@ pub struct Config {
     pub socket: SocketConfig,
     pub log: LogConfig,
     pub learn: LearnConfig,
+    pub adapt: AdaptConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -482,6 +483,60 @@ impl Default for LearnConfig {
     }
 }
 
+/// `[adapt]`: online adaptation of the model's weights (docs/control.md §9). The
+/// estimator's rules in seconds; [`crate::rt::adapt::options`] turns them into rows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdaptConfig {
+    /// Adapt from start (else only after `adapt on`); only in modes ff and 2dof.
+    pub enabled: bool,
+    /// New data between two updates, s.
+    pub update_s: f64,
+    /// The window the least squares sees, s.
+    pub window_s: f64,
+    /// Samples averaged into one row.
+    pub decimation: usize,
+    /// Newest share of the window held out to judge a candidate, (0, 1).
+    pub held_out_share: f64,
+    /// Largest move of a weight per update, share of max(γ_n, mean γ⁰).
+    pub max_step: f64,
+    /// Every weight stays at most this times the largest commissioned weight.
+    pub weight_max_factor: f64,
+    /// An operator is adapted only when its regressor moved by this share of a full swing.
+    pub excitation_share: f64,
+    /// No update while the model predicts within this times the noise floor.
+    pub noise_floor_factor: f64,
+    /// The sensor's σ, m; absent = measured from the readings.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_m: Option<f64>,
+    /// Ridge toward the weights in force, relative to the normal equations' mean diagonal.
+    pub ridge: f64,
+    /// Samples ignored at start and after a lost current, s.
+    pub settle_s: f64,
+    /// Readings beyond this are not taken as a displacement, m.
+    pub max_abs_position_m: f64,
+}
+
+impl Default for AdaptConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            update_s: 2.0,
+            window_s: 10.0,
+            decimation: 10,
+            held_out_share: 0.25,
+            max_step: 0.25,
+            weight_max_factor: 4.0,
+            excitation_share: 0.1,
+            noise_floor_factor: 1.1,
+            noise_m: None,
+            ridge: 1e-3,
+            settle_s: 0.05,
+            max_abs_position_m: 0.01,
+        }
+    }
+}
+
 impl Config {
     /// Parse and validate TOML text.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
@@ -833,7 +888,62 @@ impl Config {
             ));
         }
         self.validate_learn()?;
+        self.validate_adapt()?;
         Ok(())
+    }
+
+    /// The `[adapt]` section, each check naming its key; then the estimator's own check
+    /// of the rules it derives (its option names mapped back to the keys).
+    fn validate_adapt(&self) -> Result<(), ConfigError> {
+        let a = &self.adapt;
+        let rate = self.loop_.rate_hz;
+        if !(1..=100_000).contains(&a.decimation) {
+            return Err(invalid(
+                "adapt.decimation",
+                format!("{} is outside 1..=100000 samples", a.decimation),
+            ));
+        }
+        positive("adapt.window_s", a.window_s)?;
+        positive("adapt.update_s", a.update_s)?;
+        let rows = |s: f64| s * rate / a.decimation as f64;
+        if !(20.0..=1e6).contains(&rows(a.window_s).round()) {
+            return Err(invalid(
+                "adapt.window_s",
+                format!(
+                    "{} s is {:.0} rows of adapt.decimation = {} samples at {rate} Hz;                      give 20 ..= 1000000 rows",
+                    a.window_s,
+                    rows(a.window_s),
+                    a.decimation
+                ),
+            ));
+        }
+        if a.update_s > a.window_s || rows(a.update_s).round() < 1.0 {
+            return Err(invalid(
+                "adapt.update_s",
+                format!(
+                    "{} s must be at least one row ({} samples) and at most adapt.window_s = {} s",
+                    a.update_s, a.decimation, a.window_s
+                ),
+            ));
+        }
+        finite_nonneg("adapt.settle_s", a.settle_s)?;
+        if a.settle_s > a.window_s {
+            return Err(invalid(
+                "adapt.settle_s",
+                format!("{} s is above adapt.window_s = {} s", a.settle_s, a.window_s),
+            ));
+        }
+        let opts = crate::rt::adapt::options(a, rate);
+        opts.check().map_err(|e| {
+            let crate::analysis::adapt::AdaptError::BadInput { what, why } = e;
+            let key = match what {
+                "window_rows" => "adapt.window_s".to_string(),
+                "min_new_rows" => "adapt.update_s".to_string(),
+                "settle_samples" => "adapt.settle_s".to_string(),
+                other => format!("adapt.{other}"),
+            };
+            invalid(&key, why)
+        })
     }
 
     /// The `[learn]` section, each check naming its key.
@@ -1183,6 +1293,34 @@ mod tests {
             .is_some());
         let e = err("[bogus]\nx = 1\n");
         assert!(e.contains("bogus"), "{e}");
+    }
+
+    #[test]
+    fn bad_adapt_sections_name_the_key() {
+        for (text, want) in [
+            ("[adapt]\ndecimation = 0\n", &["adapt.decimation"][..]),
+            ("[adapt]\nwindow_s = 0\n", &["adapt.window_s", "positive"]),
+            ("[adapt]\nwindow_s = 0.05\n", &["adapt.window_s", "rows"]),
+            ("[adapt]\nupdate_s = 20\n", &["adapt.update_s", "window_s"]),
+            ("[adapt]\nupdate_s = nan\n", &["adapt.update_s", "finite"]),
+            ("[adapt]\nheld_out_share = 1\n", &["adapt.held_out_share"]),
+            ("[adapt]\nmax_step = 0\n", &["adapt.max_step"]),
+            ("[adapt]\nweight_max_factor = 0.5\n", &["adapt.weight_max_factor"]),
+            ("[adapt]\nnoise_m = -1e-6\n", &["adapt.noise_m"]),
+            ("[adapt]\nridge = -1\n", &["adapt.ridge"]),
+            ("[adapt]\nsettle_s = -1\n", &["adapt.settle_s"]),
+            ("[adapt]\nmax_abs_position_m = 0\n", &["adapt.max_abs_position_m"]),
+            ("[adapt]\nspeed = 1\n", &["speed"]),
+        ] {
+            let e = Config::from_toml(text).unwrap_err().to_string();
+            for w in want {
+                assert!(e.contains(w), "{text}: {e}");
+            }
+        }
+        let ok = "[adapt]\nenabled = true\nupdate_s = 1.0\nwindow_s = 5.0\nnoise_m = 8e-6\n";
+        let c = Config::from_toml(ok).unwrap();
+        assert!(c.adapt.enabled && c.adapt.noise_m == Some(8e-6));
+        assert_eq!(Config::from_toml(&c.to_toml()).unwrap(), c);
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! The control path must not allocate: a counting global allocator around
 //! `ControlLoop::cycle` — commands, DAQ read/write, `Controller::step`, the sample
 //! and event queues (also when full), the published statistics, and the learning
-//! feedforward (learning, holding on faults, the monitor, reset and off).
+//! feedforward (learning, holding on faults, the monitor, reset and off), and picking up
+//! adapted weight sets between cycles (which must not free either).
 
 use msmd::config::Config;
 use msmd::control::{Command, LearnCommand, Mode, Reference};
@@ -15,6 +16,7 @@ struct Counting;
 thread_local! {
     static ARMED: Cell<bool> = const { Cell::new(false) };
     static COUNT: Cell<u64> = const { Cell::new(0) };
+    static FREES: Cell<u64> = const { Cell::new(0) };
 }
 
 unsafe impl GlobalAlloc for Counting {
@@ -25,6 +27,9 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if ARMED.with(|a| a.get()) {
+            FREES.with(|c| c.set(c.get() + 1));
+        }
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new: usize) -> *mut u8 {
@@ -131,9 +136,110 @@ fn the_control_cycle_never_allocates() {
     }
 }
 
+/// Allocations and frees on this thread during `f`.
+fn counted_both<T>(f: impl FnOnce() -> T) -> (T, u64, u64) {
+    FREES.with(|c| c.set(0));
+    let (r, n) = counted(f);
+    (r, n, FREES.with(|c| c.get()))
+}
+
+#[test]
+fn picking_up_weight_sets_never_allocates_or_frees() {
+    use std::sync::atomic::{AtomicBool, Ordering::*};
+    use std::sync::Arc;
+    let mut cfg = Config::default();
+    cfg.daq.mock.dropout_rate = 0.05;
+    let LoopHarness {
+        control: mut lp,
+        ports,
+    } = LoopHarness::new(&cfg, Box::new(MockDaq::new(&cfg)), PortSizes::OFFLINE);
+    let mut tx = ports.commands;
+    let mut weights = ports.weights;
+    let taken = weights.shared.clone();
+    let n = cfg.model.gamma.len();
+    // Another thread sends sets as fast as the loop takes them (its allocations and
+    // frees are its own): scaled commissioned sets, and every fifth one a set of the
+    // wrong length, which the loop must refuse without touching the model.
+    let stop = Arc::new(AtomicBool::new(false));
+    let sender_stop = stop.clone();
+    let gamma = cfg.model.gamma.clone();
+    let sender = std::thread::spawn(move || {
+        let mut k = 0u32;
+        let mut last_good = gamma.clone();
+        while !sender_stop.load(Relaxed) {
+            if weights.settled() {
+                let set: Vec<f64> = if k % 5 == 4 {
+                    vec![1.0; n + 1]
+                } else {
+                    let s = 0.5 + (k % 7) as f64 / 4.0;
+                    let g: Vec<f64> = gamma.iter().map(|g| g * s).collect();
+                    last_good = g.clone();
+                    g
+                };
+                weights.send(&set).unwrap();
+                k += 1;
+            }
+            std::thread::sleep(std::time::Duration::from_micros(200));
+        }
+        // The last set the loop may have taken: wait for it.
+        while !weights.settled() {
+            std::thread::sleep(std::time::Duration::from_micros(200));
+        }
+        last_good
+    });
+    lp.begin();
+    tx.push(Command::Mode(Mode::TwoDof)).unwrap();
+    tx.push(Command::Reference(Reference::Sine {
+        offset: 2e-4,
+        amplitude: 1e-4,
+        frequency: 2.0,
+        cycles: None,
+    }))
+    .unwrap();
+    let mut currents = Vec::with_capacity(20_000);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let ((), allocations, frees) = counted_both(|| {
+        // Until enough sets have been taken (the sender thread may be slow to run).
+        while taken.taken.load(Acquire) < 40 && std::time::Instant::now() < deadline {
+            for _ in 0..100 {
+                let s = lp.cycle(CycleTiming::default(), 0);
+                if currents.len() < currents.capacity() {
+                    currents.push(s.current);
+                }
+            }
+            std::thread::yield_now();
+        }
+    });
+    stop.store(true, Relaxed);
+    // The sender waits for the loop to take its last set: cycle until it has.
+    while !sender.is_finished() {
+        lp.cycle(CycleTiming::default(), 0);
+        std::thread::sleep(std::time::Duration::from_micros(100));
+    }
+    let last_good = sender.join().unwrap();
+    assert_eq!(allocations, 0, "picking up weight sets allocated");
+    assert_eq!(frees, 0, "picking up weight sets freed on the control thread");
+    let (t, refused) = (taken.taken.load(Acquire), taken.refused.load(Acquire));
+    assert!(t >= 40, "only {t} sets taken");
+    assert!(refused >= 1 && refused < t, "{refused} of {t} refused");
+    let mut in_force = vec![0.0; n];
+    lp.controller
+        .feedforward()
+        .model()
+        .weights_into(&mut in_force);
+    assert_eq!(in_force, last_good, "the last valid set is the one in force");
+    let max = cfg.control.current_max as f32;
+    assert!(
+        currents.iter().all(|c| c.is_finite() && (0.0..=max).contains(c)),
+        "the command left its limits"
+    );
+}
+
 #[test]
 fn the_counter_sees_allocations() {
     let (v, n) = counted(|| vec![1u8; 10]);
     assert_eq!(v.len(), 10);
     assert!(n >= 1);
+    let ((), _, frees) = counted_both(|| drop(Box::new(1u64)));
+    assert!(frees >= 1);
 }

@@ -96,7 +96,8 @@ impl Default for AdaptOptions {
 }
 
 impl AdaptOptions {
-    fn check(&self) -> Result<(), AdaptError> {
+    /// Whether the rules are usable; the error names the option.
+    pub fn check(&self) -> Result<(), AdaptError> {
         if self.decimation == 0 || self.decimation > 100_000 {
             return Err(bad(
                 "decimation",
@@ -596,6 +597,20 @@ impl Adaptation {
                 after_m: after,
             }
         }
+    }
+
+    /// Back to the weights the estimator started from (the commissioned set): the window
+    /// and the operators' memory are kept, the next update waits for `min_new_rows` new
+    /// rows again.
+    pub fn reset_weights(&mut self) {
+        self.weights.copy_from_slice(&self.initial);
+        self.new_rows = 0;
+        self.recent_rms_m = f64::NAN;
+    }
+
+    /// The rules the estimator runs with.
+    pub fn options(&self) -> &AdaptOptions {
+        &self.opts
     }
 
     /// The weights the estimator started from.

@@ -18,6 +18,8 @@ struct Cli {
 enum Verb {
     #[command(flatten)]
     Daemon(cli::daemon::DaemonVerb),
+    /// Online adaptation of the daemon's model weights: on, off, reset.
+    Adapt(cli::adapt::Args),
     /// Closed loop against the mock rig, as fast as the CPU allows; writes an MCAP.
     Simulate(cli::simulate::Args),
     /// Loop margins (docs/control.md §6) from the config.
@@ -92,6 +94,7 @@ fn main() -> std::process::ExitCode {
     }
     let result = match cli.verb {
         Verb::Daemon(v) => cli::daemon::run(v),
+        Verb::Adapt(a) => cli::adapt::run(a),
         Verb::Simulate(a) => cli::simulate::run(a),
         Verb::Margins(a) => cli::margins::run(a),
         Verb::Demo(a) => cli::demo::run(a),

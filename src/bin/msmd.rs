@@ -346,6 +346,8 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
     let LoopHarness { control: lp, ports } = LoopHarness::new(&cfg, daq, PortSizes::daemon(&cfg));
     let shared = ports.shared.clone();
     let (live, _) = tokio::sync::broadcast::channel::<Sample>(4096);
+    // Subscribed before the loop's first cycle: the estimator follows every current.
+    let adapt_samples = live.subscribe();
     let meta = LogMeta::for_config(&cfg);
     let recorder = Arc::new(
         recorder::spawn(
@@ -357,6 +359,20 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
             shared.clone(),
         )
         .context("recorder")
+        .map_err(|e| refuse(&cfg, e))?,
+    );
+
+    // The estimator thread (docs/control.md §9), below the control thread: it reads the
+    // sample stream and hands weight sets to the loop through `ports.weights`.
+    let adapt = Arc::new(
+        msmd::rt::adapt::spawn(
+            &cfg,
+            adapt_samples,
+            ports.weights,
+            shared.clone(),
+            recorder.clone(),
+        )
+        .context("adaptation")
         .map_err(|e| refuse(&cfg, e))?,
     );
 
@@ -391,16 +407,16 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    let ctx = Arc::new(
-        ServerContext::new(
-            cfg.clone(),
-            shared.clone(),
-            CommandSender::new(ports.commands),
-            recorder.clone(),
-            live,
-        )
-        .context("control socket")?,
-    );
+    let mut ctx = ServerContext::new(
+        cfg.clone(),
+        shared.clone(),
+        CommandSender::new(ports.commands),
+        recorder.clone(),
+        live,
+    )
+    .context("control socket")?;
+    ctx.adapt = Some(adapt.clone());
+    let ctx = Arc::new(ctx);
     let result = runtime.block_on(async {
         let listener = tokio::net::UnixListener::from_std(listener)?;
         if let Some(Injection::PanicServer(ms)) = injection {
@@ -421,6 +437,8 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
     let joined = control.finish();
     drop(runtime);
     drop(ctx);
+    adapt.stop();
+    drop(adapt);
     let recorder = Arc::try_unwrap(recorder)
         .map_err(|_| anyhow::anyhow!("recorder still in use at shutdown"))?;
     match recorder.shutdown() {

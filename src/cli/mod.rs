@@ -1,5 +1,6 @@
 //! `msmctl`'s verbs, one module each; `bin/msmctl.rs` only dispatches.
 
+pub mod adapt;
 pub mod daemon;
 pub mod demo;
 pub mod emulate;

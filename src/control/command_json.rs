@@ -3,7 +3,7 @@
 
 use super::controller::CommandError;
 use super::reference::{kind_spec, MAX_PARAMS};
-use super::{Command, LearnCommand, Mode, Reference};
+use super::{AdaptCommand, Command, LearnCommand, Mode, Reference};
 use serde_json::{json, Map, Value};
 
 impl Command {
@@ -14,6 +14,7 @@ impl Command {
             Command::Stop => json!({"cmd": "stop"}),
             Command::Gains { kp, ki } => json!({"cmd": "gains", "kp": kp, "ki": ki}),
             Command::Learn(a) => json!({"cmd": "learn", "action": a.as_str()}),
+            Command::Adapt(a) => json!({"cmd": "adapt", "action": a.as_str()}),
             Command::Reference(r) => {
                 let mut out = Map::new();
                 out.insert("cmd".into(), r.kind().into());
@@ -39,7 +40,7 @@ impl Command {
             "mode" => vec!["mode"],
             "stop" => vec![],
             "gains" => vec!["kp", "ki"],
-            "learn" => vec!["action"],
+            "learn" | "adapt" => vec!["action"],
             _ => kind_spec(cmd)?.params.iter().map(|p| p.key).collect(),
         };
         Some(parse(cmd, obj, &fields, extra))
@@ -108,6 +109,18 @@ fn parse(
             }
             None => return Err(CommandError::Invalid("`learn` needs `action`".into())),
         },
+        "adapt" => match obj.get("action") {
+            Some(Value::String(s)) => {
+                Command::Adapt(s.parse::<AdaptCommand>().map_err(CommandError::Invalid)?)
+            }
+            Some(other) => {
+                return Err(CommandError::Invalid(format!(
+                    "`action` must be a string (on, off, reset), got {}",
+                    type_name(other)
+                )))
+            }
+            None => return Err(CommandError::Invalid("`adapt` needs `action`".into())),
+        },
         "gains" => Command::Gains {
             kp: num("kp")?,
             ki: num("ki")?,
@@ -165,6 +178,9 @@ mod tests {
         round_trip(Command::Gains { kp: 1.0, ki: 2.0 });
         for a in [LearnCommand::On, LearnCommand::Off, LearnCommand::Reset] {
             round_trip(Command::Learn(a));
+        }
+        for a in [AdaptCommand::On, AdaptCommand::Off, AdaptCommand::Reset] {
+            round_trip(Command::Adapt(a));
         }
         round_trip(Command::Reference(Reference::Hold));
         round_trip(Command::Reference(Reference::Step { value: 2e-4 }));
@@ -226,6 +242,24 @@ mod tests {
             Some(Err(CommandError::Invalid(m))) => assert!(m.contains("on, off, reset"), "{m}"),
             other => panic!("{other:?}"),
         }
+        for bad in [
+            r#"{"cmd":"adapt"}"#,
+            r#"{"cmd":"adapt","action":"faster"}"#,
+            r#"{"cmd":"adapt","action":true}"#,
+            r#"{"cmd":"adapt","action":"on","rate":2}"#,
+        ] {
+            assert!(matches!(parse(bad), Some(Err(_))), "{bad}");
+        }
+        match parse(r#"{"cmd":"adapt","action":"sometimes"}"#) {
+            Some(Err(CommandError::Invalid(m))) => {
+                assert!(m.contains("adapt action `sometimes`"), "{m}")
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(
+            parse(r#"{"cmd":"adapt","action":"off","id":4}"#),
+            Some(Ok(Command::Adapt(AdaptCommand::Off)))
+        );
         assert_eq!(
             parse(r#"{"cmd":"learn","action":"reset","id":3}"#),
             Some(Ok(Command::Learn(LearnCommand::Reset)))

@@ -117,7 +117,7 @@ impl From<Violation> for CommandError {
 /// safe to apply. Never allocates.
 pub fn check(cmd: &Command, mode: Mode, limits: &Limits) -> Result<(), Violation> {
     match *cmd {
-        Command::Mode(_) | Command::Stop | Command::Learn(_) => Ok(()),
+        Command::Mode(_) | Command::Stop | Command::Learn(_) | Command::Adapt(_) => Ok(()),
         Command::Gains { kp, ki } => {
             for (field, value, unit, bound, key) in [
                 ("kp", kp, "A/m", limits.kp_max, "control.kp_max"),
@@ -263,6 +263,13 @@ impl Controller {
         &self.ff
     }
 
+    /// Swap the feedforward model's weights γ for an adapted set (docs/control.md §9)
+    /// between two cycles: the model's memory and the command are kept, the limits stay
+    /// in force. Never allocates; refused, changing nothing, if `gamma` does not fit.
+    pub fn set_model_weights(&mut self, gamma: &[f64]) -> Result<(), crate::model::kp::WeightError> {
+        self.ff.set_weights(gamma)
+    }
+
     /// The learner's status after the last cycle (docs/control.md §8).
     pub fn learning(&self) -> LearnStatus {
         self.learner.status()
@@ -292,6 +299,8 @@ impl Controller {
                 self.pi.set_gains(kp, ki, self.last.error);
                 self.restart_learning();
             }
+            // The estimator thread's, not the loop's (docs/control.md §9): dropped.
+            Command::Adapt(_) => return false,
             Command::Learn(c) => {
                 self.learner.command(c);
                 self.restart_learning();

@@ -58,6 +58,15 @@ impl Feedforward {
         &self.model
     }
 
+    /// Replace the model's weights γ (an adapted set, docs/control.md §9), keeping its
+    /// memory and the integrator's command u: the next step continues from u with the new
+    /// H. Never allocates; refused, changing nothing, if `gamma` does not fit the model.
+    pub fn set_weights(&mut self, gamma: &[f64]) -> Result<(), crate::model::kp::WeightError> {
+        self.model.set_weights(gamma)?;
+        self.h = self.model.output();
+        Ok(())
+    }
+
     /// Back to rest: u = 0, every model operator retracted.
     pub fn reset(&mut self) {
         self.model.reset();

@@ -108,6 +108,44 @@ pub enum Command {
     Stop,
     /// Learning for periodic references on, off or reset (docs/control.md §8).
     Learn(LearnCommand),
+    /// Online adaptation of the model's weights on, off or reset (docs/control.md §9).
+    /// Not a loop command: the socket server hands it to the estimator thread
+    /// (`rt::adapt`); the control loop drops it if it is ever queued there.
+    Adapt(AdaptCommand),
+}
+
+/// The operator's adaptation commands (`{"cmd":"adapt","action":"on"}`, docs/protocol.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AdaptCommand {
+    /// Adapt whenever the mode uses the feedforward (ff, 2dof).
+    On,
+    /// Stop adapting; the last accepted weight set stays in force.
+    Off,
+    /// Back to the commissioned weights (the model the daemon started with); adapting
+    /// stays on or off as it was.
+    Reset,
+}
+
+impl AdaptCommand {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AdaptCommand::On => "on",
+            AdaptCommand::Off => "off",
+            AdaptCommand::Reset => "reset",
+        }
+    }
+}
+
+impl std::str::FromStr for AdaptCommand {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "on" => Ok(AdaptCommand::On),
+            "off" => Ok(AdaptCommand::Off),
+            "reset" => Ok(AdaptCommand::Reset),
+            _ => Err(format!("unknown adapt action `{s}` (on, off, reset)")),
+        }
+    }
 }
 
 /// Per-sample flags of the MCAP `flags` field (docs/mcap.md).

@@ -94,6 +94,9 @@ pub struct ServerContext {
     pub record_interval: Duration,
     /// How long a motion command may take to be applied before `internal`.
     pub apply_timeout: Duration,
+    /// The adaptation thread (docs/control.md §9), if the daemon runs one: `adapt` and
+    /// `status.adapt`. Without it, `adapt` is refused.
+    pub adapt: Option<Arc<crate::rt::adapt::AdaptHandle>>,
     state: State,
 }
 
@@ -136,6 +139,7 @@ impl ServerContext {
             record_burst: DEFAULT_RECORD_BURST,
             record_interval: DEFAULT_RECORD_INTERVAL,
             apply_timeout: timeout,
+            adapt: None,
             state: State {
                 motion: tokio::sync::Mutex::new(()),
                 gains: Mutex::new(gains),
@@ -962,6 +966,9 @@ async fn dispatch(
     if let Some(parsed) = Command::from_request(obj, &["id"]) {
         let command = parsed?;
         refuse_read_only(access, cmd, peer)?;
+        if let Command::Adapt(action) = command {
+            return adapt(ctx, peer, action).await.map(|m| (m, None));
+        }
         return motion(ctx, peer, slot, command).await.map(|m| (m, None));
     }
     if !read_only && matches!(cmd, "record") {
@@ -987,7 +994,7 @@ async fn dispatch(
             ErrorCode::UnknownCommand,
             format!(
                 "unknown command `{other}` (status, mode, step, ramp, sine, triangle, chirp, \
-                 hold, stop, gains, record, subscribe)"
+                 hold, stop, gains, learn, adapt, record, subscribe)"
             ),
         )),
     }
@@ -1089,6 +1096,39 @@ fn record(
         }
         Err(msg) => Err(Refusal::new(ErrorCode::Internal, msg)),
     }
+}
+
+/// `adapt on|off|reset` (docs/protocol.md): carried out by the adaptation thread; the
+/// reply is `status.adapt` once it is done (after `reset`: once the loop runs on the
+/// commissioned weights).
+async fn adapt(
+    ctx: &ServerContext,
+    peer: &Peer,
+    action: crate::control::AdaptCommand,
+) -> Result<Map<String, Value>, Refusal> {
+    let Some(handle) = ctx.adapt.as_ref() else {
+        return Err(Refusal::new(
+            ErrorCode::NotAllowed,
+            "this daemon runs no adaptation thread",
+        ));
+    };
+    tracing::info!(uid = peer.uid, pid = ?peer.pid, action = action.as_str(), "adapt");
+    ctx.recorder.note(&format!(
+        "uid {} pid {} sent {}",
+        peer.uid,
+        peer.pid.map_or("?".to_string(), |p| p.to_string()),
+        Command::Adapt(action).to_request()
+    ));
+    let s = handle
+        .request(action)
+        .await
+        .map_err(|e| Refusal::new(ErrorCode::Internal, e.to_string()))?;
+    let mut m = Map::new();
+    m.insert(
+        "adapt".into(),
+        serde_json::to_value(&s).map_err(|e| Refusal::new(ErrorCode::Internal, e.to_string()))?,
+    );
+    Ok(m)
 }
 
 /// Validate against the loop's mode, queue, and wait until the control thread
@@ -1225,6 +1265,7 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         },
         realtime: sh.realtime.get().copied().unwrap_or_default(),
         clients: ctx.clients(),
+        adapt: ctx.adapt.as_ref().map(|a| a.status()),
     }
     .to_map()
 }

@@ -44,6 +44,101 @@ pub struct Status {
     pub realtime: RealtimeInfo,
     /// Connections open right now.
     pub clients: usize,
+    /// Online adaptation of the model's weights (docs/control.md §9); absent from daemons
+    /// without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapt: Option<AdaptStatus>,
+}
+
+/// `status.adapt.state`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AdaptState {
+    /// Switched off (`[adapt] enabled = false`, or `adapt off`).
+    #[default]
+    Off,
+    /// On, in a mode that uses the feedforward (ff, 2dof): updates run.
+    Adapting,
+    /// On, but the mode does not use the feedforward: data is taken, no update runs.
+    Paused,
+}
+
+impl AdaptState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AdaptState::Off => "off",
+            AdaptState::Adapting => "adapting",
+            AdaptState::Paused => "paused",
+        }
+    }
+}
+
+/// `status.adapt.reasons`: updates that changed nothing, by reason.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct AdaptReasons {
+    /// The candidate did not predict the held-out rows better.
+    pub not_better: u64,
+    /// Too few rows in the window, or too few new ones.
+    pub not_enough_data: u64,
+    /// The weights in force predict the window at the noise floor.
+    pub at_noise_floor: u64,
+    /// No operator moved enough (e.g. a constant reference).
+    pub nothing_excited: u64,
+    /// The solve gave a number that is not finite.
+    pub non_finite: u64,
+}
+
+impl AdaptReasons {
+    pub fn total(&self) -> u64 {
+        self.not_better
+            + self.not_enough_data
+            + self.at_noise_floor
+            + self.nothing_excited
+            + self.non_finite
+    }
+}
+
+/// When and why the model's weights last changed.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelChange {
+    /// `adapt` (an accepted update) or `reset` (`adapt reset`).
+    pub source: String,
+    /// The cycle from which the loop ran on them.
+    pub cycle: u64,
+    /// Wall-clock time the estimator saw them in force, ns since the Unix epoch.
+    pub unix_ns: u64,
+}
+
+/// `status.adapt`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct AdaptStatus {
+    /// Switched on.
+    pub enabled: bool,
+    pub state: AdaptState,
+    /// Updates accepted (each handed to the loop).
+    pub accepted: u64,
+    /// Updates that changed nothing; `reasons` splits them.
+    pub rejected: u64,
+    pub reasons: AdaptReasons,
+    /// RMS error on the held-out rows of the weights in force at the last update that
+    /// judged a candidate, m; `None` before it (and after a reset).
+    pub held_out_rms_m: Option<f64>,
+    /// RMS error of the weights in force on the whole window at the last update, m.
+    pub window_rms_m: Option<f64>,
+    /// The weights γ the loop's feedforward runs on, one per operator of `[model]`.
+    pub weights: Vec<f64>,
+    /// Whether those are the commissioned weights (the model the daemon started with).
+    pub commissioned: bool,
+    /// The last change of the weights in force; `None`: never changed.
+    pub last_change: Option<ModelChange>,
+    /// Samples taken into rows.
+    pub samples: u64,
+    /// Samples refused (a failed reading, a value not finite or out of range).
+    pub bad_samples: u64,
+    /// Breaks in the sample stream (samples lost before they reached the estimator).
+    pub gaps: u64,
+    /// Weight sets the loop refused (none should ever be).
+    pub refused_by_loop: u64,
 }
 
 /// `status.gains`: the gains last applied, A/m and A/(m·s).
@@ -204,6 +299,30 @@ mod tests {
                 ..RealtimeInfo::default()
             },
             clients: 2,
+            adapt: Some(AdaptStatus {
+                enabled: true,
+                state: AdaptState::Adapting,
+                accepted: 3,
+                rejected: 2,
+                reasons: AdaptReasons {
+                    not_better: 1,
+                    nothing_excited: 1,
+                    ..AdaptReasons::default()
+                },
+                held_out_rms_m: Some(4.1e-6),
+                window_rms_m: Some(5.2e-6),
+                weights: vec![1.0, 0.5, 0.25],
+                commissioned: false,
+                last_change: Some(ModelChange {
+                    source: "adapt".into(),
+                    cycle: 4000,
+                    unix_ns: 1_700_000_000_000_000_000,
+                }),
+                samples: 5000,
+                bad_samples: 0,
+                gaps: 0,
+                refused_by_loop: 0,
+            }),
         }
     }
 
@@ -238,10 +357,14 @@ mod tests {
             "daq",
             "realtime",
             "clients",
+            "adapt",
         ] {
             assert!(keys.contains(&k), "no `{k}` in {keys:?}");
         }
-        assert_eq!(keys.len(), 16, "{keys:?}");
+        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(m["adapt"]["state"], "adapting");
+        assert_eq!(m["adapt"]["reasons"]["not_better"], 1);
+        assert_eq!(m["adapt"]["last_change"]["source"], "adapt");
         assert_eq!(m["mode"], "2dof");
         assert_eq!(m["loop"]["clock"], "timer");
         assert_eq!(m["loop"]["measured_rate_hz"], Value::Null);
@@ -250,6 +373,14 @@ mod tests {
         assert_eq!(m["daq"]["faults"]["timeouts"], 3);
         assert_eq!(m["realtime"]["cpu"], 1);
         assert_eq!(m["realtime"]["dma_latency_held"], false);
+    }
+
+    #[test]
+    fn a_status_without_adapt_reads_as_none() {
+        let mut m = example().to_map();
+        m.remove("adapt");
+        let back = Status::from_reply(&Value::Object(m)).unwrap();
+        assert_eq!(back.adapt, None);
     }
 
     #[test]

@@ -139,6 +139,12 @@ impl ControlLoop {
     pub fn cycle(&mut self, timing: CycleTiming, wake_ns: u64) -> Sample {
         self.apply_commands();
         let seq = self.controller.seq();
+        // An adapted weight set, between two cycles (docs/control.md §9): a swap of boxes,
+        // the limits below stay in force whatever the weights.
+        let controller = &mut self.controller;
+        self.ends
+            .weights
+            .pick_up(seq, |gamma| controller.set_model_weights(gamma));
         let mut f = 0u8;
         // A reading that is not a finite number never reaches the filter and the PI:
         // it is a DAQ fault like any other.

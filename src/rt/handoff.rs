@@ -1,6 +1,7 @@
 //! Handing a heap object (a trajectory table, a hysteresis model) to the control thread
 //! and getting the one it replaces back, without the control thread ever allocating,
-//! freeing, locking or waiting.
+//! freeing, locking or waiting. `T` may be unsized: a `Box<[f64]>` of weights is sent as
+//! `handoff::<[f64]>`.
 //!
 //! The sending side builds the new object (allocating as it likes) and pushes its `Box`
 //! into a wait-free ring. The control thread, between two cycles, takes it and pushes
@@ -12,19 +13,19 @@
 use rtrb::{Consumer, Producer, RingBuffer};
 
 /// The non-real-time end: sends new objects, drops the retired ones.
-pub struct HandoffSender<T> {
+pub struct HandoffSender<T: ?Sized> {
     to_loop: Producer<Box<T>>,
     retired: Consumer<Box<T>>,
 }
 
 /// The control thread's end: takes a new object, hands back the one it replaced.
-pub struct HandoffReceiver<T> {
+pub struct HandoffReceiver<T: ?Sized> {
     from_sender: Consumer<Box<T>>,
     to_retire: Producer<Box<T>>,
 }
 
 /// A sender and a receiver with room for `capacity` objects in flight each way.
-pub fn handoff<T>(capacity: usize) -> (HandoffSender<T>, HandoffReceiver<T>) {
+pub fn handoff<T: ?Sized>(capacity: usize) -> (HandoffSender<T>, HandoffReceiver<T>) {
     let capacity = capacity.max(1);
     let (to_loop, from_sender) = RingBuffer::new(capacity);
     let (to_retire, retired) = RingBuffer::new(capacity);
@@ -39,9 +40,9 @@ pub fn handoff<T>(capacity: usize) -> (HandoffSender<T>, HandoffReceiver<T>) {
 
 /// The ring to the control thread is full: the object comes back unsent.
 #[derive(Debug)]
-pub struct HandoffFull<T>(pub Box<T>);
+pub struct HandoffFull<T: ?Sized>(pub Box<T>);
 
-impl<T> HandoffSender<T> {
+impl<T: ?Sized> HandoffSender<T> {
     /// Queue `object` for the control thread (it takes effect at the next cycle boundary
     /// at which the loop calls [`HandoffReceiver::take`]). Drops the retired objects first.
     pub fn send(&mut self, object: Box<T>) -> Result<(), HandoffFull<T>> {
@@ -66,7 +67,7 @@ impl<T> HandoffSender<T> {
     }
 }
 
-impl<T> HandoffReceiver<T> {
+impl<T: ?Sized> HandoffReceiver<T> {
     /// Swap `current` for the newest object sent, if any (older ones in the ring are
     /// retired unseen: the newest wins). Wait-free; never allocates or frees. Returns
     /// whether `current` changed. A full return ring defers the swap (it stays queued).

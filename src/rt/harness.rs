@@ -7,6 +7,7 @@
 //! struct and one line where both are made; a caller that has no use for it leaves
 //! it alone.
 
+use super::adapt::{weights_port, WeightsIn, WeightsOut};
 use super::control_loop::ControlLoop;
 use super::shared::LoopShared;
 use crate::config::Config;
@@ -52,6 +53,8 @@ pub(super) struct LoopEnds {
     pub(super) samples: rtrb::Producer<Sample>,
     pub(super) events: rtrb::Producer<LoopEvent>,
     pub(super) shared: Arc<LoopShared>,
+    /// Adapted weight sets, picked up between cycles (docs/control.md §9).
+    pub(super) weights: WeightsIn,
 }
 
 /// The outside ends: what the socket server, the recorder, the simulator, the
@@ -66,24 +69,30 @@ pub struct LoopPorts {
     pub events: rtrb::Consumer<LoopEvent>,
     /// What the loop publishes for `status` and the watchdog.
     pub shared: Arc<LoopShared>,
+    /// Into the loop: weight sets γ for the feedforward's model, applied between two
+    /// cycles (the adaptation thread's, [`super::adapt`]).
+    pub weights: WeightsOut,
 }
 
 /// Both ends of every port, `shared` naming the loop's backend and start mode.
-fn ports(sizes: PortSizes, shared: Arc<LoopShared>) -> (LoopEnds, LoopPorts) {
+fn ports(sizes: PortSizes, shared: Arc<LoopShared>, gamma: &[f64]) -> (LoopEnds, LoopPorts) {
     let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(sizes.commands);
     let (sample_tx, sample_rx) = rtrb::RingBuffer::new(sizes.samples);
     let (event_tx, event_rx) = rtrb::RingBuffer::new(sizes.events);
+    let (weights_in, weights_out) = weights_port(gamma);
     let ends = LoopEnds {
         commands: cmd_rx,
         samples: sample_tx,
         events: event_tx,
         shared: shared.clone(),
+        weights: weights_in,
     };
     let outside = LoopPorts {
         commands: cmd_tx,
         samples: sample_rx,
         events: event_rx,
         shared,
+        weights: weights_out,
     };
     (ends, outside)
 }
@@ -101,8 +110,11 @@ impl LoopHarness {
     pub fn new(cfg: &Config, daq: Box<dyn Daq>, sizes: PortSizes) -> Self {
         let rate = cfg.loop_.rate_hz;
         let shared = Arc::new(LoopShared::new(rate, daq.name(), cfg.control.mode));
-        let (ends, ports) = ports(sizes, shared);
-        let control = ControlLoop::new(Controller::new(cfg), daq, ends, rate);
+        let controller = Controller::new(cfg);
+        let mut gamma = vec![0.0; controller.feedforward().model().len()];
+        controller.feedforward().model().weights_into(&mut gamma);
+        let (ends, ports) = ports(sizes, shared, &gamma);
+        let control = ControlLoop::new(controller, daq, ends, rate);
         Self { control, ports }
     }
 }

@@ -1,6 +1,7 @@
 //! The real-time side: the control thread, its setup and clock, its timing
 //! statistics, the state it publishes.
 
+pub mod adapt;
 pub mod clock;
 pub mod control_loop;
 pub mod guard;
