@@ -82,7 +82,11 @@ fn tracking_rms(s: &[Sample], from_s: f64, to_s: f64) -> f64 {
         .filter(|s| s.t >= from_s && s.t < to_s)
         .map(|s| (s.reference - s.position_true) as f64)
         .collect();
-    assert!(e.len() as f64 > 0.9 * (to_s - from_s) * RATE, "{} samples", e.len());
+    assert!(
+        e.len() as f64 > 0.9 * (to_s - from_s) * RATE,
+        "{} samples",
+        e.len()
+    );
     (e.iter().map(|e| e * e).sum::<f64>() / e.len() as f64).sqrt()
 }
 
@@ -146,8 +150,14 @@ fn on_a_warming_rig_adaptation_tracks_and_predicts_better_and_off_and_reset_do_w
     let off = ok(&adapted.req(r#"{"cmd":"adapt","action":"off"}"#))["adapt"].clone();
     assert_eq!(off["state"], "off", "{off}");
     let in_force = weights(&off);
-    let seq_off = ok(&adapted.req(r#"{"cmd":"status"}"#))["seq"].as_u64().unwrap();
-    run_until(&adapted, seq_off as f64 / RATE + 3.0, Duration::from_secs(30));
+    let seq_off = ok(&adapted.req(r#"{"cmd":"status"}"#))["seq"]
+        .as_u64()
+        .unwrap();
+    run_until(
+        &adapted,
+        seq_off as f64 / RATE + 3.0,
+        Duration::from_secs(30),
+    );
     let later = adapt_status(&adapted);
     assert_eq!(weights(&later), in_force, "adapt off changed the weights");
     assert_eq!(later["accepted"], off["accepted"], "{later}");
@@ -156,7 +166,11 @@ fn on_a_warming_rig_adaptation_tracks_and_predicts_better_and_off_and_reset_do_w
     // the reply comes.
     let socket = adapted.socket.to_str().unwrap().to_string();
     let out = msmctl(&["adapt", "reset", "--json", "--socket", &socket]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let reset: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(weights(&reset), commissioned, "{reset}");
     assert_eq!(reset["commissioned"], true);
@@ -300,8 +314,14 @@ fn adapt_requests_are_checked() {
     let d = Daemon::start("");
     for (req, code) in [
         (r#"{"cmd":"adapt"}"#, "invalid_argument"),
-        (r#"{"cmd":"adapt","action":"sometimes"}"#, "invalid_argument"),
-        (r#"{"cmd":"adapt","action":"on","rate":1}"#, "invalid_argument"),
+        (
+            r#"{"cmd":"adapt","action":"sometimes"}"#,
+            "invalid_argument",
+        ),
+        (
+            r#"{"cmd":"adapt","action":"on","rate":1}"#,
+            "invalid_argument",
+        ),
     ] {
         let r = d.req(req);
         assert_eq!(r["ok"], false, "{req}: {r}");

@@ -218,7 +218,10 @@ fn picking_up_weight_sets_never_allocates_or_frees() {
     }
     let last_good = sender.join().unwrap();
     assert_eq!(allocations, 0, "picking up weight sets allocated");
-    assert_eq!(frees, 0, "picking up weight sets freed on the control thread");
+    assert_eq!(
+        frees, 0,
+        "picking up weight sets freed on the control thread"
+    );
     let (t, refused) = (taken.taken.load(Acquire), taken.refused.load(Acquire));
     assert!(t >= 40, "only {t} sets taken");
     assert!(refused >= 1 && refused < t, "{refused} of {t} refused");
@@ -227,10 +230,15 @@ fn picking_up_weight_sets_never_allocates_or_frees() {
         .feedforward()
         .model()
         .weights_into(&mut in_force);
-    assert_eq!(in_force, last_good, "the last valid set is the one in force");
+    assert_eq!(
+        in_force, last_good,
+        "the last valid set is the one in force"
+    );
     let max = cfg.control.current_max as f32;
     assert!(
-        currents.iter().all(|c| c.is_finite() && (0.0..=max).contains(c)),
+        currents
+            .iter()
+            .all(|c| c.is_finite() && (0.0..=max).contains(c)),
         "the command left its limits"
     );
 }

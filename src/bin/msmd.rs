@@ -371,6 +371,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
             ports.weights,
             shared.clone(),
             recorder.clone(),
+            Some((ports.model.in_force.clone(), ports.model.book.clone())),
         )
         .context("adaptation")
         .map_err(|e| refuse(&cfg, e))?,
@@ -411,6 +412,7 @@ fn run(args: Args, signals: &Signals) -> anyhow::Result<()> {
         cfg.clone(),
         shared.clone(),
         CommandSender::new(ports.commands),
+        ports.model,
         recorder.clone(),
         live,
     )

@@ -57,6 +57,10 @@ pub fn summary(s: &AdaptStatus) -> String {
         s.rejected,
         um(s.held_out_rms_m),
         weights.join(", "),
-        if s.commissioned { " (commissioned)" } else { "" }
+        if s.commissioned {
+            " (commissioned)"
+        } else {
+            ""
+        }
     )
 }

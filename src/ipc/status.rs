@@ -8,6 +8,7 @@
 
 use crate::control::Mode;
 use crate::daq::DaqCounters;
+use crate::model::{HysteresisModel, ModelSource};
 use crate::rt::shared::{LoopClock, RealtimeInfo};
 use crate::rt::stats::Percentiles;
 use serde::{Deserialize, Serialize};
@@ -44,10 +45,52 @@ pub struct Status {
     pub realtime: RealtimeInfo,
     /// Connections open right now.
     pub clients: usize,
+    /// The hysteresis model in force (`None` from a daemon older than the `model`
+    /// command).
+    #[serde(default)]
+    pub model: Option<ModelStatus>,
     /// Online adaptation of the model's weights (docs/control.md §9); absent from daemons
     /// without it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adapt: Option<AdaptStatus>,
+}
+
+/// `status.model`, and the `model_status` of every `model` reply: the hysteresis model in
+/// force (docs/protocol.md, `model`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModelStatus {
+    /// Where it came from.
+    pub source: ModelSource,
+    /// KP operators in it.
+    pub operators: usize,
+    /// The first cycle it ran.
+    pub since_seq: u64,
+    /// Swaps since the daemon started (0: still the model it started with).
+    pub changes: u64,
+    /// Its κ, m/A.
+    pub dc_gain: f64,
+}
+
+/// A `model` reply: the model in force after the request, and its status.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelReply {
+    pub model_status: ModelStatus,
+    pub model: HysteresisModel,
+}
+
+impl ModelReply {
+    /// A `model` reply (with or without `ok` and `id`).
+    pub fn from_reply(v: &Value) -> Result<ModelReply, StatusError> {
+        Ok(ModelReply::deserialize(v)?)
+    }
+
+    /// The reply's fields (the server adds `ok` and `id`).
+    pub fn to_map(&self) -> Map<String, Value> {
+        match serde_json::to_value(self) {
+            Ok(Value::Object(m)) => m,
+            other => unreachable!("a model reply serializes to an object, got {other:?}"),
+        }
+    }
 }
 
 /// `status.adapt.state`.
@@ -101,7 +144,8 @@ impl AdaptReasons {
 /// When and why the model's weights last changed.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ModelChange {
-    /// `adapt` (an accepted update) or `reset` (`adapt reset`).
+    /// `adapt` (an accepted update), `reset` (`adapt reset`), or where a model loaded live
+    /// came from (`socket`, `revert`: the estimator started over on it).
     pub source: String,
     /// The cycle from which the loop ran on them.
     pub cycle: u64,
@@ -299,6 +343,13 @@ mod tests {
                 ..RealtimeInfo::default()
             },
             clients: 2,
+            model: Some(ModelStatus {
+                source: ModelSource::Socket,
+                operators: 3,
+                since_seq: 4000,
+                changes: 1,
+                dc_gain: 8.378e-5,
+            }),
             adapt: Some(AdaptStatus {
                 enabled: true,
                 state: AdaptState::Adapting,
@@ -357,11 +408,14 @@ mod tests {
             "daq",
             "realtime",
             "clients",
+            "model",
             "adapt",
         ] {
             assert!(keys.contains(&k), "no `{k}` in {keys:?}");
         }
-        assert_eq!(keys.len(), 17, "{keys:?}");
+        assert_eq!(keys.len(), 18, "{keys:?}");
+        assert_eq!(m["model"]["source"], "socket");
+        assert_eq!(m["model"]["since_seq"], 4000);
         assert_eq!(m["adapt"]["state"], "adapting");
         assert_eq!(m["adapt"]["reasons"]["not_better"], 1);
         assert_eq!(m["adapt"]["last_change"]["source"], "adapt");
@@ -373,6 +427,25 @@ mod tests {
         assert_eq!(m["daq"]["faults"]["timeouts"], 3);
         assert_eq!(m["realtime"]["cpu"], 1);
         assert_eq!(m["realtime"]["dma_latency_held"], false);
+    }
+
+    #[test]
+    fn a_status_of_a_daemon_without_the_model_command_still_reads() {
+        let mut m = example().to_map();
+        m.remove("model");
+        let back = Status::from_reply(&Value::Object(m)).unwrap();
+        assert_eq!(back.model, None);
+    }
+
+    #[test]
+    fn a_model_reply_round_trips() {
+        let r = ModelReply {
+            model_status: example().model.unwrap(),
+            model: HysteresisModel::from_config(&crate::config::ModelConfig::default()),
+        };
+        let mut m = r.to_map();
+        m.insert("ok".into(), Value::Bool(true));
+        assert_eq!(ModelReply::from_reply(&Value::Object(m)).unwrap(), r);
     }
 
     #[test]

@@ -10,12 +10,14 @@
 //! knows when the loop has taken it from [`WeightsShared`].
 
 use super::handoff::{handoff, HandoffReceiver, HandoffSender};
+use super::harness::ModelInForce;
 use super::shared::LoopShared;
 use crate::analysis::adapt::{AdaptError, AdaptOptions, Adaptation, Counters, Outcome};
 use crate::config::{AdaptConfig, Config};
 use crate::control::{flags, AdaptCommand, Mode};
 use crate::ipc::status::{AdaptReasons, AdaptState, AdaptStatus, ModelChange};
 use crate::log::RecorderControl;
+use crate::model::hysteresis::ModelBook;
 use crate::model::KpHysteresis;
 use crate::sample::Sample;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::*};
@@ -62,7 +64,11 @@ pub fn weights_port(initial: &[f64]) -> (WeightsIn, WeightsOut) {
             current: initial.into(),
             shared: shared.clone(),
         },
-        WeightsOut { tx, sent: 0, shared },
+        WeightsOut {
+            tx,
+            sent: 0,
+            shared,
+        },
     )
 }
 
@@ -181,7 +187,10 @@ const RESET_TIMEOUT: Duration = Duration::from_secs(5);
 impl AdaptHandle {
     /// The adaptation's status as last published.
     pub fn status(&self) -> AdaptStatus {
-        self.status.lock().unwrap_or_else(|e| e.into_inner()).clone()
+        self.status
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     /// Carry out `action`; the reply is the status once it is done (for `reset`: once
@@ -214,18 +223,30 @@ impl Drop for AdaptHandle {
 /// Start the adaptation thread for `cfg`: `samples` must be subscribed before the loop's
 /// first cycle (the estimator's copy of the actuator's memory starts at rest and follows
 /// every applied current). `recorder` gets one `/msm/event` note per weight set in force.
+///
+/// `models` is the model port's view of the model in force and its book (the `model`
+/// command, docs/protocol.md): when another model is loaded live, the estimator starts over
+/// on it — its operators, its weights as the commissioned set, an empty window, its memory
+/// moved from rest to the last applied current (as the loop's bumpless swap moves the
+/// feedforward's).
 pub fn spawn(
     cfg: &Config,
     samples: broadcast::Receiver<Sample>,
     weights: WeightsOut,
     loop_shared: Arc<LoopShared>,
     recorder: Arc<dyn RecorderControl>,
+    models: Option<(Arc<ModelInForce>, Arc<ModelBook>)>,
 ) -> Result<AdaptHandle, SpawnAdaptError> {
     let est = estimator(cfg).map_err(SpawnAdaptError::Estimator)?;
     let status = Arc::new(Mutex::new(AdaptStatus::default()));
     let stop = Arc::new(AtomicBool::new(false));
     let (req_tx, req_rx) = mpsc::channel();
+    let model_change = models.as_ref().map_or(0, |(f, _)| f.get().0);
     let mut worker = Worker {
+        cfg: cfg.clone(),
+        models,
+        model_change,
+        last_current: 0.0,
         commissioned: est.weights().to_vec(),
         est,
         enabled: cfg.adapt.enabled,
@@ -286,6 +307,11 @@ impl Source {
 }
 
 struct Worker {
+    cfg: Config,
+    models: Option<(Arc<ModelInForce>, Arc<ModelBook>)>,
+    /// The model swap the estimator runs on (0: the model the daemon started with).
+    model_change: u64,
+    last_current: f64,
     est: Adaptation,
     commissioned: Vec<f64>,
     enabled: bool,
@@ -317,6 +343,7 @@ impl Worker {
                 self.request(action, reply);
             }
             self.drain();
+            self.follow_model();
             self.settle_pending();
             self.publish();
             std::thread::sleep(POLL);
@@ -357,6 +384,48 @@ impl Worker {
         }
     }
 
+    /// Another model loaded live (the `model` command): start over on it (see [`spawn`]).
+    fn follow_model(&mut self) {
+        let Some((in_force, book)) = &self.models else {
+            return;
+        };
+        let (change, since_seq) = in_force.get();
+        if change == self.model_change {
+            return;
+        }
+        self.model_change = change;
+        let Some(record) = book.get(change) else {
+            return;
+        };
+        let mut model = self.cfg.model.clone();
+        record.model.apply_to(&mut model);
+        let mut h = record.model.kp();
+        h.update(self.last_current);
+        let rate = self.cfg.loop_.rate_hz;
+        match Adaptation::new(&h, &model, rate, options(&self.cfg.adapt, rate)) {
+            Ok(est) => {
+                self.commissioned = est.weights().to_vec();
+                self.weights_in_force = self.commissioned.clone();
+                self.est = est;
+            }
+            Err(e) => {
+                // A model the loop accepted always fits the estimator; if not, stop.
+                tracing::error!("adapt: cannot follow the model loaded live: {e}; adapting off");
+                self.enabled = false;
+            }
+        }
+        // A set in flight was for the old model: the loop refuses it if its length differs.
+        self.pending = None;
+        self.since_update = 0;
+        self.held_out_rms_m = None;
+        self.accepted_rms = None;
+        self.last_change = Some(ModelChange {
+            source: record.source.as_str().into(),
+            cycle: since_seq,
+            unix_ns: unix_ns(),
+        });
+    }
+
     /// Feed every sample that arrived to the estimator; try an update when due.
     fn drain(&mut self) {
         loop {
@@ -390,6 +459,7 @@ impl Worker {
         } else {
             s.position as f64
         };
+        self.last_current = s.current as f64;
         self.est.push(s.current as f64, position);
         self.since_update += 1;
         if self.since_update >= self.update_every {
@@ -424,13 +494,10 @@ impl Worker {
             if let Some((source, gamma)) = self.pending.take() {
                 let cycle = self.weights.shared.applied_seq.load(Relaxed);
                 self.weights_in_force = gamma;
-                let unix_ns = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_nanos() as u64);
                 self.last_change = Some(ModelChange {
                     source: source.as_str().into(),
                     cycle,
-                    unix_ns,
+                    unix_ns: unix_ns(),
                 });
                 let (before, after) = match source {
                     Source::Adapt => self.accepted_rms.unzip(),
@@ -508,6 +575,12 @@ impl Worker {
     }
 }
 
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -531,11 +604,15 @@ mod tests {
         assert_eq!(applied, vec![vec![3.0, 4.0]]);
         assert!(out.settled());
         assert_eq!(out.shared.applied_seq.load(Relaxed), 7);
-        out.send(&[5.0, 6.0]).unwrap();
         assert_eq!(out.tx.reclaim(), 1, "the commissioned box came back");
+        out.send(&[5.0, 6.0]).unwrap();
         inp.pick_up(9, |_| Err(()));
         assert_eq!(out.shared.refused.load(Relaxed), 1);
-        assert_eq!(out.shared.applied_seq.load(Relaxed), 7, "a refused set is not in force");
+        assert_eq!(
+            out.shared.applied_seq.load(Relaxed),
+            7,
+            "a refused set is not in force"
+        );
     }
 
     #[test]
