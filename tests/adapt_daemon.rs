@@ -334,3 +334,84 @@ fn adapt_requests_are_checked() {
     let out = msmctl(&["adapt", "sideways", "--socket", d.socket.to_str().unwrap()]);
     assert!(!out.status.success());
 }
+
+/// The figure of docs/control.md §9 ("In the daemon"): the warming rig of §9 (60 s, gain
+/// −8 %, thresholds +0.15 A) on a 1 Hz sine for 120 s at the default `[adapt]`, with and
+/// without adaptation, tracking RMS against the truth over the warm last 60 s. Slow on a
+/// debug build: `cargo test --test adapt_daemon -- --ignored --nocapture`, mode from
+/// `MSMD_ADAPT_MODE` (ff or 2dof, default 2dof); `MSMD_ADAPT_EXTRA` is TOML appended to both
+/// configs (e.g. another `[model] gamma`, or `[adapt] max_step`).
+#[test]
+#[ignore]
+fn measure_on_the_default_warming_rig() {
+    let mode = std::env::var("MSMD_ADAPT_MODE").unwrap_or_else(|_| "2dof".into());
+    let config = |adapt: bool| {
+        format!(
+            "[control]\nmode = \"{mode}\"\nreference = \"sine:offset=200um,amplitude=150um,frequency=1Hz\"\n\
+             [daq.mock]\nwarmup_s = 60.0\nwarmup_gain_drop = 0.08\nwarmup_threshold_shift_a = 0.15\n\
+             [adapt]\nenabled = {adapt}\n{}\n",
+            std::env::var("MSMD_ADAPT_EXTRA").unwrap_or_default()
+        )
+    };
+    let mut fixed = Daemon::start(&config(false));
+    let mut adapted = Daemon::start(&config(true));
+    run_until(&adapted, 120.0, Duration::from_secs(600));
+    run_until(&fixed, 120.0, Duration::from_secs(600));
+    let a = adapt_status(&adapted);
+    adapted.terminate();
+    fixed.terminate();
+    let (sa, sf) = (samples(&adapted), samples(&fixed));
+    for (from, to) in [(0.0, 60.0), (60.0, 120.0)] {
+        eprintln!(
+            "{mode} {from}..{to} s: tracking rms vs truth adapted {:.2} um, fixed {:.2} um",
+            tracking_rms(&sa, from, to) * 1e6,
+            tracking_rms(&sf, from, to) * 1e6
+        );
+    }
+    eprintln!(
+        "{mode}: {} accepted, {} rejected {}, last held-out rms {:?} m, weights {:?}",
+        a["accepted"], a["rejected"], a["reasons"], a["held_out_rms_m"], a["weights"]
+    );
+}
+
+#[test]
+fn a_model_loaded_live_becomes_the_commissioned_set_the_estimator_adapts_and_resets_to() {
+    let mut d = Daemon::start(&warming(true));
+    run_until(&d, 2.0, Duration::from_secs(60));
+    let dc_gain = ok(&d.req(r#"{"cmd":"status"}"#))["model"]["dc_gain"].clone();
+    let gamma = [1.0, 1.4, 1.07, 0.3];
+    let load = format!(
+        r#"{{"cmd":"model","action":"load","model":{{"dc_gain":{dc_gain},"alpha":[1.8,2.6,3.4,4.0],"beta":[0.8,1.4,2.0,3.0],"gamma":[1.0,1.4,1.07,0.3],"m":[0.72,0.72,0.72,0.72]}}}}"#
+    );
+    ok(&d.req(&load));
+    // The estimator follows the model in force within its polling period.
+    let t = Instant::now();
+    let a = loop {
+        let a = adapt_status(&d);
+        if weights(&a).len() == 4 {
+            break a;
+        }
+        assert!(t.elapsed() < Duration::from_secs(10), "{a}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(weights(&a), gamma, "{a}");
+    assert_eq!(a["commissioned"], true);
+    assert_eq!(a["last_change"]["source"], "socket", "{a}");
+    let seq = ok(&d.req(r#"{"cmd":"status"}"#))["seq"].as_u64().unwrap();
+    run_until(&d, seq as f64 / RATE + 8.0, Duration::from_secs(60));
+    let a = adapt_status(&d);
+    assert!(a["accepted"].as_u64().unwrap() >= 1, "{a}");
+    assert_eq!(weights(&a).len(), 4);
+    assert_eq!(
+        a["refused_by_loop"], 0,
+        "every set fitted the model in force: {a}"
+    );
+    let reset = ok(&d.req(r#"{"cmd":"adapt","action":"reset"}"#))["adapt"].clone();
+    assert_eq!(
+        weights(&reset),
+        gamma,
+        "reset returns to the model loaded live: {reset}"
+    );
+    let (code, err) = d.terminate();
+    assert_eq!(code, Some(0), "{err}");
+}
