@@ -142,6 +142,11 @@ fn on_a_warming_rig_adaptation_tracks_and_predicts_better_and_off_and_reset_do_w
     assert_ne!(adapted_weights, commissioned);
     assert_eq!(before_off["commissioned"], false);
     assert_eq!(before_off["refused_by_loop"], 0);
+    let model = ok(&adapted.req(r#"{"cmd":"status"}"#))["model"].clone();
+    assert_eq!(
+        model["source"], "adapt",
+        "status.model shows the adapted set: {model}"
+    );
     let fixed_status = adapt_status(&fixed);
     assert_eq!(fixed_status["accepted"], 0, "{fixed_status}");
     assert_eq!(weights(&fixed_status), commissioned);
@@ -222,6 +227,21 @@ fn on_a_warming_rig_adaptation_tracks_and_predicts_better_and_off_and_reset_do_w
         assert!(a < b, "an accepted set predicted worse: {n}");
     }
     assert_eq!(notes.last().unwrap()["source"], "reset");
+    // And on `/msm/model`: the start's model, then every set in force (source `adapt`, the
+    // reset included), each from the cycle the loop took it.
+    let models = LogReader::open(&adapted.logs()[0])
+        .unwrap()
+        .models()
+        .unwrap();
+    let adapt_models: Vec<_> = models
+        .iter()
+        .filter(|m| m.source == msmd::model::ModelSource::Adapt)
+        .collect();
+    assert_eq!(adapt_models.len(), notes.len(), "{models:?}");
+    for (m, n) in adapt_models.iter().zip(&notes) {
+        assert_eq!(m.seq, n["cycle"].as_u64().unwrap());
+        assert_eq!(serde_json::json!(m.model.gamma), n["gamma"]);
+    }
     // The samples changed with the weights: the feedforward ran on them.
     let last_adapt = adapt_notes.last().unwrap()["cycle"].as_u64().unwrap();
     assert!(last_adapt > 0 && last_adapt < sa.len() as u64);

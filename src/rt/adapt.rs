@@ -17,7 +17,7 @@ use crate::config::{AdaptConfig, Config};
 use crate::control::{flags, AdaptCommand, Mode};
 use crate::ipc::status::{AdaptReasons, AdaptState, AdaptStatus, ModelChange};
 use crate::log::RecorderControl;
-use crate::model::hysteresis::ModelBook;
+use crate::model::hysteresis::{ModelBook, ModelSource};
 use crate::model::KpHysteresis;
 use crate::sample::Sample;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::*};
@@ -35,6 +35,9 @@ pub struct WeightsShared {
     pub refused: AtomicU64,
     /// The cycle at which the last set took effect.
     pub applied_seq: AtomicU64,
+    /// The model book's swap number of the set in flight (docs/mcap.md `/msm/model`), set
+    /// by the sender before it sends; 0: not registered in a book.
+    pub change: AtomicU64,
 }
 
 /// The loop's end of the weights port.
@@ -75,16 +78,26 @@ pub fn weights_port(initial: &[f64]) -> (WeightsIn, WeightsOut) {
 impl WeightsIn {
     /// Between two cycles: apply the newest set sent, if any, with `apply` (the
     /// controller's weight swap). Wait-free; never allocates or frees.
+    /// Returns the set's swap number in the model book when one was applied (0: not
+    /// registered), `None` when nothing was applied.
     #[inline]
-    pub fn pick_up<E>(&mut self, seq: u64, apply: impl FnOnce(&[f64]) -> Result<(), E>) {
-        if self.rx.take(&mut self.current) {
-            if apply(&self.current).is_err() {
-                self.shared.refused.fetch_add(1, Relaxed);
-            } else {
-                self.shared.applied_seq.store(seq, Relaxed);
-            }
-            self.shared.taken.fetch_add(1, Release);
+    pub fn pick_up<E>(
+        &mut self,
+        seq: u64,
+        apply: impl FnOnce(&[f64]) -> Result<(), E>,
+    ) -> Option<u64> {
+        if !self.rx.take(&mut self.current) {
+            return None;
         }
+        let applied = if apply(&self.current).is_err() {
+            self.shared.refused.fetch_add(1, Relaxed);
+            None
+        } else {
+            self.shared.applied_seq.store(seq, Relaxed);
+            Some(self.shared.change.load(Acquire))
+        };
+        self.shared.taken.fetch_add(1, Release);
+        applied
     }
 }
 
@@ -106,6 +119,11 @@ impl WeightsOut {
     /// Hand `gamma` to the loop (one set in flight at most). The set is checked here as
     /// well as on the loop, so a set the model would refuse is never sent.
     pub fn send(&mut self, gamma: &[f64]) -> Result<(), SendError> {
+        self.send_as(gamma, 0)
+    }
+
+    /// [`Self::send`], the set registered as swap `change` in the model book.
+    pub fn send_as(&mut self, gamma: &[f64], change: u64) -> Result<(), SendError> {
         if let Some(index) = gamma.iter().position(|g| !(g.is_finite() && *g >= 0.0)) {
             return Err(SendError::Invalid {
                 index,
@@ -116,6 +134,7 @@ impl WeightsOut {
             return Err(SendError::InFlight);
         }
         self.tx.reclaim();
+        self.shared.change.store(change, Release);
         self.tx
             .send(gamma.into())
             .map_err(|_| SendError::InFlight)?;
@@ -246,6 +265,7 @@ pub fn spawn(
         cfg: cfg.clone(),
         models,
         model_change,
+        own_changes: Vec::new(),
         last_current: 0.0,
         commissioned: est.weights().to_vec(),
         est,
@@ -311,6 +331,8 @@ struct Worker {
     models: Option<(Arc<ModelInForce>, Arc<ModelBook>)>,
     /// The model swap the estimator runs on (0: the model the daemon started with).
     model_change: u64,
+    /// Swap numbers of the sets this thread registered and sent.
+    own_changes: Vec<u64>,
     last_current: f64,
     est: Adaptation,
     commissioned: Vec<f64>,
@@ -370,7 +392,9 @@ impl Worker {
         let _ = reply.send(Ok(self.snapshot()));
     }
 
-    /// Send `gamma` now, or once the set in flight has been taken.
+    /// Send `gamma` now, or once the set in flight has been taken. With a model book, the
+    /// set is registered there first (source `adapt`), so the recorder writes it to
+    /// `/msm/model` when the loop reports it in force.
     fn send_when_free(&mut self, source: Source, gamma: Vec<f64>) {
         let deadline = Instant::now() + RESET_TIMEOUT;
         while !self.weights.settled() && Instant::now() < deadline {
@@ -378,9 +402,27 @@ impl Worker {
             self.settle_pending();
         }
         self.settle_pending();
-        match self.weights.send(&gamma) {
+        let change = match &self.models {
+            Some((_, book)) => {
+                let mut m = match book.get(self.model_change) {
+                    Some(r) => r.model,
+                    None => book.start().model,
+                };
+                m.gamma = gamma.clone();
+                let c = book.register(m, ModelSource::Adapt);
+                self.own_changes.push(c);
+                c
+            }
+            None => 0,
+        };
+        match self.weights.send_as(&gamma, change) {
             Ok(()) => self.pending = Some((source, gamma)),
-            Err(e) => tracing::error!("adapt: weight set not handed to the loop: {e}"),
+            Err(e) => {
+                if let Some((_, book)) = &self.models {
+                    book.forget(change);
+                }
+                tracing::error!("adapt: weight set not handed to the loop: {e}")
+            }
         }
     }
 
@@ -391,6 +433,12 @@ impl Worker {
         };
         let (change, since_seq) = in_force.get();
         if change == self.model_change {
+            return;
+        }
+        if self.own_changes.contains(&change) {
+            // One of ours in force: the model the estimator adapts is unchanged.
+            self.own_changes.retain(|&c| c > change);
+            self.model_change = change;
             return;
         }
         self.model_change = change;

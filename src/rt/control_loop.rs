@@ -164,9 +164,21 @@ impl ControlLoop {
         // An adapted weight set, between two cycles (docs/control.md §9): a swap of boxes,
         // the limits below stay in force whatever the weights.
         let controller = &mut self.controller;
-        self.ends
+        let picked = self
+            .ends
             .weights
             .pick_up(seq, |gamma| controller.set_model_weights(gamma));
+        if let Some(change) = picked.filter(|&c| c > 0) {
+            // Registered in the model book: the model in force is that swap now.
+            self.ends.model_in_force.publish(change, seq);
+            let operators = self.controller.feedforward().model().len() as u32;
+            self.event(LoopEvent::Model {
+                seq,
+                change,
+                source: crate::model::ModelSource::Adapt,
+                operators,
+            });
+        }
         let mut f = 0u8;
         // A reading that is not a finite number never reaches the filter and the PI:
         // it is a DAQ fault like any other.
