@@ -7,6 +7,7 @@
 //! struct and one line where both are made; a caller that has no use for it leaves
 //! it alone.
 
+use super::adapt::{weights_port, WeightsIn, WeightsOut};
 use super::control_loop::ControlLoop;
 use super::handoff::{handoff, HandoffReceiver, HandoffSender};
 use super::shared::LoopShared;
@@ -57,6 +58,8 @@ pub(super) struct LoopEnds {
     pub(super) events: rtrb::Producer<LoopEvent>,
     pub(super) shared: Arc<LoopShared>,
     pub(super) trajectories: HandoffReceiver<TrajectorySlot>,
+    /// Adapted weight sets, picked up between cycles (docs/control.md §9).
+    pub(super) weights: WeightsIn,
     /// New feedforwards (hysteresis model and κ), swapped in at a cycle boundary.
     pub(super) model: HandoffReceiver<ModelSwap>,
     /// The loop's spare box: it receives the next model, and after the swap holds the
@@ -187,6 +190,9 @@ pub struct LoopPorts {
     /// `Reference::Trajectory` command that names it; the loop swaps it in when it
     /// applies that command and hands the old one back (docs/control.md §7).
     pub trajectories: HandoffSender<TrajectorySlot>,
+    /// Into the loop: weight sets γ for the feedforward's model, applied between two
+    /// cycles (the adaptation thread's, [`super::adapt`]).
+    pub weights: WeightsOut,
     /// Into the loop: a new hysteresis model (docs/protocol.md, `model`).
     pub model: ModelPort,
 }
@@ -202,6 +208,7 @@ fn ports(
     shared: Arc<LoopShared>,
     cfg: &Config,
     ff: &Feedforward,
+    gamma: &[f64],
 ) -> (LoopEnds, LoopPorts) {
     let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(sizes.commands);
     let (sample_tx, sample_rx) = rtrb::RingBuffer::new(sizes.samples);
@@ -214,12 +221,14 @@ fn ports(
         ModelSource::Config
     };
     let in_force = Arc::new(ModelInForce::default());
+    let (weights_in, weights_out) = weights_port(gamma);
     let ends = LoopEnds {
         commands: cmd_rx,
         samples: sample_tx,
         events: event_tx,
         shared: shared.clone(),
         trajectories: traj_rx,
+        weights: weights_in,
         model: model_rx,
         model_slot: Box::new(ModelSwap {
             ff: ff.clone(),
@@ -234,6 +243,7 @@ fn ports(
         events: event_rx,
         shared,
         trajectories: traj_tx,
+        weights: weights_out,
         model: ModelPort {
             sender: Mutex::new(model_tx),
             in_force,
@@ -260,7 +270,9 @@ impl LoopHarness {
         let rate = cfg.loop_.rate_hz;
         let shared = Arc::new(LoopShared::new(rate, daq.name(), cfg.control.mode));
         let controller = Controller::new(cfg);
-        let (ends, ports) = ports(sizes, shared, cfg, controller.feedforward());
+        let mut gamma = vec![0.0; controller.feedforward().model().len()];
+        controller.feedforward().model().weights_into(&mut gamma);
+        let (ends, ports) = ports(sizes, shared, cfg, controller.feedforward(), &gamma);
         let control = ControlLoop::new(controller, daq, ends, rate);
         Self { control, ports }
     }
