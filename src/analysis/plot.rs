@@ -1055,7 +1055,18 @@ struct FontChoice {
     what: String,
 }
 
-static FONT: OnceLock<Result<FontChoice, String>> = OnceLock::new();
+/// Why the figures' font did not load (kept for the life of the process, like the font).
+#[derive(Debug, Clone, thiserror::Error)]
+enum FontError {
+    #[error("cannot read the plot font {path} (from {FONT_ENV}): {error}")]
+    Read { path: String, error: String },
+    #[error("{path} (from {FONT_ENV}) is not a TrueType/OpenType font")]
+    NotAFont { path: String },
+    #[error("the embedded DejaVu Sans did not load")]
+    Embedded,
+}
+
+static FONT: OnceLock<Result<FontChoice, FontError>> = OnceLock::new();
 
 /// Register the figures' font once: the file named by [`FONT_ENV`] if set, else the
 /// embedded DejaVu Sans. Returns what is used (for messages).
@@ -1067,20 +1078,17 @@ fn font() -> Result<&'static FontChoice> {
     FONT.get_or_init(|| match std::env::var_os(FONT_ENV) {
         Some(p) => {
             let path = std::path::PathBuf::from(p);
-            let bytes = std::fs::read(&path).map_err(|e| {
-                format!(
-                    "cannot read the plot font {} (from {FONT_ENV}): {e}",
-                    path.display()
-                )
+            let bytes = std::fs::read(&path).map_err(|e| FontError::Read {
+                path: path.display().to_string(),
+                error: e.to_string(),
             })?;
             // plotters keeps fonts for the life of the process: leaked once, by design.
             let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
             for style in [FontStyle::Normal, FontStyle::Bold] {
                 plotters::style::register_font("sans-serif", style, bytes).map_err(|_| {
-                    format!(
-                        "{} (from {FONT_ENV}) is not a TrueType/OpenType font",
-                        path.display()
-                    )
+                    FontError::NotAFont {
+                        path: path.display().to_string(),
+                    }
                 })?;
             }
             Ok(FontChoice {
@@ -1096,7 +1104,7 @@ fn font() -> Result<&'static FontChoice> {
                 (FontStyle::Bold, dejavu::sans::bold()),
             ] {
                 plotters::style::register_font(family, style, bytes)
-                    .map_err(|_| "the embedded DejaVu Sans did not load".to_string())?;
+                    .map_err(|_| FontError::Embedded)?;
             }
             Ok(FontChoice {
                 family,
@@ -1105,7 +1113,7 @@ fn font() -> Result<&'static FontChoice> {
         }
     })
     .as_ref()
-    .map_err(|e| PlotError::Font(e.clone()))
+    .map_err(|e| PlotError::Font(e.to_string()))
 }
 
 /// Draw the four panels of `data` to `out` (`.png` or `.svg`). The window is

@@ -184,7 +184,7 @@ pub async fn stream(path: &Path, rate_hz: f64, tx: &mpsc::Sender<Upstream>) -> R
             Ok(line) => line.sample,
             Err(_) => match parse_sample(&conn.line_value()?) {
                 Some(Ok(s)) => s,
-                Some(Err(e)) => return Err(UpstreamError::BadSample(e)),
+                Some(Err(e)) => return Err(UpstreamError::BadSample(e.to_string())),
                 None => continue,
             },
         };

@@ -285,7 +285,7 @@ impl Iterator for Subscription {
                 Err(e) => return Some(Err(e)),
             };
             match parse_sample(&v) {
-                Some(r) => return Some(r.map_err(ClientError::Protocol)),
+                Some(r) => return Some(r.map_err(|e| ClientError::Protocol(e.to_string()))),
                 None if v.get("ok") == Some(&Value::Bool(false)) => {
                     return into_result(v).err().map(Err);
                 }

@@ -225,10 +225,16 @@ pub fn sample_line(s: &Sample) -> String {
     text
 }
 
+/// A `{"sample":{...}}` line whose sample does not read (a field missing, of the wrong
+/// type, or unknown).
+#[derive(Debug, thiserror::Error)]
+#[error("malformed sample line: {0}")]
+pub struct MalformedSample(#[from] serde_json::Error);
+
 /// The sample in a `{"sample":{...}}` line, or `None` when the object is not one.
-pub fn parse_sample(v: &Value) -> Option<Result<Sample, String>> {
+pub fn parse_sample(v: &Value) -> Option<Result<Sample, MalformedSample>> {
     let inner = v.as_object()?.get("sample")?;
-    Some(Sample::deserialize(inner).map_err(|e| format!("malformed sample line: {e}")))
+    Some(Sample::deserialize(inner).map_err(MalformedSample))
 }
 
 /// What [`read_line_bounded`] found.
