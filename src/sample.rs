@@ -5,7 +5,7 @@
 //! and payload, the `subscribe` JSON, the seqlock words, the CSV and Parquet columns all
 //! come from it, so a new field is one entry there (plus its docs/mcap.md row).
 
-use crate::control::{Command, Mode};
+use crate::control::{Command, Mode, Output};
 
 /// The wire type of a [`Sample`] field: a ros1msg primitive (docs/mcap.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -475,6 +475,27 @@ with_sample_fields! {
 }
 
 impl Sample {
+    /// The controller's part of cycle `seq`'s sample: what [`crate::control::Controller::step`]
+    /// returned, in the log's float32, at controller time seq / rate_hz. The loop adds
+    /// the rest (flags, timings, the truth, the wall clock); the fields it does not set
+    /// keep their defaults.
+    pub fn of_output(seq: u64, rate_hz: f64, mode: Mode, out: &Output) -> Sample {
+        Sample {
+            seq,
+            t: seq as f64 / rate_hz,
+            mode,
+            reference: out.reference as f32,
+            position: out.position as f32,
+            position_filtered: out.position_filtered as f32,
+            error: out.error as f32,
+            u_ff: out.u_ff as f32,
+            u_pi: out.u_pi as f32,
+            current: out.current as f32,
+            u_learn: out.u_learn as f32,
+            ..Sample::default()
+        }
+    }
+
     /// A sample whose every field reads as missing: NaN floats, zero integers and mode off
     /// (what a log without the field gives, docs/mcap.md).
     pub fn missing() -> Sample {

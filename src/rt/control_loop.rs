@@ -266,22 +266,12 @@ impl ControlLoop {
             ),
         };
         let sample = Sample {
-            seq,
-            t: seq as f64 / self.rate_hz,
-            mode: self.controller.mode(),
-            reference: out.reference as f32,
-            position: out.position as f32,
-            position_filtered: out.position_filtered as f32,
-            error: out.error as f32,
-            u_ff: out.u_ff as f32,
-            u_pi: out.u_pi as f32,
-            current: out.current as f32,
             flags: f,
             wake_latency_us: timing.wake_latency_ns as f32 / 1e3,
             cycle_time_us: cycle_ns as f32 / 1e3,
             position_true,
-            u_learn: out.u_learn as f32,
             log_time_ns,
+            ..Sample::of_output(seq, self.rate_hz, self.controller.mode(), &out)
         };
         self.publish(&sample, timing.wake_latency_ns, cycle_ns);
         self.publish_learning(seq);

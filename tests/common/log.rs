@@ -42,24 +42,12 @@ pub fn realistic_samples(n: usize, seed: u64) -> Vec<Sample> {
             let wake = (8.0 + 3.0 * rng.gaussian()).abs() as f32;
             let cycle = (4.0 + rng.gaussian()).abs() as f32;
             let jitter = (wake * 1000.0) as u64;
-            // A field added to Sample later stays at its default here.
-            #[allow(clippy::needless_update)]
             Sample {
-                seq,
-                t: seq as f64 / cfg.loop_.rate_hz,
-                mode: ctl.mode(),
-                reference: o.reference as f32,
-                position: o.position as f32,
-                position_filtered: o.position_filtered as f32,
-                error: o.error as f32,
-                u_ff: o.u_ff as f32,
-                u_pi: o.u_pi as f32,
-                current: o.current as f32,
                 flags: fl,
                 wake_latency_us: wake,
                 cycle_time_us: cycle,
                 log_time_ns: T0_NS + i as u64 * period_ns + jitter,
-                ..Sample::default()
+                ..Sample::of_output(seq, cfg.loop_.rate_hz, ctl.mode(), &o)
             }
         })
         .collect()
