@@ -299,3 +299,50 @@ fn abandon_counts_exactly_the_samples_on_disk() {
         .unwrap();
     assert_eq!(back.len(), 1500);
 }
+
+/// `/msm/model` reads back the same from a finished file (through its summary) and from
+/// one cut short (by a walk), where only the models in complete chunks remain.
+#[test]
+fn models_read_back_from_the_summary_and_from_an_unfinished_file() {
+    use msmd::model::{HysteresisModel, ModelRecord, ModelSource};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("models.mcap");
+    let samples = realistic_samples(20_000, 1);
+    let model = HysteresisModel::from_config(&msmd::config::ModelConfig::default());
+    let mut written = Vec::new();
+    let mut log = McapLog::create(&path, &meta()).unwrap();
+    for (i, s) in samples.iter().enumerate() {
+        if i % 5_000 == 0 {
+            let r = ModelRecord {
+                seq: s.seq,
+                change: written.len() as u64,
+                source: if i == 0 {
+                    ModelSource::Config
+                } else {
+                    ModelSource::Adapt
+                },
+                model: model.clone(),
+            };
+            log.write_model(&r, s.log_time_ns).unwrap();
+            written.push(r);
+        }
+        log.write_sample(s).unwrap();
+        if (i + 1) % 1_000 == 0 {
+            log.flush().unwrap();
+        }
+    }
+    log.finish().unwrap();
+    assert_eq!(LogReader::open(&path).unwrap().models().unwrap(), written);
+
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 7 / 10]).unwrap();
+    let read = LogReader::open(&cut).unwrap().models().unwrap();
+    assert!(
+        !read.is_empty() && read.len() < written.len(),
+        "{} of {} models in the cut file",
+        read.len(),
+        written.len()
+    );
+    assert_eq!(read[..], written[..read.len()]);
+}

@@ -17,6 +17,8 @@ use std::sync::Arc;
 pub(crate) enum Kind {
     Sample,
     Event,
+    /// `/msm/model` (JSON, docs/mcap.md).
+    Model,
     Other,
 }
 
@@ -33,8 +35,6 @@ pub(crate) struct Channels {
     channels: Vec<Kind>,
     /// The sample layout of each sample channel, indexed by channel id.
     layouts: Vec<Option<Arc<SampleLayout>>>,
-    /// The channels of `/msm/model` (JSON).
-    models: Vec<u16>,
 }
 
 impl Channels {
@@ -59,12 +59,6 @@ impl Channels {
                 self.schemas.insert(header.id, entry);
             }
             Record::Channel(c) => {
-                if c.topic == schema::MODEL_TOPIC
-                    && c.message_encoding == schema::MODEL_MESSAGE_ENCODING
-                    && !self.models.contains(&c.id)
-                {
-                    self.models.push(c.id);
-                }
                 let schema = self.schemas.get(&c.schema_id);
                 let layout = schema.and_then(|(_, l)| l.as_ref().map(|(_, l)| l.clone()));
                 let kind = match schema.map(|(k, _)| *k) {
@@ -80,6 +74,11 @@ impl Channels {
                     {
                         Kind::Event
                     }
+                    _ if c.topic == schema::MODEL_TOPIC
+                        && c.message_encoding == schema::MODEL_MESSAGE_ENCODING =>
+                    {
+                        Kind::Model
+                    }
                     _ => Kind::Other,
                 };
                 let i = usize::from(c.id);
@@ -92,11 +91,6 @@ impl Channels {
             }
             _ => {}
         }
-    }
-
-    /// Whether `channel` carries `/msm/model`.
-    pub fn is_model(&self, channel: u16) -> bool {
-        self.models.contains(&channel)
     }
 
     #[inline]
@@ -340,75 +334,75 @@ impl LogReader {
     /// decodes only the chunks its summary lists with events (and is walked whole when
     /// the summary does not account for every event).
     pub fn events(&self) -> Result<Vec<(u64, serde_json::Value)>> {
+        self.json_messages(Kind::Event, "an /msm/event message is not JSON")
+    }
+
+    /// Every `/msm/model` message (docs/mcap.md), in file order: which hysteresis model
+    /// ran from which cycle on. Empty for a log of a daemon without the topic. Read like
+    /// [`LogReader::events`]: by the summary's chunk index where it accounts for them.
+    pub fn models(&self) -> Result<Vec<crate::model::ModelRecord>> {
+        let records = self.json_messages(Kind::Model, "an /msm/model message does not read")?;
+        Ok(records.into_iter().map(|(_, r)| r).collect())
+    }
+
+    /// [`LogReader::events`] by reading every chunk.
+    pub fn events_walked(&self) -> Result<Vec<(u64, serde_json::Value)>> {
+        self.json_walked(Kind::Event, "an /msm/event message is not JSON")
+    }
+
+    /// Every JSON message on channels of `kind`, decoded as `T`: (log_time ns, message),
+    /// in file order. From the chunks the summary lists when the file is finished and
+    /// its statistics account for every such message; else by a walk of every chunk.
+    fn json_messages<T: serde::de::DeserializeOwned>(
+        &self,
+        kind: Kind,
+        what: &str,
+    ) -> Result<Vec<(u64, T)>> {
         if self.complete {
             if let Ok(sum) = super::info::read_summary(&self.path, self.len)? {
-                if let Some(expected) = sum.count(Kind::Event) {
+                if let Some(expected) = sum.count(kind) {
                     let mut out = Vec::new();
-                    let seen = sum.for_each_in_chunks(
-                        &self.path,
-                        Kind::Event,
-                        expected,
-                        |at, t, data| {
-                            let v =
-                                serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
-                                    path: self.path.clone(),
-                                    offset: at,
-                                    reason: format!("an /msm/event message is not JSON: {e}"),
-                                })?;
-                            out.push((t, v));
+                    let seen =
+                        sum.for_each_in_chunks(&self.path, kind, expected, |at, t, data| {
+                            out.push((t, self.decode_json(data, at, what)?));
                             Ok(())
-                        },
-                    )?;
+                        })?;
                     if seen == expected {
                         return Ok(out);
                     }
                 }
             }
         }
-        self.events_walked()
+        self.json_walked(kind, what)
     }
 
-    /// Every `/msm/model` message (docs/mcap.md), in file order: which hysteresis model
-    /// ran from which cycle on. Empty for a log of a daemon without the topic. Reads every
-    /// chunk.
-    pub fn models(&self) -> Result<Vec<crate::model::ModelRecord>> {
+    /// [`LogReader::json_messages`] by reading every chunk.
+    fn json_walked<T: serde::de::DeserializeOwned>(
+        &self,
+        kind: Kind,
+        what: &str,
+    ) -> Result<Vec<(u64, T)>> {
         let mut walk = self.walk();
         let mut out = Vec::new();
         while let Some(()) = walk.advance()? {
-            for (opcode, body) in walk.raw_records() {
-                if opcode != op::MESSAGE {
-                    continue;
-                }
-                let (channel, _, data) = message(body);
-                if !walk.channels.is_model(channel) {
-                    continue;
-                }
-                let r = serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
-                    path: self.path.clone(),
-                    offset: walk.unit_offset,
-                    reason: format!("an /msm/model message does not read: {e}"),
-                })?;
-                out.push(r);
+            for (t, data) in walk.messages(kind) {
+                out.push((t, self.decode_json(data, walk.unit_offset, what)?));
             }
         }
         Ok(out)
     }
 
-    /// [`LogReader::events`] by reading every chunk.
-    pub fn events_walked(&self) -> Result<Vec<(u64, serde_json::Value)>> {
-        let mut walk = self.walk();
-        let mut out = Vec::new();
-        while let Some(()) = walk.advance()? {
-            for (t, data) in walk.messages(Kind::Event) {
-                let v = serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
-                    path: self.path.clone(),
-                    offset: walk.unit_offset,
-                    reason: format!("an /msm/event message is not JSON: {e}"),
-                })?;
-                out.push((t, v));
-            }
-        }
-        Ok(out)
+    fn decode_json<T: serde::de::DeserializeOwned>(
+        &self,
+        data: &[u8],
+        offset: u64,
+        what: &str,
+    ) -> Result<T> {
+        serde_json::from_slice(data).map_err(|e| LogError::Corrupt {
+            path: self.path.clone(),
+            offset,
+            reason: format!("{what}: {e}"),
+        })
     }
 }
 

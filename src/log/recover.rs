@@ -254,7 +254,7 @@ fn copy_chunks(
                             }
                         }
                         Kind::Event => report.events += 1,
-                        Kind::Other => report.other_messages += 1,
+                        Kind::Model | Kind::Other => report.other_messages += 1,
                     }
                 }
                 op::METADATA if !is_chunk => match mcap::parse_record(opcode, b) {
@@ -497,7 +497,7 @@ fn copy(
                             }
                         }
                         Kind::Event => report.events += 1,
-                        Kind::Other => report.other_messages += 1,
+                        Kind::Model | Kind::Other => report.other_messages += 1,
                     }
                 }
                 _ => {}
