@@ -8,7 +8,7 @@ use msmd::config::SocketConfig;
 use msmd::control::Mode;
 use msmd::ipc::client::{Client, ClientError};
 use msmd::ipc::server::bind;
-use msmd::ipc::{AccessPolicy, ErrorCode};
+use msmd::ipc::ErrorCode;
 use serde_json::{json, Value};
 use std::io::Write;
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
@@ -351,20 +351,10 @@ fn a_full_access_client_beyond_the_limit_takes_the_longest_idle_place() {
 
 #[test]
 fn read_only_clients_beyond_their_share_get_busy_and_the_client_shows_it() {
-    let me_gid = nix::unistd::getegid().as_raw();
-    let h = Harness::with(
-        |_| {},
-        |ctx| {
-            ctx.max_clients = 4;
-            ctx.reserved_full = 2;
-            ctx.access = AccessPolicy {
-                readonly_gid: Some(me_gid),
-                exempt_privileged: false,
-                ..AccessPolicy::open()
-            };
-        },
-        Options::default(),
-    );
+    let h = Harness::read_only(|ctx| {
+        ctx.max_clients = 4;
+        ctx.reserved_full = 2;
+    });
     let mut open: Vec<Conn> = (0..2).map(|_| h.conn()).collect();
     for c in &mut open {
         c.status();
@@ -510,18 +500,7 @@ fn an_over_long_line_is_refused_and_closes() {
 
 #[test]
 fn readonly_group_members_get_status_and_subscribe_only() {
-    let me_gid = nix::unistd::getegid().as_raw();
-    let h = Harness::with(
-        |_| {},
-        |ctx| {
-            ctx.access = AccessPolicy {
-                readonly_gid: Some(me_gid),
-                exempt_privileged: false,
-                ..AccessPolicy::open()
-            }
-        },
-        Options::default(),
-    );
+    let h = Harness::read_only(|_| {});
     let mut c = h.conn();
     let popped = h.popped();
     for req in [

@@ -5,11 +5,10 @@
 mod common;
 
 use common::daemon::{msmctl, python_check, Daemon};
-use common::ipc::{code, Harness, Options};
+use common::ipc::{code, Harness};
 use msmd::analysis::resim;
 use msmd::ipc::client::Client;
 use msmd::ipc::status::ModelStatus;
-use msmd::ipc::AccessPolicy;
 use msmd::log::open::open_log;
 use msmd::log::reader::LogReader;
 use msmd::model::{HysteresisModel, ModelSource};
@@ -328,18 +327,7 @@ fn a_bad_model_is_refused_whole_and_changes_nothing() {
 
 #[test]
 fn read_only_peers_may_show_the_model_but_not_swap_it() {
-    let me_gid = nix::unistd::getegid().as_raw();
-    let h = Harness::with(
-        |_| {},
-        |ctx| {
-            ctx.access = AccessPolicy {
-                readonly_gid: Some(me_gid),
-                exempt_privileged: false,
-                ..AccessPolicy::open()
-            }
-        },
-        Options::default(),
-    );
+    let h = Harness::read_only(|_| {});
     let mut c = h.conn();
     let model = serde_json::to_value(other_model()).unwrap();
     for req in [

@@ -9,6 +9,7 @@ use msmd::config::Config;
 use msmd::daq::mock::MockDaq;
 use msmd::daq::{Clocking, Daq, DaqCounters, DaqError, DaqFault};
 use msmd::ipc::server::{bind, serve, ServerContext};
+use msmd::ipc::AccessPolicy;
 use msmd::log::{RecordAction, RecorderControl, RecorderError, RecorderStatus};
 use msmd::rt::control_loop::{self, RtSettings};
 use msmd::rt::shared::{CommandSender, LoopShared};
@@ -164,6 +165,24 @@ impl Default for Options {
 impl Harness {
     pub fn start() -> Harness {
         Self::with(|_| {}, |_| {}, Options::default())
+    }
+
+    /// A harness whose every peer (this process's group) is read-only
+    /// (`socket.readonly_group`, docs/protocol.md), with `edit_ctx` applied after.
+    pub fn read_only(edit_ctx: impl FnOnce(&mut ServerContext)) -> Harness {
+        let me_gid = nix::unistd::getegid().as_raw();
+        Harness::with(
+            |_| {},
+            |ctx| {
+                ctx.access = AccessPolicy {
+                    readonly_gid: Some(me_gid),
+                    exempt_privileged: false,
+                    ..AccessPolicy::open()
+                };
+                edit_ctx(ctx);
+            },
+            Options::default(),
+        )
     }
 
     pub fn with(
