@@ -104,6 +104,9 @@ impl Daq for Watched {
     fn counters(&self) -> DaqCounters {
         self.inner.counters()
     }
+    fn true_position(&self) -> Option<f64> {
+        self.inner.true_position()
+    }
 }
 
 /// The daemon's own loop (`rt::LoopHarness`, `ControlLoop::cycle`) on the serial

@@ -1141,11 +1141,38 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
             (Window::All, _) => return Err(PlotError::NoSamples),
         }
     }
+    write_figure(
+        &Overview { data, opts },
+        out,
+        format,
+        (opts.width, opts.height),
+    )
+}
+
+/// A figure that can draw itself on any plotters backend.
+trait Figure {
+    /// What drawing it tells (the overview's layout, nothing for the learning curves).
+    type Drawn;
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        family: &'static str,
+        raster: bool,
+    ) -> Result<Self::Drawn>
+    where
+        DB::ErrorType: 'static;
+}
+
+/// Draw `figure` to `out` in `format`: beside `out` first and renamed over it once
+/// complete, so a failure leaves no partial figure. (The partial file keeps the
+/// extension: the PNG encoder picks the format by it.)
+fn write_figure<F: Figure>(
+    figure: &F,
+    out: &Path,
+    format: Format,
+    size: (u32, u32),
+) -> Result<F::Drawn> {
     let font = font()?;
-    let size = (opts.width, opts.height);
-    // Drawn beside `out` and renamed over it once complete: a failure leaves no
-    // partial figure.
-    // (It keeps the extension: the PNG encoder picks the format by it.)
     let name = out
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -1158,23 +1185,25 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
     let drawn = match format {
         Format::Png => {
             let root = BitMapBackend::new(&partial, size).into_drawing_area();
-            draw(&root, data, opts, font.family, true)
-                .and_then(|l| root.present().map(|_| l).map_err(Into::into))
+            figure
+                .draw(&root, font.family, true)
+                .and_then(|d| root.present().map(|_| d).map_err(Into::into))
         }
         Format::Svg => {
             let root = SVGBackend::new(&partial, size).into_drawing_area();
-            draw(&root, data, opts, font.family, false)
-                .and_then(|l| root.present().map(|_| l).map_err(Into::into))
+            figure
+                .draw(&root, font.family, false)
+                .and_then(|d| root.present().map(|_| d).map_err(Into::into))
         }
     };
-    let layout = drawn
-        .and_then(|l| {
+    drawn
+        .and_then(|d| {
             std::fs::rename(&partial, out).map_err(|source| PlotError::Rename {
                 from: partial.display().to_string(),
                 to: out.display().to_string(),
                 source,
             })?;
-            Ok(l)
+            Ok(d)
         })
         .inspect_err(|_| {
             let _ = std::fs::remove_file(&partial);
@@ -1182,8 +1211,49 @@ pub fn render(data: &PlotData, out: &Path, opts: &PlotOptions) -> Result<Layout>
         .map_err(|e| PlotError::Drawing {
             path: out.display().to_string(),
             source: Box::new(e),
-        })?;
-    Ok(layout)
+        })
+}
+
+/// The overview figure of [`render`].
+struct Overview<'a> {
+    data: &'a PlotData,
+    opts: &'a PlotOptions,
+}
+
+impl Figure for Overview<'_> {
+    type Drawn = Layout;
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        family: &'static str,
+        raster: bool,
+    ) -> Result<Layout>
+    where
+        DB::ErrorType: 'static,
+    {
+        draw(root, self.data, self.opts, family, raster)
+    }
+}
+
+/// The learning-curve figure of [`render_learning`].
+struct Learning<'a> {
+    curves: &'a [LearningCurve],
+    opts: &'a PlotOptions,
+}
+
+impl Figure for Learning<'_> {
+    type Drawn = ();
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+        family: &'static str,
+        raster: bool,
+    ) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        draw_learning(root, self.curves, self.opts, family, raster)
+    }
 }
 
 fn padded((lo, hi): (f64, f64)) -> (f64, f64) {
@@ -2460,44 +2530,12 @@ pub fn render_learning(curves: &[LearningCurve], out: &Path, opts: &PlotOptions)
     if curves.iter().all(|c| c.rms.is_empty()) {
         return Err(PlotError::NoSamples);
     }
-    let font = font()?;
-    let size = (opts.width, opts.height);
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let ext = match format {
-        Format::Png => "png",
-        Format::Svg => "svg",
-    };
-    let partial = out.with_file_name(format!(".{name}.partial.{ext}"));
-    let drawn = match format {
-        Format::Png => {
-            let root = BitMapBackend::new(&partial, size).into_drawing_area();
-            draw_learning(&root, curves, opts, font.family, true)
-                .and_then(|()| root.present().map_err(Into::into))
-        }
-        Format::Svg => {
-            let root = SVGBackend::new(&partial, size).into_drawing_area();
-            draw_learning(&root, curves, opts, font.family, false)
-                .and_then(|()| root.present().map_err(Into::into))
-        }
-    };
-    drawn
-        .and_then(|()| {
-            std::fs::rename(&partial, out).map_err(|source| PlotError::Rename {
-                from: partial.display().to_string(),
-                to: out.display().to_string(),
-                source,
-            })
-        })
-        .inspect_err(|_| {
-            let _ = std::fs::remove_file(&partial);
-        })
-        .map_err(|e| PlotError::Drawing {
-            path: out.display().to_string(),
-            source: Box::new(e),
-        })
+    write_figure(
+        &Learning { curves, opts },
+        out,
+        format,
+        (opts.width, opts.height),
+    )
 }
 
 /// Colours of the learning curves, in segment order.

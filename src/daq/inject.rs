@@ -55,6 +55,9 @@ impl Daq for PanicOnRead {
     fn emergency_zero(&self) -> Option<EmergencyZero> {
         self.inner.emergency_zero()
     }
+    fn true_position(&self) -> Option<f64> {
+        self.inner.true_position()
+    }
 }
 
 /// Why `MSMD_FAULT_INJECT` was refused.

@@ -124,6 +124,9 @@ impl Daq for Gate {
     fn stop(&mut self) {
         self.inner.stop()
     }
+    fn true_position(&self) -> Option<f64> {
+        self.inner.true_position()
+    }
     fn counters(&self) -> DaqCounters {
         let mut c = self.inner.counters();
         c.faults += self.timeouts;
