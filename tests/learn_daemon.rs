@@ -161,8 +161,10 @@ fn learning_on_the_mock_falls_well_below_the_same_run_without_it() {
         said.starts_with("ok: learning on the target, 0 periods"),
         "{said}"
     );
+    // The state is that of the last cycle: one held by a saturated command reads
+    // "holding", so wait for one that learned.
     let l = wait_learn(&d, Duration::from_secs(60), |l| {
-        l["periods"].as_u64() >= Some(21)
+        l["periods"].as_u64() >= Some(21) && l["state"] == "learning"
     });
     assert_eq!(l["state"], "learning", "{l}");
     assert!(l["periods"].as_u64() >= Some(21), "{l}");
