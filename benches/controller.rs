@@ -1,12 +1,14 @@
 //! Per-cycle costs: one `Controller::step` (filter + PI + feedforward) with the
 //! seed's N = 3 model and with N = 1000 operators, without and with the learning
-//! feedforward (docs/control.md §8), and one sample pushed onto the control thread's
-//! queue.
+//! feedforward (docs/control.md §8), one live model swap (docs/control.md §3, the
+//! bumpless take-over) at N = 3, 100 and 1024 operators with the longest input history
+//! the memory keeps, and one sample pushed onto the control thread's queue.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use msmd::config::Config;
 use msmd::control::{Command, Controller, Mode, Reference};
-use msmd::model::MockRig;
+use msmd::model::{HysteresisModel, MockRig, ModelSource};
+use msmd::rt::ModelSwap;
 use msmd::sample::Sample;
 
 fn config_with_operators(n: usize) -> Config {
@@ -100,5 +102,30 @@ fn queue_push(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, controller_cycle, learn_restart, queue_push);
+/// A model swap between two cycles: the new feedforward takes over from the old one,
+/// replaying the old input history's turning points (docs/control.md §3). The old one is
+/// driven through a decaying oscillation so that its history is as long as it gets.
+fn model_swap(c: &mut Criterion) {
+    let mut g = c.benchmark_group("model_swap");
+    for n in [3usize, 100, 1024] {
+        let cfg = config_with_operators(n);
+        let model = HysteresisModel::from_config(&cfg.model);
+        let mut old = ModelSwap::build(&cfg, &model, 0, ModelSource::Config).ff;
+        let mut target = 2e-4;
+        for k in 0..400 {
+            let swing = 1.8e-4 * 0.99f64.powi(k);
+            target = 2e-4 + if k % 2 == 0 { swing } else { -swing };
+            for _ in 0..100 {
+                old.step(target);
+            }
+        }
+        let mut new = ModelSwap::build(&cfg, &model, 1, ModelSource::Socket).ff;
+        g.bench_with_input(BenchmarkId::new("take_over", n), &n, |b, _| {
+            b.iter(|| new.take_over(black_box(&old), black_box(target)))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, controller_cycle, learn_restart, model_swap, queue_push);
 criterion_main!(benches);
