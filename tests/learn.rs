@@ -200,11 +200,8 @@ fn with_sensor_noise_learning_reaches_a_third_for_every_seed() {
 }
 
 /// No harm from the quiet gains: an 8 Hz sine (40 periods) and the 0.1 Hz triangle (6
-/// periods, 60 s) with the default noise end no worse than without learning, by more
-/// than the noise of the period RMS. (On the triangle the noise makes the learner
-/// diverge in its second period with the configured gains already, before any quiet
-/// gains: the monitor switches it off and the last period is back at the level without
-/// learning — docs/control.md §8.6.)
+/// periods, 60 s, before the quiet gains) with the default noise end no worse than
+/// without learning, by more than the noise of the period RMS.
 #[test]
 fn a_fast_sine_and_a_slow_triangle_come_to_no_harm_with_noise() {
     let fast = Reference::Sine {
@@ -262,6 +259,43 @@ fn triangles_are_learned() {
     let s = slow.controller.learning();
     assert_eq!((s.state, s.periods), (LearnState::Learning, 6), "{s:?}");
     assert!(slow.rms[5] < 1.5 * none[5], "{}", um(&slow.rms));
+}
+
+/// The 0.1 Hz triangle — the longest default period, 10 s — with the default 8 µm noise
+/// learns too, on seeds 1–3: the Q window scaled with the period (docs/control.md
+/// §8.2) keeps the learner stable, the quiet gains (§8.6) take the error down. The mean
+/// of periods 16–20 against the true position is well below the run without learning
+/// (measured 0.34 on each seed; asserted ≤ 0.45), and no period grows from the one
+/// before by more than three standard deviations of the difference of two periods'
+/// RMS without learning (3·√2·σ: at a 10 s period the RMS of one period is so steady
+/// that the run without learning itself grows by more than 3σ once).
+#[test]
+fn a_slow_triangle_with_noise_learns() {
+    let slow = Reference::Triangle {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 0.1,
+        cycles: None,
+    };
+    for seed in 1..=3 {
+        let none = run(None, slow, 20, seed, 8e-6, None).rms;
+        let learned = run(Some(ActsOn::Target), slow, 20, seed, 8e-6, None);
+        let s = learned.controller.learning();
+        let l = learned.rms;
+        println!("seed {seed}, triangle 0.1 Hz, 8 um noise, truth RMS per period (um)");
+        println!("none    {}", um(&none));
+        println!("learned {}", um(&l));
+        println!("{s:?}");
+        assert_eq!(s.state, LearnState::Learning, "seed {seed}: {s:?}");
+        assert!(s.feedback_scale < 1.0, "seed {seed}: {s:?}");
+        let (a, b) = (mean(&l[15..]), mean(&none[15..]));
+        println!("seed {seed}: periods 16-20 {:.3} of no learning", a / b);
+        assert!(a <= 0.45 * b, "seed {seed}: {a} vs {b}");
+        let noise = 3.0 * 2f64.sqrt() * std_dev(&none[2..]);
+        for w in l[1..].windows(2) {
+            assert!(w[1] <= w[0] + noise, "seed {seed}: {}", um(&l));
+        }
+    }
 }
 
 /// A lead half a period off: the monitor switches learning off, says why, and the

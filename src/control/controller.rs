@@ -471,7 +471,7 @@ impl Controller {
             self.learner.finish();
         }
         let u_learn = if learning {
-            self.learner.correction()
+            self.learner.correction_on(r)
         } else {
             0.0
         };

@@ -446,6 +446,12 @@ pub struct Learner {
     fade_decay: f64,
     /// Why the last cycle did not teach.
     held: Option<LearnReason>,
+    /// The feedforward's target of the last cycle (reference plus correction), the
+    /// reference of the last cycle and the direction it last moved in (−1, 0, +1):
+    /// a correction on the target keeps it moving the reference's way (docs/control.md §8.7).
+    last_target: f64,
+    last_reference: f64,
+    direction: f64,
     // Per-period monitor.
     next_boundary: f64,
     period_sq: f64,
@@ -498,6 +504,9 @@ impl Learner {
             fade: 0.0,
             fade_decay: (-ts / FADE_TIME_CONSTANT_S).exp(),
             held: None,
+            last_target: f64::NAN,
+            last_reference: f64::NAN,
+            direction: 0.0,
             next_boundary: f64::INFINITY,
             period_sq: 0.0,
             period_n: 0,
@@ -747,6 +756,40 @@ impl Learner {
             }
         }
         self.learned + self.fade
+    }
+
+    /// The correction for this cycle on the reference `r` (docs/control.md §8.7): as
+    /// [`Self::correction`], and with `acts_on = "target"` the feedforward's target
+    /// r + c never moves against the direction the reference last moved in — where it
+    /// would, it stays where it was. The applied (and so stored) correction is the one
+    /// after this limit.
+    #[inline]
+    pub fn correction_on(&mut self, r: f64) -> f64 {
+        let mut total = self.correction();
+        let dr = r - self.last_reference;
+        if dr > 0.0 {
+            self.direction = 1.0;
+        } else if dr < 0.0 {
+            self.direction = -1.0;
+        }
+        if self.p.acts_on == ActsOn::Target
+            && self.active
+            && !self.safe
+            && self.last_target.is_finite()
+        {
+            let target = r + total;
+            let back = (target - self.last_target) * self.direction;
+            if back < 0.0 {
+                let learned = (self.last_target - r - self.fade)
+                    .max(-self.p.bound)
+                    .min(self.p.bound);
+                self.learned = learned;
+                total = learned + self.fade;
+            }
+        }
+        self.last_reference = r;
+        self.last_target = r + total;
+        total
     }
 
     /// The reference has ended (`cycles`): stop learning, the correction fades out.
@@ -1025,6 +1068,47 @@ mod tests {
         assert!(rms.windows(2).all(|w| w[1] <= w[0]), "{rms:?}");
         assert_eq!(l.status().state, LearnState::Learning);
         assert_eq!(l.status().periods, 12);
+    }
+
+    #[test]
+    fn a_target_correction_never_moves_the_target_against_the_reference() {
+        // A table with a fast wiggle on a slowly rising reference: r + c keeps rising
+        // (or stays), it never turns back (docs/control.md §8.7); on a falling
+        // reference it never rises. With acts_on = current nothing is limited.
+        for acts_on in [ActsOn::Target, ActsOn::Current] {
+            let mut cfg = Config::default();
+            cfg.learn.enabled = true;
+            cfg.learn.lead_s = Some(0.0);
+            cfg.learn.q_window_s = 0.0;
+            cfg.learn.acts_on = acts_on;
+            let p = LearnParams::from_config(&cfg);
+            let mut l = learner(p);
+            l.restart(Some(1.0), CTX, Ok(()));
+            let n = RATE as usize;
+            let wiggle = |k: usize| 2e-6 * (2.0 * PI * 40.0 * k as f64 / RATE).sin();
+            let (mut back, mut applied) = (0usize, 0usize);
+            let mut last: Option<(f64, f64)> = None;
+            for k in 0..4 * n {
+                // Rising for two periods, then falling, at 1 µm/s.
+                let r = if k < 2 * n { k } else { 4 * n - k } as f64 * 1e-6 / RATE;
+                let c = l.correction_on(r);
+                let target = r + c;
+                if let Some((r0, t0)) = last {
+                    if (target - t0) * (r - r0).signum() < -1e-18 {
+                        back += 1;
+                    }
+                }
+                applied += usize::from(c != 0.0);
+                last = Some((r, target));
+                // The filtered error is the wiggle: the table learns γ times it.
+                l.observe(wiggle(k), wiggle(k), None);
+            }
+            assert!(applied > n, "{acts_on:?}: {applied}");
+            match acts_on {
+                ActsOn::Target => assert_eq!(back, 0),
+                ActsOn::Current => assert!(back > n / 2, "{back}"),
+            }
+        }
     }
 
     #[test]
