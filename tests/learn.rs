@@ -298,6 +298,74 @@ fn a_slow_triangle_with_noise_learns() {
     }
 }
 
+/// A periodic reference after another one (docs/control.md §8.4): its first pass
+/// carries the transient of the change (12 µm here, against 5 µm after a step),
+/// learning on or off. That transient does not repeat, so it must not be learned: with
+/// learning switched on after the first sine has ended, and with learning on through
+/// both, the second pass of the second sine is no worse than without learning, by more
+/// than the noise. (Learning the first pass made it 7.2 µm against 2.2.)
+#[test]
+fn a_second_periodic_reference_does_not_learn_its_start_transient() {
+    let twelve = Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 1.0,
+        cycles: Some(12.0),
+    };
+    // 0: learning off throughout; 1: on after the first sine ended; 2: on throughout.
+    let second = |case: u32| {
+        let mut cfg = Config::default();
+        cfg.control.mode = Mode::TwoDof;
+        cfg.validate().unwrap();
+        let mut rig = MockRig::new(&cfg.model, &cfg.daq.mock, cfg.loop_.rate_hz);
+        let mut c = Controller::new(&cfg);
+        let mut go = |c: &mut Controller, n: usize| {
+            let mut sq = Vec::with_capacity(n);
+            for _ in 0..n {
+                let truth = rig.true_position();
+                let o = c.step(rig.read().unwrap());
+                sq.push((o.reference - truth).powi(2));
+                rig.apply(o.current);
+            }
+            sq
+        };
+        assert!(c.apply(Command::Reference(Reference::Step { value: 200e-6 })));
+        go(&mut c, 4000);
+        if case == 2 {
+            assert!(c.apply(Command::Learn(LearnCommand::On)));
+        }
+        assert!(c.apply(Command::Reference(twelve)));
+        go(&mut c, 26_000);
+        if case == 1 {
+            assert!(c.apply(Command::Learn(LearnCommand::On)));
+        }
+        assert!(c.apply(Command::Reference(twelve)));
+        let sq = go(&mut c, 24_000);
+        sq.chunks(2000)
+            .map(|p| (p.iter().sum::<f64>() / p.len() as f64).sqrt())
+            .collect::<Vec<_>>()
+    };
+    let plain = second(0);
+    println!("off     {}", um(&plain));
+    let noise = 3.0 * std_dev(&plain[2..]);
+    for case in [1, 2] {
+        let learned = second(case);
+        println!("case {case}  {}", um(&learned));
+        assert!(
+            learned[1] <= plain[1] + noise,
+            "case {case}: second pass {} vs {} without learning",
+            learned[1],
+            plain[1]
+        );
+        // And it learns: the last passes are well below.
+        assert!(
+            mean(&learned[8..]) < 0.6 * mean(&plain[8..]),
+            "{}",
+            um(&learned)
+        );
+    }
+}
+
 /// A lead half a period off: the monitor switches learning off, says why, and the
 /// correction is gone.
 #[test]

@@ -390,10 +390,10 @@ fn a_daq_fault_holds_the_table_and_learning_goes_on_between_faults() {
     });
     assert_eq!(l["state"], "holding", "{l}");
     assert_eq!(l["reason"], "holding: DAQ fault", "{l}");
-    let l = wait_learn(&d, Duration::from_secs(60), |l| {
-        l["periods"].as_u64() >= Some(10)
+    let l = wait_learn(&d, Duration::from_secs(90), |l| {
+        l["periods"].as_u64() >= Some(20)
     });
-    assert!(l["periods"].as_u64() >= Some(10), "learning went on: {l}");
+    assert!(l["periods"].as_u64() >= Some(20), "learning went on: {l}");
     let st = ok(&d.req(r#"{"cmd":"status"}"#)).clone();
     assert_eq!(st["safe_state"], false, "{st}");
     let (code, err) = d.terminate();
@@ -414,7 +414,9 @@ fn a_daq_fault_holds_the_table_and_learning_goes_on_between_faults() {
     assert!(held > 1000, "{held} faulted cycles");
     assert!(applied * 10 > held * 9, "{applied} of {held} applied");
     // And what it learned between the faults still helps: the last three whole periods
-    // track the truth better than the second (the first with a correction).
+    // track the truth better than periods 2–5, after the start's transient and before
+    // learning had time to act (the first period after the start teaches nothing, so
+    // period 2 has no correction and period 3 the first; docs/control.md §8.4).
     let curve = truth_rms_per_period(&s, start, 2000);
     eprintln!(
         "truth rms per period (um): {:?}",
@@ -424,6 +426,6 @@ fn a_daq_fault_holds_the_table_and_learning_goes_on_between_faults() {
             .collect::<Vec<_>>()
     );
     let n = curve.len();
-    assert!(n >= 10, "{n} periods");
-    assert!(mean(&curve[n - 3..]) < curve[1], "{curve:?}");
+    assert!(n >= 20, "{n} periods");
+    assert!(mean(&curve[n - 3..]) < mean(&curve[1..5]), "{curve:?}");
 }

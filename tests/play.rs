@@ -487,6 +487,23 @@ fn the_learning_feedforward_learns_a_played_trajectory() {
     // The last four passes: learning removes the repeatable part of the error (the
     // 8 µm sensor noise leaves the rest), and the error falls from the first passes.
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    // The restart (docs/control.md §8.4): the second play's first pass starts where the
+    // first play ended, approached from above, and carries a larger transient than the
+    // first play's, which started from a step — with learning on or off (tests/learn.rs
+    // measures both on the same history). That transient does not repeat and is not
+    // learned: the second pass, the first with a correction, is no worse than the
+    // second pass without learning, by more than the noise of a pass.
+    let spread = {
+        let m = mean(&plain[2..]);
+        let v = plain[2..].iter().map(|x| (x - m).powi(2)).sum::<f64>() / (passes - 2) as f64;
+        v.sqrt()
+    };
+    assert!(
+        learned[1] <= plain[1] + (3.0 * spread).max(0.5e-6),
+        "second pass {} m with learning against {} m without",
+        learned[1],
+        plain[1]
+    );
     let (p, l) = (mean(&plain[passes - 4..]), mean(&learned[passes - 4..]));
     assert!(l < 0.8 * p, "learned {l} m against {p} m without learning");
     assert!(

@@ -433,6 +433,9 @@ pub struct Learner {
     held_in_period: bool,
     /// Half the Q window, samples.
     half: i64,
+    /// The first sample that teaches: the first period after a restart does not
+    /// (docs/control.md §8.4).
+    teach_from: i64,
     /// Scaled gain: γ (target) or γ/κ (current).
     gain: f64,
     /// The next window centre j whose sum R_j is to be formed.
@@ -497,6 +500,7 @@ impl Learner {
             clean_periods: 0,
             held_in_period: false,
             half: 0,
+            teach_from: 0,
             gain: 0.0,
             next_center: 0,
             sum: 0.0,
@@ -690,6 +694,10 @@ impl Learner {
         self.feedback = ctx.uses_pi;
         self.m = m;
         self.half = half;
+        // The first period after a restart carries the transient of the change (the
+        // reference's start, the rig's history): it does not repeat, so it does not
+        // teach (docs/control.md §8.4).
+        self.teach_from = m.ceil() as i64;
         self.gain = match self.p.acts_on {
             ActsOn::Target => self.p.gain,
             ActsOn::Current => self.p.gain / self.p.dc_gain,
@@ -820,7 +828,7 @@ impl Learner {
         let k = self.k;
         let s = self.slot(k);
         self.c[s] = self.learned;
-        let teach = hold.is_none() && e.is_finite();
+        let teach = hold.is_none() && e.is_finite() && k >= self.teach_from;
         // Bounded like the correction, so the window sums stay finite whatever comes.
         let bound = self.p.bound;
         self.e[s] = if teach {
@@ -1068,6 +1076,36 @@ mod tests {
         assert!(rms.windows(2).all(|w| w[1] <= w[0]), "{rms:?}");
         assert_eq!(l.status().state, LearnState::Learning);
         assert_eq!(l.status().periods, 12);
+    }
+
+    #[test]
+    fn the_first_period_after_a_restart_teaches_nothing() {
+        // The first period carries the change's transient (docs/control.md §8.4): a
+        // huge error in it leaves the table empty, so the second period applies no
+        // correction; the second period's error is learned and applied in the third.
+        let mut l = learner(params(Some(0.004)));
+        l.restart(Some(0.5), CTX, Ok(()));
+        let n = 1000;
+        for _ in 0..n {
+            assert_eq!(l.correction(), 0.0);
+            l.observe(1e-3, 1e-3, None);
+        }
+        assert_eq!(l.status().periods, 1);
+        assert_eq!(l.status().last_rms, None);
+        // (Near its end the Q window and the lead reach into the second period's own
+        // first samples, as they do at every period boundary: at most γ times them.)
+        for _ in 0..n {
+            let c = l.correction();
+            assert!(c.abs() <= 0.5 * 1e-5 + 1e-15, "{c}");
+            l.observe(1e-5, 1e-5, None);
+        }
+        assert_eq!(l.status().periods, 2);
+        for _ in 0..n / 2 {
+            l.correction();
+            l.observe(0.0, 0.0, None);
+        }
+        let c = l.correction();
+        assert!((c - 0.5 * 1e-5).abs() < 1e-12, "{c}");
     }
 
     #[test]
