@@ -433,6 +433,9 @@ pub struct Learner {
     held_in_period: bool,
     /// Half the Q window, samples.
     half: i64,
+    /// The first sample that teaches: the first period after a restart does not
+    /// (docs/control.md §8.4).
+    teach_from: i64,
     /// Scaled gain: γ (target) or γ/κ (current).
     gain: f64,
     /// The next window centre j whose sum R_j is to be formed.
@@ -446,6 +449,12 @@ pub struct Learner {
     fade_decay: f64,
     /// Why the last cycle did not teach.
     held: Option<LearnReason>,
+    /// The feedforward's target of the last cycle (reference plus correction), the
+    /// reference of the last cycle and the direction it last moved in (−1, 0, +1):
+    /// a correction on the target keeps it moving the reference's way (docs/control.md §8.7).
+    last_target: f64,
+    last_reference: f64,
+    direction: f64,
     // Per-period monitor.
     next_boundary: f64,
     period_sq: f64,
@@ -491,6 +500,7 @@ impl Learner {
             clean_periods: 0,
             held_in_period: false,
             half: 0,
+            teach_from: 0,
             gain: 0.0,
             next_center: 0,
             sum: 0.0,
@@ -498,6 +508,9 @@ impl Learner {
             fade: 0.0,
             fade_decay: (-ts / FADE_TIME_CONSTANT_S).exp(),
             held: None,
+            last_target: f64::NAN,
+            last_reference: f64::NAN,
+            direction: 0.0,
             next_boundary: f64::INFINITY,
             period_sq: 0.0,
             period_n: 0,
@@ -681,6 +694,10 @@ impl Learner {
         self.feedback = ctx.uses_pi;
         self.m = m;
         self.half = half;
+        // The first period after a restart carries the transient of the change (the
+        // reference's start, the rig's history): it does not repeat, so it does not
+        // teach (docs/control.md §8.4).
+        self.teach_from = m.ceil() as i64;
         self.gain = match self.p.acts_on {
             ActsOn::Target => self.p.gain,
             ActsOn::Current => self.p.gain / self.p.dc_gain,
@@ -749,6 +766,40 @@ impl Learner {
         self.learned + self.fade
     }
 
+    /// The correction for this cycle on the reference `r` (docs/control.md §8.7): as
+    /// [`Self::correction`], and with `acts_on = "target"` the feedforward's target
+    /// r + c never moves against the direction the reference last moved in — where it
+    /// would, it stays where it was. The applied (and so stored) correction is the one
+    /// after this limit.
+    #[inline]
+    pub fn correction_on(&mut self, r: f64) -> f64 {
+        let mut total = self.correction();
+        let dr = r - self.last_reference;
+        if dr > 0.0 {
+            self.direction = 1.0;
+        } else if dr < 0.0 {
+            self.direction = -1.0;
+        }
+        if self.p.acts_on == ActsOn::Target
+            && self.active
+            && !self.safe
+            && self.last_target.is_finite()
+        {
+            let target = r + total;
+            let back = (target - self.last_target) * self.direction;
+            if back < 0.0 {
+                let learned = (self.last_target - r - self.fade)
+                    .max(-self.p.bound)
+                    .min(self.p.bound);
+                self.learned = learned;
+                total = learned + self.fade;
+            }
+        }
+        self.last_reference = r;
+        self.last_target = r + total;
+        total
+    }
+
     /// The reference has ended (`cycles`): stop learning, the correction fades out.
     pub fn finish(&mut self) {
         if self.active {
@@ -777,7 +828,7 @@ impl Learner {
         let k = self.k;
         let s = self.slot(k);
         self.c[s] = self.learned;
-        let teach = hold.is_none() && e.is_finite();
+        let teach = hold.is_none() && e.is_finite() && k >= self.teach_from;
         // Bounded like the correction, so the window sums stay finite whatever comes.
         let bound = self.p.bound;
         self.e[s] = if teach {
@@ -1025,6 +1076,77 @@ mod tests {
         assert!(rms.windows(2).all(|w| w[1] <= w[0]), "{rms:?}");
         assert_eq!(l.status().state, LearnState::Learning);
         assert_eq!(l.status().periods, 12);
+    }
+
+    #[test]
+    fn the_first_period_after_a_restart_teaches_nothing() {
+        // The first period carries the change's transient (docs/control.md §8.4): a
+        // huge error in it leaves the table empty, so the second period applies no
+        // correction; the second period's error is learned and applied in the third.
+        let mut l = learner(params(Some(0.004)));
+        l.restart(Some(0.5), CTX, Ok(()));
+        let n = 1000;
+        for _ in 0..n {
+            assert_eq!(l.correction(), 0.0);
+            l.observe(1e-3, 1e-3, None);
+        }
+        assert_eq!(l.status().periods, 1);
+        assert_eq!(l.status().last_rms, None);
+        // (Near its end the Q window and the lead reach into the second period's own
+        // first samples, as they do at every period boundary: at most γ times them.)
+        for _ in 0..n {
+            let c = l.correction();
+            assert!(c.abs() <= 0.5 * 1e-5 + 1e-15, "{c}");
+            l.observe(1e-5, 1e-5, None);
+        }
+        assert_eq!(l.status().periods, 2);
+        for _ in 0..n / 2 {
+            l.correction();
+            l.observe(0.0, 0.0, None);
+        }
+        let c = l.correction();
+        assert!((c - 0.5 * 1e-5).abs() < 1e-12, "{c}");
+    }
+
+    #[test]
+    fn a_target_correction_never_moves_the_target_against_the_reference() {
+        // A table with a fast wiggle on a slowly rising reference: r + c keeps rising
+        // (or stays), it never turns back (docs/control.md §8.7); on a falling
+        // reference it never rises. With acts_on = current nothing is limited.
+        for acts_on in [ActsOn::Target, ActsOn::Current] {
+            let mut cfg = Config::default();
+            cfg.learn.enabled = true;
+            cfg.learn.lead_s = Some(0.0);
+            cfg.learn.q_window_s = 0.0;
+            cfg.learn.acts_on = acts_on;
+            let p = LearnParams::from_config(&cfg);
+            let mut l = learner(p);
+            l.restart(Some(1.0), CTX, Ok(()));
+            let n = RATE as usize;
+            let wiggle = |k: usize| 2e-6 * (2.0 * PI * 40.0 * k as f64 / RATE).sin();
+            let (mut back, mut applied) = (0usize, 0usize);
+            let mut last: Option<(f64, f64)> = None;
+            for k in 0..4 * n {
+                // Rising for two periods, then falling, at 1 µm/s.
+                let r = if k < 2 * n { k } else { 4 * n - k } as f64 * 1e-6 / RATE;
+                let c = l.correction_on(r);
+                let target = r + c;
+                if let Some((r0, t0)) = last {
+                    if (target - t0) * (r - r0).signum() < -1e-18 {
+                        back += 1;
+                    }
+                }
+                applied += usize::from(c != 0.0);
+                last = Some((r, target));
+                // The filtered error is the wiggle: the table learns γ times it.
+                l.observe(wiggle(k), wiggle(k), None);
+            }
+            assert!(applied > n, "{acts_on:?}: {applied}");
+            match acts_on {
+                ActsOn::Target => assert_eq!(back, 0),
+                ActsOn::Current => assert!(back > n / 2, "{back}"),
+            }
+        }
     }
 
     #[test]
