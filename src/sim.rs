@@ -3,13 +3,15 @@
 //! same queue and take effect at the same cycle boundaries as in the daemon, so a
 //! simulated log and a daemon log are the same kind of file.
 
+use crate::analysis::adapt::{Adaptation, Outcome as AdaptOutcome};
 use crate::analysis::metrics::{Metrics, SegmentMetrics};
 use crate::config::Config;
 use crate::control::reference_text::Segment;
-use crate::control::{validate, Command, CommandError, Limits, Mode};
+use crate::control::{validate, AdaptCommand, Command, CommandError, Limits, Mode};
 use crate::daq::mock::MockDaq;
 use crate::log::schema::event_seq;
 use crate::log::LogError;
+use crate::model::{HysteresisModel, KpHysteresis, ModelRecord, ModelSource};
 use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use crate::sample::{LoopEvent, Sample};
 use std::time::{Duration, Instant};
@@ -38,12 +40,21 @@ pub enum SimError {
     CommandQueueFull { capacity: usize },
     #[error(transparent)]
     Sink(SinkError),
+    #[error("[adapt]: {0}")]
+    Adapt(String),
+    #[error("model: {0}")]
+    Model(String),
 }
 
 /// Where a run's samples and events go (the MCAP writer, or nothing).
 pub trait Sink {
     fn sample(&mut self, s: &Sample) -> Result<(), SinkError>;
     fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> Result<(), SinkError>;
+    /// The model in force from `record.seq` on (docs/mcap.md `/msm/model`); written by a
+    /// run that changes it (adaptation, [`run_adapted`]). Ignored by default.
+    fn model(&mut self, _record: &ModelRecord, _log_time_ns: u64) -> Result<(), SinkError> {
+        Ok(())
+    }
 }
 
 /// Discards everything (metrics only).
@@ -83,6 +94,9 @@ impl Sink for McapSink {
     fn event(&mut self, e: &LoopEvent, log_time_ns: u64) -> Result<(), SinkError> {
         Ok(self.log.write_event(e, log_time_ns)?)
     }
+    fn model(&mut self, record: &ModelRecord, log_time_ns: u64) -> Result<(), SinkError> {
+        Ok(self.log.write_model(record, log_time_ns)?)
+    }
 }
 
 /// The daemon's [`ControlLoop`] with the mock backend on virtual time, and its
@@ -97,6 +111,8 @@ pub struct VirtualLoop {
     pub produced: u64,
     /// Commands the loop dropped (they no longer fitted the mode).
     pub dropped: u64,
+    /// The estimator beside the loop, when adapting ([`Self::adapting`]).
+    adapt: Option<SimAdaptation>,
 }
 
 impl VirtualLoop {
@@ -113,7 +129,55 @@ impl VirtualLoop {
             period_ns: 1e9 / cfg.loop_.rate_hz,
             produced: 0,
             dropped: 0,
+            adapt: None,
         }
+    }
+
+    /// Run the online estimator `est` beside the loop, as the daemon's adaptation
+    /// thread does (docs/control.md §9, "In the daemon" and "Faster than real time"): it
+    /// takes every sample, tries an update every `update_every` samples while `enabled`
+    /// and the sample's mode uses the feedforward, registers an accepted set in the model
+    /// book (source `adapt`) and hands it to the loop through the same weights port, so
+    /// the loop puts it in force at the next cycle boundary. Deterministic.
+    pub fn adapting(mut self, est: Adaptation, update_every: u64, enabled: bool) -> Self {
+        self.adapt = Some(SimAdaptation {
+            est,
+            update_every: update_every.max(1),
+            since_update: 0,
+            enabled,
+            updates: Vec::new(),
+        });
+        self
+    }
+
+    /// The estimator beside the loop, if any.
+    pub fn adaptation(&self) -> Option<&SimAdaptation> {
+        self.adapt.as_ref()
+    }
+
+    /// `msmctl adapt on | off | reset` (docs/control.md §9) to the estimator beside the
+    /// loop; no effect without one. A reset puts the commissioned weights in force at
+    /// the next cycle, as a set of source `adapt` in the model book, as the daemon does.
+    pub fn adapt_command(&mut self, c: AdaptCommand) {
+        let Some(a) = self.adapt.as_mut() else {
+            return;
+        };
+        match c {
+            AdaptCommand::On => a.enabled = true,
+            AdaptCommand::Off => a.enabled = false,
+            AdaptCommand::Reset => {
+                a.est.reset_weights();
+                a.since_update = 0;
+                let gamma = a.est.weights().to_vec();
+                a.send(&gamma, &mut self.ports);
+            }
+        }
+    }
+
+    /// The model the run starts with, as the daemon's recorder writes it first to
+    /// `/msm/model`.
+    pub fn start_model(&self) -> ModelRecord {
+        self.ports.model.book.start()
     }
 
     /// Queue a command; it takes effect at the next cycle, as in the daemon.
@@ -147,10 +211,19 @@ impl VirtualLoop {
     }
 
     /// The last cycle (mode off, 0 A), as at the daemon's shutdown.
-    pub fn finish(mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<u64, SimError> {
+    pub fn finish(self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<u64, SimError> {
+        Ok(self.finish_adapting(metrics, sink)?.0)
+    }
+
+    /// [`Self::finish`], and the estimator beside the loop, if any.
+    pub fn finish_adapting(
+        mut self,
+        metrics: &mut Metrics,
+        sink: &mut dyn Sink,
+    ) -> Result<(u64, Option<SimAdaptation>), SimError> {
         self.lp.shutdown();
         self.drain(metrics, sink)?;
-        Ok(self.produced)
+        Ok((self.produced, self.adapt.take()))
     }
 
     fn drain(&mut self, metrics: &mut Metrics, sink: &mut dyn Sink) -> Result<(), SimError> {
@@ -165,13 +238,108 @@ impl VirtualLoop {
             }
             let at = self.epoch_ns + (event_seq(&e) as f64 * self.period_ns) as u64;
             sink.event(&e, at).map_err(SimError::Sink)?;
+            if let LoopEvent::Model { seq, change, .. } = e {
+                if let Some(r) = self.ports.model.book.ran(change, seq) {
+                    sink.model(&r, at).map_err(SimError::Sink)?;
+                }
+                if let Some(a) = self.adapt.as_mut() {
+                    if let Some(u) = a.updates.iter_mut().rev().find(|u| u.change == change) {
+                        u.applied_seq = Some(seq);
+                    }
+                }
+            }
         }
         while let Ok(s) = self.ports.samples.pop() {
             metrics.push(&s);
             sink.sample(&s).map_err(SimError::Sink)?;
             self.produced += 1;
+            if let Some(a) = self.adapt.as_mut() {
+                a.sample(&s, &mut self.ports);
+            }
         }
         Ok(())
+    }
+}
+
+/// One update the estimator beside a simulated run tried.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptUpdate {
+    /// The cycle of the window's newest sample.
+    pub seq: u64,
+    pub outcome: AdaptOutcome,
+    /// The model book's swap number of an accepted set (0: none).
+    pub change: u64,
+    /// The cycle from which the accepted set was in force.
+    pub applied_seq: Option<u64>,
+}
+
+/// The daemon's adaptation thread on the simulator's sample stream
+/// ([`VirtualLoop::adapting`]).
+pub struct SimAdaptation {
+    est: Adaptation,
+    update_every: u64,
+    since_update: u64,
+    enabled: bool,
+    /// Every update tried, in order.
+    pub updates: Vec<AdaptUpdate>,
+}
+
+impl SimAdaptation {
+    pub fn estimator(&self) -> &Adaptation {
+        &self.est
+    }
+
+    /// What the daemon's thread does with one sample (`src/rt/adapt.rs`): a DAQ-fault
+    /// sample's position is not a reading.
+    fn sample(&mut self, s: &Sample, ports: &mut LoopPorts) {
+        let position = if s.flags & crate::control::flags::DAQ_FAULT != 0 {
+            f64::NAN
+        } else {
+            s.position as f64
+        };
+        self.est.push(s.current as f64, position);
+        self.since_update += 1;
+        if self.since_update < self.update_every {
+            return;
+        }
+        self.since_update = 0;
+        if !(self.enabled && s.mode.uses_ff() && ports.weights.settled()) {
+            return;
+        }
+        let outcome = self.est.update();
+        let change = match outcome {
+            AdaptOutcome::Accepted { .. } => {
+                let gamma = self.est.weights().to_vec();
+                self.send(&gamma, ports)
+            }
+            _ => 0,
+        };
+        self.updates.push(AdaptUpdate {
+            seq: s.seq,
+            outcome,
+            change,
+            applied_seq: None,
+        });
+    }
+
+    /// Register `gamma` in the model book (source `adapt`, the operators of the model in
+    /// force) and hand it to the loop; the swap number, 0 if it could not be sent.
+    fn send(&mut self, gamma: &[f64], ports: &mut LoopPorts) -> u64 {
+        let book = &ports.model.book;
+        let mut m = book
+            .get(ports.model.in_force.get().0)
+            .unwrap_or_else(|| book.start())
+            .model;
+        m.gamma = gamma.to_vec();
+        let change = book.register(m, ModelSource::Adapt);
+        match ports.weights.send_as(gamma, change) {
+            Ok(()) => change,
+            Err(e) => {
+                book.forget(change);
+                tracing::error!("simulate: weight set not handed to the loop: {e}");
+                0
+            }
+        }
     }
 }
 
@@ -265,11 +433,80 @@ pub fn run_with(
     commands: &[(u64, Command)],
     sink: &mut dyn Sink,
 ) -> Result<Outcome, SimError> {
+    let vl = VirtualLoop::new(cfg);
+    Ok(drive(cfg, vl, plan, settle_s, commands, sink)?.0)
+}
+
+/// [`run_with`] with the online estimator of `cfg` (`[adapt]`, its `enabled` deciding
+/// whether adapting starts on) beside the loop ([`VirtualLoop::adapting`]): the model
+/// in force is written to the sink at the start and at every accepted set. Returns the
+/// updates tried with the run's outcome.
+pub fn run_adapted(
+    cfg: &Config,
+    plan: &Plan,
+    settle_s: f64,
+    commands: &[(u64, Command)],
+    sink: &mut dyn Sink,
+) -> Result<(Outcome, SimAdaptation), SimError> {
+    let (o, a) = run_on_model(cfg, plan, settle_s, commands, None, true, sink)?;
+    Ok((o, a.expect("the loop was built adapting")))
+}
+
+/// [`run_with`], the feedforward running on `model` if given — loaded before the first
+/// cycle through the loop's model port, as `msmctl model load` does, so the mock rig
+/// stays the one of `cfg`'s `[model]` (docs/control.md §5) — and with the online
+/// estimator beside the loop if `adapt` ([`run_adapted`]; it adapts `model`, or
+/// `cfg`'s). With either, the models in force are written to the sink (`/msm/model`).
+pub fn run_on_model(
+    cfg: &Config,
+    plan: &Plan,
+    settle_s: f64,
+    commands: &[(u64, Command)],
+    model: Option<&HysteresisModel>,
+    adapt: bool,
+    sink: &mut dyn Sink,
+) -> Result<(Outcome, Option<SimAdaptation>), SimError> {
+    let mut vl = VirtualLoop::new(cfg);
+    if model.is_some() || adapt {
+        sink.model(&vl.start_model(), vl.epoch_ns)
+            .map_err(SimError::Sink)?;
+    }
+    let mut model_cfg = cfg.model.clone();
+    if let Some(m) = model {
+        m.validate().map_err(|e| SimError::Model(e.to_string()))?;
+        vl.ports
+            .model
+            .send(cfg, m, ModelSource::File)
+            .map_err(|e| SimError::Model(e.to_string()))?;
+        m.apply_to(&mut model_cfg);
+    }
+    if adapt {
+        let rate = cfg.loop_.rate_hz;
+        let est = Adaptation::new(
+            &KpHysteresis::from_config(&model_cfg),
+            &model_cfg,
+            rate,
+            crate::rt::adapt::options(&cfg.adapt, rate),
+        )
+        .map_err(|e| SimError::Adapt(e.to_string()))?;
+        let every = (cfg.adapt.update_s * rate).round().max(1.0) as u64;
+        vl = vl.adapting(est, every, cfg.adapt.enabled);
+    }
+    drive(cfg, vl, plan, settle_s, commands, sink)
+}
+
+fn drive(
+    cfg: &Config,
+    mut vl: VirtualLoop,
+    plan: &Plan,
+    settle_s: f64,
+    commands: &[(u64, Command)],
+    sink: &mut dyn Sink,
+) -> Result<(Outcome, Option<SimAdaptation>), SimError> {
     plan.validate(cfg)?;
     let rate = cfg.loop_.rate_hz;
     let started = Instant::now();
     let mut metrics = Metrics::new(rate, settle_s);
-    let mut vl = VirtualLoop::new(cfg);
     vl.command(Command::Mode(plan.mode))?;
     let mut cycle = 0u64;
     let mut pending = commands.iter().peekable();
@@ -281,20 +518,26 @@ pub fn run_with(
                 if at > cycle {
                     break;
                 }
-                vl.command(c)?;
+                match c {
+                    Command::Adapt(a) => vl.adapt_command(a),
+                    c => vl.command(c)?,
+                }
                 pending.next();
             }
             vl.cycle(&mut metrics, sink)?;
             cycle += 1;
         }
     }
-    let samples = vl.finish(&mut metrics, sink)?;
-    Ok(Outcome {
-        metrics: metrics.finish(),
-        samples,
-        elapsed: started.elapsed(),
-        simulated_s: samples as f64 / rate,
-    })
+    let (samples, adapt) = vl.finish_adapting(&mut metrics, sink)?;
+    Ok((
+        Outcome {
+            metrics: metrics.finish(),
+            samples,
+            elapsed: started.elapsed(),
+            simulated_s: samples as f64 / rate,
+        },
+        adapt,
+    ))
 }
 
 #[cfg(test)]

@@ -255,3 +255,100 @@ fn errors_at_the_noise_floor_are_left_alone() {
     assert_eq!(c.accepted, 0, "{c:?}");
     assert_eq!(est.weights(), est.initial_weights());
 }
+
+/// `msmctl simulate --adapt` (docs/control.md §9, "Faster than real time"): the daemon's
+/// estimator on the simulated sample stream, on a rig warming over 10 s in mode 2dof,
+/// updates every second on a 15 s window.
+fn adapted_simulation(out: Option<&std::path::Path>) -> (Vec<msmd::sim::AdaptUpdate>, Config) {
+    use msmd::control::reference_text::parse_reference;
+    use msmd::control::Mode;
+    use msmd::sim::{self, Plan};
+    let mut cfg = Config::default();
+    cfg.daq.mock.warmup_s = 10.0;
+    cfg.daq.mock.warmup_gain_drop = 0.12;
+    cfg.daq.mock.warmup_threshold_shift_a = 0.3;
+    cfg.adapt.enabled = true;
+    cfg.adapt.update_s = 1.0;
+    cfg.adapt.window_s = 15.0;
+    let plan = Plan {
+        mode: Mode::TwoDof,
+        segments: vec![
+            parse_reference("sine:offset=200um,amplitude=150um,frequency=1Hz,for=20s").unwrap(),
+        ],
+    };
+    let updates = match out {
+        Some(path) => {
+            let mut sink = sim::McapSink::create(path, &cfg).unwrap();
+            let (_, a) = sim::run_adapted(&cfg, &plan, 1.0, &[], &mut sink).unwrap();
+            sink.finish().unwrap();
+            a.updates
+        }
+        None => {
+            sim::run_adapted(&cfg, &plan, 1.0, &[], &mut sim::NullSink)
+                .unwrap()
+                .1
+                .updates
+        }
+    };
+    (updates, cfg)
+}
+
+#[test]
+fn an_adapted_simulated_run_is_deterministic_and_resimulates_bit_for_bit() {
+    use msmd::analysis::resim;
+    use msmd::log::open::open_log;
+    use msmd::log::reader::LogReader;
+    use msmd::model::ModelSource;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("adapted.mcap");
+    let (updates, cfg) = adapted_simulation(Some(&path));
+    let accepted: Vec<_> = updates
+        .iter()
+        .filter(|u| matches!(u.outcome, Outcome::Accepted { .. }))
+        .collect();
+    assert!(accepted.len() >= 3, "{updates:?}");
+    // The handoff: each accepted set is in force from the next cycle on (the last one
+    // from the shutdown's cycle).
+    for u in &accepted {
+        assert_eq!(u.applied_seq, Some(u.seq + 1), "{u:?}");
+    }
+    let (again, _) = adapted_simulation(None);
+    assert_eq!(again, updates, "the same run adapts the same way");
+
+    let log = open_log(&path).unwrap();
+    assert_eq!(log.config.adapt.window_s, cfg.adapt.window_s);
+    let s: Vec<_> = LogReader::open(&path)
+        .unwrap()
+        .samples()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
+    // Every set in force is on /msm/model from the cycle the loop took it.
+    let adapted: Vec<_> = log
+        .models
+        .iter()
+        .filter(|m| m.source == ModelSource::Adapt)
+        .collect();
+    assert_eq!(adapted.len(), accepted.len(), "{:?}", log.models);
+    for (m, u) in adapted.iter().zip(&accepted) {
+        assert_eq!(Some(m.seq), u.applied_seq);
+    }
+    // Limits hold whatever the weights: 0 … current_max, the slew limit, finite.
+    let (max, slew) = (cfg.control.current_max, cfg.control.slew_a_per_s / RATE);
+    for w in s.windows(2) {
+        let (c0, c1) = (w[0].current as f64, w[1].current as f64);
+        assert!(c1.is_finite() && (0.0..=max).contains(&c1), "{:?}", w[1]);
+        if w[1].mode != msmd::control::Mode::Off {
+            assert!((c1 - c0).abs() <= slew + 1e-6, "{c0} -> {c1}");
+        }
+    }
+    // The re-simulation hands each adapted set to the loop's weights port at its cycle,
+    // as the estimator did: bit for bit. Without the sets it must differ.
+    let r =
+        resim::resimulate_with_models(s.iter().copied().map(Ok), &log.events, &log.models, &cfg)
+            .unwrap();
+    assert!(r.is_exact(), "{}", r.text());
+    assert_eq!(r.cycles, s.len() as u64);
+    let without = resim::resimulate(s.iter().copied().map(Ok), &log.events, &cfg).unwrap();
+    let first = without.first_mismatch.expect("the adapted weights matter");
+    assert!(first.seq >= accepted[0].applied_seq.unwrap(), "{first:?}");
+}

@@ -26,7 +26,7 @@ use crate::control::{flags, Command, Limits, Reference};
 use crate::daq::replay::{FeedFull, Recorded, ReplayDaq, ReplayFeed};
 use crate::daq::{DaqError, DaqFault};
 use crate::log::schema::event_seq;
-use crate::model::ModelRecord;
+use crate::model::{ModelRecord, ModelSource};
 use crate::rt::control_loop::COMMANDS_PER_CYCLE;
 use crate::rt::{ControlLoop, CycleTiming, LoopHarness, LoopPorts, PortSizes};
 use crate::sample::{LoopEvent, SafeReason, Sample};
@@ -95,7 +95,9 @@ pub enum ResimError {
          the run from its first cycle"
     )]
     ModelBefore { seq: u64, change: u64 },
-    #[error("cycle {0}: two logged model swaps in one cycle overfill the loop's model port")]
+    #[error(
+        "cycle {0}: two logged model swaps in one cycle overfill the loop's model or weights port"
+    )]
     ModelPortFull(u64),
 }
 
@@ -276,6 +278,17 @@ impl<'a> Resimulator<'a> {
                     seq: r.seq,
                     change: r.change,
                 });
+            }
+            if r.source == ModelSource::Adapt {
+                // An adapted weight set (or an `adapt reset`): the daemon handed it to the
+                // loop through the weights port, which swaps only γ
+                // (`Feedforward::set_weights`, docs/control.md §9), not through the model
+                // port's bumpless model swap; so does the re-simulation.
+                self.ports
+                    .weights
+                    .send_as(&r.model.gamma, r.change)
+                    .map_err(|_| ResimError::ModelPortFull(seq))?;
+                continue;
             }
             self.ports
                 .model

@@ -39,6 +39,16 @@ pub struct Args {
     /// no-learning baseline of the learning curve.
     #[arg(long, value_name = "TIME", conflicts_with = "learn")]
     pub learn_at: Option<String>,
+    /// Adapt the model's weights online (docs/control.md §9): the daemon's estimator
+    /// (`[adapt]`) on the simulated sample stream, its sets put in force through the
+    /// loop's weights port; `adapt.enabled = true`.
+    #[arg(long)]
+    pub adapt: bool,
+    /// Run the feedforward on this model (a `[model]` table, as `msmctl commission
+    /// --out` writes), loaded before the first cycle as `msmctl model load` does: the
+    /// mock rig stays the config's.
+    #[arg(long, value_name = "FILE.toml")]
+    pub model: Option<PathBuf>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -78,14 +88,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         None => Vec::new(),
     };
-    let outcome = match &args.out {
+    if args.adapt {
+        cfg.adapt.enabled = true;
+    }
+    let model = match &args.model {
+        Some(p) => Some(crate::model::HysteresisModel::load(p)?),
+        None => None,
+    };
+    let run = |sink: &mut dyn sim::Sink| -> anyhow::Result<_> {
+        let (o, a) = sim::run_on_model(
+            &cfg,
+            &plan,
+            settle,
+            &commands,
+            model.as_ref(),
+            args.adapt,
+            sink,
+        )?;
+        Ok((o, a.map(|a| AdaptSummary::of(&a, rate))))
+    };
+    let (outcome, adapt) = match &args.out {
         Some(path) => {
             let mut sink = sim::McapSink::create(path, &cfg)?;
-            let o = sim::run_with(&cfg, &plan, settle, &commands, &mut sink)?;
+            let o = run(&mut sink)?;
             sink.finish()?;
             o
         }
-        None => sim::run_with(&cfg, &plan, settle, &commands, &mut NullSink)?,
+        None => run(&mut NullSink)?,
     };
     if args.json {
         println!(
@@ -97,6 +126,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "speedup": outcome.speedup(),
                 "out": args.out,
                 "segments": outcome.metrics,
+                "adapt": adapt,
             })
         );
     } else {
@@ -110,9 +140,69 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             outcome.speedup(),
             settle
         );
+        if let Some(a) = &adapt {
+            println!(
+                "adapt: {} updates accepted, {} rejected ({}); window end to weights in force {:.1} ms; weights {:?}",
+                a.accepted,
+                a.rejected,
+                a.reasons,
+                a.to_force_ms,
+                a.weights
+            );
+        }
         if let Some(p) = &args.out {
             println!("log: {}", p.display());
         }
     }
     Ok(())
+}
+
+/// What the estimator did in a `simulate --adapt` run.
+#[derive(Debug, serde::Serialize)]
+struct AdaptSummary {
+    accepted: u64,
+    rejected: u64,
+    /// `reason=count` of the updates that changed nothing.
+    reasons: String,
+    /// From the cycle of a window's newest sample to the cycle its set took effect, ms
+    /// (the simulator's handoff: the next cycle).
+    to_force_ms: f64,
+    /// The weights in force at the end.
+    weights: Vec<f64>,
+}
+
+impl AdaptSummary {
+    fn of(a: &sim::SimAdaptation, rate: f64) -> Self {
+        use crate::analysis::adapt::Outcome;
+        let c = a.estimator().counters();
+        let reasons = [
+            ("not_better", c.not_better),
+            ("not_enough_data", c.not_enough_data),
+            ("at_noise_floor", c.at_noise_floor),
+            ("nothing_excited", c.nothing_excited),
+            ("non_finite", c.non_finite),
+        ]
+        .iter()
+        .filter(|(_, n)| *n > 0)
+        .map(|(w, n)| format!("{w}={n}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+        let lags: Vec<f64> = a
+            .updates
+            .iter()
+            .filter(|u| matches!(u.outcome, Outcome::Accepted { .. }))
+            .filter_map(|u| u.applied_seq.map(|s| (s - u.seq) as f64 / rate * 1e3))
+            .collect();
+        Self {
+            accepted: c.accepted,
+            rejected: c.not_better
+                + c.not_enough_data
+                + c.at_noise_floor
+                + c.nothing_excited
+                + c.non_finite,
+            reasons,
+            to_force_ms: lags.iter().cloned().fold(0.0, f64::max),
+            weights: a.estimator().weights().to_vec(),
+        }
+    }
 }
