@@ -245,6 +245,36 @@ fn on_a_warming_rig_adaptation_tracks_and_predicts_better_and_off_and_reset_do_w
     // The samples changed with the weights: the feedforward ran on them.
     let last_adapt = adapt_notes.last().unwrap()["cycle"].as_u64().unwrap();
     assert!(last_adapt > 0 && last_adapt < sa.len() as u64);
+    // From the newest sample a set was fitted on to the cycle it ran from (docs/control.md
+    // §9, "Cost"): printed, not asserted (a loaded machine's figure).
+    let mut lags: Vec<f64> = adapt_notes
+        .iter()
+        .map(|n| {
+            let end = n["window_end_cycle"].as_u64().unwrap();
+            let cycle = n["cycle"].as_u64().unwrap();
+            assert!(cycle > end, "{n}");
+            (cycle - end) as f64 / RATE
+        })
+        .collect();
+    lags.sort_by(f64::total_cmp);
+    eprintln!(
+        "window end to weights in force: median {:.1} ms, max {:.1} ms ({} sets)",
+        lags[lags.len() / 2] * 1e3,
+        lags[lags.len() - 1] * 1e3,
+        lags.len()
+    );
+    // The re-simulation of the adapted run hands every set to the loop's weights port at
+    // its logged cycle: bit for bit.
+    let log = msmd::log::open::open_log(&adapted.logs()[0]).unwrap();
+    let r = msmd::analysis::resim::resimulate_with_models(
+        sa.iter().copied().map(Ok),
+        &log.events,
+        &log.models,
+        &log.config,
+    )
+    .unwrap();
+    assert!(r.is_exact(), "{}", r.text());
+    assert_eq!(r.cycles, sa.len() as u64);
 }
 
 #[test]

@@ -193,8 +193,8 @@ pub struct AdaptHandle {
 }
 
 /// The `/msm/event` note of a weight set in force starts with this; a JSON object
-/// follows (`source`, `cycle`, `gamma`, `held_out_before_m`, `held_out_after_m`;
-/// docs/mcap.md).
+/// follows (`source`, `cycle`, `gamma`, `held_out_before_m`, `held_out_after_m`,
+/// `window_end_cycle`: the newest sample the set was fitted on; docs/mcap.md).
 pub const NOTE_PREFIX: &str = "model weights in force: ";
 
 /// How often the thread drains the sample stream (the stream holds seconds of samples).
@@ -281,6 +281,7 @@ pub fn spawn(
         mode: Mode::Off,
         gaps: 0,
         pending: None,
+        window_end: None,
         accepted_rms: None,
         resets: Vec::new(),
         last_change: None,
@@ -349,6 +350,8 @@ struct Worker {
     gaps: u64,
     /// The set sent and not yet taken by the loop.
     pending: Option<(Source, Vec<f64>)>,
+    /// The cycle of the newest sample of the window the last accepted set was fitted on.
+    window_end: Option<u64>,
     /// Held-out RMS of the set replaced and of the set accepted at the last accepted update, m.
     accepted_rms: Option<(f64, f64)>,
     /// `reset` requests waiting for the commissioned weights to be in force.
@@ -526,6 +529,7 @@ impl Worker {
     fn update(&mut self) {
         match self.est.update() {
             Outcome::Accepted { before_m, after_m } => {
+                self.window_end = self.last_seq;
                 self.held_out_rms_m = Some(after_m);
                 self.accepted_rms = Some((before_m, after_m));
                 let gamma = self.est.weights().to_vec();
@@ -547,9 +551,12 @@ impl Worker {
                     cycle,
                     unix_ns: unix_ns(),
                 });
-                let (before, after) = match source {
-                    Source::Adapt => self.accepted_rms.unzip(),
-                    Source::Reset => (None, None),
+                let (before, after, window_end) = match source {
+                    Source::Adapt => {
+                        let (b, a) = self.accepted_rms.unzip();
+                        (b, a, self.window_end)
+                    }
+                    Source::Reset => (None, None, None),
                 };
                 self.recorder.note(&format!(
                     "{NOTE_PREFIX}{}",
@@ -559,6 +566,7 @@ impl Worker {
                         "gamma": self.weights_in_force,
                         "held_out_before_m": before,
                         "held_out_after_m": after,
+                        "window_end_cycle": window_end,
                     })
                 ));
                 if source == Source::Reset {
