@@ -550,7 +550,7 @@ impl Default for AdaptConfig {
         Self {
             enabled: false,
             update_s: 2.0,
-            window_s: 10.0,
+            window_s: 30.0,
             decimation: 10,
             held_out_share: 0.25,
             max_step: 0.25,
@@ -1388,7 +1388,7 @@ mod tests {
             ("[adapt]\ndecimation = 0\n", &["adapt.decimation"][..]),
             ("[adapt]\nwindow_s = 0\n", &["adapt.window_s", "positive"]),
             ("[adapt]\nwindow_s = 0.05\n", &["adapt.window_s", "rows"]),
-            ("[adapt]\nupdate_s = 20\n", &["adapt.update_s", "window_s"]),
+            ("[adapt]\nupdate_s = 40\n", &["adapt.update_s", "window_s"]),
             ("[adapt]\nupdate_s = nan\n", &["adapt.update_s", "finite"]),
             ("[adapt]\nheld_out_share = 1\n", &["adapt.held_out_share"]),
             ("[adapt]\nmax_step = 0\n", &["adapt.max_step"]),
