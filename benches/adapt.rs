@@ -39,8 +39,10 @@ fn model(points: usize) -> ModelConfig {
 }
 
 fn controller(m: &ModelConfig) -> Controller {
-    let mut cfg = Config::default();
-    cfg.model = m.clone();
+    let mut cfg = Config {
+        model: m.clone(),
+        ..Default::default()
+    };
     cfg.control.mode = Mode::TwoDof;
     Controller::new(&cfg)
 }
