@@ -12,6 +12,7 @@
 use super::excitation::{cycles_of, describe, ExcitationPlan};
 use crate::control::{Command, Mode, Reference};
 use crate::ipc::client::{Client, ClientError};
+use crate::ipc::protocol::ErrorCode;
 use crate::ipc::Status;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -19,6 +20,10 @@ use std::time::{Duration, Instant};
 
 /// How often the daemon's `status` is polled while a reference runs.
 const POLL: Duration = Duration::from_millis(20);
+
+/// How long a `record` refused as `busy` is tried again (the daemon's default budget
+/// refills one action per second, docs/protocol-limits.md).
+const RECORD_PATIENCE: Duration = Duration::from_secs(5);
 
 /// A control loop whose `seq` does not advance for this long is not running.
 const STALL: Duration = Duration::from_secs(2);
@@ -281,15 +286,29 @@ impl Driver<'_> {
         Ok(())
     }
 
+    /// A `record` action. One refused as `busy` — the daemon's budget of record actions,
+    /// 5 at once then one per second (docs/protocol-limits.md) — is tried again every
+    /// [`POLL`] for up to [`RECORD_PATIENCE`]: runs shorter than the budget's interval
+    /// (a device in lockstep runs faster than real time, `msmctl commission` runs six in
+    /// a row) must wait for it, not fail.
     fn record(&mut self, action: &'static str) -> Result<Option<String>, ExperimentError> {
-        let r = self
-            .client
-            .request(&json!({"cmd": "record", "action": action}))
-            .map_err(|error| ExperimentError::Refused {
-                request: format!("`record {action}`"),
-                error,
-            })?;
-        Ok(r["file"].as_str().map(str::to_string))
+        let req = json!({"cmd": "record", "action": action});
+        let t = Instant::now();
+        loop {
+            match self.client.request(&req) {
+                Ok(r) => return Ok(r["file"].as_str().map(str::to_string)),
+                Err(e) if e.code() == Some(ErrorCode::Busy) && t.elapsed() < RECORD_PATIENCE => {
+                    self.interrupted()?;
+                    std::thread::sleep(POLL);
+                }
+                Err(error) => {
+                    return Err(ExperimentError::Refused {
+                        request: format!("`record {action}`"),
+                        error,
+                    })
+                }
+            }
+        }
     }
 
     /// Set `r` and wait, in controller time, the cycles it takes from the reference in
