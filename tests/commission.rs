@@ -1,14 +1,25 @@
 //! Commissioning on the default mock rig (docs/control.md §9): the rig's true hysteresis
-//! is not the model's, the fits see only its noisy readings, the check uses its truth.
+//! is not the model's, the fits see only its noisy readings, the check uses its truth —
+//! open loop on the validation run, and closed loop in `2dof` on the 1 Hz sine of the demo,
+//! the rig of the default config driven by a controller that runs the model under test.
 
 use msmd::analysis::commission::{
     commission, default_candidates, Candidate, Choice, ExcitationSpec, SelectOptions,
 };
+use msmd::analysis::commission_run::hysteresis_model;
 use msmd::analysis::identify::{
     quasi_static, quasi_static_delay, triangle_sequence, QuasiStatic, QuasiStaticOptions,
 };
+use msmd::analysis::tune::{tune, TuneTarget};
 use msmd::config::Config;
+use msmd::control::{Command, Mode, Reference};
+use msmd::daq::mock::MockDaq;
+use msmd::model::mock_rig::rig_operators;
 use msmd::model::{KpHysteresis, MockRig, PlantModel};
+use msmd::rt::{CycleTiming, LoopHarness, PortSizes};
+
+/// The excitation rate `msmctl commission` uses by default, A/s (docs/cli.md).
+const RATE: f64 = 2.0;
 
 /// One current-mode run on a fresh default rig (noise seed `seed`): (measured, true).
 fn run(cfg: &Config, current: &[f64], seed: u64) -> (Vec<f64>, Vec<f64>) {
@@ -53,7 +64,7 @@ struct Rig {
 fn rig_runs(training: &[f64]) -> Rig {
     let cfg = Config::default();
     let rate = cfg.loop_.rate_hz;
-    let valid_u = ExcitationSpec::validation(5.0, 1.0)
+    let valid_u = ExcitationSpec::validation(5.0, RATE)
         .design()
         .unwrap()
         .samples(rate);
@@ -73,8 +84,8 @@ fn options() -> SelectOptions {
 
 #[test]
 fn the_chosen_model_beats_the_seed_table_on_the_rig() {
-    let training = ExcitationSpec::training(5.0, 1.0).design().unwrap();
-    let validation = ExcitationSpec::validation(5.0, 1.0).design().unwrap();
+    let training = ExcitationSpec::training(5.0, RATE).design().unwrap();
+    let validation = ExcitationSpec::validation(5.0, RATE).design().unwrap();
     println!(
         "training excitation {:.1} s, {} reversal points; validation {:.1} s, {}",
         training.duration_s(),
@@ -127,6 +138,167 @@ fn the_chosen_model_beats_the_seed_table_on_the_rig() {
     assert_eq!(shortlist.len(), 3);
     assert_eq!(shortlist[0].candidate, w.candidate);
     assert!(shortlist[1].validation.rms_m <= shortlist[2].validation.rms_m);
+
+    // Closed loop, judged on the truth: the winner in the feedforward tracks the demo's
+    // sine better than the seed table, with the same (default) gains.
+    let (kp, ki) = (r.cfg.control.kp, r.cfg.control.ki);
+    let seed_2dof = track_truth(&r.cfg, &r.cfg, kp, ki, TRACK_S);
+    let won_2dof = track_truth(&r.cfg, &with_fit(&r.cfg, w), kp, ki, TRACK_S);
+    println!(
+        "2dof, 1 Hz sine, RMS against the truth over {:.0} periods: winner {:.2} um, seed table {:.2} um",
+        TRACK_S - TRACK_SKIP_S,
+        won_2dof * 1e6,
+        seed_2dof * 1e6
+    );
+    assert!(won_2dof < seed_2dof, "winner {won_2dof} seed {seed_2dof}");
+}
+
+/// Seconds of the closed-loop check, and the first seconds not scored (the step from
+/// 0 to the sine's offset and the loop settling onto it).
+const TRACK_S: f64 = 22.0;
+const TRACK_SKIP_S: f64 = 2.0;
+
+/// `cfg` with the candidate's fit as its `[model]` (the plant kept).
+fn with_fit(cfg: &Config, c: &msmd::analysis::commission::CandidateScore) -> Config {
+    let mut out = cfg.clone();
+    hysteresis_model(&c.fit).apply_to(&mut out.model);
+    out
+}
+
+/// The rig of `rig` (its `[model]` and `[daq.mock]`, docs/control.md §5) in the loop of
+/// `ctrl` with gains `kp`, `ki`, in `2dof` on the 1 Hz sine 200 ± 150 µm for `seconds`
+/// from rest: the RMS of reference − true position after [`TRACK_SKIP_S`], m.
+fn track_truth(rig: &Config, ctrl: &Config, kp: f64, ki: f64, seconds: f64) -> f64 {
+    let mut c = ctrl.clone();
+    c.control.kp = kp;
+    c.control.ki = ki;
+    let harness = LoopHarness::new(&c, Box::new(MockDaq::new(rig)), PortSizes::OFFLINE);
+    let mut ports = harness.ports;
+    let mut lp = harness.control.with_virtual_time(0);
+    lp.begin();
+    ports.commands.push(Command::Mode(Mode::TwoDof)).unwrap();
+    let sine = Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 1.0,
+        cycles: None,
+    };
+    ports.commands.push(Command::Reference(sine)).unwrap();
+    let rate = rig.loop_.rate_hz;
+    let (skip, total) = ((TRACK_SKIP_S * rate) as u64, (seconds * rate) as u64);
+    let (mut n, mut sq) = (0u64, 0.0);
+    for k in 0..total {
+        let s = lp.cycle(CycleTiming::default(), 0);
+        while ports.samples.pop().is_ok() {}
+        while ports.events.pop().is_ok() {}
+        assert_eq!(s.mode, Mode::TwoDof, "cycle {k}: {s:?}");
+        if k >= skip {
+            let e = f64::from(s.reference) - f64::from(s.position_true);
+            sq += e * e;
+            n += 1;
+        }
+    }
+    (sq / n as f64).sqrt()
+}
+
+/// The rig's own hysteresis and gain as a `[model]`: a perfect model, the floor of what
+/// any commissioned one can reach.
+fn perfect(cfg: &Config) -> Config {
+    let ops = rig_operators(&cfg.model, &cfg.daq.mock);
+    let mut p = cfg.clone();
+    p.model.alpha = ops.iter().map(|o| o.alpha()).collect();
+    p.model.beta = ops.iter().map(|o| o.beta()).collect();
+    p.model.gamma = ops.iter().map(|o| o.gamma).collect();
+    p.model.m = ops.iter().map(|o| o.m).collect();
+    p.model.dc_gain = cfg.model.dc_gain * (1.0 + cfg.daq.mock.gain_error);
+    p
+}
+
+/// The quality figure of docs/control.md §9: the 1 Hz sine 200 ± 150 µm in `2dof`, 20
+/// periods after 2 s, RMS against the truth, for the seed table, the commissioned model
+/// (the validation's shortlist of three, as the trial sees it) and a perfect model, each
+/// with the default gains and with the gains `--tune` proposes for it, with the default
+/// sensor noise and without; then the lowest error of the seed table and of the perfect
+/// model over a sweep of the gains. Prints the table; run with
+/// `cargo test --release --test commission measure -- --ignored --nocapture`.
+#[test]
+#[ignore = "a measurement (a few seconds in a release build): the table of docs/control.md §9"]
+fn measure_the_quality_figure() {
+    let training = ExcitationSpec::training(5.0, RATE).design().unwrap();
+    let r = rig_runs(&training.samples(2000.0));
+    let seed = KpHysteresis::from_config(&r.cfg.model);
+    let report = commission(
+        &r.train,
+        &r.valid_measured,
+        &default_candidates(),
+        &seed,
+        &options(),
+    )
+    .unwrap();
+    let mut models = vec![("seed table".to_string(), r.cfg.clone())];
+    for c in report.shortlist(3) {
+        models.push((c.candidate.label(), with_fit(&r.cfg, c)));
+    }
+    models.push(("perfect (the rig's own)".to_string(), perfect(&r.cfg)));
+    let quiet = Config {
+        daq: msmd::config::DaqConfig {
+            mock: msmd::config::MockConfig {
+                noise_m: 0.0,
+                ..r.cfg.daq.mock.clone()
+            },
+            ..r.cfg.daq.clone()
+        },
+        ..r.cfg.clone()
+    };
+    let (kp, ki) = (r.cfg.control.kp, r.cfg.control.ki);
+    let target = TuneTarget {
+        phase_margin_deg: 60.0,
+        gain_margin_db: 6.0,
+        integral_ratio: None,
+        robust: true,
+    };
+    let seed_rms = track_truth(&r.cfg, &r.cfg, kp, ki, TRACK_S);
+    println!(
+        "{:<24} {:>10} {:>10} {:>18} {:>10} {:>10}",
+        "model", "default", "noise-free", "tuned kp / ki", "tuned", "noise-free"
+    );
+    for (name, m) in &models {
+        let t = tune(m, &target).unwrap();
+        let d = track_truth(&r.cfg, m, kp, ki, TRACK_S);
+        let d0 = track_truth(&quiet, m, kp, ki, TRACK_S);
+        let g = track_truth(&r.cfg, m, t.kp, t.ki, TRACK_S);
+        let g0 = track_truth(&quiet, m, t.kp, t.ki, TRACK_S);
+        println!(
+            "{name:<24} {:>7.2} um {:>7.2} um {:>8.0} / {:<8.0} {:>7.2} um {:>7.2} um   ({:.2} / {:.2} of the seed table)",
+            d * 1e6,
+            d0 * 1e6,
+            t.kp,
+            t.ki,
+            g * 1e6,
+            g0 * 1e6,
+            d / seed_rms,
+            g / seed_rms
+        );
+    }
+    // How low the gains may go: the seed table, the winner and the perfect model over a
+    // grid of kp and ki/kp, with the sensor noise; the best of each.
+    for (name, m) in [&models[0], &models[1], models.last().unwrap()] {
+        let mut best = (f64::INFINITY, 0.0, 0.0);
+        for kp in [2500.0, 4000.0, 6000.0, 8000.0, 11300.0] {
+            for ratio in [5.0, 10.0, 18.0, 27.0, 40.0] {
+                let e = track_truth(&r.cfg, m, kp, kp * ratio, TRACK_S);
+                if e < best.0 {
+                    best = (e, kp, kp * ratio);
+                }
+            }
+        }
+        println!(
+            "{name}: lowest over the gain sweep {:.2} um at kp {:.0}, ki {:.0}",
+            best.0 * 1e6,
+            best.1,
+            best.2
+        );
+    }
 }
 
 #[test]
@@ -138,20 +310,14 @@ fn on_nested_triangles_alone_the_fine_plain_grid_overfits_and_loses() {
     let seed = KpHysteresis::from_config(&r.cfg.model);
     let candidates: Vec<Candidate> = [10, 20, 30, 40]
         .into_iter()
-        .flat_map(|points| [0.0, 1e-4].map(|smoothness| Candidate { points, smoothness }))
+        .flat_map(|points| [0.0, 1e-4].map(|smoothness| Candidate::grid(points, smoothness)))
         .collect();
     let report = commission(&r.train, &r.valid_measured, &candidates, &seed, &options()).unwrap();
     println!("{report}");
     let fine = report
         .candidates
         .iter()
-        .find(|c| {
-            c.candidate
-                == Candidate {
-                    points: 30,
-                    smoothness: 0.0,
-                }
-        })
+        .find(|c| c.candidate == Candidate::grid(30, 0.0))
         .unwrap();
     let w = report.winner();
     assert!(

@@ -7,9 +7,10 @@
 //!   current_max) and random-amplitude reversals, all as ramps at one slew — a sequence
 //!   of `ramp` references in mode `current` ([`Excitation::references`]) or the sampled
 //!   current table those ramps produce ([`Excitation::samples`]).
-//! - [`Candidate`]: a Preisach-plane grid of `points` thresholds whose weights are fitted
-//!   by NNLS with a smoothness penalty `smoothness`·mean(diag AᵀA)·Σ(γ_a − γ_b)² on
-//!   neighbouring grid weights (stacked Tikhonov rows, [`super::nnls`]).
+//! - [`Candidate`]: a Preisach-plane grid of `points` thresholds, its operators' flanks
+//!   `flank` half grid steps wide, whose weights are fitted by NNLS with a smoothness
+//!   penalty `smoothness`·mean(diag AᵀA)·Σ(γ_a − γ_b)² on neighbouring grid weights
+//!   (stacked Tikhonov rows, [`super::nnls`]).
 //! - [`commission`]: fits every candidate on the training rows, scores it on the
 //!   validation rows (RMS and max, m), and picks the winner: the lowest validation RMS,
 //!   except that a candidate within `tie_tolerance` of it with fewer operators wins
@@ -280,41 +281,104 @@ impl Excitation {
 }
 
 /// One candidate model: a Preisach-plane grid of `points` thresholds (as
-/// [`KpHysteresis::grid`], m half the grid step) whose weights minimise the training
-/// error plus `smoothness`·mean(diag AᵀA)·Σ (γ_a − γ_b)² over neighbouring grid weights.
+/// [`KpHysteresis::grid`]) whose operators' flanks are `flank` times half the grid step
+/// wide on each side, and whose weights minimise the training error plus
+/// `smoothness`·mean(diag AᵀA)·Σ (γ_a − γ_b)² over neighbouring grid weights.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Candidate {
     pub points: usize,
     /// Relative smoothness weight λ; 0: plain NNLS.
     pub smoothness: f64,
+    /// The operators' saturation m in units of half the grid step: 1 makes the flanks
+    /// tile the grid (as `identify --grid`); more makes neighbouring flanks overlap, a
+    /// smoother H whose slope the feedforward follows better (docs/control.md §9).
+    pub flank: f64,
 }
 
 impl Candidate {
+    /// A grid of `points` with flanks that tile it (`flank` 1).
+    pub fn grid(points: usize, smoothness: f64) -> Self {
+        Self {
+            points,
+            smoothness,
+            flank: 1.0,
+        }
+    }
+
+    /// Each field in its range, checked by name (before anything moves: `msmctl
+    /// commission` checks `--candidates` before the excitations).
+    pub fn check(&self) -> Result<(), CommissionError> {
+        if !(2..=GRID_POINTS_MAX).contains(&self.points) {
+            return Err(bad(
+                "candidate points",
+                format!("{} must be 2..={GRID_POINTS_MAX}", self.points),
+            ));
+        }
+        if !(self.flank.is_finite() && (FLANK_MIN..=FLANK_MAX).contains(&self.flank)) {
+            return Err(bad(
+                "candidate flank",
+                format!(
+                    "{} must be {FLANK_MIN} ..= {FLANK_MAX} (half grid steps)",
+                    self.flank
+                ),
+            ));
+        }
+        if !(self.smoothness.is_finite() && self.smoothness >= 0.0) {
+            return Err(bad(
+                "candidate smoothness",
+                format!("{} must be finite and ≥ 0", self.smoothness),
+            ));
+        }
+        Ok(())
+    }
+
     /// Operators of the grid before zero weights are dropped: n(n+1)/2.
     pub fn grid_operators(&self) -> usize {
         self.points * (self.points + 1) / 2
     }
 
     pub fn label(&self) -> String {
-        if self.smoothness > 0.0 {
-            format!("grid {} λ={:.0e}", self.points, self.smoothness)
+        let flank = if self.flank == 1.0 {
+            String::new()
         } else {
-            format!("grid {} λ=0", self.points)
+            format!(" m×{}", self.flank)
+        };
+        if self.smoothness > 0.0 {
+            format!("grid {}{flank} λ={:.0e}", self.points, self.smoothness)
+        } else {
+            format!("grid {}{flank} λ=0", self.points)
         }
     }
 }
 
-/// The default candidate set: grids of 4 .. 30 points, each unregularised and with
-/// smoothness 1e-5, 1e-4 and 1e-3.
+/// The default candidate set: grids of 4 .. 30 points with flanks that tile them, each
+/// unregularised and with smoothness 1e-5, 1e-4 and 1e-3; and grids of 20, 30 and 40
+/// points with flanks three times as wide, unregularised and with smoothness 1e-4.
 pub fn default_candidates() -> Vec<Candidate> {
     let mut v = Vec::new();
     for points in [4, 6, 8, 10, 12, 16, 20, 30] {
         for smoothness in [0.0, 1e-5, 1e-4, 1e-3] {
-            v.push(Candidate { points, smoothness });
+            v.push(Candidate::grid(points, smoothness));
+        }
+    }
+    for points in [20, 30, 40] {
+        for smoothness in [0.0, 1e-4] {
+            v.push(Candidate {
+                flank: WIDE_FLANK,
+                ..Candidate::grid(points, smoothness)
+            });
         }
     }
     v
 }
+
+/// The flank factor of the default set's wide-flank grids.
+pub const WIDE_FLANK: f64 = 3.0;
+
+/// The range of [`Candidate::flank`]: below half a step the flanks leave gaps of zero
+/// slope between the thresholds; above 10 steps an operator spans most of the range.
+pub const FLANK_MIN: f64 = 0.5;
+pub const FLANK_MAX: f64 = 20.0;
 
 /// Fit one candidate on the training rows over thresholds `lo ..= hi`, A. Operators whose
 /// weight comes out zero are dropped from the result.
@@ -324,23 +388,12 @@ pub fn fit_candidate(
     lo: f64,
     hi: f64,
 ) -> Result<HysteresisFit, CommissionError> {
-    if !(2..=GRID_POINTS_MAX).contains(&c.points) {
-        return Err(bad(
-            "candidate points",
-            format!("{} must be 2..={GRID_POINTS_MAX}", c.points),
-        ));
-    }
-    if !(c.smoothness.is_finite() && c.smoothness >= 0.0) {
-        return Err(bad(
-            "candidate smoothness",
-            format!("{} must be finite and ≥ 0", c.smoothness),
-        ));
-    }
+    c.check()?;
     if !(lo.is_finite() && hi.is_finite() && hi > lo) {
         return Err(bad("grid range", format!("{lo} .. {hi} A is not a range")));
     }
     let n = c.points;
-    let m = (hi - lo) / (n - 1) as f64 / 2.0;
+    let m = c.flank * (hi - lo) / (n - 1) as f64 / 2.0;
     let ops = grid_operators(lo, hi, n, 1.0, m);
     let mut ne = train.normal_equations_for(&ops);
     let w = c.smoothness * ne.diagonal_mean();
@@ -592,7 +645,7 @@ impl fmt::Display for CommissionReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "{:<16} {:>9} {:>11} {:>11} {:>11} {:>11}",
+            "{:<20} {:>9} {:>11} {:>11} {:>11} {:>11}",
             "candidate", "operators", "train rms", "train max", "valid rms", "valid max"
         )?;
         let row = |f: &mut fmt::Formatter<'_>,
@@ -603,7 +656,7 @@ impl fmt::Display for CommissionReport {
                    mark: &str| {
             writeln!(
                 f,
-                "{label:<16} {ops:>9} {:>11.2} {:>11.2} {:>11.2} {:>11.2}{mark}",
+                "{label:<20} {ops:>9} {:>11.2} {:>11.2} {:>11.2} {:>11.2}{mark}",
                 t.rms_m * 1e6,
                 t.max_m * 1e6,
                 v.rms_m * 1e6,
@@ -739,18 +792,9 @@ mod tests {
         let (t, v) = (rows(false), rows(true));
         let seed = KpHysteresis::from_config(&crate::config::ModelConfig::default());
         let cands = [
-            Candidate {
-                points: 4,
-                smoothness: 0.0,
-            },
-            Candidate {
-                points: 8,
-                smoothness: 1e-4,
-            },
-            Candidate {
-                points: 12,
-                smoothness: 0.0,
-            },
+            Candidate::grid(4, 0.0),
+            Candidate::grid(8, 1e-4),
+            Candidate::grid(12, 0.0),
         ];
         let r = commission(&t, &v, &cands, &seed, &SelectOptions::over(0.0, 5.0)).unwrap();
         let mut ranked = r.ranking.clone();
@@ -778,17 +822,34 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().starts_with("tie_tolerance"), "{e}");
-        let e = fit_candidate(
+        let e = fit_candidate(&t, &Candidate::grid(61, 0.0), 0.0, 5.0).unwrap_err();
+        assert!(e.to_string().starts_with("candidate points"), "{e}");
+        for flank in [0.25, f64::NAN, 21.0] {
+            let c = Candidate {
+                flank,
+                ..Candidate::grid(8, 0.0)
+            };
+            let e = fit_candidate(&t, &c, 0.0, 5.0).unwrap_err().to_string();
+            assert!(e.starts_with("candidate flank"), "{e}");
+        }
+        let e = Candidate::grid(8, -1.0).check().unwrap_err().to_string();
+        assert!(e.starts_with("candidate smoothness"), "{e}");
+        // Wider flanks: the same thresholds, m three times half the step.
+        let wide = fit_candidate(
             &t,
             &Candidate {
-                points: 61,
-                smoothness: 0.0,
+                flank: 3.0,
+                ..Candidate::grid(6, 0.0)
             },
             0.0,
             5.0,
         )
-        .unwrap_err();
-        assert!(e.to_string().starts_with("candidate points"), "{e}");
+        .unwrap();
+        assert!(
+            wide.m.iter().all(|&m| (m - 1.5).abs() < 1e-12),
+            "{:?}",
+            wide.m
+        );
     }
 
     #[test]

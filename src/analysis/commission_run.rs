@@ -459,6 +459,8 @@ pub struct CandidateRow {
     pub label: String,
     pub points: usize,
     pub smoothness: f64,
+    /// Flank width in half grid steps (1: tiling).
+    pub flank: f64,
     pub operators: usize,
     pub training: FitError,
     pub validation: FitError,
@@ -470,6 +472,7 @@ impl CandidateRow {
             label: c.candidate.label(),
             points: c.candidate.points,
             smoothness: c.candidate.smoothness,
+            flank: c.candidate.flank,
             operators: c.operators,
             training: c.training,
             validation: c.validation,
@@ -548,7 +551,7 @@ impl CommissionSummary {
                 .unwrap_or_default();
             let mark = if i == self.winner { "  <- winner" } else { "" };
             s.push_str(&format!(
-                "#   {:<16} {:>4} ops  {:>8.2} {:>8.2}{trial}{mark}\n",
+                "#   {:<20} {:>4} ops  {:>8.2} {:>8.2}{trial}{mark}\n",
                 c.label,
                 c.operators,
                 c.training.rms_m * 1e6,
@@ -570,7 +573,7 @@ impl CommissionSummary {
             })
             .unwrap_or_default();
         s.push_str(&format!(
-            "#   {:<16}          {:>8.2} {:>8.2}{seed_trial}\n",
+            "#   {:<20}          {:>8.2} {:>8.2}{seed_trial}\n",
             "seed [model]",
             self.seed_training.rms_m * 1e6,
             self.seed_validation.rms_m * 1e6
@@ -670,16 +673,7 @@ mod tests {
         let t = rows(ExcitationSpec::training(5.0, 5.0));
         let v = rows(ExcitationSpec::validation(5.0, 5.0));
         let seed = KpHysteresis::from_config(&cfg.model);
-        let cands = [
-            Candidate {
-                points: 6,
-                smoothness: 0.0,
-            },
-            Candidate {
-                points: 8,
-                smoothness: 1e-4,
-            },
-        ];
+        let cands = [Candidate::grid(6, 0.0), Candidate::grid(8, 1e-4)];
         let r = commission(&t, &v, &cands, &seed, &SelectOptions::over(0.0, 5.0)).unwrap();
         let w = r.winner();
         let summary = CommissionSummary {

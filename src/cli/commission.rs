@@ -70,12 +70,15 @@ pub struct Args {
     /// Choose on the validation run alone: no closed-loop trial, no model command.
     #[arg(long, conflicts_with = "apply")]
     pub no_trial: bool,
-    /// Candidate grids, `POINTS[:SMOOTHNESS]` comma-separated, e.g. `8,12:1e-4`
-    /// (default: 4 .. 30 points, each with smoothness 0, 1e-5, 1e-4 and 1e-3).
+    /// Candidate grids, `POINTS[:SMOOTHNESS[:FLANK]]` comma-separated, e.g. `8,12:1e-4,30:0:3`
+    /// (FLANK: the operators' m in half grid steps, default 1; default set: 4 .. 30
+    /// points, each with smoothness 0, 1e-5, 1e-4 and 1e-3, and 20, 30, 40 points with
+    /// flank 3 and smoothness 0 and 1e-4).
     #[arg(long, value_name = "LIST")]
     pub candidates: Option<String>,
-    /// Slope of every excitation ramp.
-    #[arg(long, value_name = "RATE", default_value = "1A/s")]
+    /// Slope of every excitation ramp. The default 2 A/s keeps both runs under 2 minutes
+    /// and the rows quasi-static (docs/control.md §9, "Wall time").
+    #[arg(long, value_name = "RATE", default_value = "2A/s")]
     pub rate: String,
     /// Nested triangles of the training excitation (the validation has half).
     #[arg(long, value_name = "N", default_value_t = 6)]
@@ -91,12 +94,18 @@ pub struct Args {
     pub rows: usize,
 }
 
-/// `POINTS[:SMOOTHNESS]`, comma-separated.
+/// `POINTS[:SMOOTHNESS[:FLANK]]`, comma-separated.
 fn parse_candidates(text: &str) -> anyhow::Result<Vec<Candidate>> {
     let mut out = Vec::new();
     for part in text.split(',') {
         let part = part.trim();
-        let (p, s) = part.split_once(':').unwrap_or((part, "0"));
+        let mut fields = part.split(':');
+        let p = fields.next().unwrap_or("");
+        let s = fields.next().unwrap_or("0");
+        let f = fields.next().unwrap_or("1");
+        if fields.next().is_some() {
+            bail!("--candidates: `{part}` has more than POINTS:SMOOTHNESS:FLANK");
+        }
         let points: usize = p
             .trim()
             .parse()
@@ -105,7 +114,18 @@ fn parse_candidates(text: &str) -> anyhow::Result<Vec<Candidate>> {
             .trim()
             .parse()
             .map_err(|_| anyhow!("--candidates: `{part}`: `{s}` is not a smoothness"))?;
-        out.push(Candidate { points, smoothness });
+        let flank: f64 = f
+            .trim()
+            .parse()
+            .map_err(|_| anyhow!("--candidates: `{part}`: `{f}` is not a flank width"))?;
+        let c = Candidate {
+            points,
+            smoothness,
+            flank,
+        };
+        c.check()
+            .map_err(|e| anyhow!("--candidates: `{part}`: {e}"))?;
+        out.push(c);
     }
     Ok(out)
 }
@@ -412,7 +432,7 @@ fn run_trials(
 fn print_trials(trials: &[TrialScore], winner: usize) {
     println!();
     println!(
-        "{:<16} {:>13} {:>13} {:>11} {:>11}",
+        "{:<20} {:>13} {:>13} {:>11} {:>11}",
         "trial", "filtered rms", "filtered max", "truth rms", "truth max"
     );
     for t in trials {
@@ -431,7 +451,7 @@ fn print_trials(trials: &[TrialScore], winner: usize) {
             ""
         };
         println!(
-            "{:<16} {:>13.2} {:>13.2} {tr:>11} {tm:>11}{mark}",
+            "{:<20} {:>13.2} {:>13.2} {tr:>11} {tm:>11}{mark}",
             t.label,
             t.filtered.rms_m * 1e6,
             t.filtered.max_m * 1e6
@@ -484,23 +504,21 @@ mod tests {
     #[test]
     fn candidates_read_as_points_and_smoothness() {
         let c = parse_candidates("8, 12:1e-4").unwrap();
-        assert_eq!(
-            c,
-            vec![
-                Candidate {
-                    points: 8,
-                    smoothness: 0.0
-                },
-                Candidate {
-                    points: 12,
-                    smoothness: 1e-4
-                }
-            ]
-        );
+        assert_eq!(c, vec![Candidate::grid(8, 0.0), Candidate::grid(12, 1e-4)]);
         let e = parse_candidates("8,x").unwrap_err().to_string();
         assert!(e.contains("`x` is not a number of points"), "{e}");
         let e = parse_candidates("8:y").unwrap_err().to_string();
         assert!(e.contains("`y` is not a smoothness"), "{e}");
+        let c = parse_candidates("30:1e-4:3").unwrap();
+        assert_eq!((c[0].points, c[0].smoothness, c[0].flank), (30, 1e-4, 3.0));
+        let e = parse_candidates("30:0:z").unwrap_err().to_string();
+        assert!(e.contains("`z` is not a flank width"), "{e}");
+        let e = parse_candidates("30:0:50").unwrap_err().to_string();
+        assert!(e.contains("`30:0:50`: candidate flank: 50 must be"), "{e}");
+        let e = parse_candidates("61").unwrap_err().to_string();
+        assert!(e.contains("`61`: candidate points"), "{e}");
+        let e = parse_candidates("30:0:3:4").unwrap_err().to_string();
+        assert!(e.contains("more than POINTS:SMOOTHNESS:FLANK"), "{e}");
     }
 
     #[test]
