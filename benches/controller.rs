@@ -127,5 +127,11 @@ fn model_swap(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, controller_cycle, learn_restart, model_swap, queue_push);
+criterion_group!(
+    benches,
+    controller_cycle,
+    learn_restart,
+    model_swap,
+    queue_push
+);
 criterion_main!(benches);

@@ -338,7 +338,7 @@ impl Adaptation {
     /// Write the weights in force into `h` (a model of the same operators, e.g. the
     /// feedforward's), keeping its memory; never allocates.
     pub fn write_weights_into(&self, h: &mut KpHysteresis) -> Result<(), WeightError> {
-        h.set_weights(&self.weights)
+        h.set_weights(&self.weights).map(|_| ())
     }
 
     /// The model with the weights in force, at rest.

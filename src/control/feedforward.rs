@@ -158,8 +158,7 @@ impl Feedforward {
     /// memory and the integrator's command u: the next step continues from u with the new
     /// H. Never allocates; refused, changing nothing, if `gamma` does not fit the model.
     pub fn set_weights(&mut self, gamma: &[f64]) -> Result<(), crate::model::kp::WeightError> {
-        self.model.set_weights(gamma)?;
-        self.h = self.model.output();
+        self.h = self.model.set_weights(gamma)?;
         Ok(())
     }
 

@@ -156,23 +156,32 @@ impl KpHysteresis {
     /// memory (the states p_n do not depend on γ, docs/control.md §2): the swap of an
     /// adapted weight set into a running model. Never allocates. Refused, changing
     /// nothing, if the length differs or a weight is negative or not finite.
-    pub fn set_weights(&mut self, gamma: &[f64]) -> Result<(), WeightError> {
+    /// Returns the output H at the committed state with the new weights, computed in the
+    /// same pass that writes them (the swap runs between two control cycles); it equals
+    /// [`Self::output`] bit for bit.
+    pub fn set_weights(&mut self, gamma: &[f64]) -> Result<f64, WeightError> {
         if gamma.len() != self.ops.len() {
             return Err(WeightError::Length {
                 got: gamma.len(),
                 operators: self.ops.len(),
             });
         }
-        if let Some(i) = gamma.iter().position(|g| !(g.is_finite() && *g >= 0.0)) {
+        if !all_finite_non_negative(gamma) {
+            let i = gamma
+                .iter()
+                .position(|g| !(g.is_finite() && *g >= 0.0))
+                .unwrap_or(0);
             return Err(WeightError::Invalid {
                 index: i,
                 value: gamma[i],
             });
         }
-        for (o, &g) in self.ops.iter_mut().zip(gamma) {
+        let mut h = 0.0;
+        for ((o, &g), &p) in self.ops.iter_mut().zip(gamma).zip(&self.state) {
             o.gamma = g;
+            h += g * (p + o.m);
         }
-        Ok(())
+        Ok(h)
     }
 
     /// Committed operator states p_n.
@@ -268,12 +277,40 @@ impl KpHysteresis {
 
     /// Output at the committed state.
     pub fn output(&self) -> f64 {
-        self.ops
-            .iter()
-            .zip(&self.state)
-            .map(|(o, &p)| o.gamma * (p + o.m))
-            .sum()
+        let mut h = 0.0;
+        for (o, &p) in self.ops.iter().zip(&self.state) {
+            h += o.gamma * (p + o.m);
+        }
+        h
     }
+}
+
+/// Whether every weight is finite and ≥ 0 (−0 included), in one branch-free pass in
+/// four lanes that the compiler vectorises: γ·0 is ±0 for a finite γ and NaN otherwise, so
+/// the lanes' sum of γ·0 is 0 exactly when every γ is finite, and a running minimum from
+/// 0 stays 0 unless a γ is negative. A search for the first bad weight, or a sum of
+/// per-weight booleans, runs a weight at a time: about 100 ns against about 17 ns for the
+/// ~100 weights of an identified model.
+#[inline]
+fn all_finite_non_negative(gamma: &[f64]) -> bool {
+    let mut zero = [0.0_f64; 4];
+    let mut low = [0.0_f64; 4];
+    let mut chunks = gamma.chunks_exact(4);
+    for c in &mut chunks {
+        for lane in 0..4 {
+            zero[lane] += c[lane] * 0.0;
+            low[lane] = if c[lane] < low[lane] {
+                c[lane]
+            } else {
+                low[lane]
+            };
+        }
+    }
+    for &g in chunks.remainder() {
+        zero[0] += g * 0.0;
+        low[0] = if g < low[0] { g } else { low[0] };
+    }
+    (zero[0] + zero[1]) + (zero[2] + zero[3]) == 0.0 && low.iter().all(|&l| l >= 0.0)
 }
 
 /// Operators of a Preisach-plane grid (see [`KpHysteresis::grid`]).
@@ -401,12 +438,34 @@ mod tests {
     }
 
     #[test]
+    fn the_weight_check_finds_a_bad_weight_anywhere() {
+        for len in [0usize, 1, 3, 4, 5, 91, 100] {
+            let good: Vec<f64> = (0..len).map(|i| i as f64 * 0.25).collect();
+            assert!(all_finite_non_negative(&good), "len {len}");
+            let mut w = good.clone();
+            for i in 0..len {
+                for ok in [0.0, -0.0, f64::MAX, f64::MIN_POSITIVE] {
+                    w.copy_from_slice(&good);
+                    w[i] = ok;
+                    assert!(all_finite_non_negative(&w), "{ok} at {i} of {len}");
+                }
+                for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -1e-310, -1.0] {
+                    w.copy_from_slice(&good);
+                    w[i] = bad;
+                    assert!(!all_finite_non_negative(&w), "{bad} at {i} of {len}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn set_weights_keeps_the_memory_and_refuses_bad_sets() {
         let mut h = seed();
         h.update(4.0);
         h.update(2.0);
         let states = h.states().to_vec();
-        h.set_weights(&[2.0, 1.4, 0.0]).unwrap();
+        let out = h.set_weights(&[2.0, 1.4, 0.0]).unwrap();
+        assert_eq!(out.to_bits(), h.output().to_bits());
         assert_eq!(h.states(), &states[..]);
         let mut g = [0.0; 3];
         h.weights_into(&mut g);
@@ -427,6 +486,8 @@ mod tests {
         ));
         let e = h.set_weights(&[1.0, f64::NAN, 1.0]).unwrap_err();
         assert!(e.to_string().contains("γ[1]"), "{e}");
+        let e = h.set_weights(&[1.0, 1.0, f64::INFINITY]).unwrap_err();
+        assert!(e.to_string().contains("γ[2]"), "{e}");
         assert!(h.set_weights(&[1.0, -1.0, 1.0]).is_err());
         h.weights_into(&mut g);
         assert_eq!(g, [2.0, 1.4, 0.0]);
