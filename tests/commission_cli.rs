@@ -5,39 +5,13 @@
 
 mod common;
 
-use common::daemon::Daemon;
+use common::daemon::{commission, Daemon, SHORT_COMMISSION as SHORT};
 use msmd::config::Config;
 use serde_json::Value;
 use std::os::unix::fs::PermissionsExt;
 use std::os::unix::process::CommandExt;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
-
-/// Short training and validation runs and a small candidate set.
-const SHORT: &[&str] = &[
-    "--rate",
-    "5A/s",
-    "--nested",
-    "2",
-    "--curves",
-    "2",
-    "--random",
-    "6",
-    "--candidates",
-    "6,8:1e-4,12:1e-4",
-];
-
-fn commission(d: &Daemon, extra: &[&str]) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_msmctl"));
-    c.arg("commission")
-        .arg("--socket")
-        .arg(&d.socket)
-        .arg("--config")
-        .arg(&d.config)
-        .args(extra)
-        .stdin(Stdio::null());
-    c
-}
 
 fn run(mut c: Command) -> (Output, String) {
     let out = c.output().unwrap();

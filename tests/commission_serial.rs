@@ -8,52 +8,10 @@
 
 mod common;
 
-use common::daemon::Daemon;
+use common::daemon::{commission, Daemon, SHORT_COMMISSION};
+use common::emulator::emulator;
 use msmd::config::Config;
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Read};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
-
-/// `msmctl emulate serial --lockstep` on the default rig, linked at `link`, with the
-/// emulator config `config`; killed when dropped.
-struct Emulator(Child);
-
-impl Drop for Emulator {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn emulator(link: &Path, config: &Path) -> Emulator {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_msmctl"))
-        .args([
-            "emulate",
-            "serial",
-            "--lockstep",
-            "--priority",
-            "70",
-            "--config",
-        ])
-        .arg(config)
-        .arg("--link")
-        .arg(link)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    if !line.trim().starts_with("/dev/pts/") {
-        let mut err = String::new();
-        let _ = child.stderr.take().unwrap().read_to_string(&mut err);
-        panic!("emulator printed {line:?}, stderr: {err}");
-    }
-    Emulator(child)
-}
 
 #[test]
 fn commissioning_over_the_serial_emulator_writes_a_model_and_ends_off_at_zero_amperes() {
@@ -64,41 +22,24 @@ fn commissioning_over_the_serial_emulator_writes_a_model_and_ends_off_at_zero_am
     let slow = "[daq.serial]\ntimeout_ms = 50.0\n";
     let emu_cfg = dir.path().join("emulator.toml");
     std::fs::write(&emu_cfg, slow).unwrap();
-    let _emu = emulator(&link, &emu_cfg);
+    let _emu = emulator(&link, &["--config", emu_cfg.to_str().unwrap()]);
     let d = Daemon::start(&format!(
         "[daq]\nbackend = \"serial\"\n[daq.serial]\nport = \"{}\"\n{slow}",
         link.display()
     ));
     let out_file = d.dir.path().join("model.toml");
-    let out = Command::new(env!("CARGO_BIN_EXE_msmctl"))
-        .arg("commission")
-        .arg("--socket")
-        .arg(&d.socket)
-        .arg("--config")
-        .arg(&d.config)
-        .args([
-            "--rate",
-            "5A/s",
-            "--nested",
-            "2",
-            "--curves",
-            "2",
-            "--random",
-            "6",
-            "--candidates",
-            "6,8:1e-4,12:1e-4",
-            "--trial-periods",
-            "2",
-            "--trial-candidates",
-            "2",
-            "--apply",
-            "--json",
-            "--out",
-        ])
-        .arg(&out_file)
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
+    let mut args = SHORT_COMMISSION.to_vec();
+    args.extend([
+        "--trial-periods",
+        "2",
+        "--trial-candidates",
+        "2",
+        "--apply",
+        "--json",
+        "--out",
+        out_file.to_str().unwrap(),
+    ]);
+    let out = commission(&d, &args).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     let j: Value = serde_json::from_slice(&out.stdout).unwrap();

@@ -6,9 +6,7 @@ mod common;
 
 use common::daemon::{msmctl, Daemon};
 use msmd::log::reader::LogReader;
-use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -18,49 +16,20 @@ const SINE: &str = "sine:offset=200um,amplitude=150um,frequency=1Hz";
 /// for the cores and turn the timing under test into the test machine's.
 static ONE_PAIR_AT_A_TIME: Mutex<()> = Mutex::new(());
 
+/// The emulator (tests/common/emulator.rs) holding this file's turn while it runs.
 struct Emulator {
-    child: Child,
+    _emu: common::emulator::Emulator,
     _turn: MutexGuard<'static, ()>,
 }
 
-impl Drop for Emulator {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// `msmctl emulate serial --lockstep` with the default rig, linked at `link`,
-/// serving at SCHED_FIFO 70 (below the daemon's 80) as a board answers at once.
 fn emulator(link: &Path, extra: &[&str]) -> Emulator {
     let turn = ONE_PAIR_AT_A_TIME
         .lock()
         .unwrap_or_else(|poisoned| poisoned.into_inner());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_msmctl"))
-        .args([
-            "emulate",
-            "serial",
-            "--lockstep",
-            "--priority",
-            "70",
-            "--link",
-        ])
-        .arg(link)
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    if !line.trim().starts_with("/dev/pts/") {
-        let mut err = String::new();
-        let _ = child.stderr.take().unwrap().read_to_string(&mut err);
-        panic!("emulator printed {line:?}, stderr: {err}");
+    Emulator {
+        _emu: common::emulator::emulator(link, extra),
+        _turn: turn,
     }
-    Emulator { child, _turn: turn }
 }
 
 fn config(link: &Path) -> String {

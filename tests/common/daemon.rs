@@ -256,3 +256,31 @@ pub fn msmctl(args: &[&str]) -> std::process::Output {
         .output()
         .unwrap()
 }
+
+/// `msmctl commission` arguments for short training and validation runs and a small
+/// candidate set.
+pub const SHORT_COMMISSION: &[&str] = &[
+    "--rate",
+    "5A/s",
+    "--nested",
+    "2",
+    "--curves",
+    "2",
+    "--random",
+    "6",
+    "--candidates",
+    "6,8:1e-4,12:1e-4",
+];
+
+/// `msmctl commission` against `d` with `extra` arguments, stdin closed.
+pub fn commission(d: &Daemon, extra: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_msmctl"));
+    c.arg("commission")
+        .arg("--socket")
+        .arg(&d.socket)
+        .arg("--config")
+        .arg(&d.config)
+        .args(extra)
+        .stdin(Stdio::null());
+    c
+}
