@@ -58,6 +58,8 @@ pub const CPU_SETSIZE: usize = 1024;
 pub const DELAY_MAX_S: f64 = 1.0;
 /// `control.ff_gain` times the period, K·Ts, is at most this.
 pub const FF_GAIN_TS_MAX: f64 = 10.0;
+/// Largest `control.ff_lead_s`, s: ten times the seed plant's delay.
+pub const FF_LEAD_MAX_S: f64 = 0.05;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -143,6 +145,9 @@ pub struct ControlConfig {
     pub filter_reference: bool,
     /// Integrator gain K of the inversion-free feedforward, 1/s (docs/control.md §3).
     pub ff_gain: f64,
+    /// How far ahead of the reference the feedforward aims, s, rounded to whole cycles
+    /// (docs/control.md §3, "The lead"); 0: at the reference itself (the seed).
+    pub ff_lead_s: f64,
     /// Upper limit of the commanded current, A (at most 5 A).
     pub current_max: f64,
     /// Slew limit of the commanded current, A/s; 0 disables it.
@@ -175,6 +180,7 @@ impl Default for ControlConfig {
             filter_hz: 10.0,
             filter_reference: true,
             ff_gain: 2000.0,
+            ff_lead_s: 0.0,
             current_max: 5.0,
             slew_a_per_s: SLEW_A_PER_S_DEFAULT,
             max_reference_hz: MAX_REFERENCE_HZ_DEFAULT,
@@ -730,6 +736,16 @@ impl Config {
                 ),
             ));
         }
+        if !(c.ff_lead_s.is_finite() && (0.0..=FF_LEAD_MAX_S).contains(&c.ff_lead_s)) {
+            return Err(invalid(
+                "control.ff_lead_s",
+                format!(
+                    "{} s is not between 0 and {FF_LEAD_MAX_S} s (the plant's delay is a few \
+                     ms: docs/control.md §3)",
+                    c.ff_lead_s
+                ),
+            ));
+        }
         positive("control.current_max", c.current_max)?;
         if c.current_max > CURRENT_LIMIT_A {
             return Err(invalid(
@@ -1107,6 +1123,13 @@ impl Config {
     pub fn period_s(&self) -> f64 {
         1.0 / self.loop_.rate_hz
     }
+
+    /// `control.ff_lead_s` in whole cycles of `loop.rate_hz`.
+    pub fn ff_lead_cycles(&self) -> u64 {
+        (self.control.ff_lead_s * self.loop_.rate_hz)
+            .round()
+            .max(0.0) as u64
+    }
 }
 
 fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
@@ -1238,6 +1261,9 @@ mod tests {
             ("[control]\nkp = 2000\nki = 3e5\n", &["control.ki", "100 × 2000"]),
             ("[control]\nki_max = inf\n", &["control.ki_max", "finite"]),
             ("[control]\nff_gain = 1e9\n", &["control.ff_gain", "20000 1/s"]),
+            ("[control]\nff_lead_s = 0.2\n", &["control.ff_lead_s", "0.05 s"]),
+            ("[control]\nff_lead_s = -0.001\n", &["control.ff_lead_s", "between 0"]),
+            ("[control]\nff_lead_s = nan\n", &["control.ff_lead_s"]),
             ("[control]\nmax_reference_hz = 1000\n", &["control.max_reference_hz", "Nyquist"]),
             ("[control]\nmax_reference_hz = 0\n", &["control.max_reference_hz", "positive"]),
             (

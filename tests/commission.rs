@@ -201,6 +201,27 @@ fn track_truth(rig: &Config, ctrl: &Config, kp: f64, ki: f64, seconds: f64) -> f
     (sq / n as f64).sqrt()
 }
 
+#[test]
+fn the_feedforward_lead_lowers_the_error_left_by_a_perfect_model() {
+    // Without sensor noise and with the rig's own hysteresis, what is left of the 1 Hz
+    // sine's error is the feedforward's lag behind the plant's delay (docs/control.md §3,
+    // "The lead"); aiming 4 ms ahead removes much of it.
+    let mut quiet = Config::default();
+    quiet.daq.mock.noise_m = 0.0;
+    let model = perfect(&quiet);
+    let (kp, ki) = (quiet.control.kp, quiet.control.ki);
+    let without = track_truth(&quiet, &model, kp, ki, 6.0);
+    let mut led = model.clone();
+    led.control.ff_lead_s = 0.004;
+    let with = track_truth(&quiet, &led, kp, ki, 6.0);
+    println!(
+        "perfect model, noise-free: {:.2} um without the lead, {:.2} um with 4 ms",
+        without * 1e6,
+        with * 1e6
+    );
+    assert!(with < 0.85 * without, "{with} against {without}");
+}
+
 /// The rig's own hysteresis and gain as a `[model]`: a perfect model, the floor of what
 /// any commissioned one can reach.
 fn perfect(cfg: &Config) -> Config {
@@ -219,7 +240,8 @@ fn perfect(cfg: &Config) -> Config {
 /// (the validation's shortlist of three, as the trial sees it) and a perfect model, each
 /// with the default gains and with the gains `--tune` proposes for it, with the default
 /// sensor noise and without; then the lowest error of the seed table and of the perfect
-/// model over a sweep of the gains. Prints the table; run with
+/// model over a sweep of the gains; all of it without and with the feedforward's lead of
+/// 4 ms. Prints the tables; run with
 /// `cargo test --release --test commission measure -- --ignored --nocapture`.
 #[test]
 #[ignore = "a measurement (a few seconds in a release build): the table of docs/control.md §9"]
@@ -258,46 +280,57 @@ fn measure_the_quality_figure() {
         robust: true,
     };
     let seed_rms = track_truth(&r.cfg, &r.cfg, kp, ki, TRACK_S);
-    println!(
-        "{:<24} {:>10} {:>10} {:>18} {:>10} {:>10}",
-        "model", "default", "noise-free", "tuned kp / ki", "tuned", "noise-free"
-    );
-    for (name, m) in &models {
-        let t = tune(m, &target).unwrap();
-        let d = track_truth(&r.cfg, m, kp, ki, TRACK_S);
-        let d0 = track_truth(&quiet, m, kp, ki, TRACK_S);
-        let g = track_truth(&r.cfg, m, t.kp, t.ki, TRACK_S);
-        let g0 = track_truth(&quiet, m, t.kp, t.ki, TRACK_S);
+    // The seed table as it is (no lead) is the reference of every ratio.
+    for lead in [0.0, 0.004] {
+        println!("control.ff_lead_s = {lead} s (docs/control.md §3)");
+        let led = |m: &Config| {
+            let mut c = m.clone();
+            c.control.ff_lead_s = lead;
+            c
+        };
         println!(
-            "{name:<24} {:>7.2} um {:>7.2} um {:>8.0} / {:<8.0} {:>7.2} um {:>7.2} um   ({:.2} / {:.2} of the seed table)",
-            d * 1e6,
-            d0 * 1e6,
-            t.kp,
-            t.ki,
-            g * 1e6,
-            g0 * 1e6,
-            d / seed_rms,
-            g / seed_rms
+            "{:<24} {:>10} {:>10} {:>18} {:>10} {:>10}",
+            "model", "default", "noise-free", "tuned kp / ki", "tuned", "noise-free"
         );
-    }
-    // How low the gains may go: the seed table, the winner and the perfect model over a
-    // grid of kp and ki/kp, with the sensor noise; the best of each.
-    for (name, m) in [&models[0], &models[1], models.last().unwrap()] {
-        let mut best = (f64::INFINITY, 0.0, 0.0);
-        for kp in [2500.0, 4000.0, 6000.0, 8000.0, 11300.0] {
-            for ratio in [5.0, 10.0, 18.0, 27.0, 40.0] {
-                let e = track_truth(&r.cfg, m, kp, kp * ratio, TRACK_S);
-                if e < best.0 {
-                    best = (e, kp, kp * ratio);
+        for (name, m) in &models {
+            let t = tune(m, &target).unwrap();
+            let m = &led(m);
+            let d = track_truth(&r.cfg, m, kp, ki, TRACK_S);
+            let d0 = track_truth(&quiet, m, kp, ki, TRACK_S);
+            let g = track_truth(&r.cfg, m, t.kp, t.ki, TRACK_S);
+            let g0 = track_truth(&quiet, m, t.kp, t.ki, TRACK_S);
+            println!(
+                "{name:<24} {:>7.2} um {:>7.2} um {:>8.0} / {:<8.0} {:>7.2} um {:>7.2} um   ({:.2} / {:.2} of the seed table)",
+                d * 1e6,
+                d0 * 1e6,
+                t.kp,
+                t.ki,
+                g * 1e6,
+                g0 * 1e6,
+                d / seed_rms,
+                g / seed_rms
+            );
+        }
+        // How low the gains may go: the seed table, the winner and the perfect model over a
+        // grid of kp and ki/kp, with the sensor noise; the best of each.
+        for (name, m) in [&models[0], &models[1], models.last().unwrap()] {
+            let m = &led(m);
+            let mut best = (f64::INFINITY, 0.0, 0.0);
+            for kp in [2500.0, 4000.0, 6000.0, 8000.0, 11300.0] {
+                for ratio in [5.0, 10.0, 18.0, 27.0, 40.0] {
+                    let e = track_truth(&r.cfg, m, kp, kp * ratio, TRACK_S);
+                    if e < best.0 {
+                        best = (e, kp, kp * ratio);
+                    }
                 }
             }
+            println!(
+                "{name}: lowest over the gain sweep {:.2} um at kp {:.0}, ki {:.0}",
+                best.0 * 1e6,
+                best.1,
+                best.2
+            );
         }
-        println!(
-            "{name}: lowest over the gain sweep {:.2} um at kp {:.0}, ki {:.0}",
-            best.0 * 1e6,
-            best.1,
-            best.2
-        );
     }
 }
 

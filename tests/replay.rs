@@ -131,6 +131,22 @@ fn resim_is_bit_identical_in_every_mode() {
     }
 }
 
+#[test]
+fn resim_is_bit_identical_with_the_feedforward_lead_and_needs_it() {
+    let mut cfg = Config::default();
+    cfg.control.ff_lead_s = 0.004;
+    for mode in [Mode::Ff, Mode::TwoDof] {
+        let (out, log) = simulate(&cfg, &plan(mode, &STEP_SINE), 0.0);
+        let r = resim::resimulate(log.samples.iter().copied().map(Ok), &log.events, &cfg).unwrap();
+        assert!(r.is_exact(), "{mode}: {}", r.text());
+        assert_eq!(r.cycles, out.samples);
+        let without = Config::default();
+        let r =
+            resim::resimulate(log.samples.iter().copied().map(Ok), &log.events, &without).unwrap();
+        assert!(!r.is_exact(), "{mode}: the lead changed nothing");
+    }
+}
+
 /// A run on the daemon's own loop and the mock rig, commands pushed at chosen
 /// cycles as the socket would (independent of `resim::rerun`).
 fn drive(cfg: &Config, timeline: &[(u64, Command)], cycles: u64) -> Collect {

@@ -172,6 +172,12 @@ pub struct Controller {
     pi: Pi,
     ff: Feedforward,
     reference: ReferenceGenerator,
+    /// `control.ff_lead_s` in whole cycles: the feedforward's target is the reference
+    /// this many cycles ahead (docs/control.md §3, "The lead").
+    ff_lead: u64,
+    /// The target the feedforward stepped on last (the lead and a learned correction
+    /// included): where a swapped-in model takes over (docs/control.md §3).
+    ff_target: f64,
     slew_per_cycle: f64,
     last: Output,
     track_pending: bool,
@@ -225,6 +231,8 @@ impl Controller {
                 c.current_max,
             ),
             reference: ReferenceGenerator::new(ts, 0.0),
+            ff_lead: cfg.ff_lead_cycles(),
+            ff_target: 0.0,
             slew_per_cycle,
             last: Output::default(),
             track_pending: false,
@@ -324,12 +332,14 @@ impl Controller {
     /// the PI and the learner go on as they were.
     pub fn swap_feedforward(&mut self, ff: &mut Feedforward) {
         std::mem::swap(&mut self.ff, ff);
-        // The target the feedforward had last cycle, the learned correction included.
-        let learned = match self.learner.acts_on() {
-            ActsOn::Target if self.mode.is_position() => self.last.u_learn,
-            _ => 0.0,
+        // The target the feedforward had last cycle (the lead and the learned correction
+        // included); outside the modes that run it, the reference.
+        let target = if self.mode.uses_ff() {
+            self.ff_target
+        } else {
+            self.last.reference
         };
-        self.ff.take_over(ff, self.last.reference + learned);
+        self.ff.take_over(ff, target);
         self.dc_gain = self.ff.dc_gain();
     }
 
@@ -447,6 +457,20 @@ impl Controller {
         }
     }
 
+    /// The reference the feedforward aims at this cycle, `r` being this cycle's: the
+    /// reference `control.ff_lead_s` ahead, from a copy of the generator (docs/control.md
+    /// §3, "The lead"). A reference is a function of time from the cycle it was set, so
+    /// its future is known; a new one is seen from the cycle it is set, as without the
+    /// lead. O(1), no allocation.
+    #[inline]
+    fn lead_reference(&self, r: f64) -> f64 {
+        if self.ff_lead == 0 {
+            return r;
+        }
+        let mut ahead = self.reference;
+        ahead.value_played(self.seq + self.ff_lead, self.trajectory.as_ref().as_ref())
+    }
+
     /// One control cycle on the measured position `x` (m); returns what to command.
     ///
     /// A non-finite `x` is not used: the measurement filter holds its last value and
@@ -490,7 +514,8 @@ impl Controller {
                 (0.0, 0.0, c, c != r)
             }
             Mode::Ff => {
-                let u_ff = self.ff.step(r + target_learn);
+                self.ff_target = self.lead_reference(r) + target_learn;
+                let u_ff = self.ff.step(self.ff_target);
                 let u = u_ff + current_learn;
                 let mut c = limit(u);
                 if self.blend_pending {
@@ -503,7 +528,8 @@ impl Controller {
             }
             Mode::Pi | Mode::TwoDof => {
                 let u_ff = if self.mode.uses_ff() {
-                    self.ff.step(r + target_learn)
+                    self.ff_target = self.lead_reference(r) + target_learn;
+                    self.ff.step(self.ff_target)
                 } else {
                     0.0
                 };
@@ -915,6 +941,43 @@ mod tests {
                 worst < 0.03,
                 "{to}: the command moved {worst} A in one cycle"
             );
+        }
+    }
+
+    #[test]
+    fn the_lead_aims_the_feedforward_ahead_of_the_reference_in_force() {
+        let mut cfg = Config::default();
+        cfg.control.mode = Mode::TwoDof;
+        cfg.control.ff_lead_s = 0.004;
+        assert_eq!(cfg.ff_lead_cycles(), 8);
+        let ts = cfg.period_s();
+        let mut c = Controller::new(&cfg);
+        // Holding: the target is the held reference.
+        let held = c.step(0.0).reference;
+        assert_eq!(c.ff_target, held);
+        let sine = Reference::Sine {
+            offset: 2e-4,
+            amplitude: 1.5e-4,
+            frequency: 1.0,
+            cycles: None,
+        };
+        assert!(c.apply(Command::Reference(sine)));
+        for k in 0..3000u64 {
+            let o = c.step(1e-4);
+            assert_eq!(o.reference, sine.value_at(k as f64 * ts, held));
+            let ahead = sine.value_at((k + 8) as f64 * ts, held);
+            assert_eq!(c.ff_target, ahead, "cycle {k}");
+        }
+        // A reference set now is seen from now: a step's target is its value at once.
+        assert!(c.apply(Command::Reference(Reference::Step { value: 3e-4 })));
+        c.step(1e-4);
+        assert_eq!(c.ff_target, 3e-4);
+        // Without the lead the target is the reference itself.
+        let mut c = controller(Mode::TwoDof);
+        assert!(c.apply(Command::Reference(sine)));
+        for _ in 0..100 {
+            let o = c.step(1e-4);
+            assert_eq!(c.ff_target, o.reference);
         }
     }
 
