@@ -982,6 +982,44 @@ mod tests {
     }
 
     #[test]
+    fn the_longest_lead_keeps_the_target_inside_the_position_limits() {
+        // The lead only moves the feedforward's target along a reference that was checked
+        // against the limits over its whole span: at the largest lead, on a sine over the
+        // whole position range and then a step, the target stays inside the range and
+        // the command inside 0 ..= current_max.
+        let mut cfg = Config::default();
+        cfg.control.mode = Mode::TwoDof;
+        cfg.control.ff_lead_s = crate::config::FF_LEAD_MAX_S;
+        let mut c = Controller::new(&cfg);
+        let (lo, hi) = (cfg.control.position_min, cfg.control.position_max);
+        let sine = Reference::Sine {
+            offset: (lo + hi) / 2.0,
+            amplitude: (hi - lo) / 2.0,
+            frequency: 5.0,
+            cycles: Some(3.0),
+        };
+        assert!(check(&Command::Reference(sine), Mode::TwoDof, c.limits()).is_ok());
+        let mut rig = rig();
+        assert!(c.apply(Command::Reference(sine)));
+        for k in 0..6000 {
+            if k == 3000 {
+                assert!(c.apply(Command::Reference(Reference::Step { value: hi })));
+            }
+            let o = c.step(rig.read().unwrap());
+            rig.apply(o.current);
+            assert!(
+                (lo..=hi).contains(&c.ff_target),
+                "cycle {k}: {}",
+                c.ff_target
+            );
+            assert!(
+                (0.0..=cfg.control.current_max).contains(&o.current),
+                "cycle {k}"
+            );
+        }
+    }
+
+    #[test]
     fn the_seed_structure_and_the_filtered_reference_differ() {
         for filter_reference in [false, true] {
             let mut cfg = Config::default();
