@@ -262,7 +262,7 @@ impl Adaptation {
         let n = h.len();
         let mut initial = vec![0.0; n];
         h.weights_into(&mut initial);
-        if let Some(i) = initial.iter().position(|g| !(g.is_finite() && *g >= 0.0)) {
+        if let Some(i) = crate::model::kp::first_bad_weight(&initial) {
             return Err(bad(
                 "model",
                 format!("weight γ[{i}] = {} is not ≥ 0", initial[i]),

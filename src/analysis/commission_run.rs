@@ -520,6 +520,24 @@ impl CommissionSummary {
         report.candidates.iter().map(CandidateRow::of).collect()
     }
 
+    /// "; trial FILTERED, TRUTH" (µm) for the trial of `candidate` (`None`: the daemon's
+    /// own model), empty when it had none: a row's tail in [`Self::toml`]'s comment.
+    fn trial_note(&self, candidate: Option<usize>) -> String {
+        self.trials
+            .iter()
+            .find(|t| t.candidate == candidate)
+            .map(|t| {
+                format!(
+                    "; trial {:.2}, {}",
+                    t.filtered.rms_m * 1e6,
+                    t.truth
+                        .map(|e| format!("{:.2}", e.rms_m * 1e6))
+                        .unwrap_or_else(|| "-".into())
+                )
+            })
+            .unwrap_or_default()
+    }
+
     /// The chosen model as a `[model]` table of the hysteresis keys under a comment block
     /// saying where it came from: a `[model] file`, or the hysteresis part of an inline
     /// `[model]` (docs/config.md).
@@ -535,20 +553,7 @@ impl CommissionSummary {
         ));
         s.push_str("# errors in um: training rms, validation rms; trial filtered rms, truth rms\n");
         for (i, c) in self.candidates.iter().enumerate() {
-            let trial = self
-                .trials
-                .iter()
-                .find(|t| t.candidate == Some(i))
-                .map(|t| {
-                    format!(
-                        "; trial {:.2}, {}",
-                        t.filtered.rms_m * 1e6,
-                        t.truth
-                            .map(|e| format!("{:.2}", e.rms_m * 1e6))
-                            .unwrap_or_else(|| "-".into())
-                    )
-                })
-                .unwrap_or_default();
+            let trial = self.trial_note(Some(i));
             let mark = if i == self.winner { "  <- winner" } else { "" };
             s.push_str(&format!(
                 "#   {:<20} {:>4} ops  {:>8.2} {:>8.2}{trial}{mark}\n",
@@ -558,20 +563,7 @@ impl CommissionSummary {
                 c.validation.rms_m * 1e6
             ));
         }
-        let seed_trial = self
-            .trials
-            .iter()
-            .find(|t| t.candidate.is_none())
-            .map(|t| {
-                format!(
-                    "; trial {:.2}, {}",
-                    t.filtered.rms_m * 1e6,
-                    t.truth
-                        .map(|e| format!("{:.2}", e.rms_m * 1e6))
-                        .unwrap_or_else(|| "-".into())
-                )
-            })
-            .unwrap_or_default();
+        let seed_trial = self.trial_note(None);
         s.push_str(&format!(
             "#   {:<20}          {:>8.2} {:>8.2}{seed_trial}\n",
             "seed [model]",

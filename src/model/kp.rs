@@ -167,10 +167,7 @@ impl KpHysteresis {
             });
         }
         if !all_finite_non_negative(gamma) {
-            let i = gamma
-                .iter()
-                .position(|g| !(g.is_finite() && *g >= 0.0))
-                .unwrap_or(0);
+            let i = first_bad_weight(gamma).unwrap_or(0);
             return Err(WeightError::Invalid {
                 index: i,
                 value: gamma[i],
@@ -283,6 +280,13 @@ impl KpHysteresis {
         }
         h
     }
+}
+
+/// The index of the first weight that is not a finite number ≥ 0, if any: where
+/// [`all_finite_non_negative`] says there is one, and the check of a set off the
+/// control thread.
+pub fn first_bad_weight(gamma: &[f64]) -> Option<usize> {
+    gamma.iter().position(|g| !(g.is_finite() && *g >= 0.0))
 }
 
 /// Whether every weight is finite and ≥ 0 (−0 included), in one branch-free pass in

@@ -124,7 +124,7 @@ impl WeightsOut {
 
     /// [`Self::send`], the set registered as swap `change` in the model book.
     pub fn send_as(&mut self, gamma: &[f64], change: u64) -> Result<(), SendError> {
-        if let Some(index) = gamma.iter().position(|g| !(g.is_finite() && *g >= 0.0)) {
+        if let Some(index) = crate::model::kp::first_bad_weight(gamma) {
             return Err(SendError::Invalid {
                 index,
                 value: gamma[index],
