@@ -144,7 +144,7 @@ fn a_read_only_peer_is_refused_before_anything_moves() {
 fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
     let d = Daemon::start("");
     // The default excitation: minutes long, so SIGINT surely lands mid-run.
-    let mut child = commission(&d, &["--no-trial"])
+    let child = commission(&d, &["--no-trial"])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -161,6 +161,14 @@ fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+    let err = interrupt(child);
+    assert!(err.contains("mode off, 0 A"), "{err}");
+    assert_off_at_zero(&d, "after Ctrl-C");
+}
+
+/// Ctrl-C to a running `msmctl commission`: it must end within 30 s, fail and say it
+/// was interrupted; its stderr.
+fn interrupt(mut child: std::process::Child) -> String {
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let t = Instant::now();
     while child.try_wait().unwrap().is_none() {
@@ -171,11 +179,10 @@ fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let out = child.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("interrupted by SIGINT"), "{err}");
-    assert!(err.contains("mode off, 0 A"), "{err}");
-    assert_off_at_zero(&d, "after Ctrl-C");
+    err
 }
 
 fn model_show(d: &Daemon) -> Value {
@@ -264,19 +271,7 @@ fn ctrl_c_during_the_trial_stops_the_daemon_and_reverts_its_model() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    let t = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        assert!(
-            t.elapsed() < Duration::from_secs(30),
-            "msmctl did not end after SIGINT"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let out = child.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{err}");
-    assert!(err.contains("interrupted by SIGINT"), "{err}");
+    let err = interrupt(child);
     assert!(err.contains("own model is back"), "{err}");
     assert_off_at_zero(&d, "after Ctrl-C in the trial");
     let m = model_show(&d);

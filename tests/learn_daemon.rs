@@ -105,6 +105,17 @@ fn truth_rms_per_period(s: &[Sample], start: u64, per: u64) -> Vec<f64> {
         .collect()
 }
 
+/// The learning curve on stderr, µm to 0.1.
+fn print_curve(curve: &[f64]) {
+    eprintln!(
+        "truth rms per period (um): {:?}",
+        curve
+            .iter()
+            .map(|r| (r * 1e7).round() / 10.0)
+            .collect::<Vec<_>>()
+    );
+}
+
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
@@ -212,13 +223,7 @@ fn learning_on_the_mock_falls_well_below_the_same_run_without_it() {
     let none = mean(&curve[5..before]);
     // With learning: the last 5 whole periods before `learn off`.
     let learned = mean(&curve[after_off - 5..after_off]);
-    eprintln!(
-        "truth rms per period (um): {:?}",
-        curve
-            .iter()
-            .map(|r| (r * 1e7).round() / 10.0)
-            .collect::<Vec<_>>()
-    );
+    print_curve(&curve);
     eprintln!(
         "no learning {:.2} um, learning {:.2} um ({:.0} %)",
         none * 1e6,
@@ -420,13 +425,7 @@ fn a_daq_fault_holds_the_table_and_learning_goes_on_between_faults() {
     // learning had time to act (the first period after the start teaches nothing, so
     // period 2 has no correction and period 3 the first; docs/control.md §8.4).
     let curve = truth_rms_per_period(&s, start, 2000);
-    eprintln!(
-        "truth rms per period (um): {:?}",
-        curve
-            .iter()
-            .map(|r| (r * 1e7).round() / 10.0)
-            .collect::<Vec<_>>()
-    );
+    print_curve(&curve);
     let n = curve.len();
     assert!(n >= 20, "{n} periods");
     assert!(mean(&curve[n - 3..]) < mean(&curve[1..5]), "{curve:?}");
