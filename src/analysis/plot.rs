@@ -1307,6 +1307,17 @@ struct Style {
 }
 
 impl Style {
+    /// The style of a figure of `opts`' size: sizes scale with it from 1600 × 1000 px.
+    fn new(opts: &PlotOptions, family: &'static str, raster: bool) -> Self {
+        Self {
+            family,
+            k: (opts.width as f64 / 1600.0)
+                .min(opts.height as f64 / 1000.0)
+                .clamp(0.4, 4.0),
+            raster,
+        }
+    }
+
     fn px(&self, base: f64) -> i32 {
         (base * self.k).round().max(1.0) as i32
     }
@@ -1837,13 +1848,7 @@ fn draw<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    let st = Style {
-        family,
-        k: (opts.width as f64 / 1600.0)
-            .min(opts.height as f64 / 1000.0)
-            .clamp(0.4, 4.0),
-        raster,
-    };
+    let st = Style::new(opts, family, raster);
     root.fill(&WHITE)?;
     let body = if opts.title.is_empty() {
         root.margin(st.px(6.0), st.px(6.0), st.px(6.0), st.px(6.0))
@@ -2552,13 +2557,7 @@ where
     DB::ErrorType: 'static,
 {
     use crate::analysis::metrics::CurveBasis;
-    let st = Style {
-        family,
-        k: (opts.width as f64 / 1600.0)
-            .min(opts.height as f64 / 1000.0)
-            .clamp(0.4, 4.0),
-        raster,
-    };
+    let st = Style::new(opts, family, raster);
     root.fill(&WHITE)?;
     let title = if opts.title.is_empty() {
         "learning curve: rms per period".to_string()
