@@ -48,7 +48,7 @@ fn controller(m: &ModelConfig) -> Controller {
 }
 
 /// The control thread's pick-up (`rt::adapt::WeightsIn::pick_up` applying
-/// `Controller::set_model_weights`, as `ControlLoop::cycle` does), timed over `PORTS`
+/// `Controller::set_checked_model_weights`, as `ControlLoop::cycle` does), timed over `PORTS`
 /// ports at once so the clock's own cost is spread over many pick-ups.
 fn pick_up(c: &mut Criterion) {
     const PORTS: usize = 256;
@@ -91,7 +91,7 @@ fn timed(
         let t = Instant::now();
         for (inp, _) in ports[..k].iter_mut() {
             seq += 1;
-            black_box(inp.pick_up(seq, |g| ctl.set_model_weights(g)));
+            black_box(inp.pick_up(seq, |g| ctl.set_checked_model_weights(g)));
         }
         total += t.elapsed();
         left -= k as u64;

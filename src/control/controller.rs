@@ -322,6 +322,15 @@ impl Controller {
         self.ff.set_weights(gamma)
     }
 
+    /// [`Self::set_model_weights`] for a set already checked (the weights port's, whose
+    /// sender checked it): only its length is checked here.
+    pub fn set_checked_model_weights(
+        &mut self,
+        weights: crate::model::kp::CheckedWeights,
+    ) -> Result<(), crate::model::kp::WeightError> {
+        self.ff.set_checked_weights(weights)
+    }
+
     /// Swap in the feedforward `ff` (a new hysteresis model and κ, built off the control
     /// thread) at this cycle boundary; `ff` gets the replaced one back. Never allocates or
     /// frees. Bumpless (docs/control.md §3): the new model's memory is brought to where

@@ -162,6 +162,15 @@ impl Feedforward {
         Ok(())
     }
 
+    /// [`Self::set_weights`] for a set already checked (only its length is checked).
+    pub fn set_checked_weights(
+        &mut self,
+        weights: crate::model::kp::CheckedWeights,
+    ) -> Result<(), crate::model::kp::WeightError> {
+        self.h = self.model.set_checked_weights(weights)?;
+        Ok(())
+    }
+
     /// κ, m/A-eq.
     pub fn dc_gain(&self) -> f64 {
         self.dc_gain

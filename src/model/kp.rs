@@ -100,6 +100,40 @@ pub enum WeightError {
     Invalid { index: usize, value: f64 },
 }
 
+/// A weight set whose every γ_n is a finite number ≥ 0: what
+/// [`KpHysteresis::set_checked_weights`] takes without checking it again. Made by
+/// [`CheckedWeights::new`], which checks; inside the crate also by the weights port,
+/// whose boxes were checked by their sender and cannot change on the way (docs/control.md
+/// §9, "In the daemon").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CheckedWeights<'a>(&'a [f64]);
+
+impl<'a> CheckedWeights<'a> {
+    /// Check `gamma`: refused, naming the first bad weight, if one is negative or not
+    /// finite.
+    pub fn new(gamma: &'a [f64]) -> Result<Self, WeightError> {
+        if all_finite_non_negative(gamma) {
+            return Ok(Self(gamma));
+        }
+        let index = first_bad_weight(gamma).unwrap_or(0);
+        Err(WeightError::Invalid {
+            index,
+            value: gamma[index],
+        })
+    }
+
+    /// A set checked with [`first_bad_weight`] where it was made, owned since by the
+    /// caller so that nothing could change it.
+    pub(crate) fn checked_at_the_source(gamma: &'a [f64]) -> Self {
+        debug_assert!(first_bad_weight(gamma).is_none());
+        Self(gamma)
+    }
+
+    pub fn as_slice(&self) -> &'a [f64] {
+        self.0
+    }
+}
+
 /// A KP model: its operators and their committed states.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KpHysteresis {
@@ -157,8 +191,8 @@ impl KpHysteresis {
     /// adapted weight set into a running model. Never allocates. Refused, changing
     /// nothing, if the length differs or a weight is negative or not finite.
     /// Returns the output H at the committed state with the new weights, computed in the
-    /// same pass that writes them (the swap runs between two control cycles); it equals
-    /// [`Self::output`] bit for bit.
+    /// same pass that writes them (the swap runs between two control cycles) in four
+    /// partial sums: it equals [`Self::output`] up to rounding.
     pub fn set_weights(&mut self, gamma: &[f64]) -> Result<f64, WeightError> {
         if gamma.len() != self.ops.len() {
             return Err(WeightError::Length {
@@ -166,19 +200,41 @@ impl KpHysteresis {
                 operators: self.ops.len(),
             });
         }
-        if !all_finite_non_negative(gamma) {
-            let i = first_bad_weight(gamma).unwrap_or(0);
-            return Err(WeightError::Invalid {
-                index: i,
-                value: gamma[i],
+        self.set_checked_weights(CheckedWeights::new(gamma)?)
+    }
+
+    /// [`Self::set_weights`] for a set already checked: only its length is. The swap of
+    /// the weights port (docs/control.md §9), whose sender checked the set.
+    pub fn set_checked_weights(&mut self, weights: CheckedWeights) -> Result<f64, WeightError> {
+        let gamma = weights.as_slice();
+        if gamma.len() != self.ops.len() {
+            return Err(WeightError::Length {
+                got: gamma.len(),
+                operators: self.ops.len(),
             });
         }
-        let mut h = 0.0;
-        for ((o, &g), &p) in self.ops.iter_mut().zip(gamma).zip(&self.state) {
-            o.gamma = g;
-            h += g * (p + o.m);
+        // Four partial sums, so the additions do not wait on one another: the swap is
+        // bound by the stores, not by a chain of N dependent additions.
+        let mut acc = [0.0_f64; 4];
+        let mut ops = self.ops.chunks_exact_mut(4);
+        let mut gs = gamma.chunks_exact(4);
+        let mut ps = self.state.chunks_exact(4);
+        for ((o, g), p) in (&mut ops).zip(&mut gs).zip(&mut ps) {
+            for lane in 0..4 {
+                o[lane].gamma = g[lane];
+                acc[lane] += g[lane] * (p[lane] + o[lane].m);
+            }
         }
-        Ok(h)
+        for ((o, &g), &p) in ops
+            .into_remainder()
+            .iter_mut()
+            .zip(gs.remainder())
+            .zip(ps.remainder())
+        {
+            o.gamma = g;
+            acc[0] += g * (p + o.m);
+        }
+        Ok((acc[0] + acc[1]) + (acc[2] + acc[3]))
     }
 
     /// Committed operator states p_n.
@@ -469,7 +525,10 @@ mod tests {
         h.update(2.0);
         let states = h.states().to_vec();
         let out = h.set_weights(&[2.0, 1.4, 0.0]).unwrap();
-        assert_eq!(out.to_bits(), h.output().to_bits());
+        assert!(
+            (out - h.output()).abs() <= 1e-15 * h.output().abs(),
+            "{out}"
+        );
         assert_eq!(h.states(), &states[..]);
         let mut g = [0.0; 3];
         h.weights_into(&mut g);
@@ -495,6 +554,29 @@ mod tests {
         assert!(h.set_weights(&[1.0, -1.0, 1.0]).is_err());
         h.weights_into(&mut g);
         assert_eq!(g, [2.0, 1.4, 0.0]);
+        // A checked set is checked once: for its values when it is made, for its length
+        // when it is swapped in.
+        for bad in [
+            [1.0, -1e-300, 1.0],
+            [f64::NAN, 1.0, 1.0],
+            [1.0, 1.0, f64::NEG_INFINITY],
+        ] {
+            assert!(matches!(
+                CheckedWeights::new(&bad),
+                Err(WeightError::Invalid { .. })
+            ));
+        }
+        let two = CheckedWeights::new(&[1.0, 1.0]).unwrap();
+        assert!(matches!(
+            h.set_checked_weights(two),
+            Err(WeightError::Length { got: 2, .. })
+        ));
+        let out = h
+            .set_checked_weights(CheckedWeights::new(&[0.5, -0.0, 3.0]).unwrap())
+            .unwrap();
+        assert!((out - h.output()).abs() <= 1e-15 * h.output().abs());
+        h.weights_into(&mut g);
+        assert_eq!(g, [0.5, 0.0, 3.0]);
     }
 
     #[test]

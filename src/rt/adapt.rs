@@ -18,6 +18,7 @@ use crate::control::{flags, AdaptCommand, Mode};
 use crate::ipc::status::{AdaptReasons, AdaptState, AdaptStatus, ModelChange};
 use crate::log::RecorderControl;
 use crate::model::hysteresis::{ModelBook, ModelSource};
+use crate::model::kp::CheckedWeights;
 use crate::model::KpHysteresis;
 use crate::sample::Sample;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::*};
@@ -77,26 +78,31 @@ pub fn weights_port(initial: &[f64]) -> (WeightsIn, WeightsOut) {
 
 impl WeightsIn {
     /// Between two cycles: apply the newest set sent, if any, with `apply` (the
-    /// controller's weight swap). Wait-free; never allocates or frees.
+    /// controller's weight swap). Wait-free; never allocates or frees. The set reaches
+    /// `apply` as [`CheckedWeights`]: [`WeightsOut::send_as`] checked it before it sent
+    /// the box, and only this end holds it since.
     /// Returns the set's swap number in the model book when one was applied (0: not
     /// registered), `None` when nothing was applied.
     #[inline]
     pub fn pick_up<E>(
         &mut self,
         seq: u64,
-        apply: impl FnOnce(&[f64]) -> Result<(), E>,
+        apply: impl FnOnce(CheckedWeights) -> Result<(), E>,
     ) -> Option<u64> {
         if !self.rx.take(&mut self.current) {
             return None;
         }
-        let applied = if apply(&self.current).is_err() {
-            self.shared.refused.fetch_add(1, Relaxed);
+        // Only this end writes `refused` and `taken`: a load and a store, no locked
+        // read-modify-write on the control thread.
+        let bump = |c: &AtomicU64, order| c.store(c.load(Relaxed) + 1, order);
+        let applied = if apply(CheckedWeights::checked_at_the_source(&self.current)).is_err() {
+            bump(&self.shared.refused, Relaxed);
             None
         } else {
             self.shared.applied_seq.store(seq, Relaxed);
             Some(self.shared.change.load(Acquire))
         };
-        self.shared.taken.fetch_add(1, Release);
+        bump(&self.shared.taken, Release);
         applied
     }
 }
@@ -116,8 +122,9 @@ impl WeightsOut {
         self.shared.taken.load(Acquire) >= self.sent
     }
 
-    /// Hand `gamma` to the loop (one set in flight at most). The set is checked here as
-    /// well as on the loop, so a set the model would refuse is never sent.
+    /// Hand `gamma` to the loop (one set in flight at most). The set is checked here, and
+    /// only here: the loop takes it as checked ([`WeightsIn::pick_up`]) and checks its
+    /// length alone.
     pub fn send(&mut self, gamma: &[f64]) -> Result<(), SendError> {
         self.send_as(gamma, 0)
     }
@@ -646,7 +653,7 @@ mod tests {
         let (mut inp, mut out) = weights_port(&[1.0, 2.0]);
         let mut applied = Vec::new();
         inp.pick_up::<()>(5, |g| {
-            applied.push(g.to_vec());
+            applied.push(g.as_slice().to_vec());
             Ok(())
         });
         assert!(applied.is_empty(), "nothing sent: nothing applied");
@@ -654,7 +661,7 @@ mod tests {
         assert_eq!(out.send(&[5.0, 6.0]), Err(SendError::InFlight));
         assert!(!out.settled());
         inp.pick_up::<()>(7, |g| {
-            applied.push(g.to_vec());
+            applied.push(g.as_slice().to_vec());
             Ok(())
         });
         assert_eq!(applied, vec![vec![3.0, 4.0]]);

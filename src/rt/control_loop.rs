@@ -184,7 +184,7 @@ impl ControlLoop {
         let picked = self
             .ends
             .weights
-            .pick_up(seq, |gamma| controller.set_model_weights(gamma));
+            .pick_up(seq, |gamma| controller.set_checked_model_weights(gamma));
         if let Some(change) = picked.filter(|&c| c > 0) {
             // Registered in the model book: the model in force is that swap now.
             self.ends.model_in_force.publish(change, seq);
