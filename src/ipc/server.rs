@@ -1642,7 +1642,11 @@ fn status(ctx: &ServerContext) -> Map<String, Value> {
         current: last.current,
         error: last.error,
         safe_state: sh.safe_state.load(Acquire),
-        gains: GainsStatus { kp, ki },
+        gains: GainsStatus {
+            kp,
+            ki,
+            ff_lead_s: ctx.config.control.ff_lead_s,
+        },
         limits: LimitsStatus {
             current_max: ctx.limits.current_max,
             position_min: ctx.limits.position_min,

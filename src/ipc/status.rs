@@ -305,11 +305,14 @@ pub struct AdaptStatus {
     pub refused_by_loop: u64,
 }
 
-/// `status.gains`: the gains last applied, A/m and A/(m·s).
+/// `status.gains`: the gains last applied, A/m and A/(m·s), and the feedforward's lead
+/// from the config (`control.ff_lead_s`, s; 0 from daemons that predate it).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GainsStatus {
     pub kp: f64,
     pub ki: f64,
+    #[serde(default)]
+    pub ff_lead_s: f64,
 }
 
 /// `status.limits`: what commands are checked against (docs/config.md, `[control]`).
@@ -419,6 +422,7 @@ mod tests {
             gains: GainsStatus {
                 kp: 11300.0,
                 ki: 306000.0,
+                ff_lead_s: 0.0,
             },
             limits: LimitsStatus {
                 current_max: 5.0,
