@@ -169,36 +169,13 @@ fn with_fit(cfg: &Config, c: &msmd::analysis::commission::CandidateScore) -> Con
 /// `ctrl` with gains `kp`, `ki`, in `2dof` on the 1 Hz sine 200 ± 150 µm for `seconds`
 /// from rest: the RMS of reference − true position after [`TRACK_SKIP_S`], m.
 fn track_truth(rig: &Config, ctrl: &Config, kp: f64, ki: f64, seconds: f64) -> f64 {
-    let mut c = ctrl.clone();
-    c.control.kp = kp;
-    c.control.ki = ki;
-    let harness = LoopHarness::new(&c, Box::new(MockDaq::new(rig)), PortSizes::OFFLINE);
-    let mut ports = harness.ports;
-    let mut lp = harness.control.with_virtual_time(0);
-    lp.begin();
-    ports.commands.push(Command::Mode(Mode::TwoDof)).unwrap();
-    let sine = Reference::Sine {
-        offset: 200e-6,
-        amplitude: 150e-6,
-        frequency: 1.0,
-        cycles: None,
-    };
-    ports.commands.push(Command::Reference(sine)).unwrap();
-    let rate = rig.loop_.rate_hz;
-    let (skip, total) = ((TRACK_SKIP_S * rate) as u64, (seconds * rate) as u64);
-    let (mut n, mut sq) = (0u64, 0.0);
-    for k in 0..total {
-        let s = lp.cycle(CycleTiming::default(), 0);
-        while ports.samples.pop().is_ok() {}
-        while ports.events.pop().is_ok() {}
-        assert_eq!(s.mode, Mode::TwoDof, "cycle {k}: {s:?}");
-        if k >= skip {
-            let e = f64::from(s.reference) - f64::from(s.position_true);
-            sq += e * e;
-            n += 1;
-        }
-    }
-    (sq / n as f64).sqrt()
+    let (truth, _) = track_errors(rig, ctrl, kp, ki, seconds);
+    let skip = (TRACK_SKIP_S * rig.loop_.rate_hz) as usize;
+    rms(&truth[skip..])
+}
+
+fn rms(e: &[f64]) -> f64 {
+    (e.iter().map(|e| e * e).sum::<f64>() / e.len() as f64).sqrt()
 }
 
 #[test]
@@ -359,4 +336,97 @@ fn on_nested_triangles_alone_the_fine_plain_grid_overfits_and_loses() {
     );
     assert_ne!(fine.candidate, w.candidate);
     assert!(w.validation.rms_m < fine.validation.rms_m);
+}
+
+/// The errors of a 1 Hz sine 200 ± 150 µm in `2dof` of `seconds` from rest on `rig`
+/// (the mock) with `ctrl`'s model and the gains `kp`, `ki`: (x* − the truth, x* − the
+/// sensor), one per cycle.
+fn track_errors(
+    rig: &Config,
+    ctrl: &Config,
+    kp: f64,
+    ki: f64,
+    seconds: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut c = ctrl.clone();
+    c.control.kp = kp;
+    c.control.ki = ki;
+    let harness = LoopHarness::new(&c, Box::new(MockDaq::new(rig)), PortSizes::OFFLINE);
+    let mut ports = harness.ports;
+    let mut lp = harness.control.with_virtual_time(0);
+    lp.begin();
+    ports.commands.push(Command::Mode(Mode::TwoDof)).unwrap();
+    let sine = Reference::Sine {
+        offset: 200e-6,
+        amplitude: 150e-6,
+        frequency: 1.0,
+        cycles: None,
+    };
+    ports.commands.push(Command::Reference(sine)).unwrap();
+    let total = (seconds * rig.loop_.rate_hz) as u64;
+    let (mut truth, mut sensor) = (Vec::new(), Vec::new());
+    for k in 0..total {
+        let s = lp.cycle(CycleTiming::default(), 0);
+        while ports.samples.pop().is_ok() {}
+        while ports.events.pop().is_ok() {}
+        assert_eq!(s.mode, Mode::TwoDof, "cycle {k}: {s:?}");
+        truth.push(f64::from(s.reference) - f64::from(s.position_true));
+        sensor.push(f64::from(s.reference) - f64::from(s.position));
+    }
+    (truth, sensor)
+}
+
+/// The true-position error estimated from the sensor (docs/control.md §9, "Gains from
+/// the rig") against the truth, on the commissioned model's closed loop at gains from
+/// the default ones to a third of the tuned ones, with and without the lead, over 4 and
+/// 8 s, three noise seeds each, in the bands 20, 30 and 50 Hz (50 Hz: 5 × the 10 Hz
+/// filter, the one `commission --tune` uses).
+#[test]
+#[ignore = "a measurement: cargo test --release --test commission estimate -- --ignored --nocapture"]
+fn estimate_against_the_truth() {
+    use msmd::analysis::true_error::estimate;
+    let training = ExcitationSpec::training(5.0, RATE).design().unwrap();
+    let r = rig_runs(&training.samples(2000.0));
+    let seed = KpHysteresis::from_config(&r.cfg.model);
+    let report = commission(
+        &r.train,
+        &r.valid_measured,
+        &default_candidates(),
+        &seed,
+        &options(),
+    )
+    .unwrap();
+    let c = report.shortlist(1)[0];
+    for lead in [0.0, 0.004] {
+        let mut m = with_fit(&r.cfg, c);
+        m.control.ff_lead_s = lead;
+        for (kp, ki) in [
+            (11300.0, 306000.0),
+            (7212.0, 134206.0),
+            (6000.0, 108000.0),
+            (4000.0, 20000.0),
+            (4000.0, 60000.0),
+            (2500.0, 25000.0),
+        ] {
+            for seconds in [4.0, 8.0] {
+                let mut line = format!("lead {lead} kp {kp:>6} ki {ki:>7} {seconds} s:");
+                for noise_seed in [1u64, 2, 3] {
+                    let mut rig = r.cfg.clone();
+                    rig.daq.mock.seed = noise_seed;
+                    let (truth, sensor) = track_errors(&rig, &m, kp, ki, seconds + 2.0);
+                    let (from, to) = (2000, truth.len() - 2000);
+                    let t = (truth[from..to].iter().map(|e| e * e).sum::<f64>()
+                        / (to - from) as f64)
+                        .sqrt();
+                    line += &format!(" truth {:.2}", t * 1e6);
+                    for band in [20.0, 30.0, 50.0] {
+                        let e = estimate(&sensor, from..to, 2000.0, band).unwrap();
+                        line += &format!(" B{band}:{:.2}", e.rms_m * 1e6);
+                    }
+                    line += " |";
+                }
+                println!("{line}");
+            }
+        }
+    }
 }

@@ -195,7 +195,7 @@ fn model_show(d: &Daemon) -> Value {
 fn the_trial_loads_each_shortlisted_model_and_apply_leaves_the_best_tracker() {
     let d = Daemon::start("");
     let mut args = SHORT.to_vec();
-    args.extend(["--trial-periods", "3", "--apply", "--json"]);
+    args.extend(["--trial-periods", "3", "--apply", "--json", "--tune"]);
     let t = Instant::now();
     let (out, err) = run(commission(&d, &args));
     assert!(out.status.success(), "{err}");
@@ -241,6 +241,132 @@ fn the_trial_loads_each_shortlisted_model_and_apply_leaves_the_best_tracker() {
     assert_eq!(m["model_status"]["source"], "socket", "{m}");
     assert_eq!(m["model"]["alpha"], j["model"]["alpha"], "{m}");
     assert_eq!(m["model"]["gamma"], j["model"]["gamma"], "{m}");
+    // `--tune --apply`: the gains the gain trial proposes are in force too.
+    let (kp, ki) = gain_trials(&j);
+    let g = &status(&d)["gains"];
+    assert_eq!(
+        (g["kp"].as_f64(), g["ki"].as_f64()),
+        (Some(kp), Some(ki)),
+        "{g}"
+    );
+}
+
+/// The gain trial of a `--tune` report, checked: the daemon's gains first (the winner's
+/// model-trial run), then margin-checked sets; each run scored against the truth and by
+/// the estimate from the sensor, which must be near it; the proposal the lowest
+/// estimate; the lead the plant's. Returns the proposed (kp, ki).
+fn gain_trials(j: &Value) -> (f64, f64) {
+    let cfg = Config::default();
+    let trials = j["gain_trials"].as_array().unwrap();
+    assert!(trials.len() >= 3, "{j}");
+    assert_eq!(trials[0]["gains"]["kp"].as_f64(), Some(cfg.control.kp));
+    let winner_trial = j["trials"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["candidate"] == j["winner"])
+        .unwrap();
+    assert_eq!(trials[0]["score"], *winner_trial, "{j}");
+    let mut best = (f64::INFINITY, usize::MAX);
+    for (i, t) in trials.iter().enumerate() {
+        let est = t["score"]["estimated"]["rms_m"].as_f64().unwrap();
+        let truth = t["score"]["truth"]["rms_m"].as_f64().unwrap();
+        println!(
+            "{:<16} kp {:>8.1} ki {:>9.1}: estimated {:.2} um, truth {:.2} um",
+            t["gains"]["label"].as_str().unwrap(),
+            t["gains"]["kp"].as_f64().unwrap(),
+            t["gains"]["ki"].as_f64().unwrap(),
+            est * 1e6,
+            truth * 1e6
+        );
+        // 3 s scored against 8 µm of noise: the estimate's spread is about 0.1 µm.
+        assert!((est - truth).abs() < 0.5e-6 + 0.3 * truth, "{t}");
+        if i > 0 {
+            assert!(
+                t["gains"]["phase_margin_deg"].as_f64().unwrap() >= 45.0,
+                "{t}"
+            );
+            assert!(t["gains"]["gain_margin_db"].as_f64().unwrap() >= 6.0, "{t}");
+            assert!(
+                t["gains"]["kp"].as_f64().unwrap() <= cfg.control.kp_max,
+                "{t}"
+            );
+        }
+        if est < best.0 {
+            best = (est, i);
+        }
+    }
+    assert_eq!(j["gain_winner"].as_u64(), Some(best.1 as u64), "{j}");
+    assert_eq!(
+        j["lead_s"].as_f64(),
+        Some(msmd::analysis::commission_run::proposed_lead_s(&cfg))
+    );
+    let g = &trials[best.1]["gains"];
+    (g["kp"].as_f64().unwrap(), g["ki"].as_f64().unwrap())
+}
+
+#[test]
+fn tune_runs_gain_sets_on_the_rig_and_gives_the_daemon_its_gains_back() {
+    let d = Daemon::start("");
+    let own = status(&d)["gains"].clone();
+    let mut args = SHORT.to_vec();
+    args.extend([
+        "--trial-periods",
+        "3",
+        "--trial-candidates",
+        "1",
+        "--tune",
+        "--json",
+    ]);
+    let (out, err) = run(commission(&d, &args));
+    assert!(out.status.success(), "{err}");
+    let j: Value = serde_json::from_slice(&out.stdout).unwrap();
+    gain_trials(&j);
+    assert_eq!(
+        status(&d)["gains"],
+        own,
+        "without --apply the daemon keeps its gains"
+    );
+    assert_eq!(model_show(&d)["model_status"]["source"], "revert");
+    assert_off_at_zero(&d, "after the gain trial");
+}
+
+#[test]
+fn ctrl_c_during_the_gain_trial_gives_the_daemon_its_gains_and_model_back() {
+    let d = Daemon::start("");
+    let own = status(&d)["gains"].clone();
+    let own_model = model_show(&d)["model"].clone();
+    let mut args = SHORT.to_vec();
+    args.extend(["--trial-periods", "20", "--trial-candidates", "1", "--tune"]);
+    // The model trial runs 20 periods too: wait for a gain set of its own in 2dof.
+    let mut child = commission(&d, &args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    loop {
+        let s = status(&d);
+        if s["mode"] == "2dof" && s["gains"] != own {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "msmctl ended before the gain trial"
+        );
+        assert!(
+            t.elapsed() < Duration::from_secs(180),
+            "the gain trial never started: {s}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let err = interrupt(child);
+    assert!(err.contains("own gains and model are back"), "{err}");
+    assert_off_at_zero(&d, "after Ctrl-C in the gain trial");
+    assert_eq!(status(&d)["gains"], own);
+    let m = model_show(&d);
+    assert_eq!(m["model_status"]["source"], "revert", "{m}");
+    assert_eq!(m["model"], own_model, "{m}");
 }
 
 #[test]

@@ -9,6 +9,11 @@
 //! position F·x, so that the sensor noise, which F removes, does not decide and the
 //! filter's lag, common to both, cancels. Where the backend knows the true position (the
 //! mock rig's `position_true`), the raw reference against it is reported too.
+//!
+//! Every trial also carries the error against the true position *estimated from the
+//! sensor* ([`super::true_error`]), which needs no truth: `--tune` chooses the gains by
+//! it, running the chosen model at a few margin-checked gain sets ([`gain_candidates`],
+//! docs/control.md §9 "Gains from the rig").
 
 use std::path::Path;
 
@@ -23,8 +28,9 @@ use super::identify::{
     QuasiStaticOptions,
 };
 use super::margins::MarginsReport;
+use super::true_error::{self, TrueErrorEstimate};
 use super::tune::Tuning;
-use crate::config::{ModelConfig, CURRENT_LIMIT_A};
+use crate::config::{Config, ModelConfig, CURRENT_LIMIT_A, FF_LEAD_MAX_S};
 use crate::control::{LowPass, Mode, Reference, ReferenceBounds};
 use crate::ipc::client::{Client, ClientError};
 use crate::ipc::protocol::ErrorCode;
@@ -40,6 +46,14 @@ pub const TRIAL_SKIP_PERIODS: f64 = 1.0;
 /// Rate of the approach ramp to the trial reference's start and of the ramp back, m/s
 /// (200 µm in 0.4 s).
 pub const TRIAL_APPROACH_M_PER_S: f64 = 5e-4;
+
+/// The band of the true-error estimate, in multiples of the loop's filter corner: the
+/// loop's complementary sensitivity has died out there (docs/control.md §9, "Gains from
+/// the rig"; 50 Hz for the default 10 Hz filter).
+pub const ESTIMATE_BAND_PER_FILTER_HZ: f64 = 5.0;
+
+/// The gain sets `--tune` runs on the rig: the margin-tuned gains scaled by these.
+pub const GAIN_SCALES: [f64; 4] = [1.0, 0.75, 0.55, 0.4];
 
 /// Why commissioning on a daemon cannot go on.
 #[derive(Debug, thiserror::Error)]
@@ -323,6 +337,10 @@ pub struct TrialScore {
     pub filtered: TrackingError,
     /// x* − x_true, where the backend knows the true position (the mock rig).
     pub truth: Option<TrackingError>,
+    /// x* − x_true estimated from the sensor alone ([`super::true_error`]) over the
+    /// scored span less the estimate's filter reach at its end (0.1 s for a 10 Hz
+    /// filter); `None` when the span is too short for the filter.
+    pub estimated: Option<TrueErrorEstimate>,
     /// Samples scored.
     pub samples: usize,
     /// The trial's log file.
@@ -362,6 +380,10 @@ pub fn score_trial(
     let mut f = LowPass::new(filter_hz, 1.0 / rate);
     let mut first = true;
     let (mut filtered, mut truth) = (Vec::new(), Vec::new());
+    let band = estimate_band_hz(filter_hz, rate);
+    let reach = true_error::fir_reach(rate, band) as u64;
+    // x* − y from the reference's first cycle to the end of the scored span.
+    let mut measured = Vec::new();
     let mut last_seq = None;
     for s in log.samples() {
         let s = s?;
@@ -388,6 +410,9 @@ pub fn score_trial(
             filtered.push(fr - f64::from(s.position_filtered));
             truth.push(r - f64::from(s.position_true));
         }
+        if s.seq >= start && s.seq < to && s.seq == start + measured.len() as u64 {
+            measured.push(r - f64::from(s.position));
+        }
     }
     let expected = (to - from) as usize;
     if filtered.len() < expected {
@@ -398,11 +423,16 @@ pub fn score_trial(
     }
     let filtered_err =
         TrackingError::of(filtered.iter().copied()).ok_or_else(|| bad("a NaN position".into()))?;
+    // The filter reads `reach` samples past each scored one: the estimate's span ends
+    // that much before the trial's (the log may end with it).
+    let scored = (from - start) as usize..(to - start).saturating_sub(reach) as usize;
+    let estimated = true_error::estimate(&measured, scored, rate, band).ok();
     Ok(TrialScore {
         candidate,
         label,
         filtered: filtered_err,
         truth: TrackingError::of(truth.iter().copied()),
+        estimated,
         samples: filtered.len(),
         file: file.to_string(),
     })
@@ -440,6 +470,107 @@ pub fn trial_winner(trials: &[TrialScore]) -> Option<(usize, String)> {
             w.filtered.rms_m * 1e6
         ),
     ))
+}
+
+/// The band of the true-error estimate for a loop filter of `filter_hz` at `rate_hz`.
+pub fn estimate_band_hz(filter_hz: f64, rate_hz: f64) -> f64 {
+    (ESTIMATE_BAND_PER_FILTER_HZ * filter_hz).min(0.4 * rate_hz)
+}
+
+/// PI gains `--tune` tries on the rig, and the margins of the loop with them and the
+/// chosen model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GainCandidate {
+    pub label: String,
+    pub kp: f64,
+    pub ki: f64,
+    /// The worst phase margin over the model's slopes (and g = 1), degrees.
+    pub phase_margin_deg: Option<f64>,
+    /// The worst gain margin there, dB.
+    pub gain_margin_db: Option<f64>,
+}
+
+/// The gain sets to run on the rig for the chosen model (`chosen`, its `[control]` the
+/// daemon's gains and limits): the daemon's own gains, then the margin-tuned gains
+/// (`tuned`) scaled by [`GAIN_SCALES`] — both gains together, so the PI keeps its shape.
+/// A scaled set is kept only if the loop is stable at every slope of the model with no
+/// margin under the warning thresholds (`msmctl margins`, docs/control.md §6) and the
+/// daemon's gain limits admit it; the daemon's own gains are the baseline and always run.
+pub fn gain_candidates(chosen: &Config, tuned: &Tuning) -> Vec<GainCandidate> {
+    let c = &chosen.control;
+    let of = |label: String, kp: f64, ki: f64| {
+        let mut cfg = chosen.clone();
+        cfg.control.kp = kp;
+        cfg.control.ki = ki;
+        let m = super::margins::report(&cfg);
+        let ok = m.stable && m.warnings.is_empty();
+        let candidate = GainCandidate {
+            label,
+            kp,
+            ki,
+            phase_margin_deg: m.sweep.phase_margin_deg,
+            gain_margin_db: m.sweep.gain_margin_db,
+        };
+        (candidate, ok)
+    };
+    let mut out = vec![of("daemon's gains".into(), c.kp, c.ki).0];
+    for s in GAIN_SCALES {
+        let (kp, ki) = (tuned.kp * s, tuned.ki * s);
+        if kp > c.kp_max || ki > c.ki_max || ki > c.ki_over_kp_max * kp {
+            continue;
+        }
+        let (candidate, ok) = of(format!("tuned x{s}"), kp, ki);
+        if ok {
+            out.push(candidate);
+        }
+    }
+    out
+}
+
+/// One gain set's run of the trial reference with the chosen model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GainTrial {
+    pub gains: GainCandidate,
+    pub score: TrialScore,
+}
+
+/// The gain trial's winner (index into `trials`) and why: the lowest true-position
+/// error estimated from the sensor; `None` when no trial has an estimate.
+pub fn gain_winner(trials: &[GainTrial]) -> Option<(usize, String)> {
+    let est = |t: &GainTrial| t.score.estimated.map(|e| e.rms_m);
+    let best = (0..trials.len())
+        .filter(|&i| est(&trials[i]).is_some())
+        .min_by(|&a, &b| {
+            est(&trials[a])
+                .unwrap()
+                .total_cmp(&est(&trials[b]).unwrap())
+        })?;
+    let w = &trials[best];
+    let baseline = trials
+        .first()
+        .and_then(|t| est(t).map(|e| format!("; the daemon's gains {:.2} um", e * 1e6)))
+        .unwrap_or_default();
+    Some((
+        best,
+        format!(
+            "{} (kp {:.0}, ki {:.0}) has the lowest error against the true position estimated \
+             from the sensor: {:.2} um{baseline}",
+            w.gains.label,
+            w.gains.kp,
+            w.gains.ki,
+            est(w).unwrap() * 1e6
+        ),
+    ))
+}
+
+/// The feedforward lead to propose for `cfg`'s plant (docs/control.md §3, "The lead"):
+/// its dead time, the group delay a1/a0 of its second-order block and the feedforward
+/// integrator's 1/K, rounded to whole cycles and at most [`FF_LEAD_MAX_S`].
+pub fn proposed_lead_s(cfg: &Config) -> f64 {
+    let m = &cfg.model;
+    let delay = m.delay_s + m.plant_a1 / m.plant_a0 + 1.0 / cfg.control.ff_gain;
+    let ts = 1.0 / cfg.loop_.rate_hz;
+    ((delay / ts).round() * ts).clamp(0.0, FF_LEAD_MAX_S)
 }
 
 /// A fit as the model the daemon loads and a `[model]` table holds.
@@ -506,8 +637,17 @@ pub struct CommissionSummary {
     pub model: HysteresisFit,
     /// The loop's margins with the daemon's gains and the chosen model.
     pub margins: MarginsReport,
-    /// Gains proposed for the chosen model (`--tune`).
+    /// Gains proposed for the chosen model by their margins (`--tune`).
     pub tuning: Option<Tuning>,
+    /// `--tune`: the gain sets run on the rig with the chosen model.
+    pub gain_trials: Vec<GainTrial>,
+    /// `--tune`: index into `gain_trials` of the gains proposed, and why.
+    pub gain_winner: Option<usize>,
+    pub gain_reason: Option<String>,
+    /// `--tune`: the feedforward lead proposed for the plant, s (`control.ff_lead_s`),
+    /// and the daemon's own.
+    pub lead_s: Option<f64>,
+    pub daemon_lead_s: f64,
     /// Whether the chosen model was left loaded in the daemon.
     pub applied: bool,
     /// Wall time of the whole run, s.
@@ -572,6 +712,34 @@ impl CommissionSummary {
         ));
         s.push_str(&format!("# validation: {}\n", self.validation_reason));
         s.push_str(&format!("# winner: {}\n", self.reason));
+        if let Some(w) = self.gain_winner {
+            s.push_str("# gains run on the rig with the winner, um: filtered rms; truth estimated from the sensor\n");
+            for (i, t) in self.gain_trials.iter().enumerate() {
+                let mark = if i == w { "  <- proposed" } else { "" };
+                s.push_str(&format!(
+                    "#   {:<16} kp {:>8.1} ki {:>10.1}  {:>6.2} {:>6}{mark}\n",
+                    t.gains.label,
+                    t.gains.kp,
+                    t.gains.ki,
+                    t.score.filtered.rms_m * 1e6,
+                    t.score
+                        .estimated
+                        .map(|e| format!("{:.2}", e.rms_m * 1e6))
+                        .unwrap_or_else(|| "-".into())
+                ));
+            }
+            let g = &self.gain_trials[w].gains;
+            s.push_str(&format!(
+                "# proposed [control]: kp = {:.1}, ki = {:.1} (msmctl gains {:.1} {:.1})\n",
+                g.kp, g.ki, g.kp, g.ki
+            ));
+        }
+        if let Some(l) = self.lead_s {
+            s.push_str(&format!(
+                "# proposed [control]: ff_lead_s = {l} (the plant's delay; the daemon runs {})\n",
+                self.daemon_lead_s
+            ));
+        }
         s.push_str(&hysteresis_model(&self.model).to_toml_table());
         s
     }
@@ -614,6 +782,7 @@ mod tests {
                 max_m: 2.0 * rms,
             },
             truth: None,
+            estimated: None,
             samples: 10,
             file: String::new(),
         }
@@ -687,6 +856,11 @@ mod tests {
             model: w.fit.clone(),
             margins: crate::analysis::margins::report(&cfg),
             tuning: None,
+            gain_trials: Vec::new(),
+            gain_winner: None,
+            gain_reason: None,
+            lead_s: None,
+            daemon_lead_s: 0.0,
             applied: false,
             wall_s: 1.0,
         };

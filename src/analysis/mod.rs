@@ -11,6 +11,7 @@
 //!   and [`commission_run`]: commissioning on a running daemon with a closed-loop trial,
 //! - [`adapt`]: the online estimator of the KP weights that runs beside the loop,
 //! - [`frf`]: the plant's frequency response and its second-order-plus-delay fit,
+//! - [`true_error`]: the error against the true position estimated from the noisy sensor,
 //! - [`nnls`]: non-negative least squares used by the fits,
 //! - [`replay`], [`resim`], [`plot`]: metrics, bit-exact re-simulation and figures from logs.
 
@@ -28,4 +29,5 @@ pub mod nnls;
 pub mod plot;
 pub mod replay;
 pub mod resim;
+pub mod true_error;
 pub mod tune;

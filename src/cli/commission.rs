@@ -17,11 +17,13 @@ use crate::analysis::commission::{
 };
 use crate::analysis::commission_run::{
     check_access, check_daemon, current_bounds, daemon_model, excitation_plan, excitation_top,
-    hysteresis_model, model_config, position_bounds, rows_from_log, score_trial, trial_winner,
-    CommissionSummary, Trial, TrialScore,
+    gain_candidates, gain_winner, hysteresis_model, model_config, position_bounds, proposed_lead_s,
+    rows_from_log, score_trial, trial_winner, CommissionSummary, GainCandidate, GainTrial, Trial,
+    TrialScore,
 };
 use crate::analysis::excitation::ExcitationPlan;
 use crate::analysis::experiment::{plan_start, run_plan_in};
+use crate::analysis::identify::HysteresisFit;
 use crate::analysis::margins;
 use crate::analysis::tune::{tune, TuneTarget};
 use crate::cli::daemon::Connection;
@@ -55,7 +57,10 @@ pub struct Args {
     /// Print the report as JSON on stdout.
     #[arg(long)]
     pub json: bool,
-    /// Propose PI gains for the chosen model (`msmctl tune` with its defaults).
+    /// Propose PI gains for the chosen model: tuned for their margins (`msmctl tune` with
+    /// its defaults), then, with the trial, the tuned gains and lower ones run on the rig
+    /// and the one with the lowest true-position error estimated from the sensor proposed
+    /// (docs/control.md §9, "Gains from the rig"); and the feedforward lead for the plant.
     #[arg(long)]
     pub tune: bool,
     /// The closed-loop trial's reference, a sine or triangle in positions.
@@ -294,6 +299,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         None
     };
+    let gain_trials = match (&tuning, &trial) {
+        (Some(t), Some(tr)) => {
+            let cands = gain_candidates(&chosen, t);
+            let baseline = trials.iter().find(|t| t.candidate == Some(winner));
+            run_gain_trials(&args, &fit, &cands, baseline, tr, cfg.control.filter_hz)?
+        }
+        _ => Vec::new(),
+    };
+    let (gain_winner, gain_reason) = match gain_winner(&gain_trials) {
+        Some((i, why)) => (Some(i), Some(why)),
+        None => (None, None),
+    };
     let mut summary = CommissionSummary {
         date: now_utc(),
         socket: args.conn.path().display().to_string(),
@@ -312,7 +329,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         reason,
         model: fit,
         margins,
+        lead_s: tuning.as_ref().map(|_| proposed_lead_s(&cfg)),
+        daemon_lead_s: status.gains.ff_lead_s,
         tuning,
+        gain_trials,
+        gain_winner,
+        gain_reason,
         applied: false,
         wall_s: 0.0,
     };
@@ -324,6 +346,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let mut c = args.conn.connect()?;
         c.load_model(&hysteresis_model(&summary.model))
             .context("loading the chosen model into the daemon")?;
+        if let Some(w) = summary.gain_winner {
+            let g = &summary.gain_trials[w].gains;
+            c.request(&serde_json::json!({"cmd": "gains", "kp": g.kp, "ki": g.ki}))
+                .context("setting the proposed gains in the daemon")?;
+        }
         summary.applied = true;
     }
     summary.wall_s = t0.elapsed().as_secs_f64();
@@ -429,6 +456,112 @@ fn run_trials(
     }
 }
 
+/// `--tune` on the rig: the chosen model loaded, the trial run once per gain set (the
+/// first, the daemon's own gains, is the model trial's run of the winner when there is
+/// one: `baseline`). At the
+/// end, and on any failure or interrupt, the daemon gets its own gains and model back
+/// (the run itself leaves it in mode off at 0 A).
+fn run_gain_trials(
+    args: &Args,
+    fit: &HysteresisFit,
+    candidates: &[GainCandidate],
+    baseline: Option<&TrialScore>,
+    trial: &Trial,
+    filter_hz: f64,
+) -> anyhow::Result<Vec<GainTrial>> {
+    let own = args.conn.connect()?.status()?.gains;
+    let set_gains = |kp: f64, ki: f64| -> anyhow::Result<()> {
+        let mut c: Client = args.conn.connect()?;
+        c.request(&serde_json::json!({"cmd": "gains", "kp": kp, "ki": ki}))
+            .with_context(|| format!("setting the gains kp {kp}, ki {ki}"))?;
+        Ok(())
+    };
+    let mut out = Vec::new();
+    let n = candidates.len();
+    let result = (|| -> anyhow::Result<()> {
+        let mut client: Client = args.conn.connect()?;
+        client
+            .load_model(&hysteresis_model(fit))
+            .context("loading the chosen model into the daemon")?;
+        for (k, g) in candidates.iter().enumerate() {
+            if k == 0 {
+                if let Some(t) = baseline {
+                    // The daemon's gains with this model: the model trial's run.
+                    out.push(GainTrial {
+                        gains: g.clone(),
+                        score: t.clone(),
+                    });
+                    continue;
+                }
+            }
+            if let Some(sig) = interrupted() {
+                bail!("interrupted by {sig}; msmd is in mode off at 0 A");
+            }
+            set_gains(g.kp, g.ki)?;
+            let what = format!("gains {}/{n} {}", k + 1, g.label);
+            let files = run_on_daemon(&args.conn, Mode::TwoDof, &trial.plan(), &what)?;
+            let [file] = files.as_slice() else {
+                bail!("the {what} run spans {} log files", files.len());
+            };
+            let score = score_trial(file, trial, filter_hz, None, g.label.clone())?;
+            out.push(GainTrial {
+                gains: g.clone(),
+                score,
+            });
+        }
+        Ok(())
+    })();
+    let restore = set_gains(own.kp, own.ki).and_then(|()| {
+        let mut c = Client::connect(args.conn.path())?;
+        c.revert_model()?;
+        Ok(())
+    });
+    match (result, restore) {
+        (Ok(()), Ok(())) => Ok(out),
+        (Ok(()), Err(e)) => {
+            Err(e.context("restoring the daemon's gains and model after the gain trial"))
+        }
+        (Err(e), Ok(())) => {
+            Err(e.context("the gain trial failed; the daemon's own gains and model are back"))
+        }
+        (Err(e), Err(r)) => Err(e.context(format!(
+            "the gain trial failed, and restoring the daemon's gains and model failed too \
+             ({r:#}): restart msmd to get its configured ones back"
+        ))),
+    }
+}
+
+fn print_gain_trials(s: &CommissionSummary) {
+    let Some(w) = s.gain_winner else { return };
+    println!();
+    println!(
+        "{:<16} {:>10} {:>11} {:>8} {:>7} {:>13} {:>15} {:>10}",
+        "gains", "kp", "ki", "PM deg", "GM dB", "filtered rms", "estimated rms", "truth rms"
+    );
+    for (i, t) in s.gain_trials.iter().enumerate() {
+        let o = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "inf".into());
+        let um = |v: Option<f64>| {
+            v.map(|v| format!("{:.2}", v * 1e6))
+                .unwrap_or_else(|| "-".into())
+        };
+        let mark = if i == w { "  <- proposed" } else { "" };
+        println!(
+            "{:<16} {:>10.1} {:>11.1} {:>8} {:>7} {:>13.2} {:>15} {:>10}{mark}",
+            t.gains.label,
+            t.gains.kp,
+            t.gains.ki,
+            o(t.gains.phase_margin_deg),
+            o(t.gains.gain_margin_db),
+            t.score.filtered.rms_m * 1e6,
+            um(t.score.estimated.map(|e| e.rms_m)),
+            um(t.score.truth.map(|e| e.rms_m)),
+        );
+    }
+    if let Some(r) = &s.gain_reason {
+        println!("{r}");
+    }
+}
+
 fn print_trials(trials: &[TrialScore], winner: usize) {
     println!();
     println!(
@@ -479,9 +612,35 @@ fn print_end(s: &CommissionSummary, args: &Args) {
     );
     if let Some(t) = &s.tuning {
         println!(
-            "proposed gains for the chosen model:\n{}",
+            "gains tuned for their margins with the chosen model:\n{}",
             t.toml().trim_end()
         );
+    }
+    print_gain_trials(s);
+    if let Some(w) = s.gain_winner {
+        let g = &s.gain_trials[w].gains;
+        println!(
+            "proposed gains: kp = {:.1}, ki = {:.1}{}",
+            g.kp,
+            g.ki,
+            if s.applied {
+                " (set in the daemon)"
+            } else {
+                ""
+            }
+        );
+    }
+    if let Some(l) = s.lead_s {
+        println!(
+            "proposed feedforward lead (the plant's delay): control.ff_lead_s = {l}; the daemon runs {}",
+            s.daemon_lead_s
+        );
+        if (l - s.daemon_lead_s).abs() > 1e-9 && !s.gain_trials.is_empty() {
+            println!(
+                "  the gain trial ran with the daemon's lead: restart msmd with control.ff_lead_s = {l} \
+                 and commission --tune again for gains that go with it (docs/control.md §9)"
+            );
+        }
     }
     if let Some(out) = &args.out {
         println!("wrote {}", out.display());
