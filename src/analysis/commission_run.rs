@@ -570,7 +570,12 @@ pub fn proposed_lead_s(cfg: &Config) -> f64 {
     let m = &cfg.model;
     let delay = m.delay_s + m.plant_a1 / m.plant_a0 + 1.0 / cfg.control.ff_gain;
     let ts = 1.0 / cfg.loop_.rate_hz;
-    ((delay / ts).round() * ts).clamp(0.0, FF_LEAD_MAX_S)
+    let lead = (delay / ts).round() * ts;
+    if lead.is_finite() {
+        lead.clamp(0.0, FF_LEAD_MAX_S)
+    } else {
+        0.0
+    }
 }
 
 /// A fit as the model the daemon loads and a `[model]` table holds.
@@ -789,6 +794,82 @@ mod tests {
     }
 
     #[test]
+    fn the_proposed_lead_is_the_plants_delay_in_whole_cycles_inside_its_limit() {
+        let mut cfg = Config::default();
+        let m = &cfg.model;
+        let delay = m.delay_s + m.plant_a1 / m.plant_a0 + 1.0 / cfg.control.ff_gain;
+        let lead = proposed_lead_s(&cfg);
+        let cycles = lead * cfg.loop_.rate_hz;
+        assert!((cycles - cycles.round()).abs() < 1e-9, "{lead}");
+        assert!(
+            (lead - delay).abs() <= 0.5 / cfg.loop_.rate_hz,
+            "{lead} against {delay}"
+        );
+        cfg.model.delay_s = 1.0;
+        assert_eq!(proposed_lead_s(&cfg), FF_LEAD_MAX_S);
+    }
+
+    #[test]
+    fn the_gain_winner_is_the_lowest_estimate_and_a_trial_without_one_never_wins() {
+        let trial = |label: &str, est: Option<f64>| GainTrial {
+            gains: GainCandidate {
+                label: label.into(),
+                kp: 1.0,
+                ki: 2.0,
+                phase_margin_deg: None,
+                gain_margin_db: None,
+            },
+            score: TrialScore {
+                estimated: est.map(|rms_m| TrueErrorEstimate {
+                    rms_m,
+                    noise_m: 8e-6,
+                    band_hz: 50.0,
+                }),
+                ..score(0, 1e-6)
+            },
+        };
+        let t = [
+            trial("own", Some(2e-6)),
+            trial("a", None),
+            trial("b", Some(1.5e-6)),
+            trial("c", Some(1.7e-6)),
+        ];
+        let (w, why) = gain_winner(&t).unwrap();
+        assert_eq!(w, 2);
+        assert!(why.starts_with("b (kp 1, ki 2)"), "{why}");
+        assert!(why.contains("the daemon's gains 2.00 um"), "{why}");
+        assert!(gain_winner(&[trial("a", None)]).is_none());
+        assert!(gain_winner(&[]).is_none());
+    }
+
+    #[test]
+    fn gain_candidates_start_with_the_daemons_and_keep_only_sets_with_margins() {
+        use crate::analysis::tune::{tune, TuneTarget};
+        let cfg = Config::default();
+        let target = TuneTarget {
+            phase_margin_deg: 60.0,
+            gain_margin_db: 6.0,
+            integral_ratio: None,
+            robust: true,
+        };
+        let t = tune(&cfg, &target).unwrap();
+        let c = gain_candidates(&cfg, &t);
+        assert_eq!((c[0].kp, c[0].ki), (cfg.control.kp, cfg.control.ki));
+        assert!(c.len() > 1 && c.len() <= GAIN_SCALES.len() + 1);
+        for g in &c[1..] {
+            assert!(g.phase_margin_deg.is_none_or(|p| p >= 45.0), "{g:?}");
+            assert!(g.gain_margin_db.is_none_or(|d| d >= 6.0), "{g:?}");
+            assert!((g.ki / g.kp - t.ki / t.kp).abs() < 1e-9 * t.ki / t.kp);
+        }
+        // Gain limits below the tuned gains leave only the sets under them.
+        let mut low = cfg.clone();
+        low.control.kp_max = 0.6 * t.kp;
+        let c = gain_candidates(&low, &t);
+        assert!(c[1..].iter().all(|g| g.kp <= low.control.kp_max), "{c:?}");
+        assert!(c.len() < GAIN_SCALES.len() + 1);
+    }
+
+    #[test]
     fn the_trial_winner_is_the_lowest_filtered_rms() {
         let baseline = TrialScore {
             candidate: None,
@@ -856,15 +937,32 @@ mod tests {
             model: w.fit.clone(),
             margins: crate::analysis::margins::report(&cfg),
             tuning: None,
-            gain_trials: Vec::new(),
-            gain_winner: None,
-            gain_reason: None,
-            lead_s: None,
+            gain_trials: vec![GainTrial {
+                gains: GainCandidate {
+                    label: "tuned x0.55".into(),
+                    kp: 3961.7,
+                    ki: 73651.7,
+                    phase_margin_deg: Some(90.6),
+                    gain_margin_db: Some(17.7),
+                },
+                score: score(r.winner, 1.2e-6),
+            }],
+            gain_winner: Some(0),
+            gain_reason: Some("the lowest".into()),
+            lead_s: Some(0.004),
             daemon_lead_s: 0.0,
             applied: false,
             wall_s: 1.0,
         };
         let text = summary.toml();
+        assert!(
+            text.contains("# proposed [control]: kp = 3961.7, ki = 73651.7"),
+            "{text}"
+        );
+        assert!(
+            text.contains("# proposed [control]: ff_lead_s = 0.004"),
+            "{text}"
+        );
         let parsed = Config::from_toml(&text).unwrap();
         assert_eq!(parsed.model, model_config(&cfg.model, &w.fit));
         // The same text is a `[model] file`.
