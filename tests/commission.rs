@@ -212,17 +212,9 @@ fn perfect(cfg: &Config) -> Config {
     p
 }
 
-/// The quality figure of docs/control.md §9: the 1 Hz sine 200 ± 150 µm in `2dof`, 20
-/// periods after 2 s, RMS against the truth, for the seed table, the commissioned model
-/// (the validation's shortlist of three, as the trial sees it) and a perfect model, each
-/// with the default gains and with the gains `--tune` proposes for it, with the default
-/// sensor noise and without; then the lowest error of the seed table and of the perfect
-/// model over a sweep of the gains; all of it without and with the feedforward's lead of
-/// 4 ms. Prints the tables; run with
-/// `cargo test --release --test commission measure -- --ignored --nocapture`.
-#[test]
-#[ignore = "a measurement (a few seconds in a release build): the table of docs/control.md §9"]
-fn measure_the_quality_figure() {
+/// The default commissioning on simulated runs of the default training excitation
+/// (validation on its own run): the rig and the report.
+fn commissioned() -> (Rig, msmd::analysis::commission::CommissionReport) {
     let training = ExcitationSpec::training(5.0, RATE).design().unwrap();
     let r = rig_runs(&training.samples(2000.0));
     let seed = KpHysteresis::from_config(&r.cfg.model);
@@ -234,6 +226,21 @@ fn measure_the_quality_figure() {
         &options(),
     )
     .unwrap();
+    (r, report)
+}
+
+/// The quality figure of docs/control.md §9: the 1 Hz sine 200 ± 150 µm in `2dof`, 20
+/// periods after 2 s, RMS against the truth, for the seed table, the commissioned model
+/// (the validation's shortlist of three, as the trial sees it) and a perfect model, each
+/// with the default gains and with the gains tuned for its margins, with the default
+/// sensor noise and without; then the lowest error of the seed table and of the perfect
+/// model over a sweep of the gains; all of it without and with the feedforward's lead of
+/// 4 ms. Prints the tables; run with
+/// `cargo test --release --test commission measure -- --ignored --nocapture`.
+#[test]
+#[ignore = "a measurement (a few seconds in a release build): the table of docs/control.md §9"]
+fn measure_the_quality_figure() {
+    let (r, report) = commissioned();
     let mut models = vec![("seed table".to_string(), r.cfg.clone())];
     for c in report.shortlist(3) {
         models.push((c.candidate.label(), with_fit(&r.cfg, c)));
@@ -378,24 +385,14 @@ fn track_errors(
 
 /// The true-position error estimated from the sensor (docs/control.md §9, "Gains from
 /// the rig") against the truth, on the commissioned model's closed loop at gains from
-/// the default ones to a third of the tuned ones, with and without the lead, over 4 and
+/// the default ones down to kp 2500, with and without the lead, over 4 and
 /// 8 s, three noise seeds each, in the bands 20, 30 and 50 Hz (50 Hz: 5 × the 10 Hz
 /// filter, the one `commission --tune` uses).
 #[test]
 #[ignore = "a measurement: cargo test --release --test commission estimate -- --ignored --nocapture"]
 fn estimate_against_the_truth() {
     use msmd::analysis::true_error::estimate;
-    let training = ExcitationSpec::training(5.0, RATE).design().unwrap();
-    let r = rig_runs(&training.samples(2000.0));
-    let seed = KpHysteresis::from_config(&r.cfg.model);
-    let report = commission(
-        &r.train,
-        &r.valid_measured,
-        &default_candidates(),
-        &seed,
-        &options(),
-    )
-    .unwrap();
+    let (r, report) = commissioned();
     let c = report.shortlist(1)[0];
     for lead in [0.0, 0.004] {
         let mut m = with_fit(&r.cfg, c);

@@ -166,6 +166,38 @@ fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
     assert_off_at_zero(&d, "after Ctrl-C");
 }
 
+/// `msmctl commission ARGS` started on `d`, returned once `reached` holds for the
+/// daemon's status (checked every 50 ms, at most `seconds`; `what` names the stage).
+fn spawn_until(
+    d: &Daemon,
+    args: &[&str],
+    what: &str,
+    seconds: u64,
+    mut reached: impl FnMut(&Value) -> bool,
+) -> std::process::Child {
+    let mut child = commission(d, args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    loop {
+        let s = status(d);
+        if reached(&s) {
+            return child;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "msmctl ended before {what}"
+        );
+        assert!(
+            t.elapsed() < Duration::from_secs(seconds),
+            "{what} never started: {s}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// Ctrl-C to a running `msmctl commission`: it must end within 30 s, fail and say it
 /// was interrupted; its stderr.
 fn interrupt(mut child: std::process::Child) -> String {
@@ -339,27 +371,9 @@ fn ctrl_c_during_the_gain_trial_gives_the_daemon_its_gains_and_model_back() {
     let mut args = SHORT.to_vec();
     args.extend(["--trial-periods", "20", "--trial-candidates", "1", "--tune"]);
     // The model trial runs 20 periods too: wait for a gain set of its own in 2dof.
-    let mut child = commission(&d, &args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t = Instant::now();
-    loop {
-        let s = status(&d);
-        if s["mode"] == "2dof" && s["gains"] != own {
-            break;
-        }
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "msmctl ended before the gain trial"
-        );
-        assert!(
-            t.elapsed() < Duration::from_secs(180),
-            "the gain trial never started: {s}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let child = spawn_until(&d, &args, "the gain trial", 180, |s| {
+        s["mode"] == "2dof" && s["gains"] != own
+    });
     let err = interrupt(child);
     assert!(err.contains("own gains and model are back"), "{err}");
     assert_off_at_zero(&d, "after Ctrl-C in the gain trial");
@@ -375,28 +389,10 @@ fn ctrl_c_during_the_trial_stops_the_daemon_and_reverts_its_model() {
     let own = model_show(&d)["model"].clone();
     let mut args = SHORT.to_vec();
     args.extend(["--trial-periods", "20"]);
-    let mut child = commission(&d, &args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
     // Wait for a candidate's trial: 2dof with a model loaded over the socket.
-    let t = Instant::now();
-    loop {
-        let s = status(&d);
-        if s["mode"] == "2dof" && model_show(&d)["model_status"]["source"] == "socket" {
-            break;
-        }
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "msmctl ended before the trial"
-        );
-        assert!(
-            t.elapsed() < Duration::from_secs(120),
-            "the trial never started: {s}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let child = spawn_until(&d, &args, "the trial", 120, |s| {
+        s["mode"] == "2dof" && model_show(&d)["model_status"]["source"] == "socket"
+    });
     let err = interrupt(child);
     assert!(err.contains("own model is back"), "{err}");
     assert_off_at_zero(&d, "after Ctrl-C in the trial");

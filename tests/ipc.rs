@@ -172,7 +172,10 @@ fn a_mode_change_is_in_force_when_answered() {
     c.ok(json!({"cmd": "mode", "mode": "pi"}));
     c.ok(json!({"cmd": "gains", "kp": 2.0e4, "ki": 1.0e5}));
     let s = c.status();
-    assert_eq!(s["gains"], json!({"kp": 2.0e4, "ki": 1.0e5}));
+    assert_eq!(
+        s["gains"],
+        json!({"kp": 2.0e4, "ki": 1.0e5, "ff_lead_s": 0.0})
+    );
     c.ok(json!({"cmd": "sine", "offset": 2e-4, "amplitude": 1e-4, "frequency": 2.0}));
     c.ok(json!({"cmd": "hold"}));
     assert_eq!(c.status()["reference"], "hold");
