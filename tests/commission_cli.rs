@@ -369,8 +369,9 @@ fn ctrl_c_during_the_gain_trial_gives_the_daemon_its_gains_and_model_back() {
     let own = status(&d)["gains"].clone();
     let own_model = model_show(&d)["model"].clone();
     let mut args = SHORT.to_vec();
-    args.extend(["--trial-periods", "20", "--trial-candidates", "1", "--tune"]);
-    // The model trial runs 20 periods too: wait for a gain set of its own in 2dof.
+    args.extend(["--trial-periods", "6", "--trial-candidates", "1", "--tune"]);
+    // The model trial runs in 2dof with the daemon's gains: wait for a gain set of its
+    // own (6 s of sine each, polled every 50 ms).
     let child = spawn_until(&d, &args, "the gain trial", 180, |s| {
         s["mode"] == "2dof" && s["gains"] != own
     });
