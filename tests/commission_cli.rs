@@ -144,23 +144,9 @@ fn a_read_only_peer_is_refused_before_anything_moves() {
 fn ctrl_c_mid_run_leaves_the_daemon_off_at_zero_amperes() {
     let d = Daemon::start("");
     // The default excitation: minutes long, so SIGINT surely lands mid-run.
-    let child = commission(&d, &["--no-trial"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t = Instant::now();
-    loop {
-        let s = status(&d);
-        if s["mode"] == "current" && s["current"].as_f64().unwrap() > 0.2 {
-            break;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(30),
-            "the excitation never started: {s}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let child = spawn_until(&d, &["--no-trial"], "the excitation", 30, |s| {
+        s["mode"] == "current" && s["current"].as_f64().unwrap() > 0.2
+    });
     let err = interrupt(child);
     assert!(err.contains("mode off, 0 A"), "{err}");
     assert_off_at_zero(&d, "after Ctrl-C");

@@ -846,13 +846,7 @@ mod tests {
     fn gain_candidates_start_with_the_daemons_and_keep_only_sets_with_margins() {
         use crate::analysis::tune::{tune, TuneTarget};
         let cfg = Config::default();
-        let target = TuneTarget {
-            phase_margin_deg: 60.0,
-            gain_margin_db: 6.0,
-            integral_ratio: None,
-            robust: true,
-        };
-        let t = tune(&cfg, &target).unwrap();
+        let t = tune(&cfg, &TuneTarget::DEFAULT).unwrap();
         let c = gain_candidates(&cfg, &t);
         assert_eq!((c[0].kp, c[0].ki), (cfg.control.kp, cfg.control.ki));
         assert!(c.len() > 1 && c.len() <= GAIN_SCALES.len() + 1);

@@ -47,6 +47,17 @@ pub struct TuneTarget {
     pub robust: bool,
 }
 
+impl TuneTarget {
+    /// What `msmctl tune` aims for without options, and `msmctl commission --tune`:
+    /// 60°, 6 dB at every slope of the model, ωi/ωc from the configured gains.
+    pub const DEFAULT: TuneTarget = TuneTarget {
+        phase_margin_deg: 60.0,
+        gain_margin_db: 6.0,
+        integral_ratio: None,
+        robust: true,
+    };
+}
+
 /// The tuned gains and what they achieve.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Tuning {

@@ -287,15 +287,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     chosen.control.ki = status.gains.ki;
     let margins = margins::report(&chosen);
     let tuning = if args.tune {
-        Some(tune(
-            &chosen,
-            &TuneTarget {
-                phase_margin_deg: 60.0,
-                gain_margin_db: 6.0,
-                integral_ratio: None,
-                robust: true,
-            },
-        )?)
+        Some(tune(&chosen, &TuneTarget::DEFAULT)?)
     } else {
         None
     };

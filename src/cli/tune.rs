@@ -35,21 +35,42 @@ pub struct Args {
     pub json: bool,
 }
 
+impl Args {
+    fn target(&self) -> TuneTarget {
+        TuneTarget {
+            phase_margin_deg: self.phase_margin,
+            gain_margin_db: self.gain_margin,
+            integral_ratio: self.integral_ratio,
+            robust: !self.nominal,
+        }
+    }
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (cfg, _) = Config::resolve(args.config.as_deref())?;
-    let t = tune(
-        &cfg,
-        &TuneTarget {
-            phase_margin_deg: args.phase_margin,
-            gain_margin_db: args.gain_margin,
-            integral_ratio: args.integral_ratio,
-            robust: !args.nominal,
-        },
-    )?;
+    let t = tune(&cfg, &args.target())?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&t)?);
     } else {
         print!("{t}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    #[test]
+    fn the_defaults_are_the_default_target() {
+        let cli = Cli::try_parse_from(["tune"]).unwrap();
+        assert_eq!(cli.args.target(), TuneTarget::DEFAULT);
+    }
 }
