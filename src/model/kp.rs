@@ -122,7 +122,7 @@ impl<'a> CheckedWeights<'a> {
         })
     }
 
-    /// A set checked with [`first_bad_weight`] where it was made, owned since by the
+    /// A set checked with [`CheckedWeights::new`] where it was made, owned since by the
     /// caller so that nothing could change it.
     pub(crate) fn checked_at_the_source(gamma: &'a [f64]) -> Self {
         debug_assert!(first_bad_weight(gamma).is_none());
@@ -194,25 +194,31 @@ impl KpHysteresis {
     /// same pass that writes them (the swap runs between two control cycles) in four
     /// partial sums: it equals [`Self::output`] up to rounding.
     pub fn set_weights(&mut self, gamma: &[f64]) -> Result<f64, WeightError> {
-        if gamma.len() != self.ops.len() {
-            return Err(WeightError::Length {
-                got: gamma.len(),
-                operators: self.ops.len(),
-            });
-        }
-        self.set_checked_weights(CheckedWeights::new(gamma)?)
+        self.fits(gamma)?;
+        let checked = CheckedWeights::new(gamma)?;
+        Ok(self.write_weights(checked.as_slice()))
     }
 
     /// [`Self::set_weights`] for a set already checked: only its length is. The swap of
     /// the weights port (docs/control.md §9), whose sender checked the set.
     pub fn set_checked_weights(&mut self, weights: CheckedWeights) -> Result<f64, WeightError> {
-        let gamma = weights.as_slice();
-        if gamma.len() != self.ops.len() {
-            return Err(WeightError::Length {
-                got: gamma.len(),
-                operators: self.ops.len(),
-            });
+        self.fits(weights.as_slice())?;
+        Ok(self.write_weights(weights.as_slice()))
+    }
+
+    /// One weight per operator, or the length error.
+    fn fits(&self, gamma: &[f64]) -> Result<(), WeightError> {
+        if gamma.len() == self.ops.len() {
+            return Ok(());
         }
+        Err(WeightError::Length {
+            got: gamma.len(),
+            operators: self.ops.len(),
+        })
+    }
+
+    /// Write `gamma` (checked, one per operator) and return H at the committed state.
+    fn write_weights(&mut self, gamma: &[f64]) -> f64 {
         // Four partial sums, so the additions do not wait on one another: the swap is
         // bound by the stores, not by a chain of N dependent additions.
         let mut acc = [0.0_f64; 4];
@@ -234,7 +240,7 @@ impl KpHysteresis {
             o.gamma = g;
             acc[0] += g * (p + o.m);
         }
-        Ok((acc[0] + acc[1]) + (acc[2] + acc[3]))
+        (acc[0] + acc[1]) + (acc[2] + acc[3])
     }
 
     /// Committed operator states p_n.

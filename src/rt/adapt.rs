@@ -18,7 +18,7 @@ use crate::control::{flags, AdaptCommand, Mode};
 use crate::ipc::status::{AdaptReasons, AdaptState, AdaptStatus, ModelChange};
 use crate::log::RecorderControl;
 use crate::model::hysteresis::{ModelBook, ModelSource};
-use crate::model::kp::CheckedWeights;
+use crate::model::kp::{CheckedWeights, WeightError};
 use crate::model::KpHysteresis;
 use crate::sample::Sample;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::*};
@@ -131,11 +131,8 @@ impl WeightsOut {
 
     /// [`Self::send`], the set registered as swap `change` in the model book.
     pub fn send_as(&mut self, gamma: &[f64], change: u64) -> Result<(), SendError> {
-        if let Some(index) = crate::model::kp::first_bad_weight(gamma) {
-            return Err(SendError::Invalid {
-                index,
-                value: gamma[index],
-            });
+        if let Err(WeightError::Invalid { index, value }) = CheckedWeights::new(gamma) {
+            return Err(SendError::Invalid { index, value });
         }
         if !self.settled() {
             return Err(SendError::InFlight);
