@@ -18,7 +18,6 @@
 use std::path::Path;
 
 use serde::Serialize;
-use serde_json::json;
 
 use super::commission::{CandidateScore, CommissionReport, Excitation};
 use super::current_run::{read_current_run, CurrentRunError};
@@ -123,8 +122,7 @@ pub fn check_daemon(status: &Status) -> Result<DaemonLimits, CommissionRunError>
 /// Whether this connection may command the daemon: the gains it runs, sent back
 /// unchanged (a member of the read-only group is refused with `not_allowed`).
 pub fn check_access(client: &mut Client, status: &Status) -> Result<(), CommissionRunError> {
-    let req = json!({"cmd": "gains", "kp": status.gains.kp, "ki": status.gains.ki});
-    match client.request(&req) {
+    match client.set_gains(status.gains.kp, status.gains.ki) {
         Ok(_) => Ok(()),
         Err(e) if e.code() == Some(ErrorCode::NotAllowed) => {
             Err(CommissionRunError::ReadOnly(e.to_string()))
@@ -538,13 +536,11 @@ pub struct GainTrial {
 /// error estimated from the sensor; `None` when no trial has an estimate.
 pub fn gain_winner(trials: &[GainTrial]) -> Option<(usize, String)> {
     let est = |t: &GainTrial| t.score.estimated.map(|e| e.rms_m);
-    let best = (0..trials.len())
-        .filter(|&i| est(&trials[i]).is_some())
-        .min_by(|&a, &b| {
-            est(&trials[a])
-                .unwrap()
-                .total_cmp(&est(&trials[b]).unwrap())
-        })?;
+    let (best, rms) = trials
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| est(t).map(|e| (i, e)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
     let w = &trials[best];
     let baseline = trials
         .first()
@@ -558,7 +554,7 @@ pub fn gain_winner(trials: &[GainTrial]) -> Option<(usize, String)> {
             w.gains.label,
             w.gains.kp,
             w.gains.ki,
-            est(w).unwrap() * 1e6
+            rms * 1e6
         ),
     ))
 }

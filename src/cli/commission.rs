@@ -340,7 +340,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .context("loading the chosen model into the daemon")?;
         if let Some(w) = summary.gain_winner {
             let g = &summary.gain_trials[w].gains;
-            c.request(&serde_json::json!({"cmd": "gains", "kp": g.kp, "ki": g.ki}))
+            c.set_gains(g.kp, g.ki)
                 .context("setting the proposed gains in the daemon")?;
         }
         summary.applied = true;
@@ -387,6 +387,23 @@ fn run_on_daemon(
     Ok(outcome.files)
 }
 
+/// One run of the trial reference in `2dof` with whatever model and gains the daemon
+/// holds, scored from its log (`what` names it on the progress bar and in errors).
+fn run_trial(
+    args: &Args,
+    trial: &Trial,
+    what: &str,
+    filter_hz: f64,
+    candidate: Option<usize>,
+    label: String,
+) -> anyhow::Result<TrialScore> {
+    let files = run_on_daemon(&args.conn, Mode::TwoDof, &trial.plan(), what)?;
+    let [file] = files.as_slice() else {
+        bail!("the {what} run spans {} log files", files.len());
+    };
+    Ok(score_trial(file, trial, filter_hz, candidate, label)?)
+}
+
 /// The closed-loop trial of the shortlist: each candidate loaded and run on the trial
 /// reference in `2dof`. On any failure, and at the end, the daemon's model is reverted
 /// (the run itself leaves it in mode off at 0 A).
@@ -426,11 +443,7 @@ fn run_trials(
                 }
             };
             let what = format!("trial {}/{n} {label}", k + 1);
-            let files = run_on_daemon(&args.conn, Mode::TwoDof, &trial.plan(), &what)?;
-            let [file] = files.as_slice() else {
-                bail!("the {what} run spans {} log files", files.len());
-            };
-            scores.push(score_trial(file, trial, filter_hz, i, label)?);
+            scores.push(run_trial(args, trial, &what, filter_hz, i, label)?);
         }
         Ok(())
     })();
@@ -464,7 +477,7 @@ fn run_gain_trials(
     let own = args.conn.connect()?.status()?.gains;
     let set_gains = |kp: f64, ki: f64| -> anyhow::Result<()> {
         let mut c: Client = args.conn.connect()?;
-        c.request(&serde_json::json!({"cmd": "gains", "kp": kp, "ki": ki}))
+        c.set_gains(kp, ki)
             .with_context(|| format!("setting the gains kp {kp}, ki {ki}"))?;
         Ok(())
     };
@@ -491,11 +504,7 @@ fn run_gain_trials(
             }
             set_gains(g.kp, g.ki)?;
             let what = format!("gains {}/{n} {}", k + 1, g.label);
-            let files = run_on_daemon(&args.conn, Mode::TwoDof, &trial.plan(), &what)?;
-            let [file] = files.as_slice() else {
-                bail!("the {what} run spans {} log files", files.len());
-            };
-            let score = score_trial(file, trial, filter_hz, None, g.label.clone())?;
+            let score = run_trial(args, trial, &what, filter_hz, None, g.label.clone())?;
             out.push(GainTrial {
                 gains: g.clone(),
                 score,

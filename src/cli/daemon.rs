@@ -252,7 +252,7 @@ pub fn run(verb: DaemonVerb) -> anyhow::Result<()> {
         DaemonVerb::Stop { conn } => send(&conn, json!({"cmd": "stop"})),
         DaemonVerb::Gains { kp, ki, conn } => {
             let mut c = conn.connect()?;
-            c.request(&json!({"cmd": "gains", "kp": kp, "ki": ki}))?;
+            c.set_gains(kp, ki)?;
             let g = c.status()?.gains;
             println!(
                 "ok: gains in force: kp {:e} A/m, ki {:e} A/(m s)",

@@ -195,6 +195,12 @@ impl Client {
         Status::from_reply(&v).map_err(|e| ClientError::Protocol(e.to_string()))
     }
 
+    /// `gains`: new PI gains, kp in A/m and ki in A/(m·s) (docs/protocol.md, `gains`);
+    /// refused by the daemon outside its gain limits or for a read-only peer.
+    pub fn set_gains(&mut self, kp: f64, ki: f64) -> Result<Value, ClientError> {
+        self.request(&crate::control::Command::Gains { kp, ki }.to_request())
+    }
+
     /// `model load`: swap the daemon's hysteresis model and κ for `model`, bumplessly at a
     /// cycle boundary (docs/protocol.md, `model`); answered once the loop runs it.
     pub fn load_model(&mut self, model: &HysteresisModel) -> Result<ModelStatus, ClientError> {
