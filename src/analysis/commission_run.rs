@@ -731,7 +731,7 @@ impl CommissionSummary {
             }
             let g = &self.gain_trials[w].gains;
             s.push_str(&format!(
-                "# proposed [control]: kp = {:.1}, ki = {:.1} (msmctl gains {:.1} {:.1})\n",
+                "# proposed [control]: kp = {:.1}, ki = {:.1} (msmctl gains --kp {:.1} --ki {:.1})\n",
                 g.kp, g.ki, g.kp, g.ki
             ));
         }
@@ -946,7 +946,9 @@ mod tests {
         };
         let text = summary.toml();
         assert!(
-            text.contains("# proposed [control]: kp = 3961.7, ki = 73651.7"),
+            text.contains(
+                "# proposed [control]: kp = 3961.7, ki = 73651.7 (msmctl gains --kp 3961.7 --ki 73651.7)"
+            ),
             "{text}"
         );
         assert!(
