@@ -508,18 +508,11 @@ mod tests {
     use crate::control::reference_text::parse_reference;
     use crate::control::Mode;
     use crate::sim::{self, Plan, Sink};
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: Args,
-    }
 
     fn args(line: &[&str]) -> Result<Args> {
         let mut v = vec!["replay"];
         v.extend_from_slice(line);
-        Ok(Cli::try_parse_from(v)?.args)
+        Ok(crate::cli::parse_args(&v)?)
     }
 
     #[derive(Default)]

@@ -60,17 +60,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: Args,
-    }
 
     #[test]
     fn the_defaults_are_the_default_target() {
-        let cli = Cli::try_parse_from(["tune"]).unwrap();
-        assert_eq!(cli.args.target(), TuneTarget::DEFAULT);
+        let args: Args = crate::cli::parse_args(&["tune"]).unwrap();
+        assert_eq!(args.target(), TuneTarget::DEFAULT);
     }
 }
